@@ -1,0 +1,1 @@
+"""Emulated piezo-driver ECU, written like its firmware."""

@@ -1,0 +1,21 @@
+"""``hil config``: print the fully resolved configuration."""
+
+from __future__ import annotations
+
+import argparse
+
+from hil.config import Config, dump
+
+
+def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
+    p = sub.add_parser("config", parents=[common], help="print the resolved configuration (YAML)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace, cfg: Config) -> int:
+    if args.json:
+        from hil.cli import print_json
+        print_json(cfg)
+    else:
+        print(dump(cfg), end="")
+    return 0

@@ -1,0 +1,229 @@
+"""One configuration for everything: packaged YAML defaults, a user file, ``--set`` overrides.
+
+The defaults file is also the schema: a key that is not in it is unknown, a value must have the
+type of its default (an int is accepted where a float is expected), and list items of a list of
+mappings follow its first item. Errors name the dotted key, and the file and line where known.
+"""
+
+from __future__ import annotations
+
+import copy
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+Config = dict[str, Any]
+
+ENUMS: dict[str, tuple[str, ...]] = {
+    "pid.gains": ("autotune", "paper", "manual"),
+    "lqr.q_set": ("text", "paper"),
+    "supervisor.c_update": ("accumulate", "offset"),
+    "supervisor.open_mode": ("instant", "rate_limited"),
+    "supervisor.estimator": ("full_state", "kalman"),
+    "road.profile": ("bumps", "iso8608", "csv"),
+    "road.iso8608.road_class": tuple("ABCDEFGH"),
+    "cases.*.mode": ("passive", "active"),
+}
+# Keys that may be zero or negative; every other number must be > 0.
+SIGNED_OR_ZERO = {"road.bumps.*.position", "road.iso8608.seed", "supervisor.kalman.seed",
+                  "pid.paper.kp", "pid.paper.ki", "pid.paper.kd",
+                  "pid.manual.kp", "pid.manual.ki", "pid.manual.kd"}
+# Mappings whose keys are user-chosen names (new scenarios), each shaped like the first entry.
+OPEN_MAPPINGS = {"cases"}
+
+
+class ConfigError(ValueError):
+    """A configuration that cannot be used; the message names the key."""
+
+
+def _where(mark: yaml.Mark | None) -> str:
+    return f" ({mark.name}:{mark.line + 1})" if mark is not None else ""
+
+
+def _compose(text: str, name: str) -> tuple[Any, dict[str, yaml.Mark]]:
+    """Parse YAML keeping the line of every dotted key, for error messages."""
+    try:
+        node = yaml.compose(text, Loader=yaml.SafeLoader)
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{name}: not valid YAML: {exc}") from None
+    marks: dict[str, yaml.Mark] = {}
+
+    def walk(n: yaml.Node, path: str) -> None:
+        if isinstance(n, yaml.MappingNode):
+            for k, v in n.value:
+                p = f"{path}.{k.value}" if path else str(k.value)
+                marks[p] = k.start_mark
+                walk(v, p)
+        elif isinstance(n, yaml.SequenceNode):
+            for i, v in enumerate(n.value):
+                p = f"{path}.{i}"
+                marks[p] = v.start_mark
+                walk(v, p)
+
+    if node is not None:
+        walk(node, "")
+    data = yaml.safe_load(text)
+    return ({} if data is None else data), marks
+
+
+def defaults() -> Config:
+    """The packaged defaults: the paper's values and the documented choices."""
+    text = resources.files("hil").joinpath("defaults.yaml").read_text()
+    return _compose(text, "defaults.yaml")[0]
+
+
+def _pattern(path: str) -> str:
+    return ".".join("*" if part.isdigit() else part for part in path.split("."))
+
+
+def _merge(base: Any, over: Any, schema: Any, path: str, marks: dict[str, yaml.Mark]) -> Any:
+    """Merge ``over`` into ``base`` after checking it against ``schema`` (a default value)."""
+    where = _where(marks.get(path))
+    if isinstance(schema, dict):
+        if not isinstance(over, dict):
+            raise ConfigError(f"{path}: expected a mapping, got {over!r}{where}")
+        out = dict(base) if isinstance(base, dict) else {}
+        open_map = path in OPEN_MAPPINGS
+        for key, value in over.items():
+            sub = f"{path}.{key}" if path else str(key)
+            if key in schema:
+                out[key] = _merge(out.get(key), value, schema[key], sub, marks)
+            elif open_map:
+                template = next(iter(schema.values()))
+                out[key] = _merge(None, value, {k: v for k, v in template.items()}, sub, marks)
+            else:
+                known = ", ".join(sorted(map(str, schema)))
+                raise ConfigError(f"{sub}: unknown key{_where(marks.get(sub))}; known here: {known}")
+        return out
+    if isinstance(schema, list):
+        if not isinstance(over, list):
+            raise ConfigError(f"{path}: expected a list, got {over!r}{where}")
+        if schema and isinstance(schema[0], dict):
+            return [_merge(None, item, schema[0], f"{path}.{i}", marks)
+                    for i, item in enumerate(over)]
+        if len(over) != len(schema):
+            raise ConfigError(f"{path}: expected {len(schema)} values, got {len(over)}{where}")
+        return [_merge(None, item, schema[0], f"{path}.{i}", marks) for i, item in enumerate(over)]
+    return _scalar(over, schema, path, where)
+
+
+def _scalar(value: Any, schema: Any, path: str, where: str) -> Any:
+    if isinstance(schema, bool):
+        if not isinstance(value, bool):
+            raise ConfigError(f"{path}: expected true or false, got {value!r}{where}")
+        return value
+    if isinstance(schema, (int, float)):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{path}: expected a number, got {value!r}{where}")
+        if isinstance(schema, int) and not isinstance(value, int):
+            raise ConfigError(f"{path}: expected a whole number, got {value!r}{where}")
+        return float(value) if isinstance(schema, float) else value
+    if isinstance(schema, str):
+        if not isinstance(value, str):
+            raise ConfigError(f"{path}: expected text, got {value!r}{where}")
+        return value
+    return value
+
+
+def _check_values(cfg: Config, marks: dict[str, yaml.Mark]) -> None:
+    def walk(node: Any, path: str) -> None:
+        if isinstance(node, dict):
+            for k, v in node.items():
+                walk(v, f"{path}.{k}" if path else k)
+        elif isinstance(node, list):
+            for i, v in enumerate(node):
+                walk(v, f"{path}.{i}")
+        else:
+            pat = _pattern(path)
+            where = _where(marks.get(path))
+            allowed = ENUMS.get(pat)
+            if allowed is not None and node not in allowed:
+                raise ConfigError(f"{path}: {node!r} is not one of {', '.join(allowed)}{where}")
+            if (isinstance(node, (int, float)) and not isinstance(node, bool)
+                    and pat not in SIGNED_OR_ZERO and not node > 0):
+                raise ConfigError(f"{path}: must be > 0, got {node!r}{where}")
+
+    walk(cfg, "")
+    d = cfg["damper"]
+    pairs = [("damper.c_min", d["c_min"], "damper.c_max", d["c_max"]),
+             ("damper.gap_min", d["gap_min"], "damper.gap_max", d["gap_max"]),
+             ("damper.stem_diameter", d["stem_diameter"], "damper.seat_diameter", d["seat_diameter"]),
+             ("damper.c0", d["c0"], "damper.c_max", d["c_max"])]
+    for lo_key, lo, hi_key, hi in pairs:
+        if not lo < hi:
+            raise ConfigError(f"{lo_key} ({lo}) must be smaller than {hi_key} ({hi})"
+                              f"{_where(marks.get(lo_key))}")
+    if d["c0"] > d["c_min"]:
+        raise ConfigError(f"damper.c0 ({d['c0']}) must not exceed damper.c_min ({d['c_min']})")
+    b = cfg["bench"]
+    for key in ("controller_period", "ecu_period"):
+        ratio = b[key] / b["tick"]
+        if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+            raise ConfigError(f"bench.{key} ({b[key]}) must be a whole multiple of bench.tick "
+                              f"({b['tick']}){_where(marks.get('bench.' + key))}")
+    if cfg["simulation"]["dt"] > b["tick"]:
+        raise ConfigError("simulation.dt must not exceed bench.tick")
+    for i, bump in enumerate(cfg["road"]["bumps"]):
+        if bump["position"] < 0:
+            raise ConfigError(f"road.bumps.{i}.position: must be >= 0, got {bump['position']}")
+    if cfg["road"]["profile"] == "csv" and not cfg["road"]["csv"]["path"]:
+        raise ConfigError("road.csv.path: required when road.profile is csv")
+
+
+def _parse_set(item: str) -> tuple[str, Any]:
+    if "=" not in item:
+        raise ConfigError(f"--set {item!r}: expected dotted.key=value")
+    key, raw = item.split("=", 1)
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else ""
+    except yaml.YAMLError:
+        value = raw
+    return key.strip(), value
+
+
+def _nest(key: str, value: Any, current: Config) -> Any:
+    """Turn ``a.b.0.c=v`` into an override tree, copying lists from ``current``."""
+    parts = key.split(".")
+
+    def build(node: Any, i: int) -> Any:
+        if i == len(parts):
+            return value
+        part = parts[i]
+        if isinstance(node, list):
+            if not part.isdigit() or int(part) >= len(node):
+                raise ConfigError(f"--set {key}: {'.'.join(parts[:i])} has no item {part!r} "
+                                  f"(it has {len(node)})")
+            out = copy.deepcopy(node)
+            out[int(part)] = build(node[int(part)], i + 1)
+            return out
+        child = node.get(part) if isinstance(node, dict) else None
+        return {part: build(child, i + 1)}
+
+    return build(current, 0)
+
+
+def load(path: str | Path | None = None, sets: list[str] | None = None) -> Config:
+    """Resolve the configuration: defaults, then ``path`` (any subset of keys), then ``sets``."""
+    schema = defaults()
+    cfg = copy.deepcopy(schema)
+    marks: dict[str, yaml.Mark] = {}
+    if path is not None:
+        p = Path(path)
+        try:
+            text = p.read_text()
+        except OSError as exc:
+            raise ConfigError(f"--config {p}: cannot read: {exc.strerror}") from None
+        over, marks = _compose(text, str(p))
+        cfg = _merge(cfg, over, schema, "", marks)
+    for item in sets or []:
+        key, value = _parse_set(item)
+        cfg = _merge(cfg, _nest(key, value, cfg), schema, "", {})
+    _check_values(cfg, marks)
+    return cfg
+
+
+def dump(cfg: Config) -> str:
+    """The resolved configuration as YAML, loadable again with ``--config``."""
+    return yaml.safe_dump(cfg, sort_keys=False, default_flow_style=None, width=100)

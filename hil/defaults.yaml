@@ -1,0 +1,90 @@
+# Resolved configuration of the bench. Every physical parameter lives here, in SI units.
+# Values are the paper's (Teixeira, Lépore, Ribeiro, COBEM 2003, Table 1) unless marked "chosen".
+# Override any subset with --config FILE or --set dotted.key=value.
+
+vehicle:                     # quarter car, Table 1
+  ms: 300.0                  # body mass [kg]
+  mr: 25.0                   # wheel mass [kg]
+  ks: 18000.0                # suspension stiffness [N/m]
+  kp: 160000.0               # tyre stiffness [N/m]
+  cp: 40.0                   # tyre damping [Ns/m]
+
+damper:                      # bellows damper; hydrodynamic sizing is chosen (Part A is not public)
+  c_min: 450.0               # valve fully open [Ns/m], Table 1
+  c_max: 2000.0              # valve at its smallest orifice [Ns/m], Table 1
+  c0: 450.0                  # fixed laminar restrictor in series [Ns/m] (chosen)
+  density: 870.0             # oil [kg/m^3] (chosen)
+  viscosity: 0.03            # oil dynamic viscosity [Pa s] (chosen)
+  bellows_diameter: 0.025    # effective bellows diameter [m] (chosen)
+  seat_diameter: 0.020       # valve seat diameter [m] (chosen)
+  land_length: 0.0002        # radial length of the valve land [m] (chosen)
+  discharge_coefficient: 0.7 # orifice Cd (chosen)
+  stem_diameter: 0.004       # unbalanced stem of the pressure-balanced core [m] (chosen)
+  gap_min: 2.5e-5            # smallest GAP the valve can set [m] (chosen)
+  gap_max: 3.0e-4            # GAP fully open [m] (chosen)
+  vx_max: 1.0                # |Vx| covered by the neural-fuzzy fit [m/s] (chosen)
+
+valve:                       # piezo valve core, eq. (5), Table 1
+  mv: 0.2                    # core + actuator mass [kg]
+  kv: 1.14e6                 # stiffness [N/m]
+  cv: 47.7                   # viscous damping [Ns/m]
+  force_limit: 1000.0        # PZT force limit [N] (chosen)
+  dt: 6.57e-5                # valve / PID step [s], the paper's sampling time
+
+pid:                         # valve position PID, eq. (6)
+  gains: autotune            # autotune | paper | manual
+  paper: {kp: 381.0, ki: 2.18e9, kd: 13130.0}
+  manual: {kp: 3.2e6, ki: 5.4e9, kd: 1400.0}
+  derivative_filter: 10.0    # N of the filtered derivative s*N/(s+N*wn) ... bandwidth factor (chosen)
+  settling_time: 0.002       # auto-tune target, 2 % settling [s]
+  zeta: 0.707                # auto-tune target closed-loop damping
+
+lqr:                         # STEP 1, designed with A(C = c_min)
+  r: 1.0e-2
+  q_set: text                # text | paper
+  q_text: [1.0e3, 1.0e3, 1.0e6, 1.0e3]            # diag Q on [yS, yR, dyS, dyR]
+  q_paper: [2.233e4, 2.291e4, 1.752e7, 7.187e5]   # diag Q on [yS-yR, dyR, yR, dyS-dyR]
+
+supervisor:                  # STEPS 2-3
+  rate_limit: 30400.0        # |dC/dt| limit [(Ns/m)/s]
+  c_update: accumulate       # accumulate: C_opt = C_actual + dC | offset: C_opt = C_min + dC
+  open_mode: instant         # instant | rate_limited: how the valve opens below the index
+  estimator: full_state      # full_state | kalman (LQG)
+  kalman:
+    deflection_noise: 1.0e-5 # sensor noise std [m]
+    acc_body_noise: 0.05     # [m/s^2]
+    acc_wheel_noise: 0.5     # [m/s^2]
+    road_velocity_psd: 1.0e-2 # process noise intensity of the road velocity [m^2/s]
+    seed: 1
+
+cases:                       # Table 2
+  passive: {mode: passive, c: 2000.0}
+  active1: {mode: active, index: 1.0e-2}
+  active2: {mode: active, index: 1.0e-4}
+
+road:
+  speed_kmh: 80.0
+  profile: bumps             # bumps | iso8608 | csv
+  bumps:                     # Hanning obstacles (chosen: see README, Table 2 calibration)
+    - {position: 5.0, height: 0.01, length: 1.0}
+    - {position: 30.0, height: 0.01, length: 1.0}
+  iso8608: {road_class: C, length: 200.0, seed: 0}
+  csv: {path: ""}            # two columns: distance [m], height [m]
+
+simulation:
+  dt: 6.57e-5                # integration step [s]
+  duration: 3.0              # [s]
+
+bench:
+  tick: 1.0e-3               # plant tick [s]; the plant integrates over fixed sub-steps of simulation.dt
+  controller_period: 1.0e-3  # supervisor period [s], a multiple of the tick
+  ecu_period: 1.0e-3         # ECU bus period [s]; the PID runs at valve.dt inside it
+  quantize: true             # signals as the DBC carries them
+  lockstep_timeout: 0.5      # bounded wait for the ECU status in lockstep [s]
+  safe_after_cycles: 5       # ECU goes safe after this many periods without a valid command
+
+bus:
+  fd: true                   # CAN FD frames with bit-rate switch
+  bitrate: 1000000           # nominal (arbitration) bit rate [bit/s]
+  data_bitrate: 5000000      # data-phase bit rate [bit/s]
+  max_load: 0.5              # `hil dbc check` fails above this worst-case load
