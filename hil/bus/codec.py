@@ -1,0 +1,252 @@
+"""The DBC as the data model: encode and decode frames by message name, E2E protection included.
+
+Range rule (one for both directions): every signal has ``[minimum, maximum]`` in the DBC. A value
+outside is replaced by the nearest limit and counted under ``"MESSAGE.SIGNAL"``; the frame is still
+sent / accepted, because a saturated sensor is information and a dropped frame is not. On receive a
+value counts as outside only when it exceeds a limit by more than half a step (quantization).
+``NaN`` has no nearest limit: :meth:`Codec.encode` raises ``ValueError`` for it (a sender bug).
+
+Node code uses message and signal names only, never raw ids.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import can
+import cantools
+from cantools.database import Database, Message
+
+from hil.bus import e2e
+
+DEFAULT_DBC = Path(__file__).resolve().parents[2] / "dbc" / "active_damper.dbc"
+E2E_SIGNALS = ("E2E_CRC", "E2E_COUNTER")
+DATA_ID_ATTRIBUTE = "E2EDataID"
+
+
+def load_database(path: str | Path | None = None) -> Database:
+    """Load the bench DBC (default ``dbc/active_damper.dbc`` of the repository)."""
+    return cantools.database.load_file(str(path or DEFAULT_DBC), strict=True)
+
+
+def _limits(message: Message) -> dict[str, tuple[float, float, float]]:
+    """``signal -> (minimum, maximum, half step)`` for every signal with both limits."""
+    return {s.name: (s.minimum, s.maximum, abs(s.scale) / 2) for s in message.signals
+            if s.minimum is not None and s.maximum is not None}
+
+
+def _data_id(message: Message) -> int | None:
+    attrs = message.dbc.attributes if message.dbc is not None else {}
+    return int(attrs[DATA_ID_ATTRIBUTE].value) if DATA_ID_ATTRIBUTE in attrs else None
+
+
+def is_protected(message: Message) -> bool:
+    """True if the message carries both E2E signals where profile 11 puts them."""
+    sigs = {s.name: s for s in message.signals}
+    crc, cnt = sigs.get("E2E_CRC"), sigs.get("E2E_COUNTER")
+    return (crc is not None and cnt is not None and (crc.start, crc.length) == (0, 8)
+            and (cnt.start, cnt.length) == (8, 4) and crc.byte_order == cnt.byte_order == "little_endian")
+
+
+@dataclass
+class _Spec:
+    message: Message
+    data_id: int | None
+    limits: dict[str, tuple[float, float, float]]
+    signals: frozenset[str] = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.signals = frozenset(s.name for s in self.message.signals)
+
+
+class Codec:
+    """Encode/decode by name; keeps one TX counter per message and the clamp counts."""
+
+    def __init__(self, db: Database) -> None:
+        self.db = db
+        self._specs: dict[str, _Spec] = {}
+        for m in db.messages:
+            data_id = _data_id(m) if is_protected(m) else None
+            self._specs[m.name] = _Spec(m, data_id, _limits(m))
+        self._by_id = {(m.frame_id, m.is_extended_frame): m.name for m in db.messages}
+        self._tx_counter: Counter[str] = Counter()
+        #: ``"MESSAGE.SIGNAL" -> count`` of values clamped by :meth:`encode`.
+        self.out_of_range: Counter[str] = Counter()
+
+    @property
+    def names(self) -> list[str]:
+        return list(self._specs)
+
+    def message(self, name: str) -> Message:
+        return self._specs[name].message
+
+    def cycle_time(self, name: str) -> float | None:
+        """``GenMsgCycleTime`` of the message in seconds (None if not cyclic)."""
+        ms = self._specs[name].message.cycle_time
+        return ms / 1000.0 if ms else None
+
+    def data_id(self, name: str) -> int | None:
+        """The E2E DataID, or None if the message is not E2E protected."""
+        return self._specs[name].data_id
+
+    def name_of(self, msg: can.Message) -> str | None:
+        return self._by_id.get((msg.arbitration_id, msg.is_extended_id))
+
+    def clamp(self, name: str, values: dict[str, Any], counts: Counter[str],
+              tolerance_steps: float = 0.0) -> dict[str, Any]:
+        """Apply the range rule to a copy of ``values``, counting into ``counts``;
+        ``tolerance_steps`` half steps beyond a limit are still inside."""
+        out = dict(values)
+        for sig, (lo, hi, half) in self._specs[name].limits.items():
+            v = out.get(sig)
+            if v is None:
+                continue
+            tol = half * tolerance_steps
+            if v < lo - tol or v > hi + tol:
+                counts[f"{name}.{sig}"] += 1
+                out[sig] = lo if v < lo else hi
+        return out
+
+    def initial_values(self, name: str) -> dict[str, float]:
+        """Zero for every signal, or the nearest limit when zero is outside its range."""
+        limits = self._specs[name].limits
+        return {s.name: min(max(0, limits[s.name][0]), limits[s.name][1]) if s.name in limits else 0
+                for s in self._specs[name].message.signals}
+
+    def encode(self, name: str, values: dict[str, float]) -> can.Message:
+        """One frame of ``name``; E2E_CRC/E2E_COUNTER are filled here (given values are ignored).
+
+        Every other signal must be given; unknown names are an error.
+        """
+        spec = self._specs[name]
+        payload = {k: v for k, v in values.items() if k not in E2E_SIGNALS}
+        missing = spec.signals - set(payload) - set(E2E_SIGNALS)
+        unknown = set(payload) - spec.signals
+        if missing or unknown:
+            raise ValueError(f"{name}: missing signals {sorted(missing)}, unknown {sorted(unknown)}")
+        for sig, value in payload.items():
+            if isinstance(value, float) and math.isnan(value):
+                raise ValueError(f"{name}.{sig} is NaN")
+        payload = self.clamp(name, payload, self.out_of_range)
+        payload.update(dict.fromkeys(E2E_SIGNALS, 0) if spec.data_id is not None else {})
+        data = bytearray(spec.message.encode(payload, scaling=True, padding=False, strict=False))
+        if spec.data_id is not None:
+            e2e.protect(data, spec.data_id, self._tx_counter[name])
+            self._tx_counter[name] = (self._tx_counter[name] + 1) % e2e.COUNTER_MODULO
+        return can.Message(arbitration_id=spec.message.frame_id,
+                           is_extended_id=spec.message.is_extended_frame,
+                           is_fd=spec.message.is_fd, bitrate_switch=spec.message.is_fd,
+                           data=data)
+
+    def decode(self, msg: can.Message) -> tuple[str, dict[str, Any]] | None:
+        """Raw decode, no E2E or range check: ``(name, values)``, or None if the id is unknown or
+        the frame does not fit the message (wrong length, error/remote frame)."""
+        name = self.name_of(msg)
+        if name is None or msg.is_error_frame or msg.is_remote_frame:
+            return None
+        spec = self._specs[name]
+        if len(msg.data) != spec.message.length:
+            return None
+        try:
+            return name, spec.message.decode(bytes(msg.data), decode_choices=False, scaling=True)
+        except (cantools.database.DecodeError, ValueError):
+            return None
+
+
+@dataclass
+class _RxState:
+    values: dict[str, Any]
+    valid: bool = False
+    last_time: float | None = None
+    counter: int | None = None
+    stats: Counter[str] = field(default_factory=Counter)
+
+
+class Receiver:
+    """Accepts fresh, intact frames of ``names`` (like opendbc's CANParser); never raises on a bad
+    frame, it counts it.
+
+    - CRC fails → dropped, ``crc_errors``; wrong length / undecodable → dropped, ``malformed``.
+    - Counter: ``lost`` += steps − 1 between consecutive counters; a repeated counter is dropped
+      (``repeated``). After a timeout (or at start) the first frame resynchronizes, no loss counted.
+    - A message not received for ``timeout_cycles`` × its cycle time is invalid (``timeouts`` += 1)
+      until the next accepted frame. Timeouts are checked on every update and by
+      :meth:`check_timeouts`.
+    - Ids not in the DBC count as ``unknown``; DBC messages not in ``names`` as ``ignored``.
+    """
+
+    COUNTS = ("received", "crc_errors", "lost", "repeated", "timeouts", "malformed")
+
+    def __init__(self, codec: Codec, names: list[str], timeout_cycles: float = 3) -> None:
+        self.codec = codec
+        self._state = {n: _RxState(codec.initial_values(n)) for n in names}
+        self._timeout = {n: (timeout_cycles * c if (c := codec.cycle_time(n)) else None) for n in names}
+        self.unknown = 0
+        self.ignored = 0
+        self.out_of_range: Counter[str] = Counter()
+
+    def update(self, msg: can.Message, now: float) -> str | None:
+        """Offer one received frame; returns its message name if it was accepted."""
+        self.check_timeouts(now)
+        name = self.codec.name_of(msg)
+        if name is None:
+            self.unknown += 1
+            return None
+        st = self._state.get(name)
+        if st is None:
+            self.ignored += 1
+            return None
+        decoded = self.codec.decode(msg)
+        if decoded is None:
+            st.stats["malformed"] += 1
+            return None
+        data_id = self.codec.data_id(name)
+        if data_id is not None:
+            if not e2e.check(msg.data, data_id):
+                st.stats["crc_errors"] += 1
+                return None
+            count = e2e.counter(msg.data)
+            if st.counter is not None:
+                step = e2e.counter_delta(st.counter, count)
+                if step == 0:
+                    st.stats["repeated"] += 1
+                    return None
+                st.stats["lost"] += step - 1
+            st.counter = count
+        st.values = self.codec.clamp(name, decoded[1], self.out_of_range, 1.0)
+        st.valid, st.last_time = True, now
+        st.stats["received"] += 1
+        return name
+
+    def check_timeouts(self, now: float) -> list[str]:
+        """Mark messages invalid that are overdue at ``now``; returns the ones that just timed out."""
+        expired = []
+        for name, st in self._state.items():
+            limit = self._timeout[name]
+            if st.valid and limit is not None and now - st.last_time > limit:
+                st.valid, st.counter = False, None
+                st.stats["timeouts"] += 1
+                expired.append(name)
+        return expired
+
+    def valid(self, name: str) -> bool:
+        return self._state[name].valid
+
+    def values(self, name: str) -> dict[str, Any]:
+        """Last accepted values (initial values: 0 clamped into range, before the first frame)."""
+        return dict(self._state[name].values)
+
+    def last_time(self, name: str) -> float | None:
+        return self._state[name].last_time
+
+    def stats(self) -> dict[str, Any]:
+        """Totals of every count, plus ``per_message`` and ``out_of_range`` by ``MESSAGE.SIGNAL``."""
+        per = {n: {k: st.stats[k] for k in self.COUNTS} for n, st in self._state.items()}
+        totals = {k: sum(p[k] for p in per.values()) for k in self.COUNTS}
+        return {**totals, "out_of_range": sum(self.out_of_range.values()), "unknown": self.unknown,
+                "ignored": self.ignored, "per_message": per,
+                "out_of_range_signals": dict(self.out_of_range)}
