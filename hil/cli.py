@@ -22,6 +22,8 @@ EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 COMMAND_MODULES = [
     "hil.commands.config",
     "hil.commands.simulate",
+    "hil.commands.dbc",
+    "hil.commands.bus",
 ]
 
 

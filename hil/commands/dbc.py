@@ -1,0 +1,88 @@
+"""``hil dbc check``: the DBC against the bus budget, the E2E rule and the ranges the bench needs."""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+import cantools
+from cantools.database import Database
+
+from hil.bus.codec import Codec, is_protected, load_database
+from hil.bus.load import bus_load, required_ranges
+from hil.config import Config
+
+
+def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
+    p = sub.add_parser("dbc", help="inspect the DBC (the bus contract)")
+    dsub = p.add_subparsers(dest="dbc_command", required=True, metavar="ACTION")
+    c = dsub.add_parser("check", parents=[common],
+                        help="bus load, E2E protection and signal ranges; exit 1 on a problem")
+    c.add_argument("--dbc", metavar="FILE", help="DBC file (default: dbc/active_damper.dbc)")
+    c.set_defaults(func=run)
+
+
+def check(db: Database, cfg: Config) -> dict[str, Any]:
+    """The load report plus ``problems`` (empty when the DBC fits the configured bench)."""
+    report = bus_load(db, cfg["bus"])
+    problems = list(report.pop("errors"))
+    if report["total"] > cfg["bus"]["max_load"]:
+        problems.append(f"worst-case bus load {report['total']:.1%} exceeds bus.max_load "
+                        f"{cfg['bus']['max_load']:.0%}")
+    codec = Codec(db)
+    data_ids: dict[int, str] = {}
+    for m in db.messages:
+        if not m.cycle_time:
+            continue
+        data_id = codec.data_id(m.name)
+        if not is_protected(m):
+            problems.append(f"{m.name}: cyclic frame without E2E_CRC (byte 0) and E2E_COUNTER "
+                            "(low nibble of byte 1)")
+        elif not data_id:
+            problems.append(f"{m.name}: no E2EDataID attribute")
+        elif data_id in data_ids:
+            problems.append(f"{m.name}: E2EDataID {data_id} already used by {data_ids[data_id]}")
+        else:
+            data_ids[data_id] = m.name
+    ranges = []
+    for (msg, sig), (lo, hi) in required_ranges(cfg).items():
+        try:
+            signal = db.get_message_by_name(msg).get_signal_by_name(sig)
+        except KeyError:
+            problems.append(f"{msg}.{sig}: missing from the DBC")
+            continue
+        ok = signal.minimum <= lo and signal.maximum >= hi
+        ranges.append({"signal": f"{msg}.{sig}", "required": [lo, hi],
+                       "dbc": [signal.minimum, signal.maximum], "ok": ok})
+        if not ok:
+            problems.append(f"{msg}.{sig}: DBC range [{signal.minimum:g}, {signal.maximum:g}] does "
+                            f"not cover the required [{lo:g}, {hi:g}]")
+    return {**report, "max_load": cfg["bus"]["max_load"], "ranges": ranges, "problems": problems}
+
+
+def _print_text(doc: dict[str, Any]) -> None:
+    fd = f"CAN FD {doc['bitrate'] / 1e6:g}/{doc['data_bitrate'] / 1e6:g} Mbit/s" if doc["fd"] \
+        else f"classic CAN {doc['bitrate'] / 1e6:g} Mbit/s"
+    print(f"{'message':<22} {'id':>5} {'len':>3} {'cycle':>7} {'frame':>9} {'load':>7}  senders -> receivers")
+    for m in doc["messages"]:
+        frame = "n/a" if m["frame_us"] is None else f"{m['frame_us']:.1f}us"
+        print(f"{m['name']:<22} {m['id']:#5x} {m['length']:>3} {m['cycle_ms']:>5}ms {frame:>9} "
+              f"{m['load']:>7.2%}  {','.join(m['senders'])} -> {','.join(m['receivers'])}")
+    print(f"total worst-case load {doc['total']:.2%} on {fd} (limit {doc['max_load']:.0%})")
+    for p in doc["problems"]:
+        print(f"problem: {p}")
+    print("dbc check: " + ("ok" if not doc["problems"] else f"{len(doc['problems'])} problem(s)"))
+
+
+def run(args: argparse.Namespace, cfg: Config) -> int:
+    from hil.cli import UsageError, print_json
+    try:
+        db = load_database(args.dbc)
+    except (OSError, cantools.database.Error) as exc:
+        raise UsageError(f"cannot load DBC: {exc}") from None
+    doc = check(db, cfg)
+    if args.json:
+        print_json(doc)
+    else:
+        _print_text(doc)
+    return 1 if doc["problems"] else 0
