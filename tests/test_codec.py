@@ -1,0 +1,120 @@
+"""Codec and Receiver: round trip at the limits, E2E, counters, timeouts, range rule."""
+
+from __future__ import annotations
+
+import can
+import pytest
+
+from hil.bus.codec import E2E_SIGNALS, Codec, Receiver, load_database
+
+
+@pytest.fixture(scope="module")
+def db():
+    return load_database()
+
+
+def payload(codec: Codec, name: str, which: str) -> dict[str, float]:
+    pick = {"min": lambda s: s.minimum, "max": lambda s: s.maximum,
+            "zero": lambda s: min(max(0, s.minimum), s.maximum)}[which]
+    return {s.name: pick(s) for s in codec.message(name).signals if s.name not in E2E_SIGNALS}
+
+
+@pytest.mark.parametrize("which", ["min", "max", "zero"])
+def test_round_trip_at_limits(db, which):
+    codec = Codec(db)
+    rx = Receiver(codec, codec.names)
+    for name in codec.names:
+        sent = payload(codec, name, which)
+        msg = codec.encode(name, sent)
+        assert msg.is_fd and msg.bitrate_switch and len(msg.data) == codec.message(name).length
+        assert rx.update(msg, 0.0) == name
+        got = rx.values(name)
+        for sig, v in sent.items():
+            step = codec.message(name).get_signal_by_name(sig).scale
+            assert got[sig] == pytest.approx(v, abs=step / 2 + 1e-12), (name, sig)
+    assert rx.stats()["out_of_range"] == 0 and codec.out_of_range == {}
+
+
+def test_every_flipped_bit_is_detected(db):
+    codec = Codec(db)
+    for name in codec.names:
+        good = codec.encode(name, payload(codec, name, "zero"))
+        for bit in range(8 * len(good.data)):
+            rx = Receiver(codec, [name])
+            data = bytearray(good.data)
+            data[bit // 8] ^= 1 << (bit % 8)
+            bad = can.Message(arbitration_id=good.arbitration_id, is_extended_id=False, is_fd=True,
+                              data=data)
+            assert rx.update(bad, 0.0) is None, f"{name}: flipped bit {bit} accepted"
+            assert rx.stats()["crc_errors"] == 1
+
+
+@pytest.mark.parametrize("k", [0, 1, 5, 13])
+def test_counter_gap_counts_lost_exactly(db, k):
+    codec = Codec(db)
+    rx = Receiver(codec, ["GAP_CMD"])
+    values = payload(codec, "GAP_CMD", "zero")
+    for i in range(40):
+        frames = [codec.encode("GAP_CMD", values) for _ in range(1 + (k if i == 20 else 0))]
+        assert rx.update(frames[-1], 0.0) == "GAP_CMD"
+    assert rx.stats()["lost"] == k
+
+
+def test_repeated_counter_dropped(db):
+    codec = Codec(db)
+    rx = Receiver(codec, ["ECU_STATUS"])
+    msg = codec.encode("ECU_STATUS", payload(codec, "ECU_STATUS", "zero"))
+    assert rx.update(msg, 0.0) == "ECU_STATUS"
+    assert rx.update(msg, 0.0) is None
+    assert rx.stats()["repeated"] == 1 and rx.stats()["lost"] == 0
+
+
+def test_timeout_and_recovery(db):
+    codec = Codec(db)
+    rx = Receiver(codec, ["PLANT_STATE"], timeout_cycles=3)
+    assert codec.cycle_time("PLANT_STATE") == pytest.approx(1e-3)
+    values = payload(codec, "PLANT_STATE", "zero")
+    assert not rx.valid("PLANT_STATE")
+    rx.update(codec.encode("PLANT_STATE", values), 0.0)
+    assert rx.valid("PLANT_STATE")
+    assert rx.check_timeouts(0.0029) == [] and rx.valid("PLANT_STATE")
+    assert rx.check_timeouts(0.0031) == ["PLANT_STATE"] and not rx.valid("PLANT_STATE")
+    for _ in range(7):                       # frames lost during the outage are not guessed
+        codec.encode("PLANT_STATE", values)
+    assert rx.update(codec.encode("PLANT_STATE", values), 0.01) == "PLANT_STATE"
+    assert rx.valid("PLANT_STATE")
+    assert rx.stats()["timeouts"] == 1 and rx.stats()["lost"] == 0
+
+
+def test_out_of_range_clamped_and_counted(db):
+    codec = Codec(db)
+    rx = Receiver(codec, ["PLANT_STATE"])
+    values = payload(codec, "PLANT_STATE", "zero") | {"YS": 0.3, "ACC_WHEEL": -float("inf")}
+    rx.update(codec.encode("PLANT_STATE", values), 0.0)
+    got = rx.values("PLANT_STATE")
+    assert got["YS"] == pytest.approx(0.25) and got["ACC_WHEEL"] == pytest.approx(-500)
+    assert codec.out_of_range == {"PLANT_STATE.YS": 1, "PLANT_STATE.ACC_WHEEL": 1}
+    with pytest.raises(ValueError, match="NaN"):
+        codec.encode("PLANT_STATE", values | {"YS": float("nan")})
+
+
+def test_missing_or_unknown_signal_is_an_error(db):
+    codec = Codec(db)
+    values = payload(codec, "GAP_CMD", "zero")
+    with pytest.raises(ValueError, match="missing"):
+        codec.encode("GAP_CMD", {k: v for k, v in values.items() if k != "C_OPT"})
+    with pytest.raises(ValueError, match="unknown"):
+        codec.encode("GAP_CMD", values | {"BOGUS": 1})
+
+
+def test_bad_frames_never_raise(db):
+    codec = Codec(db)
+    rx = Receiver(codec, ["GAP_CMD"])
+    good = codec.encode("GAP_CMD", payload(codec, "GAP_CMD", "zero"))
+    short = can.Message(arbitration_id=good.arbitration_id, is_extended_id=False, data=good.data[:3])
+    stranger = can.Message(arbitration_id=0x7FF, is_extended_id=False, data=b"\0" * 8)
+    other = codec.encode("ECU_STATUS", payload(codec, "ECU_STATUS", "zero"))
+    assert [rx.update(m, 0.0) for m in (short, stranger, other, good)] == [None, None, None, "GAP_CMD"]
+    s = rx.stats()
+    assert (s["malformed"], s["unknown"], s["ignored"], s["received"]) == (1, 1, 1, 1)
+    assert codec.decode(short) is None and codec.decode(good)[0] == "GAP_CMD"
