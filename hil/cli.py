@@ -21,6 +21,7 @@ EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 # Each module defines ``register(subparsers, common)`` and sets ``func(args, cfg) -> int``.
 COMMAND_MODULES = [
     "hil.commands.config",
+    "hil.commands.fit",
     "hil.commands.simulate",
     "hil.commands.dbc",
     "hil.commands.bus",

@@ -20,9 +20,11 @@ damper:                      # bellows damper; hydrodynamic sizing is chosen (Pa
   land_length: 0.0002        # radial length of the valve land [m] (chosen)
   discharge_coefficient: 0.7 # orifice Cd (chosen)
   stem_diameter: 0.004       # unbalanced stem of the pressure-balanced core [m] (chosen)
+  jet_angle: 1.2043          # orifice jet angle to the valve axis [rad] (69 deg, von Mises; chosen)
   gap_min: 2.5e-5            # smallest GAP the valve can set [m] (chosen)
   gap_max: 3.0e-4            # GAP fully open [m] (chosen)
   vx_max: 1.0                # |Vx| covered by the neural-fuzzy fit [m/s] (chosen)
+  fuzzy_mfs: 6               # Gaussian membership functions per input of the direct model (chosen)
 
 valve:                       # piezo valve core, eq. (5), Table 1
   mv: 0.2                    # core + actuator mass [kg]

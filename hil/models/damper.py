@@ -1,0 +1,155 @@
+"""Physical hydrodynamic reference of the bellows damper, and its analytical inverse.
+
+The bellows (effective area A_b) pumps Q = A_b·Vx through a fixed laminar restrictor (C0) in
+series with the piezo valve. The valve is an annular land of radial length L on a seat of diameter
+D, opened by GAP = h. Its pressure drop has a laminar part (flow between parallel plates of width
+pi·D over the land) and a turbulent part (sharp orifice of area pi·D·h, discharge coefficient Cd)::
+
+    dp_land    = 12 mu L Q / (pi D h^3)
+    dp_orifice = rho Q^2 / (2 Cd^2 (pi D h)^2)
+
+With F = A_b·dp_total and C = F/Vx the damping coefficient is
+
+    C(h, Vx) = C0 + a/h^3 + b|Vx|/h^2,   a = 12 mu L A_b^2 / (pi D),
+                                          b = rho A_b^3 / (2 Cd^2 pi^2 D^2)
+
+For the default sizing (oil 870 kg/m^3, 0.03 Pa s, bellows 25 mm, seat 20 mm, land 0.2 mm, Cd 0.7)
+this gives a = 2.762e-10 N s m^2 and b = 2.660e-5 N s^2, the numbers of DESIGN.md section 3.
+
+Valve-core force, sign convention: ``valve_force`` is F_valve of eq. (5),
+``MV g'' + CV g' + KV g = U_PZT - F_valve``, with g = GAP (positive opening), so a positive F_valve
+pushes the core towards the seat. The core is pressure balanced except for a stem of diameter d_s
+whose area faces the bellows chamber, so the valve pressure drop dp_v = (C - C0)·Vx / A_b acts on
+A_s = pi d_s^2/4 and closes the valve in compression (Vx > 0), opens it in rebound. The flow
+(jet-reaction) force of the orifice jet, leaving at the jet angle theta to the axis with velocity
+Q/(Cd pi D h), closes the valve in both flow directions::
+
+    F_valve = A_s dp_v + rho Q^2 cos(theta) / (Cd pi D h)
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numba import njit, vectorize
+
+
+@dataclass(frozen=True)
+class DamperParams:
+    """Damper geometry, fluid and working domain (SI units), from the ``damper`` config section."""
+
+    c0: float
+    density: float
+    viscosity: float
+    bellows_diameter: float
+    seat_diameter: float
+    land_length: float
+    discharge_coefficient: float
+    stem_diameter: float
+    jet_angle: float
+    gap_min: float
+    gap_max: float
+    vx_max: float
+    c_min: float
+    c_max: float
+
+    @classmethod
+    def from_config(cls, cfg: dict[str, Any]) -> DamperParams:
+        d = cfg["damper"]
+        return cls(**{name: float(d[name]) for name in cls.__dataclass_fields__})
+
+    @property
+    def bellows_area(self) -> float:
+        return math.pi * self.bellows_diameter**2 / 4.0
+
+    @property
+    def stem_area(self) -> float:
+        return math.pi * self.stem_diameter**2 / 4.0
+
+    @property
+    def a(self) -> float:
+        """Laminar land coefficient [N s m^2]: C_land = a / h^3."""
+        return 12.0 * self.viscosity * self.land_length * self.bellows_area**2 / (
+            math.pi * self.seat_diameter)
+
+    @property
+    def b(self) -> float:
+        """Turbulent orifice coefficient [N s^2]: C_orifice = b |Vx| / h^2."""
+        return self.density * self.bellows_area**3 / (
+            2.0 * self.discharge_coefficient**2 * math.pi**2 * self.seat_diameter**2)
+
+    @property
+    def flow_force_coefficient(self) -> float:
+        """k [N s^2 / m]: the jet-reaction force is k Vx^2 / h."""
+        return self.density * self.bellows_area**2 * math.cos(self.jet_angle) / (
+            self.discharge_coefficient * math.pi * self.seat_diameter)
+
+
+def coefficient(p: DamperParams, gap: np.ndarray | float, vx: np.ndarray | float) -> np.ndarray:
+    """Reference damping coefficient C(GAP, Vx) [Ns/m] (vectorized)."""
+    h = np.asarray(gap, dtype=float)
+    return p.c0 + p.a / h**3 + p.b * np.abs(vx) / h**2
+
+
+def bellows_force(p: DamperParams, gap: np.ndarray | float, vx: np.ndarray | float) -> np.ndarray:
+    """Reference bellows force F = C·Vx [N]; positive in compression (Vx > 0)."""
+    return coefficient(p, gap, vx) * np.asarray(vx, dtype=float)
+
+
+def valve_force(p: DamperParams, gap: np.ndarray | float, vx: np.ndarray | float) -> np.ndarray:
+    """Reference valve-core force F_valve [N] of eq. (5), positive closing (see module doc)."""
+    v = np.asarray(vx, dtype=float)
+    h = np.asarray(gap, dtype=float)
+    dp_valve = (coefficient(p, h, v) - p.c0) * v / p.bellows_area
+    return p.stem_area * dp_valve + p.flow_force_coefficient * v**2 / h
+
+
+@njit(cache=True)
+def _gap_root(c0: float, a: float, b: float, gap_min: float, gap_max: float,
+              c: float, vx: float) -> float:
+    """Positive root of (C - C0) h^3 - b|Vx| h - a = 0, clipped to [gap_min, gap_max].
+
+    With p = -b|Vx|/(C - C0) <= 0 and q = -a/(C - C0) < 0 the depressed cubic h^3 + p h + q has
+    exactly one positive root (one sign change). It is the hyperbolic (one real root) or the
+    largest trigonometric (three real roots) form of the same expression, which avoids the
+    cancellation of Cardano's formula.
+    """
+    dc = c - c0
+    if dc <= 0.0:
+        return gap_max
+    pa = b * abs(vx) / dc
+    qa = a / dc
+    if pa == 0.0:
+        h = qa ** (1.0 / 3.0)
+    else:
+        r = 2.0 * math.sqrt(pa / 3.0)
+        z = 1.5 * qa / pa * math.sqrt(3.0 / pa)
+        if z >= 1.0:
+            h = r * math.cosh(math.acosh(z) / 3.0)
+        else:
+            h = r * math.cos(math.acos(z) / 3.0)
+    return min(max(h, gap_min), gap_max)
+
+
+_gap_root_ufunc = vectorize(cache=True)(_gap_root.py_func)
+
+
+def pack_inverse(p: DamperParams) -> np.ndarray:
+    """The packed float64 array [c0, a, b, gap_min, gap_max] used by :func:`inverse_gap`."""
+    return np.array([p.c0, p.a, p.b, p.gap_min, p.gap_max], dtype=np.float64)
+
+
+@njit(cache=True)
+def inverse_gap(inv: np.ndarray, c: float, vx: float) -> float:
+    """GAP [m] that gives coefficient ``c`` at ``vx`` (per-step kernel, ``inv`` from pack_inverse)."""
+    return _gap_root(inv[0], inv[1], inv[2], inv[3], inv[4], c, vx)
+
+
+def gap_for_coefficient(p: DamperParams, c: np.ndarray | float,
+                        vx: np.ndarray | float) -> np.ndarray:
+    """Vectorized analytical inverse GAP(C, Vx) [m], clipped to [gap_min, gap_max]."""
+    return _gap_root_ufunc(p.c0, p.a, p.b, p.gap_min, p.gap_max,
+                           np.asarray(c, dtype=float), np.asarray(vx, dtype=float))

@@ -1,0 +1,169 @@
+"""First-order Takagi-Sugeno (ANFIS-style) model over two inputs, in plain numpy.
+
+Written here rather than taken from a fuzzy library: scikit-fuzzy has only Mamdani systems,
+simpful/pyfuzzy evaluate but do not fit, and the ANFIS packages train with torch/tensorflow. What
+the bench needs is small: a grid of Gaussian membership functions (MFs) on each input, one rule per
+grid cell with a linear consequent, fitted the ANFIS "hybrid learning" way - the consequents by
+linear least squares for given MFs, the MF centres and widths optionally refined by a nonlinear
+least-squares pass over the premises with the consequents re-solved at every evaluation (variable
+projection) - and an ``@njit`` scalar evaluation on packed arrays for the simulation loop.
+
+The model may have several outputs sharing the premises (a MIMO TS model = several MISO ones with
+the same rules). Inputs are normalised to [0, 1] with the ranges given at fit time; consequents
+are linear in the normalised inputs.
+
+Packed form (a tuple of six 1-D float64 arrays):
+``(ranges = [lo1, hi1, lo2, hi2], centres1, sigmas1, centres2, sigmas2, theta)`` with theta the
+consequents flattened as [output][rule = i1 * n2 + i2][p0, p1, p2].
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numba import njit
+from scipy.optimize import least_squares
+
+Packed = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+_SIGMA_MIN = 1e-3
+
+
+def _memberships(u: np.ndarray, centres: np.ndarray, sigmas: np.ndarray) -> np.ndarray:
+    """Gaussian MF values, shape (n, n_mfs), for normalised inputs ``u`` of shape (n,)."""
+    return np.exp(-0.5 * ((u[:, None] - centres[None, :]) / sigmas[None, :]) ** 2)
+
+
+def _regressors(u1: np.ndarray, u2: np.ndarray, c1: np.ndarray, s1: np.ndarray,
+                c2: np.ndarray, s2: np.ndarray) -> np.ndarray:
+    """Design matrix (n, 3 R): normalised firing strength times [1, u1, u2] for every rule."""
+    w = (_memberships(u1, c1, s1)[:, :, None] * _memberships(u2, c2, s2)[:, None, :]).reshape(
+        len(u1), -1)
+    w /= w.sum(axis=1, keepdims=True)
+    return (w[:, :, None] * np.stack([np.ones_like(u1), u1, u2], axis=1)[:, None, :]).reshape(
+        len(u1), -1)
+
+
+def _solve(phi: np.ndarray, y: np.ndarray, ridge: float) -> np.ndarray:
+    """Consequents (m, 3 R) by ridge-regularised least squares (the ridge only fixes rank loss)."""
+    gram = phi.T @ phi
+    gram[np.diag_indices_from(gram)] += ridge * max(1.0, float(np.trace(gram)) / len(gram))
+    return np.linalg.solve(gram, phi.T @ y).T
+
+
+@dataclass(frozen=True)
+class TSModel:
+    """A fitted two-input first-order TS model with ``theta.shape[0]`` outputs."""
+
+    ranges: np.ndarray      # [lo1, hi1, lo2, hi2]
+    centres1: np.ndarray
+    sigmas1: np.ndarray
+    centres2: np.ndarray
+    sigmas2: np.ndarray
+    theta: np.ndarray       # (m, R, 3)
+
+    def _normalise(self, x1: np.ndarray, x2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        lo1, hi1, lo2, hi2 = self.ranges
+        return (np.asarray(x1, dtype=float) - lo1) / (hi1 - lo1), \
+            (np.asarray(x2, dtype=float) - lo2) / (hi2 - lo2)
+
+    def evaluate(self, x1: np.ndarray | float, x2: np.ndarray | float) -> np.ndarray:
+        """Outputs for broadcastable inputs: shape ``broadcast(x1, x2).shape + (m,)``."""
+        b1, b2 = np.broadcast_arrays(np.asarray(x1, dtype=float), np.asarray(x2, dtype=float))
+        u1, u2 = self._normalise(b1.ravel(), b2.ravel())
+        phi = _regressors(u1, u2, self.centres1, self.sigmas1, self.centres2, self.sigmas2)
+        out = phi @ self.theta.reshape(self.theta.shape[0], -1).T
+        return out.reshape(b1.shape + (self.theta.shape[0],))
+
+    @property
+    def packed(self) -> Packed:
+        return (np.ascontiguousarray(self.ranges, dtype=np.float64),
+                np.ascontiguousarray(self.centres1, dtype=np.float64),
+                np.ascontiguousarray(self.sigmas1, dtype=np.float64),
+                np.ascontiguousarray(self.centres2, dtype=np.float64),
+                np.ascontiguousarray(self.sigmas2, dtype=np.float64),
+                np.ascontiguousarray(self.theta.ravel(), dtype=np.float64))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"ranges": self.ranges.tolist(),
+                "centres1": self.centres1.tolist(), "sigmas1": self.sigmas1.tolist(),
+                "centres2": self.centres2.tolist(), "sigmas2": self.sigmas2.tolist(),
+                "theta": self.theta.tolist()}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> TSModel:
+        return cls(**{k: np.asarray(d[k], dtype=np.float64) for k in cls.__dataclass_fields__})
+
+
+def fit(x1: np.ndarray, x2: np.ndarray, y: np.ndarray, n_mfs: tuple[int, int] = (6, 6),
+        ranges: tuple[float, float, float, float] | None = None, refine: int = 0,
+        ridge: float = 1e-10) -> TSModel:
+    """Fit a TS model to samples ``y`` (shape (n,) or (n, m)) at inputs ``x1``, ``x2``.
+
+    MFs start evenly spaced over ``ranges`` (default: the data's) with neighbouring Gaussians
+    crossing at 0.5; ``refine`` > 0 allows that many residual evaluations of the premise
+    refinement (0: consequents only).
+    """
+    x1 = np.asarray(x1, dtype=float).ravel()
+    x2 = np.asarray(x2, dtype=float).ravel()
+    y2 = np.asarray(y, dtype=float).reshape(len(x1), -1)
+    if ranges is None:
+        ranges = (x1.min(), x1.max(), x2.min(), x2.max())
+    rng = np.asarray(ranges, dtype=float)
+    u1 = (x1 - rng[0]) / (rng[1] - rng[0])
+    u2 = (x2 - rng[2]) / (rng[3] - rng[2])
+    n1, n2 = n_mfs
+    # Gaussians one spacing apart cross at 0.5 when sigma = spacing / (2 sqrt(2 ln 2)).
+    start = np.concatenate([np.linspace(0, 1, n1), np.full(n1, 1 / ((n1 - 1) * 2.3548)),
+                            np.linspace(0, 1, n2), np.full(n2, 1 / ((n2 - 1) * 2.3548))])
+
+    def split(p: np.ndarray) -> tuple[np.ndarray, ...]:
+        return (p[:n1], np.maximum(p[n1:2 * n1], _SIGMA_MIN), p[2 * n1:2 * n1 + n2],
+                np.maximum(p[2 * n1 + n2:], _SIGMA_MIN))
+
+    def residuals(p: np.ndarray) -> np.ndarray:
+        phi = _regressors(u1, u2, *split(p))
+        return (phi @ _solve(phi, y2, ridge).T - y2).ravel()
+
+    params = start
+    if refine > 0:
+        params = least_squares(residuals, start, method="trf", max_nfev=refine,
+                               x_scale=np.abs(start) + 0.1).x
+    c1, s1, c2, s2 = split(params)
+    theta = _solve(_regressors(u1, u2, c1, s1, c2, s2), y2, ridge)
+    return TSModel(rng, c1, s1, c2, s2, theta.reshape(y2.shape[1], n1 * n2, 3))
+
+
+@njit(cache=True)
+def ts_eval_arrays(ranges: np.ndarray, c1: np.ndarray, s1: np.ndarray, c2: np.ndarray,
+                   s2: np.ndarray, theta: np.ndarray, x1: float, x2: float, k: int) -> float:
+    """Output ``k`` of a packed TS model at one point (per-step kernel)."""
+    u1 = (x1 - ranges[0]) / (ranges[1] - ranges[0])
+    u2 = (x2 - ranges[2]) / (ranges[3] - ranges[2])
+    n1 = c1.shape[0]
+    n2 = c2.shape[0]
+    m2 = np.empty(n2)
+    for j in range(n2):
+        d = (u2 - c2[j]) / s2[j]
+        m2[j] = math.exp(-0.5 * d * d)
+    base = k * n1 * n2 * 3
+    num = 0.0
+    den = 0.0
+    for i in range(n1):
+        d = (u1 - c1[i]) / s1[i]
+        m1 = math.exp(-0.5 * d * d)
+        for j in range(n2):
+            w = m1 * m2[j]
+            r = base + (i * n2 + j) * 3
+            num += w * (theta[r] + theta[r + 1] * u1 + theta[r + 2] * u2)
+            den += w
+    return num / den
+
+
+@njit(cache=True)
+def ts_eval(packed: Packed, x1: float, x2: float, k: int) -> float:
+    """Output ``k`` of the packed TS model ``packed`` (see module doc) at (x1, x2)."""
+    return ts_eval_arrays(packed[0], packed[1], packed[2], packed[3], packed[4], packed[5],
+                          x1, x2, k)
