@@ -25,6 +25,8 @@ COMMAND_MODULES = [
     "hil.commands.simulate",
     "hil.commands.dbc",
     "hil.commands.bus",
+    "hil.commands.nodes",
+    "hil.commands.run",
 ]
 
 

@@ -8,6 +8,7 @@ mappings follow its first item. Errors name the dotted key, and the file and lin
 from __future__ import annotations
 
 import copy
+import re
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -34,6 +35,18 @@ SIGNED_OR_ZERO = {"road.bumps.*.position", "road.iso8608.seed", "supervisor.kalm
 OPEN_MAPPINGS = {"cases"}
 
 
+class _Loader(yaml.SafeLoader):
+    """YAML 1.1 wants a sign in exponents (``1e-3`` is a float, ``1.14e6`` a string): accept both."""
+
+
+_Loader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"""^[-+]?(?:[0-9][0-9_]*)?(?:\.[0-9_]*)?(?:[eE][-+]?[0-9]+)$
+               |^[-+]?(?:[0-9][0-9_]*)\.[0-9_]*$|^[-+]?\.[0-9_]+$|^[-+]?\.(?:inf|Inf|INF)$
+               |^\.(?:nan|NaN|NAN)$""", re.X),
+    list("-+0123456789."))
+
+
 class ConfigError(ValueError):
     """A configuration that cannot be used; the message names the key."""
 
@@ -45,7 +58,7 @@ def _where(mark: yaml.Mark | None) -> str:
 def _compose(text: str, name: str) -> tuple[Any, dict[str, yaml.Mark]]:
     """Parse YAML keeping the line of every dotted key, for error messages."""
     try:
-        node = yaml.compose(text, Loader=yaml.SafeLoader)
+        node = yaml.compose(text, Loader=_Loader)
     except yaml.YAMLError as exc:
         raise ConfigError(f"{name}: not valid YAML: {exc}") from None
     marks: dict[str, yaml.Mark] = {}
@@ -64,7 +77,7 @@ def _compose(text: str, name: str) -> tuple[Any, dict[str, yaml.Mark]]:
 
     if node is not None:
         walk(node, "")
-    data = yaml.safe_load(text)
+    data = yaml.load(text, Loader=_Loader)
     return ({} if data is None else data), marks
 
 
@@ -158,7 +171,7 @@ def _check_values(cfg: Config, marks: dict[str, yaml.Mark]) -> None:
     if d["c0"] > d["c_min"]:
         raise ConfigError(f"damper.c0 ({d['c0']}) must not exceed damper.c_min ({d['c_min']})")
     b = cfg["bench"]
-    for key in ("controller_period", "ecu_period"):
+    for key in ("controller_period",):
         ratio = b[key] / b["tick"]
         if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
             raise ConfigError(f"bench.{key} ({b[key]}) must be a whole multiple of bench.tick "
@@ -177,7 +190,7 @@ def _parse_set(item: str) -> tuple[str, Any]:
         raise ConfigError(f"--set {item!r}: expected dotted.key=value")
     key, raw = item.split("=", 1)
     try:
-        value = yaml.safe_load(raw) if raw.strip() else ""
+        value = yaml.load(raw, Loader=_Loader) if raw.strip() else ""
     except yaml.YAMLError:
         value = raw
     return key.strip(), value

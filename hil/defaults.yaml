@@ -79,8 +79,7 @@ simulation:
 
 bench:
   tick: 1.0e-3               # plant tick [s]; the plant integrates over fixed sub-steps of simulation.dt
-  controller_period: 1.0e-3  # supervisor period [s], a multiple of the tick
-  ecu_period: 1.0e-3         # ECU bus period [s]; the PID runs at valve.dt inside it
+  controller_period: 1.0e-3  # supervisor period [s], a multiple of the tick; GAP_CMD is sent every tick
   quantize: true             # signals as the DBC carries them
   lockstep_timeout: 0.5      # bounded wait for the ECU status in lockstep [s]
   safe_after_cycles: 5       # ECU goes safe after this many periods without a valid command

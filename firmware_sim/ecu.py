@@ -1,0 +1,113 @@
+"""Emulated piezo-driver ECU, structured like its firmware.
+
+RX handlers store what arrived; the control task runs one bus period of the valve loop (PID +
+valve 1-DOF at the fine step, :mod:`firmware_sim.valve_loop`) and the TX handler sends
+ECU_STATUS answering the plant tick the period belongs to.
+
+The control task is released by each valid GAP_CMD (so the valve advances in the plant's time,
+one period per plant tick, in real time and in lockstep alike). Watchdogs:
+
+* command: after ``safe_after_cycles`` PLANT_STATE frames with no valid GAP_CMD, the ECU enters
+  SAFE (FAULT = command timeout) and the plant frames release the task with the valve fully open;
+* plant (real-time clock only): no frame at all for ``safe_after_cycles`` periods of wall time ->
+  SAFE (FAULT = plant timeout), the timer releases the task with the valve fully open.
+
+State machine: INIT -(first tick)-> READY -(valid GAP_CMD)-> ACTIVE -(watchdog)-> SAFE
+-(valid GAP_CMD)-> ACTIVE. SAFE is the valve fully open: the smallest damping, never a stiff
+suspension the car did not ask for.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+from firmware_sim.autotune import resolve_gains
+from firmware_sim.valve_loop import FORCE, GAP, ValveParams, initial_state, pack_valve_loop, valve_pid_run
+from hil.config import Config
+from hil.models.damper import DamperParams
+from hil.models.direct import direct_valve_force, load_direct_model
+from hil.node import READY, RUNNING, STOPPED, Node
+
+# ECU_STATUS.STATE and .FAULT, as in the DBC.
+ST_INIT, ST_READY, ST_ACTIVE, ST_SAFE = range(4)
+FAULT_NONE, FAULT_CMD_TIMEOUT, FAULT_CMD_INVALID, FAULT_PLANT_TIMEOUT, FAULT_FORCE_LIMIT = range(5)
+
+
+class EcuNode(Node):
+    name = "ECU"
+    rx = ("GAP_CMD", "PLANT_STATE", "BENCH_CONTROL")
+
+    def __init__(self, cfg: Config, clock: str = "realtime") -> None:
+        bench = cfg["bench"]
+        super().__init__(bench["tick"])
+        self.n_sub = math.ceil(bench["tick"] / cfg["valve"]["dt"] - 1e-9)
+        valve = dataclasses.replace(ValveParams.from_config(cfg), dt=bench["tick"] / self.n_sub)
+        self.coeffs = pack_valve_loop(valve, resolve_gains(cfg))
+        self.force_limit = valve.force_limit
+        self.damper = load_direct_model(cfg).packed
+        self.gap_open = DamperParams.from_config(cfg).gap_max
+        self.safe_after = bench["safe_after_cycles"]
+        self.wall_watchdog = clock == "realtime"
+        self.valve = initial_state(self.coeffs, self.gap_open)
+        self.ecu_state = ST_INIT
+        self.fault = FAULT_NONE
+        self.vx = 0.0
+        self.plant_tick = 0
+        self.frames_since_cmd = 0
+        self.last_rx = math.inf
+        self.f_pzt = 0.0
+        self.periods = 0
+
+    # --- RX handlers -------------------------------------------------------------------------
+    def on_frame(self, name: str, values: dict[str, Any], now: float) -> None:
+        self.last_rx = now
+        if name == "PLANT_STATE":
+            self.vx = values["VX"]
+            self.plant_tick = int(values["TICK"])
+            self.frames_since_cmd += 1
+            if self.frames_since_cmd > self.safe_after:
+                self._enter_safe(FAULT_CMD_TIMEOUT)
+                self._control_task(self.gap_open, self.plant_tick)
+        elif name == "GAP_CMD":
+            self.frames_since_cmd = 0
+            self.ecu_state, self.fault = ST_ACTIVE, FAULT_NONE
+            self._control_task(values["GAP_REF"], int(values["TICK"]))
+        elif name == "BENCH_CONTROL":
+            if values["COMMAND"] == 1:
+                self.state = RUNNING
+            elif values["COMMAND"] == 2:
+                self.state = STOPPED
+
+    # --- timer tick --------------------------------------------------------------------------
+    def on_tick(self, now: float) -> None:
+        if self.ecu_state == ST_INIT:
+            self.ecu_state = ST_READY
+            if self.state != RUNNING:
+                self.state = READY
+            return
+        if (self.wall_watchdog and self.ecu_state == ST_ACTIVE
+                and now - self.last_rx > self.safe_after * self.period):
+            self._enter_safe(FAULT_PLANT_TIMEOUT)
+        if self.ecu_state == ST_SAFE and self.fault == FAULT_PLANT_TIMEOUT:
+            self._control_task(self.gap_open, self.plant_tick)
+
+    # --- control task and TX -----------------------------------------------------------------
+    def _enter_safe(self, fault: int) -> None:
+        self.ecu_state, self.fault = ST_SAFE, fault
+
+    def _control_task(self, gap_ref: float, tick: int) -> None:
+        valve_pid_run(self.valve, self.coeffs, gap_ref, self.vx, self.n_sub, self.damper)
+        self.f_pzt = self.valve[FORCE]
+        self.periods += 1
+        if abs(self.f_pzt) >= self.force_limit and self.fault == FAULT_NONE:
+            self.fault = FAULT_FORCE_LIMIT
+        gap = self.valve[GAP]
+        self.send("ECU_STATUS", {
+            "STATE": self.ecu_state, "FAULT": self.fault, "TICK": tick, "GAP": gap,
+            "F_VALVE": direct_valve_force(self.damper, gap, self.vx), "F_PZT": self.f_pzt})
+
+    def finished(self) -> bool:
+        return self.state == STOPPED
+

@@ -1,0 +1,64 @@
+"""``hil run``: the bench — plant, controller and ECU as processes on one bus — and its summary."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from hil.bus.connect import BusUnavailable, add_bus_arguments, bus_from_args
+from hil.config import Config
+
+
+def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
+    p = sub.add_parser("run", parents=[common],
+                       help="run the bench: plant, controller and ECU processes on one bus")
+    add_bus_arguments(p)
+    p.add_argument("--case", default="active2", help="case from the configuration (default: active2)")
+    p.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime")
+    p.add_argument("--duration", type=float, help="simulated seconds (default: simulation.duration)")
+    p.add_argument("--ecu", choices=("emulated", "external"), default="emulated",
+                   help="external: do not start the emulated ECU, wait for the real one's heartbeat")
+    p.add_argument("--out", metavar="DIR", help="run folder (default: runs/<time>-<case>-<clock>)")
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace, cfg: Config) -> int:
+    from hil.cli import UsageError, print_json
+    from hil.report import bench_figures, bench_summary, write_csv
+    from hil.runner import BenchRun, RunError, RunOptions
+
+    if args.case not in cfg["cases"]:
+        raise UsageError(f"unknown case {args.case!r}; known: {', '.join(cfg['cases'])}")
+    try:
+        spec, cfg["bus"] = bus_from_args(args, cfg["bus"])
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    opts = RunOptions(case=args.case, clock=args.clock, duration=args.duration, bus=spec,
+                      ecu=args.ecu, out=Path(args.out) if args.out else None)
+    bench = BenchRun(cfg, opts)
+    try:
+        metrics = bench.execute()
+    except (RunError, BusUnavailable) as exc:
+        print(f"hil run: {exc}", file=sys.stderr)
+        return 1
+    from hil.mil import run_bench_sim
+
+    print("hil run: single-process simulation of the same bench for comparison ...", file=sys.stderr)
+    mil = run_bench_sim(cfg, args.case, bench.duration).metrics()
+    metrics["mil_rms_body_m"] = mil["rms_body_m"]
+    if metrics["rms_body_m"] and mil["rms_body_m"]:
+        metrics["rms_body_diff_pct"] = 100.0 * (metrics["rms_body_m"] / mil["rms_body_m"] - 1.0)
+    out = bench.out
+    write_csv(out / "signals.csv", bench.recorder.signals())
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    if not args.no_figures:
+        bench_figures(out, bench.recorder.signals(), metrics)
+    ok = metrics["exit_reason"] == "completed"
+    if args.json:
+        print_json(metrics)
+    else:
+        print(bench_summary(metrics))
+    return 0 if ok else 1

@@ -1,0 +1,74 @@
+"""The bench in one process (model-in-the-loop): the three nodes, one in-process bus.
+
+Every frame goes through the codec (DBC quantization, E2E) and each node's receiver exactly as on
+a real bus, in the order it was sent; the plant ticks in lockstep. Hence a lockstep bench run
+must equal this, to float round-off, and a real-time run should come close.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import can
+
+from firmware_sim.ecu import EcuNode
+from hil.bus.codec import Codec, Receiver, load_database
+from hil.config import Config
+from hil.node import Node
+from hil.nodes.controller import ControllerNode
+from hil.nodes.plant import PlantNode, case_names
+from hil.record import Recorder
+
+CLOCK_LOCKSTEP = 1
+
+
+class LoopbackBus:
+    """Delivers every frame to every other attached node, first sent first delivered."""
+
+    def __init__(self, codec: Codec, on_frame=None) -> None:
+        self.codec = codec
+        self.nodes: list[tuple[Node, Receiver]] = []
+        self.queue: deque[tuple[Node | None, can.Message]] = deque()
+        self.monitor = Receiver(codec, ["PLANT_STATE", "GAP_CMD", "ECU_STATUS"])
+        self.on_frame = on_frame
+        self.now = 0.0
+
+    def attach(self, node: Node) -> None:
+        self.nodes.append((node, Receiver(self.codec, list(node.rx))))
+        node.send = lambda name, values, sender=node: self.post(sender, name, values)
+
+    def post(self, sender: Node | None, name: str, values: dict) -> None:
+        self.queue.append((sender, self.codec.encode(name, values)))
+
+    def pump(self) -> None:
+        while self.queue:
+            sender, msg = self.queue.popleft()
+            name = self.monitor.update(msg, self.now)
+            if name is not None and self.on_frame is not None:
+                self.on_frame(name, self.monitor.values(name))
+            for node, rx in self.nodes:
+                if node is sender:
+                    continue
+                accepted = rx.update(msg, self.now)
+                if accepted is not None:
+                    node.on_frame(accepted, rx.values(accepted), self.now)
+
+
+def run_bench_sim(cfg: Config, case: str, duration: float | None = None) -> Recorder:
+    """The bench of ``cfg`` for one case, in one process; returns what a bus recorder would see."""
+    plant = PlantNode(cfg, duration)
+    nodes = [plant, ControllerNode(cfg), EcuNode(cfg, clock="lockstep")]
+    recorder = Recorder(plant.n_ticks, plant.period)
+    bus = LoopbackBus(Codec(load_database()), recorder.add)
+    for node in nodes:
+        bus.attach(node)
+    for node in nodes:
+        node.on_tick(0.0)          # power-up tick (the ECU leaves INIT)
+    scenario = case_names(cfg).index(case)
+    bus.post(None, "BENCH_CONTROL", {"COMMAND": 1, "SCENARIO": scenario, "CLOCK": CLOCK_LOCKSTEP})
+    bus.pump()
+    while not plant.finished():
+        bus.now = plant.tick * plant.period
+        plant.on_tick(bus.now)
+        bus.pump()
+    return recorder

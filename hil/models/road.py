@@ -1,0 +1,112 @@
+"""Road profiles under the tyre: Hanning obstacles (paper, Figure 6), ISO 8608 random road, CSV.
+
+A profile is a height over travelled distance; the car drives it at constant speed, so
+yW(t) = h(v t) and dyW(t) = v h'(v t).
+"""
+
+from __future__ import annotations
+
+import csv
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from hil.config import Config, ConfigError
+
+# ISO 8608 displacement PSD at n0 = 0.1 cycle/m, geometric mean of each class [m^3].
+ISO8608_GD0 = {c: 16e-6 * 4.0 ** i for i, c in enumerate("ABCDEFGH")}
+ISO8608_N0 = 0.1
+
+
+@dataclass(frozen=True)
+class Road:
+    """Height ``h(s)`` sampled on a distance grid, driven at ``speed`` [m/s]."""
+
+    distance: np.ndarray
+    height: np.ndarray
+    speed: float
+    name: str
+
+    def at(self, t: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
+        """yW and dyW at times ``t`` (linear interpolation; flat beyond the profile)."""
+        s = np.asarray(t, dtype=float) * self.speed
+        slope = np.gradient(self.height, self.distance)
+        return (np.interp(s, self.distance, self.height, left=self.height[0], right=self.height[-1]),
+                self.speed * np.interp(s, self.distance, slope, left=0.0, right=0.0))
+
+    def half_steps(self, dt: float, n: int, t0: float = 0.0) -> np.ndarray:
+        """[yW, dyW] rows at t0 + j dt/2, j = 0..2n, as the RK4 integrator reads them."""
+        t = t0 + 0.5 * dt * np.arange(2 * n + 1)
+        yw, dyw = self.at(t)
+        return np.column_stack([yw, dyw])
+
+
+def hanning_bumps(bumps: list[dict], speed: float, resolution: float = 1e-3) -> Road:
+    """Raised-cosine (Hanning) obstacles: h = H/2 (1 - cos(2 pi (s - s0)/L)) on [s0, s0 + L].
+
+    Sampled every ``resolution`` metres; the slope comes from central differences on that grid.
+    """
+    end = max([b["position"] + b["length"] for b in bumps], default=0.0) + 1.0
+    s = np.arange(0.0, end + resolution, resolution)
+    h = np.zeros_like(s)
+    for b in bumps:
+        inside = (s >= b["position"]) & (s <= b["position"] + b["length"])
+        phase = 2.0 * np.pi * (s[inside] - b["position"]) / b["length"]
+        h[inside] += 0.5 * b["height"] * (1.0 - np.cos(phase))
+    return Road(s, h, speed, "bumps")
+
+
+def iso8608(road_class: str, length: float, speed: float, seed: int,
+            resolution: float = 0.01) -> Road:
+    """Random road of an ISO 8608 class by superposed sines with random phases.
+
+    Gd(n) = Gd(n0) (n / n0)^-2 over 0.011..2.83 cycle/m (the standard's band), one sine per
+    frequency bin of the grid, amplitude sqrt(2 Gd(n) dn).
+    """
+    rng = np.random.default_rng(seed)
+    s = np.arange(0.0, length + resolution, resolution)
+    dn = 1.0 / length
+    n = np.arange(max(dn, 0.011), 2.83, dn)
+    amp = np.sqrt(2.0 * ISO8608_GD0[road_class] * (n / ISO8608_N0) ** -2.0 * dn)
+    phase = rng.uniform(0.0, 2.0 * np.pi, n.size)
+    h = np.zeros_like(s)
+    for a, f, p in zip(amp, n, phase, strict=True):
+        h += a * np.sin(2.0 * np.pi * f * s + p)
+    ramp = np.clip(s / 5.0, 0.0, 1.0)  # fade in over 5 m so the car starts at rest
+    return Road(s, (h - h[0]) * ramp, speed, f"iso8608-{road_class}")
+
+
+def from_csv(path: str | Path, speed: float) -> Road:
+    """Two columns, distance [m] and height [m]; a header line is allowed."""
+    rows: list[tuple[float, float]] = []
+    try:
+        with open(path, newline="") as fh:
+            for lineno, row in enumerate(csv.reader(fh), start=1):
+                if not row or row[0].lstrip().startswith("#"):
+                    continue
+                try:
+                    rows.append((float(row[0]), float(row[1])))
+                except (ValueError, IndexError):
+                    if rows or lineno > 1:
+                        raise ConfigError(f"road.csv.path: {path}:{lineno}: expected two numbers, "
+                                          f"got {row!r}") from None
+    except OSError as exc:
+        raise ConfigError(f"road.csv.path: cannot read {path}: {exc.strerror}") from None
+    if len(rows) < 2:
+        raise ConfigError(f"road.csv.path: {path} has fewer than two points")
+    data = np.array(rows)
+    if np.any(np.diff(data[:, 0]) <= 0):
+        raise ConfigError(f"road.csv.path: {path}: distance must increase strictly")
+    return Road(data[:, 0], data[:, 1], speed, f"csv:{Path(path).name}")
+
+
+def from_config(cfg: Config) -> Road:
+    r = cfg["road"]
+    speed = r["speed_kmh"] / 3.6
+    if r["profile"] == "bumps":
+        return hanning_bumps(r["bumps"], speed)
+    if r["profile"] == "iso8608":
+        iso = r["iso8608"]
+        return iso8608(iso["road_class"], iso["length"], speed, iso["seed"])
+    return from_csv(r["csv"]["path"], speed)

@@ -1,0 +1,160 @@
+"""A bench node and the one scheduler that runs it on a bus.
+
+A node is a plain class with two handlers, :meth:`Node.on_frame` and :meth:`Node.on_tick`, and a
+:attr:`Node.send` given to it; nothing else knows its internals. :class:`Runtime` owns the bus,
+the codec and the receiver, and schedules everything cyclic of one node — its tick and its
+heartbeat — against absolute deadlines in one loop (no thread per message).
+
+Clocks:
+
+* ``realtime``: tick k is due at t0 + k * period. A late tick runs as soon as possible and the
+  following ones run back-to-back until the node has caught up, so the node's time advances by
+  exactly one period per tick; a tick that starts more than half a period after its deadline is
+  counted as late.
+* ``lockstep``: tick k + 1 runs as soon as :meth:`Node.ready` says its inputs for tick k have
+  arrived, or when ``lockstep_timeout`` expires (counted as a lockstep timeout).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import Any, ClassVar
+
+import can
+
+from hil import __version__
+from hil.bus.codec import Codec, Receiver
+from hil.timing import TimingStats
+
+# Heartbeat STATE values, as in the DBC.
+INIT, READY, RUNNING, STOPPED, FAULT = range(5)
+HEARTBEAT_PERIOD = 0.1
+
+Send = Callable[[str, dict[str, Any]], None]
+
+
+class Node:
+    """Base of every bench node: override the handlers you need."""
+
+    name: ClassVar[str]            # DBC node name: PLANT, CONTROLLER, ECU
+    rx: ClassVar[tuple[str, ...]]  # DBC messages this node receives
+
+    def __init__(self, period: float) -> None:
+        self.period = period
+        self.state = INIT
+        self.late_ticks = 0
+        self.send: Send = _unbound
+
+    def on_frame(self, name: str, values: dict[str, Any], now: float) -> None:
+        """A valid, fresh frame of one of :attr:`rx` arrived."""
+
+    def on_tick(self, now: float) -> None:
+        """The node's periodic task."""
+
+    def ready(self) -> bool:
+        """Lockstep gate: True when the inputs the next tick needs have arrived."""
+        return True
+
+    def finished(self) -> bool:
+        """True when the node has nothing more to do and its runtime may stop."""
+        return self.state in (STOPPED, FAULT)
+
+
+def _unbound(name: str, values: dict[str, Any]) -> None:
+    raise RuntimeError(f"node is not bound to a runtime: cannot send {name}")
+
+
+def version_parts() -> tuple[int, int]:
+    major, minor = __version__.split(".")[:2]
+    return int(major), int(minor)
+
+
+class Runtime:
+    """Runs one node on one bus until it has finished, or ``stop()`` is called."""
+
+    def __init__(self, node: Node, bus: can.BusABC, codec: Codec, clock: str = "realtime",
+                 lockstep_timeout: float = 0.5, log: Callable[[can.Message], None] | None = None,
+                 tick_gated: bool = False) -> None:
+        self.node, self.bus, self.codec, self.clock = node, bus, codec, clock
+        self.lockstep_timeout = lockstep_timeout
+        self.tick_gated = tick_gated and clock == "lockstep"
+        self.receiver = Receiver(codec, list(node.rx))
+        self.timing = TimingStats(node.period)
+        self.lockstep_timeouts = 0
+        self.tx_frames = 0
+        self._log = log
+        self._running = True
+        self._hb_name = f"HEARTBEAT_{node.name}"
+        node.send = self._send
+
+    def stop(self) -> None:
+        self._running = False
+
+    def _send(self, name: str, values: dict[str, Any]) -> None:
+        msg = self.codec.encode(name, values)
+        msg.timestamp = time.time()
+        self.bus.send(msg)
+        self.tx_frames += 1
+        if self._log is not None:
+            self._log(msg)
+
+    def heartbeat(self) -> None:
+        stats = self.receiver.stats()
+        major, minor = version_parts()
+        self._send(self._hb_name, {
+            "STATE": self.node.state, "VERSION_MAJOR": major, "VERSION_MINOR": minor,
+            "E2E_ERRORS": min(stats["crc_errors"] + stats["malformed"], 65535),
+            "LOST_FRAMES": min(stats["lost"], 65535),
+            "LATE_TICKS": min(self.node.late_ticks, 65535)})
+
+    def _receive(self, timeout: float) -> None:
+        msg = self.bus.recv(timeout=max(timeout, 0.0))
+        while msg is not None:
+            now = time.perf_counter()
+            if self._log is not None:
+                self._log(msg)
+            name = self.receiver.update(msg, now)
+            if name is not None:
+                self.node.on_frame(name, self.receiver.values(name), now)
+            msg = self.bus.recv(timeout=0.0)
+
+    def run(self, max_seconds: float | None = None) -> None:
+        """The scheduler loop: frames as they come, the tick and the heartbeat at their deadlines."""
+        node, period = self.node, self.node.period
+        t0 = time.perf_counter()
+        next_tick, next_hb = t0 + period, t0
+        gate_since: float | None = None
+        while self._running and not node.finished():
+            now = time.perf_counter()
+            if max_seconds is not None and now - t0 > max_seconds:
+                break
+            if now >= next_hb:
+                self.heartbeat()
+                next_hb += HEARTBEAT_PERIOD * (1 + int((now - next_hb) / HEARTBEAT_PERIOD))
+            if self.tick_gated and node.state == RUNNING:
+                if gate_since is None:
+                    gate_since = now
+                expired = now - gate_since > self.lockstep_timeout
+                if node.ready() or expired:
+                    self.lockstep_timeouts += int(expired and not node.ready())
+                    gate_since = None
+                    self._tick(now, now)
+                    continue
+                self._receive(min(next_hb - now, 0.002))
+                continue
+            if now >= next_tick:
+                self._tick(now, next_tick)
+                next_tick += period
+                continue
+            self._receive(min(next_tick, next_hb) - now)
+        self.heartbeat()
+
+    def _tick(self, now: float, deadline: float) -> None:
+        lateness = now - deadline
+        if lateness > 0.5 * self.node.period:
+            self.node.late_ticks += 1
+        start = time.perf_counter()
+        self.node.on_tick(now)
+        self.timing.record_tick(lateness, time.perf_counter() - start)
+        self.receiver.check_timeouts(time.perf_counter())

@@ -1,0 +1,85 @@
+"""The supervisor node: PLANT_STATE in, GAP_CMD out, the paper's LQR (or LQG) in between.
+
+Every PLANT_STATE k is answered by a GAP_CMD with TICK = k (the frame is cyclic); the supervisor
+law itself runs every ``bench.controller_period`` and the command is repeated in between. The GAP
+it reads is the latest ECU_STATUS; with ``supervisor.estimator: kalman`` the state comes from
+the Kalman filter on the noisy sensor signals instead of the true state.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from hil.config import Config
+from hil.lqr import kalman_from_config, lqr_from_config
+from hil.models.damper import DamperParams, pack_inverse
+from hil.models.direct import direct_bellows_force, load_direct_model
+from hil.node import READY, RUNNING, STOPPED, Node
+from hil.nodes.plant import case_names
+from hil.supervisor import MODE_HOLD, SupervisorParams, kalman_step, supervisor_step
+
+
+class ControllerNode(Node):
+    name = "CONTROLLER"
+    rx = ("PLANT_STATE", "ECU_STATUS", "BENCH_CONTROL")
+
+    def __init__(self, cfg: Config) -> None:
+        bench = cfg["bench"]
+        super().__init__(bench["tick"])
+        self.cfg = cfg
+        self.every = int(round(bench["controller_period"] / bench["tick"]))
+        self.k = lqr_from_config(cfg).k
+        self.kalman = (kalman_from_config(cfg, bench["controller_period"])
+                       if cfg["supervisor"]["estimator"] == "kalman" else None)
+        self.damper = load_direct_model(cfg).packed
+        d = DamperParams.from_config(cfg)
+        self.inv = pack_inverse(d)
+        self.gap_passive = d.gap_min
+        self.state = READY
+        self.reset(0)
+
+    def reset(self, scenario: int) -> None:
+        names = case_names(self.cfg)
+        spec = self.cfg["cases"][names[scenario] if scenario < len(names) else names[0]]
+        self.active = spec["mode"] == "active"
+        self.params = (SupervisorParams.from_config(self.cfg, spec["index"],
+                                                     self.cfg["bench"]["controller_period"]).packed()
+                       if self.active else None)
+        d = self.cfg["damper"]
+        self.gap = d["gap_max"]
+        self.command = {"MODE": MODE_HOLD, "GAP_REF": self.gap_passive, "C_OPT": d["c_max"]}
+        self.c_opt = d["c_min"]
+        self.xa = np.zeros(5)
+        self.f_prev = 0.0
+
+    def on_frame(self, name: str, values: dict[str, Any], now: float) -> None:
+        if name == "ECU_STATUS":
+            self.gap = values["GAP"]
+        elif name == "BENCH_CONTROL":
+            if values["COMMAND"] == 1 and self.state == READY:
+                self.reset(int(values["SCENARIO"]))
+                self.state = RUNNING
+            elif values["COMMAND"] == 2:
+                self.state = STOPPED
+        elif name == "PLANT_STATE" and self.state == RUNNING:
+            tick = int(values["TICK"])
+            if self.active and tick % self.every == 0:
+                self._supervise(values)
+            self.send("GAP_CMD", {"TICK": tick, **self.command})
+
+    def _supervise(self, v: dict[str, Any]) -> None:
+        vx = v["VX"]
+        if self.kalman is None:
+            x = np.array([v["YS"], v["YR"], v["DYS"], v["DYR"]])
+        else:
+            kf = self.kalman
+            f_now = direct_bellows_force(self.damper, self.gap, vx)
+            y = np.array([v["DEFLECTION"], v["ACC_BODY"], v["ACC_WHEEL"]])
+            kalman_step(self.xa, kf.ad, kf.bd, kf.c, kf.d, kf.m, y, self.f_prev, f_now)
+            self.f_prev = f_now
+            x = self.xa[:4].copy()
+        mode, self.c_opt, gap_ref = supervisor_step(self.params, self.k, x, vx, self.gap,
+                                                    self.c_opt, self.damper, self.inv)
+        self.command = {"MODE": mode, "GAP_REF": gap_ref, "C_OPT": self.c_opt}

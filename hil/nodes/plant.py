@@ -1,0 +1,118 @@
+"""The plant emulator: the time master of the bench.
+
+Tick k (plant time t_k = k * tick): publish PLANT_STATE for t_k (state, Vx, sensors), then
+integrate the car over [t_k, t_k+1] in fixed RK4 sub-steps with the bellows force from the
+direct model at the GAP last reported by the ECU, held over the tick. In lockstep, tick k + 1
+waits for the ECU_STATUS answering tick k, so that GAP is always the answer to tick k - 1;
+in real time the plant uses whatever GAP is latest and counts the ticks where that answer had
+not arrived yet (``stale_status``).
+
+The passive case is the car with C fixed: the reported GAP is then ignored.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from hil.config import Config
+from hil.models.damper import DamperParams
+from hil.models.direct import load_direct_model
+from hil.models.road import from_config as road_from_config
+from hil.models.vehicle import QuarterCar, car_accel, car_step
+from hil.node import READY, RUNNING, STOPPED, Node
+from hil.simulate import sensor_noise
+
+ROAD_EVERY = 10  # PLANT_ROAD every 10 ticks (its DBC cycle time at the 1 ms tick)
+
+
+def case_names(cfg: Config) -> list[str]:
+    """Cases in configuration order: BENCH_CONTROL.SCENARIO is the index into this list."""
+    return list(cfg["cases"])
+
+
+class PlantNode(Node):
+    name = "PLANT"
+    rx = ("ECU_STATUS", "BENCH_CONTROL", "GAP_CMD")
+
+    def __init__(self, cfg: Config, duration: float | None = None) -> None:
+        bench = cfg["bench"]
+        super().__init__(bench["tick"])
+        self.cfg = cfg
+        self.n_sub = math.ceil(bench["tick"] / cfg["simulation"]["dt"] - 1e-9)
+        self.h = bench["tick"] / self.n_sub
+        self.n_ticks = int(round((duration or cfg["simulation"]["duration"]) / bench["tick"]))
+        self.car = QuarterCar.from_config(cfg).packed()
+        self.road_model = road_from_config(cfg)
+        self.road = self.road_model.half_steps(self.h, self.n_ticks * self.n_sub)
+        self.damper = load_direct_model(cfg).packed
+        self.gap0 = DamperParams.from_config(cfg).gap_max
+        self.noise = (sensor_noise(cfg, self.n_ticks)
+                      if cfg["supervisor"]["estimator"] == "kalman" else np.zeros((self.n_ticks, 3)))
+        self.state = READY
+        self.stale_status = 0
+        self.frames_rx: dict[str, int] = {}
+        self.reset(0)
+
+    def reset(self, scenario: int) -> None:
+        names = case_names(self.cfg)
+        self.case = names[scenario] if scenario < len(names) else names[0]
+        spec = self.cfg["cases"][self.case]
+        self.passive_c = spec["c"] if spec["mode"] == "passive" else None
+        self.x = np.zeros(4)
+        self.acc = np.zeros(2)
+        self.tick = 0
+        self.gap = self.gap0
+        self.status_tick = -1
+        self.send_times = np.full(self.n_ticks, np.nan)
+        self.status_times = np.full(self.n_ticks, np.nan)
+
+    def on_frame(self, name: str, values: dict[str, Any], now: float) -> None:
+        if name == "ECU_STATUS":
+            self.gap = values["GAP"]
+            k = int(values["TICK"])
+            self.status_tick = k
+            if 0 <= k < self.n_ticks and math.isnan(self.status_times[k]):
+                self.status_times[k] = now
+        elif name == "BENCH_CONTROL":
+            if values["COMMAND"] == 1 and self.state == READY:
+                self.reset(int(values["SCENARIO"]))
+                self.state = RUNNING
+            elif values["COMMAND"] == 2:
+                self.state = STOPPED
+
+    def ready(self) -> bool:
+        return self.status_tick >= self.tick - 1
+
+    def on_tick(self, now: float) -> None:
+        if self.state != RUNNING:
+            return
+        k = self.tick
+        if self.status_tick < k - 1:
+            self.stale_status += 1
+        c_fixed = self.passive_c or 0.0
+        i0 = k * self.n_sub
+        yw, dyw = self.road[2 * i0]
+        car_accel(self.car, self.x, self.damper, self.gap, c_fixed, yw, dyw, self.acc)
+        x, noise = self.x, self.noise[k]
+        self.send_times[k] = now
+        self.send("PLANT_STATE", {
+            "TICK": k, "YS": x[0], "YR": x[1], "DYS": x[2], "DYR": x[3], "VX": x[2] - x[3],
+            "DEFLECTION": x[0] - x[1] + noise[0], "ACC_BODY": self.acc[0] + noise[1],
+            "ACC_WHEEL": self.acc[1] + noise[2]})
+        if k % ROAD_EVERY == 0:
+            self.send("PLANT_ROAD", {"TICK": k, "ROAD_HEIGHT": yw, "ROAD_VELOCITY": dyw,
+                                     "DISTANCE": k * self.period * self.road_model.speed})
+        for j in range(self.n_sub):
+            car_step(self.car, self.x, self.h, self.damper, self.gap, c_fixed, self.road, i0 + j,
+                     self.acc)
+        self.tick += 1
+        if self.tick >= self.n_ticks:
+            self.state = STOPPED
+
+    def loop_latency(self) -> np.ndarray:
+        """Seconds from PLANT_STATE k sent to ECU_STATUS k received, for every answered tick."""
+        d = self.status_times - self.send_times
+        return d[~np.isnan(d)]

@@ -1,0 +1,181 @@
+"""Tables, CSV signal files and figures in the layout of the paper's Figures 6-13."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import numpy as np
+
+PAPER_TABLE2 = {  # case: (performance index, body RMS [m], reduction [%])
+    "passive": (None, 0.00123, None),
+    "active1": (1e-2, 0.00077, 38.0),
+    "active2": (1e-4, 0.00048, 61.0),
+}
+
+
+def _fmt(v: float | None, spec: str) -> str:
+    return "-" if v is None else format(v, spec)
+
+
+def table2(metrics: dict[str, dict], cases: dict[str, dict]) -> str:
+    """Table 2 beside the paper's numbers, as aligned text."""
+    head = (f"{'case':<9} {'index':>8} {'RMS body [m]':>13} {'paper':>9} {'reduction':>10} "
+            f"{'paper':>6} {'RMS wheel [m]':>14} {'active [s]':>10}")
+    lines = [head, "-" * len(head)]
+    for name, m in metrics.items():
+        paper = PAPER_TABLE2.get(name, (None, None, None))
+        index = cases[name].get("index")
+        lines.append(
+            f"{name:<9} {_fmt(index, '8.0e'):>8} {m['rms_body_m']:13.5f} {_fmt(paper[1], '9.5f'):>9} "
+            f"{_fmt(m.get('reduction_pct'), '9.1f') + ' %' if m.get('reduction_pct') is not None else '-':>10} "
+            f"{_fmt(paper[2], '5.0f') + ' %' if paper[2] is not None else '-':>6} "
+            f"{m['rms_wheel_m']:14.5f} {m.get('valve_active_s', 0.0):10.3f}")
+    return "\n".join(lines)
+
+
+def write_csv(path: Path, signals: dict[str, np.ndarray], every: int = 1) -> None:
+    """Signals as columns, one row per sample (``every``-th sample)."""
+    names = list(signals)
+    data = np.column_stack([signals[n] for n in names])[::every]
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(names)
+        w.writerows(data.tolist())
+
+
+def paper_figures(out: Path, results: dict, road_name: str = "") -> list[Path]:
+    """Figures 6-13 of the paper from simulation results (``CaseResult`` by case name)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    written: list[Path] = []
+
+    def save(fig, name: str) -> None:
+        fig.tight_layout()
+        p = out / name
+        fig.savefig(p, dpi=110)
+        plt.close(fig)
+        written.append(p)
+
+    passive = results.get("passive")
+    any_case = next(iter(results.values()))
+    t = any_case.signals["t"]
+    fig, ax = plt.subplots(figsize=(8, 3))
+    ax.plot(t, any_case.signals["yw"] * 1e3, "k")
+    ax.set(xlabel="time [s]", ylabel="road height [mm]", title=f"Rolling track profile {road_name}")
+    ax.grid(alpha=0.3)
+    save(fig, "fig06_track.png")
+
+    for name, r in results.items():
+        if passive is None or r is passive:
+            continue
+        s, p = r.signals, passive.signals
+        for what, scale, unit, fig_name in (("y", 1e3, "mm", "displacement"),
+                                            ("dy", 1.0, "m/s", "velocity")):
+            fig, axes = plt.subplots(2, 1, figsize=(8, 5.5), sharex=True)
+            for ax, body, label in ((axes[0], "s", "car body"), (axes[1], "r", "wheel")):
+                ax.plot(p["t"], p[f"{what}{body}"] * scale, "k--", lw=1, label="passive")
+                ax.plot(s["t"], s[f"{what}{body}"] * scale, "C0", lw=1, label=name)
+                ax.set(ylabel=f"{label} [{unit}]")
+                ax.grid(alpha=0.3)
+                ax.legend(loc="upper right")
+            axes[0].set_title(f"{fig_name.capitalize()}s of car body and wheel, {name}")
+            axes[1].set_xlabel("time [s]")
+            save(fig, f"fig_{fig_name}_{name}.png")
+        fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
+        axes[0].plot(p["t"], p["force"], "k--", lw=1, label="passive")
+        axes[0].plot(s["t"], s["force"], "C0", lw=1, label=f"{name} bellows")
+        axes[0].set(ylabel="damping force [N]")
+        axes[1].plot(s["t"], s["f_valve"], "C1", lw=1)
+        axes[1].set(ylabel="valve-core force [N]")
+        axes[2].plot(s["t"], s["gap"] * 1e6, "C2", lw=1, label="GAP")
+        axes[2].plot(s["t"], s["gap_ref"] * 1e6, "C3", lw=0.8, alpha=0.7, label="GAP_ref")
+        axes[2].set(ylabel="valve GAP [µm]", xlabel="time [s]")
+        for ax in axes:
+            ax.grid(alpha=0.3)
+            ax.legend(loc="upper right")
+        axes[0].set_title(f"Forces and valve position, {name}")
+        save(fig, f"fig_forces_{name}.png")
+        active = np.flatnonzero(s["mode"] == 1)
+        if active.size:
+            a = active[0]
+            b = min(a + max(50, int(0.05 / max(t[1] - t[0], 1e-9))), t.size)
+            fig, ax = plt.subplots(figsize=(8, 3.5))
+            ax.plot(s["t"][a:b], s["gap_ref"][a:b] * 1e6, "C3", label="GAP_ref")
+            ax.plot(s["t"][a:b], s["gap"][a:b] * 1e6, "C2", label="GAP")
+            ax.set(xlabel="time [s]", ylabel="GAP [µm]", title=f"PID tracking detail, {name}")
+            ax.grid(alpha=0.3)
+            ax.legend()
+            save(fig, f"fig13_pid_detail_{name}.png")
+    return written
+
+
+def _pct(d: dict | None, unit: str = "µs") -> str:
+    if not d or d.get("p50") is None:
+        return "-"
+    return f"p50 {d['p50']:.0f} / p99 {d['p99']:.0f} / max {d['max']:.0f} {unit}"
+
+
+def bench_summary(m: dict) -> str:
+    """The end-of-run summary of ``hil run`` as readable text."""
+    rms, mil = m.get("rms_body_m"), m.get("mil_rms_body_m")
+    diff = m.get("rms_body_diff_pct")
+    lines = [
+        f"bench run: {m['case']} ({m['clock']} clock, ECU {m['ecu']}) on {m['bus']}",
+        f"  result          {m['exit_reason']}  ({m['duration_s']:g} s simulated in {m['wall_s']:.1f} s)",
+        f"  ticks           {m['ticks']}  late {m['late_ticks']}  stale ECU answers {m['stale_status']}"
+        f"  lockstep timeouts {m['lockstep_timeouts']}",
+        f"  frames          logged {m['frames_logged']}  lost {m['frames_lost']}  "
+        f"E2E errors {m['e2e_errors']}",
+        f"  tick lateness   {_pct(m.get('tick_lateness_us'))}",
+        f"  loop latency    {_pct(m.get('loop_latency_us'))}  "
+        f"({_pct(m.get('loop_latency_ticks'), 'ticks').replace('.0f', '')})",
+        f"  body RMS        bench {rms * 1e3 if rms else float('nan'):.4f} mm   "
+        f"simulation of the same bench {mil * 1e3 if mil else float('nan'):.4f} mm   "
+        f"difference {diff if diff is not None else float('nan'):+.4f} %",
+        f"  valve active    {m['valve_active_s']:.3f} s",
+        f"  run folder      {m['out']}",
+    ]
+    return "\n".join(lines)
+
+
+def bench_figures(out: Path, sig: dict[str, np.ndarray], metrics: dict) -> list[Path]:
+    """Signals of a bench run, and the histogram of its timing."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
+    axes[0].plot(sig["t"], sig["ys"] * 1e3, label="body")
+    axes[0].plot(sig["t"], sig["yr"] * 1e3, label="wheel", alpha=0.7)
+    axes[0].set(ylabel="displacement [mm]", title=f"Bench run {metrics['case']} ({metrics['clock']})")
+    axes[1].plot(sig["t"], sig["gap_ref"] * 1e6, label="GAP_ref")
+    axes[1].plot(sig["t"], sig["gap"] * 1e6, label="GAP", alpha=0.8)
+    axes[1].set(ylabel="GAP [µm]")
+    axes[2].plot(sig["t"], sig["c_opt"], label="C_opt")
+    axes[2].set(ylabel="C_opt [Ns/m]", xlabel="time [s]")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+        ax.legend(loc="upper right")
+    fig.tight_layout()
+    paths = [out / "signals.png"]
+    fig.savefig(paths[0], dpi=110)
+    plt.close(fig)
+    samples = out / "plant.npz"
+    if samples.exists():
+        data = np.load(samples)
+        fig, axes = plt.subplots(1, 2, figsize=(10, 3.5))
+        for ax, key, title in ((axes[0], "lateness_us", "tick lateness"),
+                               (axes[1], "loop_latency_us", "loop latency (plant → ECU → plant)")):
+            v = data[key]
+            if v.size:
+                ax.hist(np.clip(v, 0, None), bins=60, log=True)
+            ax.set(xlabel="µs", ylabel="ticks", title=title)
+            ax.grid(alpha=0.3)
+        fig.tight_layout()
+        paths.append(out / "timing_histogram.png")
+        fig.savefig(paths[-1], dpi=110)
+        plt.close(fig)
+    return paths

@@ -1,0 +1,87 @@
+"""STEPS 2-3 of the paper: from the vehicle state to the valve's reference GAP.
+
+Each supervisor tick:
+
+* if |Vx| <= performance index, the valve is commanded fully open (C = C_min);
+* else u = -K x, dC = u / Vx with |dC| <= rate_limit * period, and
+  C_opt = clip(C_base + dC, C_min, C_max) where C_base is the coefficient the valve really gives
+  now, C_actual = F_direct(GAP_reported, Vx) / Vx (``accumulate``, the paper's literal text), or
+  C_min (``offset``, where u is read as the force above the fully open damper);
+* GAP_ref = inverse(C_opt, Vx), the analytical inverse of the damper model.
+
+The per-tick law is one njit kernel, :func:`supervisor_step`, called by the single-process
+simulation and by the controller node alike.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from hil.config import Config
+from hil.models.damper import inverse_gap
+from hil.models.direct import direct_coefficient
+
+MODE_OPEN, MODE_ACTIVE, MODE_HOLD = 0, 1, 2   # as GAP_CMD.MODE in the DBC
+
+# Layout of the packed parameters of supervisor_step.
+P_INDEX, P_DC_MAX, P_C_MIN, P_C_MAX, P_ACCUMULATE, P_OPEN_INSTANT = range(6)
+
+
+@dataclass(frozen=True)
+class SupervisorParams:
+    index: float           # performance index [m/s]
+    period: float          # supervisor period [s]
+    rate_limit: float      # |dC/dt| [(Ns/m)/s]
+    c_min: float
+    c_max: float
+    accumulate: bool
+    open_instant: bool
+
+    @classmethod
+    def from_config(cls, cfg: Config, index: float, period: float) -> SupervisorParams:
+        s, d = cfg["supervisor"], cfg["damper"]
+        return cls(index, period, s["rate_limit"], d["c_min"], d["c_max"],
+                   s["c_update"] == "accumulate", s["open_mode"] == "instant")
+
+    def packed(self) -> np.ndarray:
+        return np.array([self.index, self.rate_limit * self.period, self.c_min, self.c_max,
+                         float(self.accumulate), float(self.open_instant)])
+
+
+@njit(cache=True)
+def supervisor_step(p: np.ndarray, k: np.ndarray, x: np.ndarray, vx: float, gap_reported: float,
+                    c_prev: float, damper: tuple, inv: np.ndarray) -> tuple:
+    """One tick of the supervisor; returns (mode, C_opt, GAP_ref)."""
+    dc_max = p[P_DC_MAX]
+    c_min, c_max = p[P_C_MIN], p[P_C_MAX]
+    if abs(vx) <= p[P_INDEX]:
+        mode = MODE_OPEN
+        c_opt = c_min if p[P_OPEN_INSTANT] > 0.5 else max(c_min, c_prev - dc_max)
+    else:
+        mode = MODE_ACTIVE
+        u = 0.0
+        for j in range(4):
+            u -= k[j] * x[j]
+        if p[P_ACCUMULATE] > 0.5:
+            c_base = direct_coefficient(damper, gap_reported, vx)
+            dc = min(max(u / vx, -dc_max), dc_max)
+            c_opt = c_base + dc
+        else:
+            c_opt = min(max(c_min + u / vx, c_prev - dc_max), c_prev + dc_max)
+        c_opt = min(max(c_opt, c_min), c_max)
+    return mode, c_opt, inverse_gap(inv, c_opt, vx)
+
+
+@njit(cache=True)
+def kalman_step(xa: np.ndarray, ad: np.ndarray, bd: np.ndarray, c: np.ndarray, d: np.ndarray,
+                m: np.ndarray, y: np.ndarray, f_prev: float, f_now: float) -> None:
+    """Predict with the force held over the last period, then correct with the sensors ``y``.
+
+    ``xa`` (estimate of [yS, yR, dyS, dyR, yW]) is updated in place.
+    """
+    xp = ad @ xa + bd * f_prev
+    innov = y - c @ xp - d * f_now
+    xa[:] = xp + m @ innov
