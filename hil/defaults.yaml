@@ -37,7 +37,7 @@ pid:                         # valve position PID, eq. (6)
   gains: autotune            # autotune | paper | manual
   paper: {kp: 381.0, ki: 2.18e9, kd: 13130.0}
   manual: {kp: 3.2e6, ki: 5.4e9, kd: 1400.0}
-  derivative_filter: 10.0    # N of the filtered derivative s*N/(s+N*wn) ... bandwidth factor (chosen)
+  derivative_filter: 10.0    # N: derivative low pass Tf = 1/(N*wn), wn = sqrt(kv/mv) (chosen)
   settling_time: 0.002       # auto-tune target, 2 % settling [s]
   zeta: 0.707                # auto-tune target closed-loop damping
 

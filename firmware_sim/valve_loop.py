@@ -1,0 +1,157 @@
+"""Valve position loop of the piezo-driver ECU: valve 1-DOF (eq. 5) and PID (eq. 6).
+
+Written like firmware: all coefficients are computed once (:func:`pack_valve_loop`) into a flat
+float64 array, the loop state is a small float64 array updated in place, and the per-sample work
+is a handful of multiply-adds in an ``@njit`` kernel.
+
+Valve, eq. (5): ``MV g'' + CV g' + KV g = U_PZT - F_valve`` with g = GAP [m], F_valve positive
+closing (see :mod:`hil.models.damper`). It is linear, so it is discretised exactly for a
+zero-order-held input (matrix exponential): the closed loop has a pole near -6.6e4 rad/s, beyond
+the stability limit of explicit RK4 at dt = 6.57e-5 s, while the ZOH update is exact at any dt.
+GAP cannot go below 0: the core then sits on its seat, so a step that would cross 0 ends at 0
+with the rate zeroed (a fully inelastic hard stop).
+
+PID, eq. (6), on e = GAP_ref - GAP, one sample per dt, in this order:
+
+- proportional kp·e;
+- derivative kd·d/dt acting on the measurement (-GAP), not on e, so that a GAP_ref step (a new
+  command every 1 ms bus tick) gives no derivative kick; filtered by a first-order low pass of
+  time constant Tf = 1 / (N·wn), N = ``pid.derivative_filter``, wn = sqrt(KV/MV), discretised
+  by backward Euler (stable for any Tf/dt);
+- integral ki·sum(e)·dt (forward Euler: the sample's error enters the next output);
+- output clamped to +-``valve.force_limit``; anti-windup by clamping (conditional integration):
+  the integrator is frozen while the output is saturated and the error pushes further into the
+  saturation, and it never leaves +-force_limit itself.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numba import njit
+from scipy.linalg import expm
+
+from hil.models.direct import direct_valve_force
+
+# coeffs layout
+_A00, _A01, _A10, _A11, _B0, _B1, _KP, _KI_DT, _KD_G, _D_POLE, _FMAX, _KV = range(12)
+N_COEFFS = 12
+# state layout
+GAP, RATE, INTEGRATOR, DERIVATIVE, PREV_GAP, FORCE = range(6)
+N_STATE = 6
+
+
+@dataclass(frozen=True)
+class ValveParams:
+    """Valve core + actuator, eq. (5), and the PID sample time (``valve`` config section)."""
+
+    mv: float
+    kv: float
+    cv: float
+    force_limit: float
+    dt: float
+
+    @classmethod
+    def from_config(cls, cfg: dict[str, Any]) -> ValveParams:
+        v = cfg["valve"]
+        return cls(**{name: float(v[name]) for name in cls.__dataclass_fields__})
+
+    @property
+    def wn(self) -> float:
+        """Natural frequency [rad/s]."""
+        return math.sqrt(self.kv / self.mv)
+
+    @property
+    def zeta(self) -> float:
+        return self.cv / (2.0 * math.sqrt(self.kv * self.mv))
+
+    def zoh(self) -> tuple[np.ndarray, np.ndarray]:
+        """Exact discretisation (Ad, Bd) of x = [g, g'] for a held force input over dt."""
+        a = np.array([[0.0, 1.0], [-self.kv / self.mv, -self.cv / self.mv]])
+        m = np.zeros((3, 3))
+        m[:2, :2] = a
+        m[1, 2] = 1.0 / self.mv
+        e = expm(m * self.dt)
+        return e[:2, :2], e[:2, 2]
+
+
+@dataclass(frozen=True)
+class PidGains:
+    """PID gains of eq. (6) in SI units (N/m, N/(m s), N s/m) and the derivative filter N."""
+
+    kp: float
+    ki: float
+    kd: float
+    derivative_filter: float = 10.0
+
+    @classmethod
+    def from_config(cls, cfg: dict[str, Any], gain_set: str) -> PidGains:
+        """The fixed set ``pid.<gain_set>`` (``paper`` or ``manual``)."""
+        g = cfg["pid"][gain_set]
+        return cls(float(g["kp"]), float(g["ki"]), float(g["kd"]),
+                   float(cfg["pid"]["derivative_filter"]))
+
+
+def pack_valve_loop(valve: ValveParams, gains: PidGains) -> np.ndarray:
+    """The coefficient array of :func:`valve_pid_step`."""
+    ad, bd = valve.zoh()
+    tf = 1.0 / (gains.derivative_filter * valve.wn)
+    c = np.empty(N_COEFFS)
+    c[_A00], c[_A01], c[_A10], c[_A11] = ad.ravel()
+    c[_B0], c[_B1] = bd
+    c[_KP] = gains.kp
+    c[_KI_DT] = gains.ki * valve.dt
+    c[_KD_G] = gains.kd / (tf + valve.dt)
+    c[_D_POLE] = tf / (tf + valve.dt)
+    c[_FMAX] = valve.force_limit
+    c[_KV] = valve.kv
+    return c
+
+
+def initial_state(coeffs: np.ndarray, gap0: float, f_valve: float = 0.0) -> np.ndarray:
+    """The valve at rest at ``gap0``, the integrator holding it there (KV·gap0 + F_valve)."""
+    hold = min(max(coeffs[_KV] * gap0 + f_valve, -coeffs[_FMAX]), coeffs[_FMAX])
+    s = np.zeros(N_STATE)
+    s[GAP] = gap0
+    s[PREV_GAP] = gap0
+    s[INTEGRATOR] = hold
+    s[FORCE] = hold
+    return s
+
+
+@njit(cache=True)
+def valve_pid_step(state: np.ndarray, coeffs: np.ndarray, gap_ref: float, f_valve: float) -> float:
+    """One PID sample and one exact valve step of dt; returns the PZT force [N]."""
+    g = state[GAP]
+    e = gap_ref - g
+    d = coeffs[_D_POLE] * state[DERIVATIVE] - coeffs[_KD_G] * (g - state[PREV_GAP])
+    state[DERIVATIVE] = d
+    state[PREV_GAP] = g
+    fmax = coeffs[_FMAX]
+    v = coeffs[_KP] * e + state[INTEGRATOR] + d
+    u = min(max(v, -fmax), fmax)
+    if not ((v > fmax and e > 0.0) or (v < -fmax and e < 0.0)):
+        state[INTEGRATOR] = min(max(state[INTEGRATOR] + coeffs[_KI_DT] * e, -fmax), fmax)
+    f = u - f_valve
+    r = state[RATE]
+    g1 = coeffs[_A00] * g + coeffs[_A01] * r + coeffs[_B0] * f
+    r1 = coeffs[_A10] * g + coeffs[_A11] * r + coeffs[_B1] * f
+    if g1 < 0.0:
+        g1 = 0.0
+        r1 = 0.0
+    state[GAP] = g1
+    state[RATE] = r1
+    state[FORCE] = u
+    return u
+
+
+@njit(cache=True)
+def valve_pid_run(state: np.ndarray, coeffs: np.ndarray, gap_ref: float, vx: float,
+                  n_steps: int, damper_packed: tuple) -> None:
+    """``n_steps`` PID samples with the core force of the direct model at the current GAP."""
+    for _ in range(n_steps):
+        f_valve = direct_valve_force(damper_packed, state[GAP], vx)
+        valve_pid_step(state, coeffs, gap_ref, f_valve)
