@@ -5,21 +5,37 @@ Identification, on the valve model simulated with the firmware's own discrete lo
 1. DC gain, biased relay with hysteresis directly on the valve: over whole oscillation periods
    K = integral(GAP) / integral(U) (Shen, Wu & Yu 1996), independent of the period.
 2. Gain near the natural frequency, relay in series with an integrator: the loop then oscillates
-   where the valve's phase is -90 deg, i.e. at its natural frequency; the first Fourier harmonics
-   of GAP and U over whole periods give the complex gain G(jw) there.
+   where the valve's phase is about -90 deg, i.e. near its natural frequency; the first Fourier
+   harmonics of GAP and U over whole periods give the complex gain G(jw) there (corrected for the
+   sample-and-hold timing, see :func:`relay_identify`).
 
 A second-order model K / (s^2/wn^2 + 2 zeta s/wn + 1) through these two points gives
 Re(K/G) = 1 - (w/wn)^2 and Im(K/G) = 2 zeta w/wn, hence MV, CV and KV.
 
-Tuning: the gains minimise the squared error between the loop's step response (identified model,
-same discrete PID, saturation included) and a desired response, a second-order one with the
-specified damping (0.707) and 2 % settling at 80 % of the target time. The search (Nelder-Mead
-on log gains) starts from a pole placement on the identified model: closed-loop characteristic
-polynomial MV (s + 3w)(s^2 + 2 zeta w s + w^2). Deterministic, well under a second.
+Tuning, on the identified model with the same discrete PID (ZOH valve, filtered backward-Euler
+derivative, saturation), Nelder-Mead on log gains of a cost aimed at both specifications:
 
-The paper's gains (KP 3.81e2, KI 2.18e9, KD 13.13e3) read in SI units are stable but do not meet
-its own specification: closed-loop poles about -6.58e4 and -42 +- 405j, zeta about 0.10, 2 %
-settling about 50 ms (see ``hil tune``). They are kept as the ``paper`` gain set.
+- the squared error to a desired second-order response (damping ``pid.zeta``, 2 % settling at
+  75 % of ``pid.settling_time``), as in the paper;
+- a hinge penalty on every sample after 75 % of the target settling time that lies outside a
+  +-1.5 % band (the 2 % band with margin): this is what makes the *simulated* settling meet the
+  target, the squared error alone leaves a slow tail;
+- (zeta_min - pid.zeta)^2, zeta_min the least damping of the complex closed-loop poles of the
+  *digital* loop (eigenvalues z of the 5-state sampled loop, s = ln(z)/dt).
+
+The start is a continuous pole placement with pole-zero cancellation: with P and I on the error
+the reference sees the zero -KI/KP, so the real closed-loop pole is put on it,
+MV (s + p)(s^2 + 2 zeta w s + w^2) with p = wv^2 / (2 zeta w), which leaves the pure second
+order w^2 / (s^2 + 2 zeta w s + w^2) (a third pole *faster* than the pair leaves the zero near
+0.7 w and about 20 % overshoot). The derivative filter and the sample-and-hold move these poles
+a lot at dt = 65.7 us (w dt ~ 0.26), hence the refinement on the digital loop. Deterministic,
+about 0.1 s.
+
+The paper's gains (KP 3.81e2, KI 2.18e9, KD 13.13e3) read in SI units are stable in continuous
+time but do not meet its own specification: closed-loop poles about -6.58e4 and -42 +- 405j
+(without the derivative filter), zeta about 0.10, 2 % settling about 90 ms; and the digital loop
+is unstable at dt = 65.7 us (KD dt / MV ~ 4.3: the sampled derivative overcorrects). They are kept
+as the ``paper`` gain set (``hil tune`` reports them side by side).
 """
 
 from __future__ import annotations
@@ -29,6 +45,7 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
+import control
 import numpy as np
 from numba import njit
 from scipy.optimize import minimize
@@ -44,7 +61,11 @@ from firmware_sim.valve_loop import (
 )
 
 _STEP_FROM, _STEP_TO = 50e-6, 150e-6
-_ZETA_WEIGHT = 10.0       # penalty on a closed-loop damping below the specification
+_ZETA_WEIGHT = 10.0       # weight of (zeta_min - zeta)^2
+_BAND_WEIGHT = 1e4        # weight of the samples outside the band after the target time
+_BAND = 0.015             # the 2 % band with margin
+_TARGET_FRACTION = 0.75   # desired response and band penalty aim at 75 % of the settling spec
+_WN_TS_2PCT = 6.02        # 2 % settling of a zeta = 0.707 second order, in units of 1/wn
 
 
 @dataclass(frozen=True)
@@ -73,13 +94,35 @@ class StepMetrics:
 
 
 @dataclass(frozen=True)
+class ContinuousMetrics:
+    """Step of GAP_ref -> GAP of the continuous loop (python-control ``step_info``)."""
+
+    stable: bool
+    settling_time_s: float    # 2 %, inf if unstable
+    overshoot_pct: float
+    zeta: float               # least damping of the complex closed-loop poles (1 if none)
+    poles: tuple[complex, ...]
+
+
+@dataclass(frozen=True)
+class DigitalMetrics:
+    """The firmware's sampled loop at one dt: linear stability, damping, simulated step."""
+
+    dt: float
+    stable: bool              # all eigenvalues of the sampled loop inside the unit circle
+    max_abs_z: float
+    zeta: float               # least damping of ln(z)/dt over the complex poles
+    step: StepMetrics         # simulated with saturation and the hard stop
+
+
+@dataclass(frozen=True)
 class TuneResult:
     gains: PidGains
     dc_gain: float                 # identified static gain [m/N]
     ultimate_gain: float           # |G(jw_u)| at the integrator-relay oscillation [m/N]
     ultimate_frequency: float      # w_u [rad/s]
     identified: ValveParams
-    closed_loop_zeta: float        # damping of the dominant closed-loop pole pair
+    closed_loop_zeta: float        # least damping of the digital closed-loop poles (identified)
     predicted: StepMetrics         # step on the identified model
 
 
@@ -150,13 +193,23 @@ def relay_identify(valve: ValveParams, spec: TuneSpec) -> tuple[float, complex, 
     period = (w.stop - w.start) * dt / spec.relay_cycles
     omega = 2 * math.pi / period
     phasor = np.exp(-1j * omega * dt * np.arange(w.stop - w.start))
-    # g[k] is sampled at the end of the sample in which u[k] is held: the held force's fundamental
-    # lags its samples by dt/2 (amplitude sinc(w dt/2)) and GAP is read dt later.
+    # Timing, with t_k = k dt: u[k] is held over [t_k, t_k + dt], so the held force's fundamental
+    # is the samples' one delayed by dt/2 with amplitude sinc(w dt/2); g[k] is read at t_k + dt,
+    # so the samples' fundamental leads the continuous GAP's by w dt. G = Y e^{-jw dt} / (U hold).
     x = omega * dt / 2
     hold = np.exp(-1j * x) * math.sin(x) / x
-    gain = complex(np.dot(g[w] - g[w].mean(), phasor) * np.exp(1j * omega * dt)
+    gain = complex(np.dot(g[w] - g[w].mean(), phasor) * np.exp(-1j * omega * dt)
                    / (np.dot(u[w] - u[w].mean(), phasor) * hold))
     return dc_gain, gain, omega
+
+
+def identified_model(valve: ValveParams, dc: float, g_u: complex, w_u: float) -> ValveParams:
+    """MV, CV, KV of the second order through the DC gain and G(jw_u)."""
+    ratio = dc / g_u
+    wn = w_u / math.sqrt(1 - ratio.real)
+    zeta_v = ratio.imag * wn / (2 * w_u)
+    return ValveParams(mv=1 / (dc * wn**2), kv=1 / dc, cv=2 * zeta_v / (dc * wn),
+                       force_limit=valve.force_limit, dt=valve.dt)
 
 
 def _trajectory(valve: ValveParams, gains: PidGains, gap0: float, gap1: float, n: int,
@@ -191,12 +244,12 @@ def metrics(t: np.ndarray, gap: np.ndarray, force: np.ndarray, gap0: float, gap1
             force_limit: float) -> StepMetrics:
     """Step metrics of a sampled response (settling is inf if it never stays in the band)."""
     y = (gap - gap0) / (gap1 - gap0)
-    outside = np.flatnonzero(np.abs(y - 1) > 0.02)
+    outside = np.flatnonzero(~(np.abs(y - 1) <= 0.02))
     settling = 0.0 if len(outside) == 0 else (
         math.inf if outside[-1] == len(y) - 1 else float(t[outside[-1] + 1]))
     above10, above90 = np.flatnonzero(y >= 0.1), np.flatnonzero(y >= 0.9)
     rise = float(t[above90[0]] - t[above10[0]]) if len(above90) else math.inf
-    return StepMetrics(settling, float(max(0.0, 100 * (y.max() - 1))), rise,
+    return StepMetrics(settling, float(max(0.0, 100 * (np.nanmax(y) - 1))), rise,
                        float(np.abs(force).max()),
                        bool(np.any(np.abs(force) >= force_limit * (1 - 1e-12))))
 
@@ -208,58 +261,149 @@ def step_response(valve: ValveParams, gains: PidGains, gap0: float = _STEP_FROM,
     return metrics(t, g, f, gap0, gap1, valve.force_limit)
 
 
+# ---------------------------------------------------------------- digital (sampled) loop
+
+def digital_loop(valve: ValveParams, gains: PidGains) -> tuple[np.ndarray, np.ndarray]:
+    """(Phi, Gamma) of the unsaturated firmware loop, x[k+1] = Phi x[k] + Gamma GAP_ref.
+
+    State x = [GAP, RATE, INTEGRATOR, DERIVATIVE, PREV_GAP], exactly what
+    :func:`~firmware_sim.valve_loop.valve_pid_step` computes while the force is not limited.
+    """
+    ad, bd = valve.zoh()
+    tf = 1.0 / (gains.derivative_filter * valve.wn)
+    a = tf / (tf + valve.dt)
+    kdg = gains.kd / (tf + valve.dt)
+    kidt = gains.ki * valve.dt
+    u = np.array([-gains.kp - kdg, 0.0, 1.0, a, kdg])     # u = u . x + kp GAP_ref
+    phi = np.zeros((5, 5))
+    phi[:2] = np.outer(bd, u)
+    phi[:2, :2] += ad
+    phi[2] = [-kidt, 0.0, 1.0, 0.0, 0.0]
+    phi[3] = [-kdg, 0.0, 0.0, a, kdg]
+    phi[4] = [1.0, 0.0, 0.0, 0.0, 0.0]
+    gamma = np.array([bd[0] * gains.kp, bd[1] * gains.kp, kidt, 0.0, 0.0])
+    return phi, gamma
+
+
+def _least_damping(poles: np.ndarray, nyquist: float = math.inf) -> float:
+    """Smallest zeta of the complex poles (those on the Nyquist line are real z < 0: skipped)."""
+    pair = poles[(np.abs(poles.imag) > 1e-9 * np.abs(poles)) & (np.abs(poles.imag) < 0.999 * nyquist)]
+    return float(np.min(-pair.real / np.abs(pair))) if len(pair) else 1.0
+
+
+def digital_poles(valve: ValveParams, gains: PidGains) -> np.ndarray:
+    """Eigenvalues z of the sampled loop."""
+    return np.linalg.eigvals(digital_loop(valve, gains)[0])
+
+
+def digital_zeta(valve: ValveParams, gains: PidGains) -> float:
+    """Least damping of the sampled loop's poles as s = ln(z)/dt; -1 if unstable."""
+    z = digital_poles(valve, gains)
+    if np.max(np.abs(z)) >= 1.0:
+        return -1.0
+    z = z[np.abs(z) > 1e-300]                              # a pole at z = 0 is infinitely fast
+    return _least_damping(np.log(z.astype(complex)) / valve.dt, math.pi / valve.dt)
+
+
+def digital_metrics(valve: ValveParams, gains: PidGains, duration: float = 0.2) -> DigitalMetrics:
+    z = digital_poles(valve, gains)
+    return DigitalMetrics(valve.dt, bool(np.max(np.abs(z)) < 1.0), float(np.max(np.abs(z))),
+                          digital_zeta(valve, gains), step_response(valve, gains, duration=duration))
+
+
+# ---------------------------------------------------------------- continuous loop
+
+def continuous_loop(valve: ValveParams, gains: PidGains, filtered: bool = True) -> control.TransferFunction:
+    """GAP_ref -> GAP of the continuous loop: P and I on the error, D (filtered) on -GAP."""
+    s = control.tf("s")
+    plant = 1 / (valve.mv * s**2 + valve.cv * s + valve.kv)
+    c_pi = gains.kp + gains.ki / s
+    tf = 1.0 / (gains.derivative_filter * valve.wn)
+    c_d = gains.kd * s / (tf * s + 1) if filtered else gains.kd * s
+    return control.minreal(plant * c_pi / (1 + plant * (c_pi + c_d)), verbose=False)
+
+
+def continuous_metrics(valve: ValveParams, gains: PidGains, filtered: bool = True) -> ContinuousMetrics:
+    """2 % settling, overshoot and least pole damping of the continuous closed loop."""
+    loop = continuous_loop(valve, gains, filtered)
+    poles = np.asarray(control.poles(loop))
+    stable = bool(np.all(poles.real < 0))
+    if stable:
+        info = control.step_info(loop, SettlingTimeThreshold=0.02)
+        ts, os_ = float(info["SettlingTime"]), float(info["Overshoot"])
+    else:
+        ts, os_ = math.inf, math.inf
+    return ContinuousMetrics(stable, ts, os_, _least_damping(poles),
+                             tuple(complex(p) for p in sorted(poles, key=lambda p: (p.real, p.imag))))
+
+
 def closed_loop_poles(valve: ValveParams, gains: PidGains) -> np.ndarray:
     """Continuous closed-loop poles: MV s^3 + (CV + KD) s^2 + (KV + KP) s + KI (filter omitted)."""
     return np.roots([valve.mv, valve.cv + gains.kd, valve.kv + gains.kp, gains.ki])
 
 
 def dominant_zeta(valve: ValveParams, gains: PidGains) -> float:
-    """Smallest damping ratio of the closed-loop complex poles (1 if all are real)."""
-    poles = closed_loop_poles(valve, gains)
-    pair = poles[np.abs(poles.imag) > 1e-9 * np.abs(poles)]
-    return float(np.min(-pair.real / np.abs(pair))) if len(pair) else 1.0
+    """Smallest damping ratio of the continuous (unfiltered) closed-loop complex poles."""
+    return _least_damping(closed_loop_poles(valve, gains))
 
+
+# ---------------------------------------------------------------- tuning
 
 def _desired(t: np.ndarray, zeta: float, omega: float) -> np.ndarray:
     wd = omega * math.sqrt(1 - zeta**2)
     return 1 - np.exp(-zeta * omega * t) * (np.cos(wd * t) + zeta * omega / wd * np.sin(wd * t))
 
 
-@functools.lru_cache(maxsize=8)
-def autotune(valve: ValveParams, spec: TuneSpec) -> TuneResult:
-    """Relay identification then gain search on the identified model (cached in-process)."""
-    dc, g_u, w_u = relay_identify(valve, spec)
-    ratio = dc / g_u
-    wn = w_u / math.sqrt(1 - ratio.real)
-    zeta_v = ratio.imag * wn / (2 * w_u)
-    ident = ValveParams(mv=1 / (dc * wn**2), kv=1 / dc, cv=2 * zeta_v / (dc * wn),
-                        force_limit=valve.force_limit, dt=valve.dt)
-    # desired response: 2 % settling ~ 4 / (zeta w) at 80 % of the target time
-    omega = 4.0 / (spec.zeta * 0.8 * spec.settling_time)
-    n = int(round(5 * spec.settling_time / valve.dt))
-    t = np.arange(n + 1) * valve.dt
+def cancellation_gains(valve: ValveParams, zeta: float, omega: float,
+                       derivative_filter: float) -> PidGains:
+    """Continuous pole placement MV (s + p)(s^2 + 2 zeta w s + w^2), p on the zero -KI/KP."""
+    p = valve.kv / valve.mv / (2 * zeta * omega)
+    return PidGains(valve.mv * (omega**2 + 2 * zeta * omega * p) - valve.kv,
+                    valve.mv * p * omega**2,
+                    max(valve.mv * (p + 2 * zeta * omega) - valve.cv, 1.0), derivative_filter)
+
+
+def tune_gains(model: ValveParams, spec: TuneSpec) -> PidGains:
+    """The gains meeting ``spec`` on ``model`` with the firmware's discrete loop."""
+    target_ts = _TARGET_FRACTION * spec.settling_time
+    omega = _WN_TS_2PCT / target_ts
+    n = int(round(5 * spec.settling_time / model.dt))
+    t = np.arange(n + 1) * model.dt
     target = _desired(t, spec.zeta, omega)
-    p = 3.0 * omega
-    start = np.log([ident.mv * (omega**2 + 2 * spec.zeta * omega * p) - ident.kv + 1.0,
-                    ident.mv * p * omega**2,
-                    max(ident.mv * (p + 2 * spec.zeta * omega) - ident.cv, 1.0)])
+    late = t >= target_ts
+    scale = model.dt / target_ts
+    start = cancellation_gains(model, spec.zeta, omega, spec.derivative_filter)
 
     def gains_of(x: np.ndarray) -> PidGains:
         kp, ki, kd = np.exp(x)
         return PidGains(float(kp), float(ki), float(kd), spec.derivative_filter)
 
     def cost(x: np.ndarray) -> float:
-        gaps, _ = _trajectory(ident, gains_of(x), _STEP_FROM, _STEP_TO, n)
+        g = gains_of(x)
+        zeta = digital_zeta(model, g)
+        if zeta < 0:
+            return 1e6
+        gaps, _ = _trajectory(model, g, _STEP_FROM, _STEP_TO, n)
         y = (gaps - _STEP_FROM) / (_STEP_TO - _STEP_FROM)
         if not np.all(np.isfinite(y)):
-            return 1e12
-        shortfall = max(0.0, spec.zeta - dominant_zeta(ident, gains_of(x)))
-        return float(np.sum((y - target) ** 2)) + _ZETA_WEIGHT * shortfall**2
+            return 1e6
+        outside = np.maximum(0.0, np.abs(y[late] - 1) - _BAND)
+        return (float(np.sum((y - target) ** 2)) * scale
+                + _BAND_WEIGHT * float(np.sum(outside**2)) * scale
+                + _ZETA_WEIGHT * (zeta - spec.zeta) ** 2)
 
-    best = minimize(cost, start, method="Nelder-Mead",
-                    options={"xatol": 1e-4, "fatol": 1e-9, "maxfev": 600})
-    gains = gains_of(best.x)
-    return TuneResult(gains, dc, abs(g_u), w_u, ident, dominant_zeta(ident, gains),
+    best = minimize(cost, np.log([start.kp, start.ki, start.kd]), method="Nelder-Mead",
+                    options={"xatol": 1e-4, "fatol": 1e-10, "maxfev": 800})
+    return gains_of(best.x)
+
+
+@functools.lru_cache(maxsize=8)
+def autotune(valve: ValveParams, spec: TuneSpec) -> TuneResult:
+    """Relay identification then gain search on the identified model (cached in-process)."""
+    dc, g_u, w_u = relay_identify(valve, spec)
+    ident = identified_model(valve, dc, g_u, w_u)
+    gains = tune_gains(ident, spec)
+    return TuneResult(gains, dc, abs(g_u), w_u, ident, digital_zeta(ident, gains),
                       step_response(ident, gains))
 
 

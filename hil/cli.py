@@ -27,6 +27,7 @@ COMMAND_MODULES = [
     "hil.commands.bus",
     "hil.commands.nodes",
     "hil.commands.run",
+    "hil.commands.tune",
 ]
 
 
