@@ -4,11 +4,14 @@ RX handlers store what arrived; the control task runs one bus period of the valv
 valve 1-DOF at the fine step, :mod:`firmware_sim.valve_loop`) and the TX handler sends
 ECU_STATUS answering the plant tick the period belongs to.
 
-The control task is released by each valid GAP_CMD (so the valve advances in the plant's time,
-one period per plant tick, in real time and in lockstep alike). Watchdogs:
+The control task is released by each PLANT_STATE (so the valve advances in the plant's time, one
+period per plant tick, in real time and in lockstep alike). For PLANT_STATE j it tracks the
+GAP_REF of the command answering tick j - ``bench.answer_ticks`` — the bench's fixed pipeline,
+which keeps the bench deterministic — or, if that one is missing, the latest command it has
+(counted in ``stale_commands``). A real ECU simply applies the latest command. Watchdogs:
 
 * command: after ``safe_after_cycles`` PLANT_STATE frames with no valid GAP_CMD, the ECU enters
-  SAFE (FAULT = command timeout) and the plant frames release the task with the valve fully open;
+  SAFE (FAULT = command timeout): the valve is driven fully open;
 * plant (real-time clock only): no frame at all for ``safe_after_cycles`` periods of wall time ->
   SAFE (FAULT = plant timeout), the timer releases the task with the valve fully open.
 
@@ -23,6 +26,8 @@ import dataclasses
 import math
 from typing import Any
 
+import numpy as np
+
 from firmware_sim.autotune import resolve_gains
 from firmware_sim.valve_loop import FORCE, GAP, ValveParams, initial_state, pack_valve_loop, valve_pid_run
 from hil.config import Config
@@ -30,6 +35,7 @@ from hil.models.damper import DamperParams
 from hil.models.direct import direct_valve_force, load_direct_model
 from hil.node import READY, RUNNING, STOPPED, Node
 
+CMD_RING = 64
 # ECU_STATUS.STATE and .FAULT, as in the DBC.
 ST_INIT, ST_READY, ST_ACTIVE, ST_SAFE = range(4)
 FAULT_NONE, FAULT_CMD_TIMEOUT, FAULT_CMD_INVALID, FAULT_PLANT_TIMEOUT, FAULT_FORCE_LIMIT = range(5)
@@ -54,6 +60,12 @@ class EcuNode(Node):
         self.ecu_state = ST_INIT
         self.fault = FAULT_NONE
         self.vx = 0.0
+        self.answer_ticks = bench["answer_ticks"]
+        # Ring of received commands by plant tick: preallocated, no allocation in the handlers.
+        self.cmd_tick = np.full(CMD_RING, -1, dtype=np.int64)
+        self.cmd_gap = np.zeros(CMD_RING)
+        self.latest_cmd = -1
+        self.stale_commands = 0
         self.plant_tick = 0
         self.frames_since_cmd = 0
         self.last_rx = math.inf
@@ -67,18 +79,32 @@ class EcuNode(Node):
             self.vx = values["VX"]
             self.plant_tick = int(values["TICK"])
             self.frames_since_cmd += 1
-            if self.frames_since_cmd > self.safe_after:
+            if self.frames_since_cmd > self.safe_after and self.ecu_state != ST_SAFE:
                 self._enter_safe(FAULT_CMD_TIMEOUT)
-                self._control_task(self.gap_open, self.plant_tick)
+            gap_ref = self.gap_open if self.ecu_state == ST_SAFE else self._command_for(self.plant_tick)
+            self._control_task(gap_ref, self.plant_tick)
         elif name == "GAP_CMD":
             self.frames_since_cmd = 0
             self.ecu_state, self.fault = ST_ACTIVE, FAULT_NONE
-            self._control_task(values["GAP_REF"], int(values["TICK"]))
+            tick = int(values["TICK"])
+            slot = tick % CMD_RING
+            self.cmd_tick[slot], self.cmd_gap[slot] = tick, values["GAP_REF"]
+            self.latest_cmd = max(self.latest_cmd, tick)
         elif name == "BENCH_CONTROL":
             if values["COMMAND"] == 1:
                 self.state = RUNNING
             elif values["COMMAND"] == 2:
                 self.state = STOPPED
+
+    def _command_for(self, plant_tick: int) -> float:
+        want = plant_tick - self.answer_ticks
+        if want < 0 or self.latest_cmd < 0:
+            return self.gap_open
+        slot = want % CMD_RING
+        if self.cmd_tick[slot] == want:
+            return self.cmd_gap[slot]
+        self.stale_commands += 1
+        return self.cmd_gap[self.latest_cmd % CMD_RING]
 
     # --- timer tick --------------------------------------------------------------------------
     def on_tick(self, now: float) -> None:

@@ -196,6 +196,12 @@ def _parse_set(item: str) -> tuple[str, Any]:
     return key.strip(), value
 
 
+def _deep_update(base: Any, over: Any) -> Any:
+    if isinstance(base, dict) and isinstance(over, dict):
+        return {**base, **{k: _deep_update(base.get(k), v) for k, v in over.items()}}
+    return over
+
+
 def _nest(key: str, value: Any, current: Config) -> Any:
     """Turn ``a.b.0.c=v`` into an override tree, copying lists from ``current``."""
     parts = key.split(".")
@@ -209,7 +215,7 @@ def _nest(key: str, value: Any, current: Config) -> Any:
                 raise ConfigError(f"--set {key}: {'.'.join(parts[:i])} has no item {part!r} "
                                   f"(it has {len(node)})")
             out = copy.deepcopy(node)
-            out[int(part)] = build(node[int(part)], i + 1)
+            out[int(part)] = _deep_update(out[int(part)], build(node[int(part)], i + 1))
             return out
         child = node.get(part) if isinstance(node, dict) else None
         return {part: build(child, i + 1)}

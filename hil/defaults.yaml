@@ -81,7 +81,9 @@ bench:
   tick: 1.0e-3               # plant tick [s]; the plant integrates over fixed sub-steps of simulation.dt
   controller_period: 1.0e-3  # supervisor period [s], a multiple of the tick; GAP_CMD is sent every tick
   quantize: true             # signals as the DBC carries them
-  lockstep_timeout: 0.5      # bounded wait for the ECU status in lockstep [s]
+  answer_ticks: 2            # pipeline: plant tick k uses the ECU answer to tick k - answer_ticks
+  realtime_wait: 1.0e-3      # real time: longest wait past a tick's deadline for that answer [s]
+  lockstep_timeout: 0.5      # lockstep: longest wait for that answer [s]
   safe_after_cycles: 5       # ECU goes safe after this many periods without a valid command
 
 bus:

@@ -11,8 +11,13 @@ Clocks:
   following ones run back-to-back until the node has caught up, so the node's time advances by
   exactly one period per tick; a tick that starts more than half a period after its deadline is
   counted as late.
-* ``lockstep``: tick k + 1 runs as soon as :meth:`Node.ready` says its inputs for tick k have
-  arrived, or when ``lockstep_timeout`` expires (counted as a lockstep timeout).
+* ``lockstep``: a gated node's tick runs as soon as :meth:`Node.ready` says the answers it needs
+  have arrived.
+
+In both clocks a gated node (the plant) waits at most ``answer_wait`` past the tick's due time
+for those answers, then ticks without them (``answer_timeouts``): in real time the bench thus
+equals the lockstep run whenever no wait expired, and after a stall of the machine it catches
+up as fast as the answers come.
 """
 
 from __future__ import annotations
@@ -74,14 +79,14 @@ class Runtime:
     """Runs one node on one bus until it has finished, or ``stop()`` is called."""
 
     def __init__(self, node: Node, bus: can.BusABC, codec: Codec, clock: str = "realtime",
-                 lockstep_timeout: float = 0.5, log: Callable[[can.Message], None] | None = None,
+                 answer_wait: float = 0.5, log: Callable[[can.Message], None] | None = None,
                  tick_gated: bool = False) -> None:
         self.node, self.bus, self.codec, self.clock = node, bus, codec, clock
-        self.lockstep_timeout = lockstep_timeout
-        self.tick_gated = tick_gated and clock == "lockstep"
+        self.answer_wait = answer_wait
+        self.tick_gated = tick_gated
         self.receiver = Receiver(codec, list(node.rx))
         self.timing = TimingStats(node.period)
-        self.lockstep_timeouts = 0
+        self.answer_timeouts = 0
         self.tx_frames = 0
         self._log = log
         self._running = True
@@ -120,11 +125,14 @@ class Runtime:
             msg = self.bus.recv(timeout=0.0)
 
     def run(self, max_seconds: float | None = None) -> None:
-        """The scheduler loop: frames as they come, the tick and the heartbeat at their deadlines."""
+        """The scheduler loop: frames as they come, the tick and the heartbeat at their deadlines.
+
+        A gated node's tick is due at its deadline (real time) or at once (lockstep), and runs
+        when :meth:`Node.ready` or after the bounded wait (``answer_wait``), counted.
+        """
         node, period = self.node, self.node.period
         t0 = time.perf_counter()
         next_tick, next_hb = t0 + period, t0
-        gate_since: float | None = None
         while self._running and not node.finished():
             now = time.perf_counter()
             if max_seconds is not None and now - t0 > max_seconds:
@@ -132,20 +140,16 @@ class Runtime:
             if now >= next_hb:
                 self.heartbeat()
                 next_hb += HEARTBEAT_PERIOD * (1 + int((now - next_hb) / HEARTBEAT_PERIOD))
-            if self.tick_gated and node.state == RUNNING:
-                if gate_since is None:
-                    gate_since = now
-                expired = now - gate_since > self.lockstep_timeout
-                if node.ready() or expired:
-                    self.lockstep_timeouts += int(expired and not node.ready())
-                    gate_since = None
-                    self._tick(now, now)
-                    continue
-                self._receive(min(next_hb - now, 0.002))
-                continue
-            if now >= next_tick:
-                self._tick(now, next_tick)
-                next_tick += period
+            lockstep = self.tick_gated and self.clock == "lockstep" and node.state == RUNNING
+            if lockstep or now >= next_tick:
+                deadline = now if lockstep else next_tick
+                if self.tick_gated and node.state == RUNNING and not node.ready():
+                    if now - deadline <= self.answer_wait:
+                        self._receive(min(self.answer_wait - (now - deadline), 2e-4))
+                        continue
+                    self.answer_timeouts += 1
+                self._tick(now, deadline)
+                next_tick = max(next_tick + period, now) if lockstep else next_tick + period
                 continue
             self._receive(min(next_tick, next_hb) - now)
         self.heartbeat()

@@ -126,7 +126,7 @@ def bench_summary(m: dict) -> str:
         f"bench run: {m['case']} ({m['clock']} clock, ECU {m['ecu']}) on {m['bus']}",
         f"  result          {m['exit_reason']}  ({m['duration_s']:g} s simulated in {m['wall_s']:.1f} s)",
         f"  ticks           {m['ticks']}  late {m['late_ticks']}  stale ECU answers {m['stale_status']}"
-        f"  lockstep timeouts {m['lockstep_timeouts']}",
+        f"  answer timeouts {m['answer_timeouts']}",
         f"  frames          logged {m['frames_logged']}  lost {m['frames_lost']}  "
         f"E2E errors {m['e2e_errors']}",
         f"  tick lateness   {_pct(m.get('tick_lateness_us'))}",

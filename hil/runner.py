@@ -79,6 +79,10 @@ class BenchRun:
         self.receiver = Receiver(self.codec, ["PLANT_STATE", "GAP_CMD", "ECU_STATUS", "PLANT_ROAD",
                                               *HEARTBEATS.values()])
         self.recorder = Recorder(self.n_ticks, self.tick)
+        self.heartbeat_ids = {self.codec.message(n).frame_id for n in HEARTBEATS.values()}
+        self.plant_state_id = self.codec.message("PLANT_STATE").frame_id
+        self.frames_seen: list[can.Message] = []
+        self.plant_frames = 0
         self.children: list[Child] = []
         self.heartbeat: dict[str, dict] = {}
         self.hub: EmbeddedHub | None = None
@@ -87,7 +91,7 @@ class BenchRun:
     # --- processes ---------------------------------------------------------------------------
     def _spawn(self, name: str, spec: str, cfg_path: Path) -> Child:
         log, report = self.out / f"{name}.log", self.out / f"{name}.json"
-        cmd = [sys.executable, "-m", "hil.cli", name, "--bus", spec, "--config", str(cfg_path),
+        cmd = [sys.executable, "-m", "hil", name, "--bus", spec, "--config", str(cfg_path),
                "--clock", self.opts.clock, "--report", str(report), *self.opts.extra_node_args]
         if name == "plant":
             cmd += ["--duration", str(self.duration)]
@@ -129,20 +133,27 @@ class BenchRun:
         self.writer.on_message_received(msg)
 
     def _pump(self, timeout: float) -> None:
+        """Log every frame; decode only heartbeats now (the rest after the run, off the clock)."""
         msg = self.bus.recv(timeout)
         while msg is not None:
             self.writer.on_message_received(msg)
             self.frames += 1
-            name = self.receiver.update(msg, time.perf_counter())
-            if name is not None:
-                values = self.receiver.values(name)
-                if name.startswith("HEARTBEAT_"):
-                    self.heartbeat[name] = values
-                else:
-                    self.recorder.add(name, values)
-                    if name == "PLANT_STATE":
-                        self.last_tick = int(values["TICK"])
+            if msg.arbitration_id in self.heartbeat_ids:
+                name = self.receiver.update(msg, time.perf_counter())
+                if name is not None:
+                    self.heartbeat[name] = self.receiver.values(name)
+            else:
+                self.frames_seen.append(msg)
+                if msg.arbitration_id == self.plant_state_id:
+                    self.plant_frames += 1
             msg = self.bus.recv(0.0)
+
+    def _decode_recorded(self) -> None:
+        """Feed the frames of the run through the receiver (E2E, counters) into the recorder."""
+        for msg in self.frames_seen:
+            name = self.receiver.update(msg, msg.timestamp)
+            if name is not None:
+                self.recorder.add(name, self.receiver.values(name))
 
     def _wait_heartbeats(self, names: list[str], timeout: float) -> None:
         deadline = time.monotonic() + timeout
@@ -170,7 +181,7 @@ class BenchRun:
         self.spec = spec
         self.bus = open_bus(spec, self.cfg["bus"])
         self.writer = can.ASCWriter(str(self.out / "bus.asc"))
-        self.frames, self.last_tick, self._started = 0, -1, False
+        self.frames, self._started = 0, False
         t_start = time.monotonic()
         try:
             nodes = ["plant", "controller"] + (["ecu"] if self.opts.ecu == "emulated" else [])
@@ -192,6 +203,7 @@ class BenchRun:
             if self.hub is not None:
                 self.hub.stop()
         wall = time.monotonic() - t_start
+        self._decode_recorded()
         return self._metrics(wall)
 
     def _monitor(self) -> str:
@@ -207,7 +219,8 @@ class BenchRun:
             dead = self._dead_child()
             if dead is not None:
                 code = dead.proc.returncode
-                _say(f"hil run: node {dead.name} died (exit code {code}) at plant tick {self.last_tick}")
+                _say(f"hil run: node {dead.name} died (exit code {code}) after {self.plant_frames} "
+                     f"plant ticks")
                 raise_tail = dead.tail()
                 if raise_tail:
                     _say(raise_tail)
@@ -226,7 +239,7 @@ class BenchRun:
                 frames0, last_progress = self.frames, now
                 hb = self.heartbeat.get("HEARTBEAT_PLANT", {})
                 stats = self.receiver.stats()
-                _say(f"  t = {max(self.last_tick, 0) * self.tick:6.2f} / {self.duration:g} s  "
+                _say(f"  t = {self.plant_frames * self.tick:6.2f} / {self.duration:g} s  "
                      f"late ticks {hb.get('LATE_TICKS', 0):5.0f}  {fps:7.0f} frames/s  "
                      f"e2e errors {stats['crc_errors']}  lost {stats['lost']}")
 
@@ -253,7 +266,7 @@ class BenchRun:
             "late_ticks": timing.get("late_ticks"),
             "tick_lateness_us": timing.get("lateness_us"),
             "stale_status": plant.get("stale_status"),
-            "lockstep_timeouts": plant.get("lockstep_timeouts"),
+            "answer_timeouts": plant.get("answer_timeouts"),
             "frames_lost": stats["lost"] + sum(r["lost"] for r in node_rx),
             "e2e_errors": stats["crc_errors"] + stats["malformed"]
                           + sum(r["crc_errors"] + r["malformed"] for r in node_rx),

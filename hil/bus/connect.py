@@ -54,8 +54,13 @@ def parse_spec(spec: str) -> tuple[str, str]:
     return interface, channel
 
 
-def open_bus(spec: str | None, cfg_bus: dict[str, Any], hub_url: str | None = None) -> can.BusABC:
+def open_bus(spec: str | None, cfg_bus: dict[str, Any], hub_url: str | None = None,
+             receive_ids: list[int] | None = None) -> can.BusABC:
     """Open the bus named by ``spec``, or the hub at ``hub_url`` when ``spec`` is None.
+
+    ``receive_ids`` (standard ids) become acceptance filters: in the kernel for SocketCAN, in the
+    controller for hardware interfaces, in the hub for the embedded bus — there they also spare
+    the websocket every frame this node does not read.
 
     Raises ``ValueError`` for a bad spec and :class:`BusUnavailable` when it cannot be opened.
     """
@@ -68,14 +73,22 @@ def open_bus(spec: str | None, cfg_bus: dict[str, Any], hub_url: str | None = No
     if interface == "socketcan" and not socketcan_available():
         raise BusUnavailable(SOCKETCAN_HELP)
     kwargs: dict[str, Any] = {"fd": bool(cfg_bus["fd"])}
+    if receive_ids is not None:
+        kwargs["can_filters"] = [{"can_id": i, "can_mask": 0x7FF, "extended": False}
+                                 for i in receive_ids]
     if interface != "socketcan":     # socketcan takes its bit rates from `ip link`
         kwargs["bitrate"] = int(cfg_bus["bitrate"])
         if cfg_bus["fd"]:
             kwargs["data_bitrate"] = int(cfg_bus["data_bitrate"])
     try:
-        return can.Bus(interface=interface, channel=channel, **kwargs)
+        bus = can.Bus(interface=interface, channel=channel, **kwargs)
     except (can.CanError, OSError, ImportError) as exc:
         raise BusUnavailable(f"cannot open {interface} bus {channel!r}: {exc}") from exc
+    if interface == "remote":
+        # python-can-remote leaves Nagle's algorithm on in the client: a small frame written
+        # while the previous one is unacknowledged would wait for the delayed ACK (milliseconds).
+        bus.socket.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    return bus
 
 
 def add_bus_arguments(parser: argparse.ArgumentParser) -> None:

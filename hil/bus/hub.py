@@ -97,6 +97,9 @@ def serve(host: str, port: int, on_ready: Callable[[HubServer], None]) -> None:
     SIGTERM, then close."""
     server = HubServer(host, port)
     signal.signal(signal.SIGTERM, _interrupt)
+    # Two threads per peer share one GIL: hand it over every 0.2 ms rather than every 5 ms, so
+    # a frame waiting to be forwarded is not held up behind another peer's thread.
+    sys.setswitchinterval(2e-4)
     try:
         on_ready(server)
         server.serve_forever(poll_interval=0.2)

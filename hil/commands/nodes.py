@@ -47,7 +47,7 @@ def node_report(node, runtime) -> dict:
     """What a node measured about itself, for the runner's metrics."""
     doc = {"node": node.name, "state": node.state, "tx_frames": runtime.tx_frames,
            "rx": {k: v for k, v in runtime.receiver.stats().items() if k != "per_message"},
-           "timing": runtime.timing.summary(), "lockstep_timeouts": runtime.lockstep_timeouts}
+           "timing": runtime.timing.summary(), "answer_timeouts": runtime.answer_timeouts}
     if node.name == "PLANT":
         from hil.timing import percentiles
         lat = node.loop_latency()
@@ -66,15 +66,17 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         spec, cfg_bus = bus_from_args(args, cfg["bus"])
         if spec is None:
             raise UsageError("give --bus (e.g. remote:ws://127.0.0.1:PORT/ from `hil bus serve`, or vcan0)")
-        bus = open_bus(spec, cfg_bus)
+        codec = Codec(load_database())
+        node = build_node(args.node, cfg, args)
+        bus = open_bus(spec, cfg_bus, receive_ids=[codec.message(n).frame_id for n in node.rx])
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     except BusUnavailable as exc:
         print(f"hil {args.node}: {exc}", file=sys.stderr)
         return 1
-    node = build_node(args.node, cfg, args)
-    runtime = Runtime(node, bus, Codec(load_database()), clock=args.clock,
-                      lockstep_timeout=cfg["bench"]["lockstep_timeout"],
+    runtime = Runtime(node, bus, codec, clock=args.clock,
+                      answer_wait=cfg["bench"]["lockstep_timeout" if args.clock == "lockstep"
+                                              else "realtime_wait"],
                       tick_gated=args.node == "plant")
     signal.signal(signal.SIGTERM, lambda *_: runtime.stop())
     gc.collect()

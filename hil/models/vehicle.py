@@ -122,3 +122,11 @@ def car_accel(car: np.ndarray, x: np.ndarray, damper: tuple, gap: float, c_fixed
     acc[0] = d[2]
     acc[1] = d[3]
     return f
+
+
+@njit(cache=True)
+def car_tick(car: np.ndarray, x: np.ndarray, h: float, n_sub: int, damper: tuple, gap: float,
+             c_fixed: float, road: np.ndarray, i0: int, acc: np.ndarray) -> None:
+    """``n_sub`` RK4 sub-steps of ``h`` from sub-step index ``i0``: one plant tick in one call."""
+    for j in range(n_sub):
+        car_step(car, x, h, damper, gap, c_fixed, road, i0 + j, acc)

@@ -21,6 +21,9 @@ from hil.nodes.plant import case_names
 from hil.supervisor import MODE_HOLD, SupervisorParams, kalman_step, supervisor_step
 
 
+STATUS_RING = 64
+
+
 class ControllerNode(Node):
     name = "CONTROLLER"
     rx = ("PLANT_STATE", "ECU_STATUS", "BENCH_CONTROL")
@@ -37,6 +40,9 @@ class ControllerNode(Node):
         d = DamperParams.from_config(cfg)
         self.inv = pack_inverse(d)
         self.gap_passive = d.gap_min
+        self.answer_ticks = bench["answer_ticks"]
+        self.status_gap = np.zeros(STATUS_RING)
+        self.status_tick = np.full(STATUS_RING, -1, dtype=np.int64)
         self.state = READY
         self.reset(0)
 
@@ -56,6 +62,9 @@ class ControllerNode(Node):
 
     def on_frame(self, name: str, values: dict[str, Any], now: float) -> None:
         if name == "ECU_STATUS":
+            tick = int(values["TICK"])
+            self.status_gap[tick % STATUS_RING] = values["GAP"]
+            self.status_tick[tick % STATUS_RING] = tick
             self.gap = values["GAP"]
         elif name == "BENCH_CONTROL":
             if values["COMMAND"] == 1 and self.state == READY:
@@ -66,20 +75,28 @@ class ControllerNode(Node):
         elif name == "PLANT_STATE" and self.state == RUNNING:
             tick = int(values["TICK"])
             if self.active and tick % self.every == 0:
-                self._supervise(values)
+                self._supervise(values, self._gap_for(tick))
             self.send("GAP_CMD", {"TICK": tick, **self.command})
 
-    def _supervise(self, v: dict[str, Any]) -> None:
+    def _gap_for(self, tick: int) -> float:
+        """The GAP the ECU reported for tick - answer_ticks (the bench pipeline), else the latest."""
+        want = tick - self.answer_ticks
+        slot = want % STATUS_RING
+        if want >= 0 and self.status_tick[slot] == want:
+            return self.status_gap[slot]
+        return self.gap
+
+    def _supervise(self, v: dict[str, Any], gap: float) -> None:
         vx = v["VX"]
         if self.kalman is None:
             x = np.array([v["YS"], v["YR"], v["DYS"], v["DYR"]])
         else:
             kf = self.kalman
-            f_now = direct_bellows_force(self.damper, self.gap, vx)
+            f_now = direct_bellows_force(self.damper, gap, vx)
             y = np.array([v["DEFLECTION"], v["ACC_BODY"], v["ACC_WHEEL"]])
             kalman_step(self.xa, kf.ad, kf.bd, kf.c, kf.d, kf.m, y, self.f_prev, f_now)
             self.f_prev = f_now
             x = self.xa[:4].copy()
-        mode, self.c_opt, gap_ref = supervisor_step(self.params, self.k, x, vx, self.gap,
+        mode, self.c_opt, gap_ref = supervisor_step(self.params, self.k, x, vx, gap,
                                                     self.c_opt, self.damper, self.inv)
         self.command = {"MODE": mode, "GAP_REF": gap_ref, "C_OPT": self.c_opt}

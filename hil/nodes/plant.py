@@ -1,11 +1,15 @@
 """The plant emulator: the time master of the bench.
 
-Tick k (plant time t_k = k * tick): publish PLANT_STATE for t_k (state, Vx, sensors), then
-integrate the car over [t_k, t_k+1] in fixed RK4 sub-steps with the bellows force from the
-direct model at the GAP last reported by the ECU, held over the tick. In lockstep, tick k + 1
-waits for the ECU_STATUS answering tick k, so that GAP is always the answer to tick k - 1;
-in real time the plant uses whatever GAP is latest and counts the ticks where that answer had
-not arrived yet (``stale_status``).
+Tick k (plant time t_k = k * tick): integrate the car over [t_k-1, t_k] in fixed RK4 sub-steps,
+with the bellows force from the direct model at the GAP of the ECU_STATUS answering tick k - 1,
+held over the tick; then publish PLANT_STATE for t_k (state, Vx, sensors).
+
+The ECU answers each PLANT_STATE with the command it holds (the one answering the previous
+tick), so the plant's loop is two hops (plant -> ECU -> plant) within one tick, and the command
+path (plant -> controller -> ECU) has a tick of its own. In lockstep, tick k waits for both the
+ECU_STATUS and the GAP_CMD answering tick k - 1 (bounded wait); in real time the plant uses the
+latest GAP it has and counts the ticks where the answer to the previous tick had not arrived
+(``stale_status``).
 
 The passive case is the car with C fixed: the reported GAP is then ignored.
 """
@@ -21,7 +25,7 @@ from hil.config import Config
 from hil.models.damper import DamperParams
 from hil.models.direct import load_direct_model
 from hil.models.road import from_config as road_from_config
-from hil.models.vehicle import QuarterCar, car_accel, car_step
+from hil.models.vehicle import QuarterCar, car_accel, car_tick
 from hil.node import READY, RUNNING, STOPPED, Node
 from hil.simulate import sensor_noise
 
@@ -44,6 +48,7 @@ class PlantNode(Node):
         self.n_sub = math.ceil(bench["tick"] / cfg["simulation"]["dt"] - 1e-9)
         self.h = bench["tick"] / self.n_sub
         self.n_ticks = int(round((duration or cfg["simulation"]["duration"]) / bench["tick"]))
+        self.answer_ticks = bench["answer_ticks"]
         self.car = QuarterCar.from_config(cfg).packed()
         self.road_model = road_from_config(cfg)
         self.road = self.road_model.half_steps(self.h, self.n_ticks * self.n_sub)
@@ -66,16 +71,20 @@ class PlantNode(Node):
         self.tick = 0
         self.gap = self.gap0
         self.status_tick = -1
+        self.command_tick = -1
+        self.gaps = np.full(self.n_ticks, np.nan)
         self.send_times = np.full(self.n_ticks, np.nan)
         self.status_times = np.full(self.n_ticks, np.nan)
 
     def on_frame(self, name: str, values: dict[str, Any], now: float) -> None:
         if name == "ECU_STATUS":
-            self.gap = values["GAP"]
             k = int(values["TICK"])
-            self.status_tick = k
+            self.status_tick = max(self.status_tick, k)
             if 0 <= k < self.n_ticks and math.isnan(self.status_times[k]):
                 self.status_times[k] = now
+                self.gaps[k] = values["GAP"]
+        elif name == "GAP_CMD":
+            self.command_tick = max(self.command_tick, int(values["TICK"]))
         elif name == "BENCH_CONTROL":
             if values["COMMAND"] == 1 and self.state == READY:
                 self.reset(int(values["SCENARIO"]))
@@ -84,17 +93,31 @@ class PlantNode(Node):
                 self.state = STOPPED
 
     def ready(self) -> bool:
-        return self.status_tick >= self.tick - 1
+        return min(self.status_tick, self.command_tick) >= self.tick - self.answer_ticks
+
+    def _gap_for(self, k: int) -> float:
+        """GAP over [t_k-1, t_k]: the ECU's answer to tick k - answer_ticks, else the latest."""
+        j = k - self.answer_ticks
+        if j < 0:
+            return self.gap
+        if not math.isnan(self.gaps[j]):
+            self.gap = self.gaps[j]
+        else:
+            self.stale_status += 1
+            answered = self.gaps[:j][~np.isnan(self.gaps[:j])]
+            if answered.size:
+                self.gap = answered[-1]
+        return self.gap
 
     def on_tick(self, now: float) -> None:
         if self.state != RUNNING:
             return
         k = self.tick
-        if self.status_tick < k - 1:
-            self.stale_status += 1
         c_fixed = self.passive_c or 0.0
-        i0 = k * self.n_sub
-        yw, dyw = self.road[2 * i0]
+        if k > 0:
+            car_tick(self.car, self.x, self.h, self.n_sub, self.damper, self._gap_for(k), c_fixed,
+                     self.road, (k - 1) * self.n_sub, self.acc)
+        yw, dyw = self.road[2 * k * self.n_sub]
         car_accel(self.car, self.x, self.damper, self.gap, c_fixed, yw, dyw, self.acc)
         x, noise = self.x, self.noise[k]
         self.send_times[k] = now
@@ -105,9 +128,6 @@ class PlantNode(Node):
         if k % ROAD_EVERY == 0:
             self.send("PLANT_ROAD", {"TICK": k, "ROAD_HEIGHT": yw, "ROAD_VELOCITY": dyw,
                                      "DISTANCE": k * self.period * self.road_model.speed})
-        for j in range(self.n_sub):
-            car_step(self.car, self.x, self.h, self.damper, self.gap, c_fixed, self.road, i0 + j,
-                     self.acc)
         self.tick += 1
         if self.tick >= self.n_ticks:
             self.state = STOPPED
