@@ -26,8 +26,9 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
 
 
 def run(args: argparse.Namespace, cfg: Config) -> int:
+    from hil.bench_report import bench_figures, bench_summary
     from hil.cli import UsageError, print_json
-    from hil.report import bench_figures, bench_summary, write_csv
+    from hil.report import write_csv
     from hil.runner import BenchRun, RunError, RunOptions
 
     if args.case not in cfg["cases"]:

@@ -20,7 +20,6 @@ from hil.node import READY, RUNNING, STOPPED, Node
 from hil.nodes.plant import case_names
 from hil.supervisor import MODE_HOLD, SupervisorParams, kalman_step, supervisor_step
 
-
 STATUS_RING = 64
 
 

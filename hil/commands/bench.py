@@ -1,0 +1,20 @@
+"""``hil bench``: benchmarks, not tests — each prints what it measured side by side in one run."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+
+# name -> module in hil.benchmarks defining add_arguments(parser) and run(args, cfg) -> int
+BENCHMARKS: dict[str, str] = {
+}
+
+
+def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
+    p = sub.add_parser("bench", help="benchmarks (sim, latency)")
+    inner = p.add_subparsers(dest="benchmark", required=True, metavar="BENCHMARK")
+    for name, text in BENCHMARKS.items():
+        module = importlib.import_module(f"hil.benchmarks.{name}")
+        q = inner.add_parser(name, parents=[common], help=text)
+        module.add_arguments(q)
+        q.set_defaults(func=module.run)
