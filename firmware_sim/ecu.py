@@ -71,6 +71,9 @@ class EcuNode(Node):
         self.last_rx = math.inf
         self.f_pzt = 0.0
         self.periods = 0
+        # Load the compiled kernels at power-up, not in the first control period.
+        valve_pid_run(self.valve.copy(), self.coeffs, self.gap_open, 0.0, 1, self.damper)
+        direct_valve_force(self.damper, self.gap_open, 0.0)
 
     # --- RX handlers -------------------------------------------------------------------------
     def on_frame(self, name: str, values: dict[str, Any], now: float) -> None:

@@ -51,6 +51,7 @@ supervisor:                  # STEPS 2-3
   rate_limit: 30400.0        # |dC/dt| limit [(Ns/m)/s]
   c_update: accumulate       # accumulate: C_opt = C_actual + dC | offset: C_opt = C_min + dC
   open_mode: instant         # instant | rate_limited: how the valve opens below the index
+  rate_on: command           # command: |C_opt(k) - C_opt(k-1)| <= rate*period | actual: |C_opt - C_actual| <= rate*period
   estimator: full_state      # full_state | kalman (LQG)
   kalman:
     deflection_noise: 1.0e-5 # sensor noise std [m]
@@ -81,7 +82,7 @@ bench:
   tick: 1.0e-3               # plant tick [s]; the plant integrates over fixed sub-steps of simulation.dt
   controller_period: 1.0e-3  # supervisor period [s], a multiple of the tick; GAP_CMD is sent every tick
   quantize: true             # signals as the DBC carries them
-  answer_ticks: 2            # pipeline: plant tick k uses the ECU answer to tick k - answer_ticks
+  answer_ticks: 1            # pipeline: plant tick k uses the ECU answer to tick k - answer_ticks
   realtime_wait: 1.0e-3      # real time: longest wait past a tick's deadline for that answer [s]
   lockstep_timeout: 0.5      # lockstep: longest wait for that answer [s]
   safe_after_cycles: 5       # ECU goes safe after this many periods without a valid command

@@ -133,6 +133,7 @@ class Runtime:
         node, period = self.node, self.node.period
         t0 = time.perf_counter()
         next_tick, next_hb = t0 + period, t0
+        waiting_since: float | None = None
         while self._running and not node.finished():
             now = time.perf_counter()
             if max_seconds is not None and now - t0 > max_seconds:
@@ -144,10 +145,14 @@ class Runtime:
             if lockstep or now >= next_tick:
                 deadline = now if lockstep else next_tick
                 if self.tick_gated and node.state == RUNNING and not node.ready():
-                    if now - deadline <= self.answer_wait:
-                        self._receive(min(self.answer_wait - (now - deadline), 2e-4))
+                    # The wait is bounded from when the tick could first run, so that ticks
+                    # caught up after a stall still wait for their answers.
+                    waiting_since = now if waiting_since is None else waiting_since
+                    if now - waiting_since <= self.answer_wait:
+                        self._receive(min(self.answer_wait - (now - waiting_since), 2e-4))
                         continue
                     self.answer_timeouts += 1
+                waiting_since = None
                 self._tick(now, deadline)
                 next_tick = max(next_tick + period, now) if lockstep else next_tick + period
                 continue

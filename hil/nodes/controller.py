@@ -44,6 +44,17 @@ class ControllerNode(Node):
         self.status_tick = np.full(STATUS_RING, -1, dtype=np.int64)
         self.state = READY
         self.reset(0)
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """Load the compiled kernels now, not in the first tick."""
+        params = SupervisorParams.from_config(self.cfg, 1e-3, self.cfg["bench"]["controller_period"])
+        supervisor_step(params.packed(), self.k, np.zeros(4), 0.1, self.gap, self.c_opt,
+                        self.damper, self.inv)
+        if self.kalman is not None:
+            kf = self.kalman
+            kalman_step(np.zeros(5), kf.ad, kf.bd, kf.c, kf.d, kf.m, np.zeros(3), 0.0,
+                        direct_bellows_force(self.damper, self.gap, 0.1))
 
     def reset(self, scenario: int) -> None:
         names = case_names(self.cfg)

@@ -58,8 +58,14 @@ class PlantNode(Node):
                       if cfg["supervisor"]["estimator"] == "kalman" else np.zeros((self.n_ticks, 3)))
         self.state = READY
         self.stale_status = 0
-        self.frames_rx: dict[str, int] = {}
         self.reset(0)
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """Load the compiled kernels now, not in the first tick."""
+        x, acc = np.zeros(4), np.zeros(2)
+        car_tick(self.car, x, self.h, 1, self.damper, self.gap0, 0.0, self.road, 0, acc)
+        car_accel(self.car, x, self.damper, self.gap0, 0.0, 0.0, 0.0, acc)
 
     def reset(self, scenario: int) -> None:
         names = case_names(self.cfg)
