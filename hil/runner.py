@@ -186,6 +186,8 @@ class BenchRun:
         try:
             nodes = ["plant", "controller"] + (["ecu"] if self.opts.ecu == "emulated" else [])
             self.children = [self._spawn(n, spec, cfg_path) for n in nodes]
+            (self.out / "nodes.json").write_text(json.dumps(
+                {c.name: c.proc.pid for c in self.children}))
             _say(f"hil run: {self.opts.case}, {self.opts.clock} clock, {self.duration:g} s on {spec}; "
                  f"waiting for {', '.join(HEARTBEATS)} heartbeats ...")
             self._wait_heartbeats(list(HEARTBEATS), self.opts.startup_timeout)
@@ -255,6 +257,9 @@ class BenchRun:
         plant = reports.get("plant") or {}
         timing = plant.get("timing", {})
         node_rx = [r["rx"] for r in reports.values() if r]
+        from hil.cycle import RULE, cycle_times_from_log
+        log = self.out / "bus.asc"
+        cycles = cycle_times_from_log(log, self.codec) if log.exists() else {}
         return {
             "case": self.opts.case, "clock": self.opts.clock, "bus": self.spec,
             "ecu": self.opts.ecu, "duration_s": self.duration, "wall_s": wall,
@@ -264,7 +269,9 @@ class BenchRun:
             "ticks": plant.get("ticks", rec["ticks_recorded"]),
             "ticks_recorded": rec["ticks_recorded"],
             "late_ticks": timing.get("late_ticks"),
+            "late_fraction": timing.get("late_fraction"),
             "tick_lateness_us": timing.get("lateness_us"),
+            "tick_processing_us": timing.get("processing_us"),
             "stale_status": plant.get("stale_status"),
             "answer_timeouts": plant.get("answer_timeouts"),
             "frames_lost": stats["lost"] + sum(r["lost"] for r in node_rx),
@@ -273,6 +280,10 @@ class BenchRun:
             "frames_logged": self.frames,
             "loop_latency_us": plant.get("loop_latency_us"),
             "loop_latency_ticks": plant.get("loop_latency_ticks"),
+            "loop_latency_from_tick_us": plant.get("loop_latency_from_tick_us"),
+            "cycle_times": cycles,
+            "cycle_rule": RULE,
+            "node_options": list(self.opts.extra_node_args),
             "nodes": reports,
             "out": str(self.out),
         }

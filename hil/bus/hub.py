@@ -123,12 +123,13 @@ class _Handler(ClientRequestHandler):
                 raw, msg = None, can.Message(**event["payload"])
             if msg is None:
                 continue
-            for other in server.peers:
-                if other is not peer and other.wants(msg.arbitration_id, msg.is_extended_id):
-                    try:
-                        other.forward(raw, msg)
-                    except (OSError, WebsocketClosed):
-                        pass   # that peer's own reader notices and says so
+            with server.wire:   # one frame on the wire at a time, as on a CAN bus
+                for other in server.peers:
+                    if other is not peer and other.wants(msg.arbitration_id, msg.is_extended_id):
+                        try:
+                            other.forward(raw, msg)
+                        except (OSError, WebsocketClosed):
+                            pass   # that peer's own reader notices and says so
 
 
 class HubServer(RemoteServer):
@@ -147,6 +148,9 @@ class HubServer(RemoteServer):
         self.RequestHandlerClass = _Handler
         self.peers: tuple[_Peer, ...] = ()
         self._lock = threading.Lock()
+        # Held while one frame is written to every peer: all peers see all frames in one order,
+        # so a frame sent in answer to another always arrives after it, everywhere.
+        self.wire = threading.Lock()
 
     def add(self, peer: _Peer) -> None:
         with self._lock:

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from hil.bus.connect import BusUnavailable, add_bus_arguments, bus_from_args
+from hil.commands.nodes import add_timing_arguments, timing_node_args
 from hil.config import Config
 
 
@@ -22,6 +23,10 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
                    help="external: do not start the emulated ECU, wait for the real one's heartbeat")
     p.add_argument("--out", metavar="DIR", help="run folder (default: runs/<time>-<case>-<clock>)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    add_timing_arguments(p)   # --rt, --cpu, --gc, --slow-tick-us: passed on to the nodes
+    p.add_argument("--startup-timeout", type=float, default=60.0, metavar="S",
+                   help="longest wait for every node's READY heartbeat (default 60 s: the first "
+                        "start on a machine compiles the kernels)")
     p.set_defaults(func=run)
 
 
@@ -38,26 +43,31 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     opts = RunOptions(case=args.case, clock=args.clock, duration=args.duration, bus=spec,
-                      ecu=args.ecu, out=Path(args.out) if args.out else None)
+                      ecu=args.ecu, out=Path(args.out) if args.out else None,
+                      startup_timeout=args.startup_timeout,
+                      extra_node_args=timing_node_args(args))
     bench = BenchRun(cfg, opts)
     try:
         metrics = bench.execute()
     except (RunError, BusUnavailable) as exc:
         print(f"hil run: {exc}", file=sys.stderr)
         return 1
-    from hil.mil import run_bench_sim
+    ok = metrics["exit_reason"] == "completed"
+    metrics["mil_rms_body_m"] = metrics["rms_body_diff_pct"] = None
+    if ok:
+        from hil.mil import run_bench_sim
 
-    print("hil run: single-process simulation of the same bench for comparison ...", file=sys.stderr)
-    mil = run_bench_sim(cfg, args.case, bench.duration).metrics()
-    metrics["mil_rms_body_m"] = mil["rms_body_m"]
-    if metrics["rms_body_m"] and mil["rms_body_m"]:
-        metrics["rms_body_diff_pct"] = 100.0 * (metrics["rms_body_m"] / mil["rms_body_m"] - 1.0)
+        print("hil run: single-process simulation of the same bench for comparison ...",
+              file=sys.stderr)
+        mil = run_bench_sim(cfg, args.case, bench.duration).metrics()
+        metrics["mil_rms_body_m"] = mil["rms_body_m"]
+        if metrics["rms_body_m"] and mil["rms_body_m"]:
+            metrics["rms_body_diff_pct"] = 100.0 * (metrics["rms_body_m"] / mil["rms_body_m"] - 1.0)
     out = bench.out
     write_csv(out / "signals.csv", bench.recorder.signals())
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
-    if not args.no_figures:
+    if not args.no_figures and ok:
         bench_figures(out, bench.recorder.signals(), metrics)
-    ok = metrics["exit_reason"] == "completed"
     if args.json:
         print_json(metrics)
     else:

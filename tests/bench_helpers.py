@@ -1,0 +1,73 @@
+"""Start and end bench processes from tests: every process is ended by the test, by its pid."""
+
+from __future__ import annotations
+
+import json
+import os
+import select
+import signal
+import subprocess
+import sys
+from contextlib import contextmanager
+from pathlib import Path
+
+HIL = [sys.executable, "-m", "hil"]
+
+
+def hil_json(*args: str, timeout: float = 240.0) -> tuple[int, dict | None, str]:
+    """Run ``hil ARGS --json``; returns (exit code, parsed stdout or None, stderr)."""
+    proc = subprocess.Popen([*HIL, *args, "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    finally:
+        end(proc)
+    try:
+        doc = json.loads(out) if out.strip() else None
+    except ValueError:
+        raise AssertionError(f"stdout is not one JSON document:\n{out[:2000]}") from None
+    return proc.returncode, doc, err
+
+
+def end(proc: subprocess.Popen, grace: float = 5.0) -> None:
+    """End a process started by a test: SIGTERM by pid, then SIGKILL."""
+    if proc.poll() is None:
+        os.kill(proc.pid, signal.SIGTERM)
+        try:
+            proc.wait(grace)
+        except subprocess.TimeoutExpired:
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait()
+
+
+@contextmanager
+def hub():
+    """``hil bus serve`` in its own process; yields its URL."""
+    proc = subprocess.Popen([*HIL, "bus", "serve", "--json"], stdout=subprocess.PIPE,
+                            stderr=subprocess.DEVNULL, text=True)
+    try:
+        text = ""
+        while True:
+            ready, _, _ = select.select([proc.stdout], [], [], 30)
+            line = proc.stdout.readline() if ready else ""
+            assert line, f"hil bus serve printed no URL: {text!r}"
+            text += line
+            try:
+                doc = json.loads(text)
+                break
+            except ValueError:
+                continue
+        yield doc["url"]
+    finally:
+        end(proc)
+
+
+@contextmanager
+def node(name: str, *args: str, log: Path):
+    """One node process (``hil plant|controller|ecu``), its output to ``log``."""
+    with open(log, "w") as fh:
+        proc = subprocess.Popen([*HIL, name, *args], stdout=fh, stderr=subprocess.STDOUT)
+    try:
+        yield proc
+    finally:
+        end(proc)

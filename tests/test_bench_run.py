@@ -1,0 +1,105 @@
+"""The bench as a user runs it: `hil run` on the embedded bus, separate node processes."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import time
+
+import can
+import pytest
+
+from bench_helpers import HIL, end, hub, hil_json, node
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.mark.parametrize("case", ["passive", "active1", "active2"])
+def test_lockstep_equals_single_process_simulation(case, tmp_path):
+    code, m, err = hil_json("run", "--clock", "lockstep", "--case", case, "--duration", "1.0",
+                            "--out", str(tmp_path), "--no-figures")
+    assert code == 0, err[-2000:]
+    assert m["exit_reason"] == "completed"
+    assert m["ticks"] == 1000 and m["ticks_recorded"] == 1000
+    assert m["frames_lost"] == 0 and m["e2e_errors"] == 0
+    assert m["answer_timeouts"] == 0
+    assert m["rms_body_m"] > 1e-5
+    assert m["rms_body_m"] == pytest.approx(m["mil_rms_body_m"], rel=1e-6)
+
+
+def test_realtime_run_close_to_simulation(tmp_path):
+    code, m, err = hil_json("run", "--clock", "realtime", "--case", "active2", "--duration", "3",
+                            "--out", str(tmp_path))
+    assert code == 0, err[-2000:]
+    assert m["ticks"] == 3000
+    assert m["frames_lost"] == 0 and m["e2e_errors"] == 0
+    assert abs(m["rms_body_diff_pct"]) < 5.0
+    assert m["loop_latency_us"]["p50"] is not None
+    for name in ("bus.asc", "signals.csv", "metrics.json", "config.yaml", "signals.png"):
+        assert (tmp_path / name).exists(), name
+    on_disk = json.loads((tmp_path / "metrics.json").read_text())
+    assert on_disk["rms_body_m"] == m["rms_body_m"]
+
+
+def test_external_ecu_gives_the_emulated_result(tmp_path):
+    emulated = tmp_path / "emulated"
+    code, ref, err = hil_json("run", "--clock", "lockstep", "--case", "active2", "--duration", "1.0",
+                              "--out", str(emulated), "--no-figures")
+    assert code == 0, err[-2000:]
+    with hub() as url, node("ecu", "--bus", f"remote:{url}", "--clock", "lockstep",
+                            log=tmp_path / "ecu.log") as ecu:
+        code, m, err = hil_json("run", "--bus", f"remote:{url}", "--ecu", "external", "--clock",
+                                "lockstep", "--case", "active2", "--duration", "1.0",
+                                "--out", str(tmp_path / "external"), "--no-figures")
+        assert code == 0, err[-2000:]
+        ecu.wait(10)   # BENCH_CONTROL stop ends the ECU too
+        assert ecu.returncode == 0
+    assert m["ecu"] == "external"
+    assert m["rms_body_m"] == pytest.approx(ref["rms_body_m"], rel=1e-6)
+
+
+def test_external_ecu_that_never_answers_fails_clearly(tmp_path):
+    code, m, err = hil_json("run", "--ecu", "external", "--duration", "1", "--out", str(tmp_path),
+                            "--startup-timeout", "20", "--no-figures")
+    assert code == 1
+    assert m is None
+    assert "no READY heartbeat from ecu" in err and "real ECU" in err
+
+
+def test_killed_node_ends_the_run(tmp_path):
+    proc = subprocess.Popen([*HIL, "run", "--clock", "realtime", "--duration", "30", "--out",
+                             str(tmp_path), "--no-figures"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        pids = None
+        while time.monotonic() < deadline and proc.poll() is None:
+            hb = tmp_path / "plant.npz"
+            if (tmp_path / "nodes.json").exists() and (tmp_path / "bus.asc").stat().st_size > 200_000:
+                pids = json.loads((tmp_path / "nodes.json").read_text())
+                break
+            time.sleep(0.2)
+        assert pids is not None and not hb.exists(), "the run did not get going"
+        os.kill(pids["controller"], signal.SIGKILL)
+        killed = time.monotonic()
+        out, err = proc.communicate(timeout=30)
+        took = time.monotonic() - killed
+    finally:
+        end(proc)
+    assert proc.returncode == 1
+    assert "node controller died" in err
+    assert took < 2.0 + 3.0   # the run ends within 2 s; the rest is writing the run folder
+    frames = list(can.ASCReader(str(tmp_path / "bus.asc")))
+    assert len(frames) > 1000
+    assert "node controller died" in json.loads((tmp_path / "metrics.json").read_text())["exit_reason"]
+
+
+def test_missing_socketcan_is_a_clear_error(tmp_path):
+    code, m, err = hil_json("run", "--bus", "vcan0", "--duration", "1", "--out", str(tmp_path))
+    from hil.bus.connect import socketcan_available
+    if socketcan_available():
+        pytest.skip("SocketCAN is present here: the error path cannot be shown")
+    assert code == 1 and m is None
+    assert "no SocketCAN" in err and "ip link add dev vcan0 type vcan" in err
