@@ -10,8 +10,7 @@ import time
 
 import can
 import pytest
-
-from bench_helpers import HIL, end, hub, hil_json, node
+from bench_helpers import HIL, end, hil_json, hub, node
 
 pytestmark = pytest.mark.slow
 
