@@ -81,7 +81,7 @@ simulation:
 bench:
   tick: 1.0e-3               # plant tick [s]; the plant integrates over fixed sub-steps of simulation.dt
   controller_period: 1.0e-3  # supervisor period [s], a multiple of the tick; GAP_CMD is sent every tick
-  quantize: true             # signals as the DBC carries them
+  quantize: true             # single-process bench: signals as the DBC carries them (false: exact)
   answer_ticks: 1            # pipeline: plant tick k uses the ECU answer to tick k - answer_ticks
   realtime_wait: 1.0e-3      # real time: longest wait past a tick's deadline for that answer [s]
   lockstep_timeout: 0.5      # lockstep: longest wait for that answer [s]

@@ -23,10 +23,15 @@ CLOCK_LOCKSTEP = 1
 
 
 class LoopbackBus:
-    """Delivers every frame to every other attached node, first sent first delivered."""
+    """Delivers every frame to every other attached node, first sent first delivered.
 
-    def __init__(self, codec: Codec, on_frame=None) -> None:
+    With ``quantize`` False the values skip the DBC (no scaling, no E2E): the bench as if the
+    bus carried exact floats, to measure what the DBC's resolution costs.
+    """
+
+    def __init__(self, codec: Codec, on_frame=None, quantize: bool = True) -> None:
         self.codec = codec
+        self.quantize = quantize
         self.nodes: list[tuple[Node, Receiver]] = []
         self.queue: deque[tuple[Node | None, can.Message]] = deque()
         self.monitor = Receiver(codec, ["PLANT_STATE", "GAP_CMD", "ECU_STATUS"])
@@ -38,11 +43,15 @@ class LoopbackBus:
         node.send = lambda name, values, sender=node: self.post(sender, name, values)
 
     def post(self, sender: Node | None, name: str, values: dict) -> None:
-        self.queue.append((sender, self.codec.encode(name, values)))
+        self.queue.append((sender, self.codec.encode(name, values) if self.quantize
+                           else (name, dict(values))))
 
     def pump(self) -> None:
         while self.queue:
             sender, msg = self.queue.popleft()
+            if not self.quantize:
+                self._deliver_exact(sender, *msg)
+                continue
             name = self.monitor.update(msg, self.now)
             if name is not None and self.on_frame is not None:
                 self.on_frame(name, self.monitor.values(name))
@@ -54,12 +63,20 @@ class LoopbackBus:
                     node.on_frame(accepted, rx.values(accepted), self.now)
 
 
+    def _deliver_exact(self, sender: Node | None, name: str, values: dict) -> None:
+        if self.on_frame is not None:
+            self.on_frame(name, values)
+        for node, _ in self.nodes:
+            if node is not sender and name in node.rx:
+                node.on_frame(name, values, self.now)
+
+
 def run_bench_sim(cfg: Config, case: str, duration: float | None = None) -> Recorder:
     """The bench of ``cfg`` for one case, in one process; returns what a bus recorder would see."""
     plant = PlantNode(cfg, duration)
     nodes = [plant, ControllerNode(cfg), EcuNode(cfg, clock="lockstep")]
     recorder = Recorder(plant.n_ticks, plant.period)
-    bus = LoopbackBus(Codec(load_database()), recorder.add)
+    bus = LoopbackBus(Codec(load_database()), recorder.add, cfg["bench"]["quantize"])
     for node in nodes:
         bus.attach(node)
     for node in nodes:
