@@ -119,11 +119,17 @@ def run_case(cfg: Config, name: str) -> CaseResult:
         state = initial_state(coeffs, d.gap_max)
         sup = SupervisorParams.from_config(cfg, case["index"], dt).packed()
         k = lqr_from_config(cfg).k
-        kal = kalman_from_config(cfg, dt)
         use_kalman = cfg["supervisor"]["estimator"] == "kalman"
-        noise = sensor_noise(cfg, n) if use_kalman else np.zeros((n, 3))
+        if use_kalman:
+            kal = kalman_from_config(cfg, dt)
+            ad, bd, cm, dm, mk = kal.ad, kal.bd, kal.c, kal.d, kal.m
+            noise = sensor_noise(cfg, n)
+        else:   # not used by the loop; typed placeholders
+            ad, bd, cm, dm, mk = np.zeros((5, 5)), np.zeros(5), np.zeros((3, 5)), np.zeros(3), \
+                np.zeros((5, 3))
+            noise = np.zeros((1, 3))
         _active_loop(car, dt, n, road, model.packed, pack_inverse(d), coeffs, state, sup, k,
-                     use_kalman, kal.ad, kal.bd, kal.c, kal.d, kal.m, noise, out)
+                     use_kalman, ad, bd, cm, dm, mk, noise, out)
     signals = {s: out[:, j] for j, s in enumerate(SIGNALS)}
     return CaseResult(name, signals, case_metrics(signals, dt))
 
@@ -139,6 +145,24 @@ def active_intervals(t: np.ndarray, active: np.ndarray, merge_gap: float = 0.05)
         else:
             spans.append([start, end])
     return spans
+
+
+def obstacle_times(cfg: Config) -> list[float]:
+    """Time [s] at which the tyre reaches each bump of a ``bumps`` road (else [])."""
+    if cfg["road"]["profile"] != "bumps":
+        return []
+    v = cfg["road"]["speed_kmh"] / 3.6
+    return sorted(b["position"] / v for b in cfg["road"]["bumps"])
+
+
+def active_per_obstacle(cfg: Config, sig: dict[str, np.ndarray]) -> list[float]:
+    """Valve active time [s] from each obstacle to the next (or to the end of the run)."""
+    times = obstacle_times(cfg)
+    t, active = sig["t"], sig["mode"] == MODE_ACTIVE
+    dt = float(t[1] - t[0]) if t.size > 1 else 0.0
+    edges = times + [float("inf")]
+    return [float(np.count_nonzero(active & (t >= a) & (t < b)) * dt)
+            for a, b in zip(edges[:-1], edges[1:], strict=True)]
 
 
 def case_metrics(sig: dict[str, np.ndarray], dt: float) -> dict:
@@ -158,6 +182,8 @@ def run_all(cfg: Config, names: list[str] | None = None) -> dict[str, CaseResult
     """All cases (passive first), with reductions against the passive body RMS."""
     names = names or list(cfg["cases"])
     results = {name: run_case(cfg, name) for name in names}
+    for r in results.values():
+        r.metrics["valve_active_per_obstacle_s"] = active_per_obstacle(cfg, r.signals)
     passive = next((r for r in results.values() if cfg["cases"][r.name]["mode"] == "passive"), None)
     for r in results.values():
         is_passive = cfg["cases"][r.name]["mode"] == "passive"
@@ -165,3 +191,95 @@ def run_all(cfg: Config, names: list[str] | None = None) -> dict[str, CaseResult
                                       100.0 * (1.0 - r.metrics["rms_body_m"]
                                                / passive.metrics["rms_body_m"]))
     return results
+
+
+# --- Table 2 calibration and the map of the open readings ------------------------------------
+
+PASSIVE_TARGET_M = 0.00123   # the paper's passive body RMS (Table 2)
+
+
+def track(cfg: Config, length: float, spacing_s: float, tail_s: float, height: float = 0.01,
+          lead_s: float = 0.225) -> Config:
+    """``cfg`` with two Hanning bumps of ``length`` [m] and ``height`` [m], the first reached
+    after ``lead_s``, the second ``spacing_s`` later, and the run ending ``tail_s`` after it."""
+    import copy
+    out = copy.deepcopy(cfg)
+    v = out["road"]["speed_kmh"] / 3.6
+    out["road"]["profile"] = "bumps"
+    out["road"]["bumps"] = [{"position": lead_s * v, "height": height, "length": length},
+                            {"position": (lead_s + spacing_s) * v, "height": height,
+                             "length": length}]
+    out["simulation"]["duration"] = lead_s + spacing_s + tail_s
+    return out
+
+
+def calibrate_height(cfg: Config, target: float = PASSIVE_TARGET_M) -> tuple[Config, float]:
+    """Scale every bump height so that the passive body RMS is ``target``.
+
+    The passive car (C fixed, linear damper) is linear in the road, so one run gives the scale.
+    Returns the scaled configuration and the scale factor.
+    """
+    import copy
+    passive = next(n for n, c in cfg["cases"].items() if c["mode"] == "passive")
+    rms = run_case(cfg, passive).metrics["rms_body_m"]
+    scale = target / rms
+    out = copy.deepcopy(cfg)
+    for b in out["road"]["bumps"]:
+        b["height"] *= scale
+    return out, scale
+
+
+READINGS = {   # name -> (supervisor.c_update, supervisor.open_mode, supervisor.rate_on)
+    "acc/inst/cmd": ("accumulate", "instant", "command"),
+    "acc/rate/cmd": ("accumulate", "rate_limited", "command"),
+    "acc/inst/act": ("accumulate", "instant", "actual"),
+    "acc/rate/act": ("accumulate", "rate_limited", "actual"),
+    "off/inst/cmd": ("offset", "instant", "command"),
+    "off/rate/cmd": ("offset", "rate_limited", "command"),
+}
+
+
+def sweep(cfg: Config, lengths: list[float], spacings: list[float], tails: list[float],
+          readings: list[str], q_sets: list[str], q_scales: list[float] | None = None,
+          progress=None) -> list[dict]:
+    """The map of Table 2 over track geometry and the open readings.
+
+    For each geometry the bump height is calibrated so that passive body RMS = 1.23 mm; then
+    each reading x Q set x Q scale runs the active cases. One record per combination, with the
+    reduction [%], body/wheel RMS and valve active time per case.
+    """
+    import copy
+    records = []
+    q_scales = q_scales or [1.0]
+    active = [n for n, c in cfg["cases"].items() if c["mode"] == "active"]
+    for length in lengths:
+        for spacing in spacings:
+            for tail in tails:
+                geo, scale = calibrate_height(track(cfg, length, spacing, tail))
+                height = geo["road"]["bumps"][0]["height"]
+                p_wheel = run_case(geo, "passive").metrics["rms_wheel_m"]
+                for reading in readings:
+                    for q_set in q_sets:
+                        for qs in q_scales:
+                            c = copy.deepcopy(geo)
+                            s = c["supervisor"]
+                            s["c_update"], s["open_mode"], s["rate_on"] = READINGS[reading]
+                            c["lqr"]["q_set"] = q_set
+                            key = "q_text" if q_set == "text" else "q_paper"
+                            c["lqr"][key] = [q * qs for q in c["lqr"][key]]
+                            rec = {"length_m": length, "spacing_s": spacing, "tail_s": tail,
+                                   "duration_s": c["simulation"]["duration"],
+                                   "height_m": height, "reading": reading, "q_set": q_set,
+                                   "q_scale": qs, "passive_wheel_m": p_wheel}
+                            for name in active:
+                                r = run_case(c, name)
+                                m = r.metrics
+                                rec[name] = {
+                                    "reduction_pct": 100.0 * (1 - m["rms_body_m"] / PASSIVE_TARGET_M),
+                                    "rms_body_m": m["rms_body_m"], "rms_wheel_m": m["rms_wheel_m"],
+                                    "valve_active_s": m["valve_active_s"],
+                                    "active_per_obstacle_s": active_per_obstacle(c, r.signals)}
+                            records.append(rec)
+                            if progress is not None:
+                                progress(rec)
+    return records

@@ -7,6 +7,7 @@ import importlib
 
 # name -> module in hil.benchmarks defining add_arguments(parser) and run(args, cfg) -> int
 BENCHMARKS: dict[str, str] = {
+    "sim": "paper-step simulation speed (x real time) beside python-control",
 }
 
 

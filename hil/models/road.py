@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import csv
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -28,10 +29,15 @@ class Road:
     speed: float
     name: str
 
+    @cached_property
+    def slope(self) -> np.ndarray:
+        """dh/ds on the grid (central differences)."""
+        return np.gradient(self.height, self.distance)
+
     def at(self, t: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
         """yW and dyW at times ``t`` (linear interpolation; flat beyond the profile)."""
         s = np.asarray(t, dtype=float) * self.speed
-        slope = np.gradient(self.height, self.distance)
+        slope = self.slope
         return (np.interp(s, self.distance, self.height, left=self.height[0], right=self.height[-1]),
                 self.speed * np.interp(s, self.distance, slope, left=0.0, right=0.0))
 
@@ -62,17 +68,24 @@ def iso8608(road_class: str, length: float, speed: float, seed: int,
     """Random road of an ISO 8608 class by superposed sines with random phases.
 
     Gd(n) = Gd(n0) (n / n0)^-2 over 0.011..2.83 cycle/m (the standard's band), one sine per
-    frequency bin of the grid, amplitude sqrt(2 Gd(n) dn).
+    frequency bin of the grid, amplitude sqrt(2 Gd(n) dn). The sum is evaluated exactly with one
+    inverse FFT: with n_j = n_lo + j dn, dn = 1/length and s_m = m * resolution,
+    sum_j a_j sin(2 pi n_j s_m + p_j) = Im(exp(2 pi i n_lo s_m) sum_j a_j e^(i p_j) e^(2 pi i j m / N)).
     """
     rng = np.random.default_rng(seed)
-    s = np.arange(0.0, length + resolution, resolution)
+    n_grid = int(round(length / resolution))
+    s = resolution * np.arange(n_grid + 1)
     dn = 1.0 / length
     n = np.arange(max(dn, 0.011), 2.83, dn)
     amp = np.sqrt(2.0 * ISO8608_GD0[road_class] * (n / ISO8608_N0) ** -2.0 * dn)
     phase = rng.uniform(0.0, 2.0 * np.pi, n.size)
-    h = np.zeros_like(s)
-    for a, f, p in zip(amp, n, phase, strict=True):
-        h += a * np.sin(2.0 * np.pi * f * s + p)
+    if n.size > n_grid:
+        raise ValueError("iso8608: resolution too coarse for the 2.83 cycle/m band")
+    coef = np.zeros(n_grid, dtype=complex)
+    coef[:n.size] = amp * np.exp(1j * phase)
+    z = np.fft.ifft(coef) * n_grid
+    z = np.append(z, z[0])                      # s = length is m = N, periodic in m
+    h = np.imag(np.exp(2j * np.pi * n[0] * s) * z)
     ramp = np.clip(s / 5.0, 0.0, 1.0)  # fade in over 5 m so the car starts at rest
     return Road(s, (h - h[0]) * ramp, speed, f"iso8608-{road_class}")
 

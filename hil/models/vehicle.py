@@ -19,7 +19,7 @@ import numpy as np
 from numba import njit
 
 from hil.config import Config
-from hil.models.direct import direct_bellows_force
+from hil.models.direct import direct_bellows_force, direct_coefficient
 
 
 @dataclass(frozen=True)
@@ -66,61 +66,74 @@ def damper_force(damper: tuple, gap: float, c_fixed: float, vx: float) -> float:
     return direct_bellows_force(damper, gap, vx)
 
 
+@njit(cache=True, inline="always")
+def _accel(car: np.ndarray, ys: float, yr: float, dys: float, dyr: float, f: float, yw: float,
+           dyw: float) -> tuple:
+    """(ddyS, ddyR) of the equations of motion with damper force ``f``."""
+    spring = car[2] * (ys - yr)
+    return ((-spring - f) / car[0],
+            (spring + f - car[3] * (yr - yw) - car[4] * (dyr - dyw)) / car[1])
+
+
 @njit(cache=True)
 def _derivative(car: np.ndarray, x: np.ndarray, f: float, yw: float, dyw: float,
                 out: np.ndarray) -> None:
-    ms, mr, ks, kp, cp = car[0], car[1], car[2], car[3], car[4]
-    spring = ks * (x[0] - x[1])
     out[0] = x[2]
     out[1] = x[3]
-    out[2] = (-spring - f) / ms
-    out[3] = (spring + f - kp * (x[1] - yw) - cp * (x[3] - dyw)) / mr
+    out[2], out[3] = _accel(car, x[0], x[1], x[2], x[3], f, yw, dyw)
+
+
+@njit(cache=True)
+def _rk4_linear(car: np.ndarray, x: np.ndarray, dt: float, c: float, road: np.ndarray, i: int,
+                acc: np.ndarray) -> float:
+    """One RK4 step with a linear damper F = c * Vx (all on scalars, no temporaries)."""
+    y0, y1, v0, v1 = x[0], x[1], x[2], x[3]
+    h2 = 0.5 * dt
+    f0 = c * (v0 - v1)
+    a0, b0 = _accel(car, y0, y1, v0, v1, f0, road[2 * i, 0], road[2 * i, 1])
+    acc[0] = a0
+    acc[1] = b0
+    p0, p1, q0, q1 = y0 + h2 * v0, y1 + h2 * v1, v0 + h2 * a0, v1 + h2 * b0
+    a1, b1 = _accel(car, p0, p1, q0, q1, c * (q0 - q1), road[2 * i + 1, 0], road[2 * i + 1, 1])
+    r0, r1, s0, s1 = y0 + h2 * q0, y1 + h2 * q1, v0 + h2 * a1, v1 + h2 * b1
+    a2, b2 = _accel(car, r0, r1, s0, s1, c * (s0 - s1), road[2 * i + 1, 0], road[2 * i + 1, 1])
+    m0, m1, n0, n1 = y0 + dt * s0, y1 + dt * s1, v0 + dt * a2, v1 + dt * b2
+    a3, b3 = _accel(car, m0, m1, n0, n1, c * (n0 - n1), road[2 * i + 2, 0], road[2 * i + 2, 1])
+    w = dt / 6.0
+    x[0] = y0 + w * (v0 + 2.0 * q0 + 2.0 * s0 + n0)
+    x[1] = y1 + w * (v1 + 2.0 * q1 + 2.0 * s1 + n1)
+    x[2] = v0 + w * (a0 + 2.0 * a1 + 2.0 * a2 + a3)
+    x[3] = v1 + w * (b0 + 2.0 * b1 + 2.0 * b2 + b3)
+    return f0
 
 
 @njit(cache=True)
 def car_step(car: np.ndarray, x: np.ndarray, dt: float, damper: tuple, gap: float, c_fixed: float,
              road: np.ndarray, i: int, acc: np.ndarray) -> float:
-    """One RK4 step of the car in place; the damper force (:func:`damper_force`) is re-evaluated
-    at every stage with GAP held.
+    """One RK4 step of the car in place.
+
+    With ``c_fixed`` > 0 the damper is linear, F = c_fixed * Vx (passive case). Otherwise the
+    direct model is evaluated once, at the start of the step, and its coefficient
+    C = F_direct(GAP, Vx0) / Vx0 is held over the step with GAP (F = C * Vx at every stage): the
+    fuzzy model costs ~0.4 us an evaluation, and over one paper step (65.7 us) C moves by < 0.3 %
+    (the turbulent term b|Vx|/GAP^2 with |dVx| < 5 mm/s), far below the fit error of the model.
 
     ``road`` holds [yW, dyW] rows at half steps: row 2i is t, 2i+1 is t + dt/2, 2i+2 is t + dt.
     Returns the damper force at the start of the step; ``acc`` receives [ddyS, ddyR] there.
     """
-    k1 = np.empty(4)
-    k2 = np.empty(4)
-    k3 = np.empty(4)
-    k4 = np.empty(4)
-    xs = np.empty(4)
-    f0 = damper_force(damper, gap, c_fixed, x[2] - x[3])
-    _derivative(car, x, f0, road[2 * i, 0], road[2 * i, 1], k1)
-    acc[0] = k1[2]
-    acc[1] = k1[3]
-    for j in range(4):
-        xs[j] = x[j] + 0.5 * dt * k1[j]
-    f = damper_force(damper, gap, c_fixed, xs[2] - xs[3])
-    _derivative(car, xs, f, road[2 * i + 1, 0], road[2 * i + 1, 1], k2)
-    for j in range(4):
-        xs[j] = x[j] + 0.5 * dt * k2[j]
-    f = damper_force(damper, gap, c_fixed, xs[2] - xs[3])
-    _derivative(car, xs, f, road[2 * i + 1, 0], road[2 * i + 1, 1], k3)
-    for j in range(4):
-        xs[j] = x[j] + dt * k3[j]
-    f = damper_force(damper, gap, c_fixed, xs[2] - xs[3])
-    _derivative(car, xs, f, road[2 * i + 2, 0], road[2 * i + 2, 1], k4)
-    for j in range(4):
-        x[j] += dt / 6.0 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
-    return f0
+    if c_fixed > 0.0:
+        return _rk4_linear(car, x, dt, c_fixed, road, i, acc)
+    vx = x[2] - x[3]
+    c = direct_coefficient(damper, gap, vx)
+    return _rk4_linear(car, x, dt, c, road, i, acc)
 
 
 @njit(cache=True)
 def car_accel(car: np.ndarray, x: np.ndarray, damper: tuple, gap: float, c_fixed: float, yw: float,
               dyw: float, acc: np.ndarray) -> float:
     """[ddyS, ddyR] into ``acc`` at state ``x``; returns the damper force there."""
-    d = np.empty(4)
     f = damper_force(damper, gap, c_fixed, x[2] - x[3])
-    _derivative(car, x, f, yw, dyw, d)
-    acc[0] = d[2]
-    acc[1] = d[3]
+    acc[0], acc[1] = _accel(car, x[0], x[1], x[2], x[3], f, yw, dyw)
     return f
 
 

@@ -1,0 +1,118 @@
+"""Configuration: defaults, --config files, --set overrides and the errors that stop a command."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+import yaml
+
+from hil.cli import main
+from hil.config import ConfigError, defaults, dump, load
+
+
+def _hil(*argv: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "hil", *argv], capture_output=True, text=True,
+                          timeout=120)
+
+
+def test_defaults_are_the_papers_table1() -> None:
+    cfg = load()
+    v = cfg["vehicle"]
+    assert (v["ms"], v["mr"], v["ks"], v["kp"], v["cp"]) == (300.0, 25.0, 18000.0, 160000.0, 40.0)
+    assert (cfg["damper"]["c_min"], cfg["damper"]["c_max"]) == (450.0, 2000.0)
+    assert cfg["lqr"]["r"] == pytest.approx(1e-2)
+    assert cfg["supervisor"]["rate_limit"] == 30400.0
+    assert cfg["simulation"]["dt"] == pytest.approx(6.57e-5)
+    assert [c.get("index") for c in cfg["cases"].values()] == [None, 1e-2, 1e-4]
+
+
+def test_dump_round_trips(tmp_path) -> None:
+    cfg = load()
+    f = tmp_path / "full.yaml"
+    f.write_text(dump(cfg))
+    assert load(f) == cfg
+
+
+@pytest.mark.parametrize("sets, key", [
+    (["vehicle.mass=3"], "vehicle.mass"),                # unknown key
+    (["vehicle.ms=heavy"], "vehicle.ms"),                # wrong type
+    (["vehicle.ms=-300"], "vehicle.ms"),                 # impossible value
+    (["damper.c_min=2500"], "damper.c_min"),             # C_min > C_max
+    (["lqr.q_set=best"], "lqr.q_set"),                   # not one of the choices
+    (["lqr.q_text=[1, 2]"], "lqr.q_text"),               # wrong length
+    (["road.bumps.5.height=0.02"], "road.bumps"),        # no such item
+])
+def test_errors_name_the_key(sets: list[str], key: str) -> None:
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+        load(None, sets)
+
+
+def test_unknown_supervisor_rate_reading_is_refused() -> None:
+    from hil.supervisor import SupervisorParams
+    cfg = load(None, ["supervisor.rate_on=sometimes"])
+    with pytest.raises(ConfigError, match="supervisor.rate_on"):
+        SupervisorParams.from_config(cfg, 1e-2, 1e-3)
+
+
+def test_file_errors_give_the_line(tmp_path) -> None:
+    f = tmp_path / "bad.yaml"
+    f.write_text("vehicle:\n  ms: 300.0\n  wheel_mass: 25.0\n")
+    with pytest.raises(ConfigError, match=r"vehicle\.wheel_mass.*:3\)"):
+        load(f)
+    f.write_text("damper:\n  c_min: 2500.0\n")
+    with pytest.raises(ConfigError, match=r"damper\.c_min.*:2\)"):
+        load(f)
+    f.write_text("vehicle:\n\n  ms: -1.0\n")
+    with pytest.raises(ConfigError, match=r"vehicle\.ms.*:3\)"):
+        load(f)
+
+
+@pytest.mark.xfail(strict=True, reason="hil/config.py _compose: yaml.compose(text) marks carry "
+                   "'<unicode string>' instead of the file name")
+def test_file_errors_give_the_file_name(tmp_path) -> None:
+    f = tmp_path / "bad.yaml"
+    f.write_text("vehicle:\n  ms: 300.0\n  wheel_mass: 25.0\n")
+    with pytest.raises(ConfigError, match=r"vehicle\.wheel_mass.*bad\.yaml:3"):
+        load(f)
+
+
+def test_set_list_item_keeps_the_other_keys() -> None:
+    base = load()
+    cfg = load(None, ["road.bumps.0.height=0.02"])
+    b0, d0 = cfg["road"]["bumps"][0], base["road"]["bumps"][0]
+    assert b0["height"] == 0.02
+    assert b0["length"] == d0["length"] and b0["position"] == d0["position"]
+    assert cfg["road"]["bumps"][1] == base["road"]["bumps"][1]
+
+
+def test_partial_file_overrides_only_its_keys(tmp_path) -> None:
+    f = tmp_path / "part.yaml"
+    f.write_text("simulation:\n  duration: 1.5\n")
+    cfg = load(f, ["simulation.dt=1e-4"])
+    assert cfg["simulation"] == {**defaults()["simulation"], "duration": 1.5, "dt": 1e-4}
+
+
+def test_hil_config_exit_codes(tmp_path, capsys) -> None:
+    assert main(["config", "--set", "damper.c_min=2500"]) == 2
+    assert "damper.c_min" in capsys.readouterr().err
+    assert main(["config", "--set", "vehicle.ms=-1"]) == 2
+    assert "vehicle.ms" in capsys.readouterr().err
+    f = tmp_path / "bad.yaml"
+    f.write_text("road:\n  speed_kmh: 80.0\n  colour: red\n")
+    assert main(["config", "--config", str(f)]) == 2
+    err = capsys.readouterr().err
+    assert "road.colour" in err and ":3)" in err
+    assert main(["config", "--json", "--set", "road.bumps.1.length=2.5"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["road"]["bumps"][1]["length"] == 2.5
+
+
+def test_hil_config_prints_loadable_yaml() -> None:
+    r = _hil("config", "--set", "simulation.duration=2.0")
+    assert r.returncode == 0, r.stderr
+    assert yaml.safe_load(r.stdout)["simulation"]["duration"] == 2.0
+    r = _hil("config", "--set", "vehicle.kp=soft")
+    assert r.returncode == 2 and "vehicle.kp" in r.stderr
