@@ -28,6 +28,7 @@ COMMAND_MODULES = [
     "hil.commands.nodes",
     "hil.commands.run",
     "hil.commands.tune",
+    "hil.commands.bench",
     "hil.commands.sweep",
 ]
 

@@ -27,10 +27,11 @@ from collections.abc import Callable
 from typing import Any, ClassVar
 
 import can
+import numpy as np
 
 from hil import __version__
 from hil.bus.codec import Codec, Receiver
-from hil.timing import TimingStats
+from hil.timing import Series, TimingStats
 
 # Heartbeat STATE values, as in the DBC.
 INIT, READY, RUNNING, STOPPED, FAULT = range(5)
@@ -92,12 +93,29 @@ class Runtime:
         self._running = True
         self._hb_name = f"HEARTBEAT_{node.name}"
         node.send = self._send
+        #: Fault injection (``--slow-tick-us``): each tick busy-waits until it has taken this long.
+        self.slow_tick = 0.0
+        self._sent: dict[str, tuple[Series, Series]] = {}
+
+    def trace_sends(self, name: str) -> None:
+        """Record ``(TICK, perf_counter())`` of every ``name`` frame, taken just before it goes
+        to the bus (:meth:`sent`): the send side of a latency measured at the frame."""
+        self._sent[name] = (Series(), Series())
+
+    def sent(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        """``(ticks, times)`` recorded for a message given to :meth:`trace_sends`."""
+        ticks, times = self._sent[name]
+        return ticks.values, times.values
 
     def stop(self) -> None:
         self._running = False
 
     def _send(self, name: str, values: dict[str, Any]) -> None:
         msg = self.codec.encode(name, values)
+        trace = self._sent.get(name)
+        if trace is not None:
+            trace[0].add(values["TICK"])
+            trace[1].add(time.perf_counter())
         msg.timestamp = time.time()
         self.bus.send(msg)
         self.tx_frames += 1
@@ -165,5 +183,8 @@ class Runtime:
             self.node.late_ticks += 1
         start = time.perf_counter()
         self.node.on_tick(now)
+        if self.slow_tick:
+            while time.perf_counter() - start < self.slow_tick:
+                pass
         self.timing.record_tick(lateness, time.perf_counter() - start)
         self.receiver.check_timeouts(time.perf_counter())

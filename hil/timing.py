@@ -1,8 +1,17 @@
-"""Timing statistics cheap enough to leave on: samples go into preallocated arrays."""
+"""Timing statistics cheap enough to leave on: samples go into preallocated arrays.
+
+A tick is *late* when it starts more than half a period after its absolute deadline (the rule of
+:class:`hil.node.Runtime`); lateness is reported in µs, clipped at 0 (a tick never starts early).
+"""
 
 from __future__ import annotations
 
+import gc
+import time
+
 import numpy as np
+
+LATE_FRACTION = 0.5  # a tick starting more than this many periods after its deadline is late
 
 
 def percentiles(samples: np.ndarray, scale: float = 1e6) -> dict[str, float | int]:
@@ -46,7 +55,38 @@ class TimingStats:
 
     def summary(self) -> dict:
         late = self.lateness.values
+        n_late = int(np.count_nonzero(late > LATE_FRACTION * self.period))
         return {"ticks": int(late.size),
-                "late_ticks": int(np.count_nonzero(late > 0.5 * self.period)),
+                "late_ticks": n_late,
+                "late_fraction": n_late / late.size if late.size else None,
                 "lateness_us": percentiles(np.maximum(late, 0.0)),
                 "processing_us": percentiles(self.processing.values)}
+
+
+class GcWatch:
+    """Counts and times the collections of the cyclic garbage collector while installed
+    (``gc.callbacks``): what the GC handling of a node (freeze, disable) actually bought."""
+
+    def __init__(self) -> None:
+        self.pauses = Series(256)
+        self.by_generation = [0, 0, 0]
+        self._start = 0.0
+
+    def _callback(self, phase: str, info: dict) -> None:
+        if phase == "start":
+            self._start = time.perf_counter()
+        else:
+            self.pauses.add(time.perf_counter() - self._start)
+            self.by_generation[info["generation"]] += 1
+
+    def install(self) -> GcWatch:
+        gc.callbacks.append(self._callback)
+        return self
+
+    def remove(self) -> None:
+        if self._callback in gc.callbacks:
+            gc.callbacks.remove(self._callback)
+
+    def summary(self) -> dict:
+        return {"collections": int(self.pauses.values.size), "by_generation": list(self.by_generation),
+                "pause_us": percentiles(self.pauses.values)}

@@ -8,6 +8,7 @@ import importlib
 # name -> module in hil.benchmarks defining add_arguments(parser) and run(args, cfg) -> int
 BENCHMARKS: dict[str, str] = {
     "sim": "paper-step simulation speed (x real time) beside python-control",
+    "latency": "control-loop latency of the bench against a bare ping-pong on the same bus (the floor)",
 }
 
 

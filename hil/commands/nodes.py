@@ -3,6 +3,26 @@
 Each node waits for BENCH_CONTROL start (sent by ``hil run``), runs, and ends on BENCH_CONTROL
 stop, when its work is done (the plant after ``--duration``), or on SIGTERM / Ctrl-C. ``--report
 FILE`` writes its timing and reception statistics as JSON when it ends.
+
+Real-time options (applied after start-up, to the tick loop only, and dropped again before the
+report is written):
+
+* ``--rt``: SCHED_FIFO at ``--rt-priority`` P (default 10: above every normal task, far below the
+  kernel's threads; the ECU gets P+2 and the plant P+1, so that on a shared CPU the loop path
+  plant -> ECU -> plant runs before the controller, whose command is needed a tick later), and the
+  CPUs of ``--cpu`` if given. Measured on the 2-core VM: pinning all three nodes to one CPU
+  serializes them and the hub's hops wait behind them (loop latency p99 x3), so by default the
+  affinity is left as it is. A refusal (no CAP_SYS_NICE, a container) is a warning on stderr and
+  the run goes on as SCHED_OTHER; the report says what was granted. The kernel's RT throttling
+  (95 % by default) stays on. Never combined with ``--slow-tick-us`` (a busy-waiting FIFO task
+  would starve the others).
+* ``--gc freeze`` (default): ``gc.freeze()`` after start-up, so the collector never scans the
+  start-up objects; ``--gc disable`` also switches the collector off for the run and collects
+  once at the end. Either way every collection during the run is counted and timed (``gc``).
+
+Fault injection, for the tests: ``--slow-tick-us N`` makes each tick of this node take at least N µs
+(a busy wait after the tick's work), ``--slow-node NAME`` restricts it to one node when the option
+is given to all of them (``hil run`` passes node options to every node).
 """
 
 from __future__ import annotations
@@ -10,14 +30,20 @@ from __future__ import annotations
 import argparse
 import gc
 import json
+import os
 import signal
 import sys
 from pathlib import Path
+
+import numpy as np
 
 from hil.bus.connect import BusUnavailable, add_bus_arguments, bus_from_args, open_bus
 from hil.config import Config
 
 NODES = ("plant", "controller", "ecu")
+# --rt: the ECU answers each PLANT_STATE first, the plant takes the answer before the controller
+# computes the command it needs only a tick later.
+RT_PRIORITY_OFFSET = {"ecu": 2, "plant": 1, "controller": 0}
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
@@ -29,7 +55,94 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
             p.add_argument("--duration", type=float, help="simulated seconds (default: simulation.duration)")
         p.add_argument("--report", metavar="FILE", help="write the node's statistics (JSON) at the end")
         p.add_argument("--max-seconds", type=float, help="wall-clock limit of this process")
+        add_timing_arguments(p)
         p.set_defaults(func=run, node=name)
+
+
+def add_timing_arguments(p: argparse.ArgumentParser) -> None:
+    """The real-time and fault-injection options of a node (``hil run`` passes them on)."""
+    g = p.add_argument_group("real time (see `hil bench latency --options` for what they buy)")
+    g.add_argument("--rt", action="store_true",
+                   help="SCHED_FIFO and a CPU for the tick loop, after start-up (warns if refused)")
+    g.add_argument("--rt-priority", type=int, default=10, metavar="P",
+                   help="base SCHED_FIFO priority with --rt (default 10): the ECU gets P+2, the plant "
+                        "P+1, the controller P (the loop path plant -> ECU -> plant first)")
+    g.add_argument("--cpu", metavar="LIST",
+                   help="CPU affinity, e.g. 1 or 0,1 (default: any; on 2 cores pinning the three nodes "
+                        "to one CPU serializes them: see the module help)")
+    g.add_argument("--gc", choices=("freeze", "disable"), default="freeze",
+                   help="freeze: gc.freeze() after start-up (default); disable: also no collection "
+                        "during the run, one at the end")
+    g = p.add_argument_group("fault injection (tests)")
+    g.add_argument("--slow-tick-us", type=float, default=0.0, metavar="N",
+                   help="make every tick take at least N µs (busy wait): a deliberately slow node")
+    g.add_argument("--slow-node", choices=NODES,
+                   help="with --slow-tick-us: only this node is slowed (default: every node given it)")
+
+
+def timing_node_args(args: argparse.Namespace) -> list[str]:
+    """The options of :func:`add_timing_arguments` in ``args`` as node command-line arguments."""
+    out: list[str] = []
+    if args.rt:
+        out += ["--rt", "--rt-priority", str(args.rt_priority)]
+    if args.cpu:
+        out += ["--cpu", args.cpu]
+    if args.gc != "freeze":
+        out += ["--gc", args.gc]
+    if args.slow_tick_us:
+        out += ["--slow-tick-us", f"{args.slow_tick_us:g}"]
+        if args.slow_node:
+            out += ["--slow-node", args.slow_node]
+    return out
+
+
+def _warn(node: str, text: str) -> None:
+    print(f"hil {node}: warning: {text}", file=sys.stderr, flush=True)
+
+
+def parse_cpus(text: str) -> set[int]:
+    try:
+        cpus = {int(c) for c in text.split(",") if c.strip()}
+    except ValueError:
+        raise ValueError(f"--cpu {text!r}: expected CPU numbers, e.g. 1 or 0,1") from None
+    if not cpus:
+        raise ValueError(f"--cpu {text!r}: no CPU given")
+    return cpus
+
+
+def apply_realtime(node: str, args: argparse.Namespace) -> dict:
+    """Ask for what ``--rt`` / ``--cpu`` request; returns what was granted (for the report)."""
+    rt = args.rt and not args.slow_tick_us
+    if args.rt and args.slow_tick_us:
+        _warn(node, "--rt ignored with --slow-tick-us (a busy-waiting FIFO task starves the others)")
+    doc: dict = {"requested": bool(args.rt), "policy": "SCHED_OTHER", "priority": 0}
+    cpus = parse_cpus(args.cpu) if args.cpu else None
+    if cpus is not None:
+        try:
+            os.sched_setaffinity(0, cpus)
+        except (OSError, AttributeError) as exc:
+            _warn(node, f"CPU affinity {sorted(cpus)} refused ({exc}); running on any CPU")
+    if hasattr(os, "sched_getaffinity"):
+        doc["cpus"] = sorted(os.sched_getaffinity(0))
+    if rt:
+        prio = args.rt_priority + RT_PRIORITY_OFFSET[node]
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+            doc.update(policy="SCHED_FIFO", priority=prio)
+        except (OSError, AttributeError) as exc:
+            _warn(node, f"--rt: SCHED_FIFO priority {prio} refused ({exc}); "
+                        "running SCHED_OTHER (needs root or CAP_SYS_NICE, and RT runtime)")
+            doc["refused"] = str(exc)
+    return doc
+
+
+def drop_realtime(doc: dict) -> None:
+    """Back to SCHED_OTHER (the end-of-run work is no business of a FIFO task)."""
+    if doc.get("policy") == "SCHED_FIFO":
+        try:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        except OSError:
+            pass
 
 
 def build_node(name: str, cfg: Config, args: argparse.Namespace):
@@ -43,17 +156,37 @@ def build_node(name: str, cfg: Config, args: argparse.Namespace):
     return EcuNode(cfg, clock=args.clock)
 
 
-def node_report(node, runtime) -> dict:
+def frame_loop_latency(node, runtime) -> np.ndarray:
+    """Seconds from PLANT_STATE k going to the bus to ECU_STATUS k received, per answered tick.
+
+    :meth:`PlantNode.loop_latency` starts at the tick (its physics included); this one starts
+    when the frame is sent, so that it compares with a bare ping-pong through the same bus.
+    """
+    ticks, sent = runtime.sent("PLANT_STATE")
+    ticks = ticks.astype(np.int64)
+    ok = (ticks >= 0) & (ticks < node.status_times.size)
+    # A tick sent again after a reset keeps its last send: the answer belongs to that one.
+    at = np.full(node.status_times.size, np.nan)
+    at[ticks[ok]] = sent[ok]
+    d = node.status_times - at
+    return d[~np.isnan(d)]
+
+
+def node_report(node, runtime, extra: dict | None = None) -> dict:
     """What a node measured about itself, for the runner's metrics."""
+    from hil.timing import percentiles
+
     doc = {"node": node.name, "state": node.state, "tx_frames": runtime.tx_frames,
            "rx": {k: v for k, v in runtime.receiver.stats().items() if k != "per_message"},
-           "timing": runtime.timing.summary(), "answer_timeouts": runtime.answer_timeouts}
+           "timing": runtime.timing.summary(), "answer_timeouts": runtime.answer_timeouts,
+           **(extra or {})}
     if node.name == "PLANT":
-        from hil.timing import percentiles
-        lat = node.loop_latency()
+        lat = frame_loop_latency(node, runtime)
+        from_tick = node.loop_latency()
         doc.update(ticks=node.tick, stale_status=node.stale_status,
                    loop_latency_us=percentiles(lat),
-                   loop_latency_ticks=percentiles(lat / node.period, scale=1.0))
+                   loop_latency_ticks=percentiles(lat / node.period, scale=1.0),
+                   loop_latency_from_tick_us=percentiles(from_tick))
     return doc
 
 
@@ -66,6 +199,8 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         spec, cfg_bus = bus_from_args(args, cfg["bus"])
         if spec is None:
             raise UsageError("give --bus (e.g. remote:ws://127.0.0.1:PORT/ from `hil bus serve`, or vcan0)")
+        if args.cpu:
+            parse_cpus(args.cpu)
         codec = Codec(load_database())
         node = build_node(args.node, cfg, args)
         bus = open_bus(spec, cfg_bus, receive_ids=[codec.message(n).frame_id for n in node.rx])
@@ -79,23 +214,43 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                                               else "realtime_wait"],
                       tick_gated=args.node == "plant")
     signal.signal(signal.SIGTERM, lambda *_: runtime.stop())
+    if args.node == "plant":
+        runtime.trace_sends("PLANT_STATE")
+    if args.slow_tick_us and args.slow_node in (None, args.node):
+        runtime.slow_tick = args.slow_tick_us * 1e-6
+        _warn(args.node, f"fault injection: every tick takes at least {args.slow_tick_us:g} µs")
+    from hil.timing import GcWatch
+
     gc.collect()
     gc.freeze()   # everything built so far is permanent: keep the collector out of the tick
-    print(f"hil {args.node}: ready on {spec} ({args.clock})", file=sys.stderr)
+    if args.gc == "disable":
+        gc.disable()
+    watch = GcWatch().install()
+    rt = apply_realtime(args.node, args)
+    print(f"hil {args.node}: ready on {spec} ({args.clock}, {rt['policy']}"
+          f"{' cpu ' + ','.join(map(str, rt['cpus'])) if 'cpus' in rt else ''}, gc {args.gc})",
+          file=sys.stderr)
     try:
         runtime.run(args.max_seconds)
     except KeyboardInterrupt:
         pass
     finally:
+        drop_realtime(rt)
+        watch.remove()
         bus.shutdown()
-    report = node_report(node, runtime)
+    gc_doc = {"mode": args.gc, **watch.summary()}
+    if args.gc == "disable":
+        gc.enable()
+        gc_doc["end_collected"] = gc.collect()
+    report = node_report(node, runtime, {"rt": rt, "gc": gc_doc,
+                                         "slow_tick_us": runtime.slow_tick * 1e6})
     if args.report:
         Path(args.report).write_text(json.dumps(report, indent=2))
         if args.node == "plant":
-            import numpy as np
             np.savez(Path(args.report).with_suffix(".npz"),
                      lateness_us=runtime.timing.lateness.values * 1e6,
-                     loop_latency_us=node.loop_latency() * 1e6)
+                     loop_latency_us=frame_loop_latency(node, runtime) * 1e6,
+                     loop_latency_from_tick_us=node.loop_latency() * 1e6)
     if args.json:
         print_json(report)
     return 0
