@@ -49,8 +49,8 @@ lqr:                         # STEP 1, designed with A(C = c_min)
 
 supervisor:                  # STEPS 2-3
   rate_limit: 30400.0        # |dC/dt| limit [(Ns/m)/s]
-  c_update: accumulate       # accumulate: C_opt = C_actual + dC | offset: C_opt = C_min + dC
-  open_mode: instant         # instant | rate_limited: how the valve opens below the index
+  c_update: accumulate       # accumulate: C_opt = C_actual + dC (paper's text) | offset: C_opt = C_min + dC
+  open_mode: instant         # instant (paper: "sets the valve totally open") | rate_limited
   rate_on: command           # command: |C_opt(k) - C_opt(k-1)| <= rate*period | actual: |C_opt - C_actual| <= rate*period
   estimator: full_state      # full_state | kalman (LQG)
   kalman:
@@ -66,11 +66,16 @@ cases:                       # Table 2
   active2: {mode: active, index: 1.0e-4}
 
 road:
-  speed_kmh: 80.0
+  speed_kmh: 80.0            # paper
   profile: bumps             # bumps | iso8608 | csv
-  bumps:                     # Hanning obstacles (chosen: see README, Table 2 calibration)
-    - {position: 5.0, height: 0.01, length: 1.0}
-    - {position: 30.0, height: 0.01, length: 1.0}
+  # Hanning obstacles (chosen, see README "Table 2"): two ("both obstacles"), 2.5 m long, 1.5 s
+  # apart, reached 0.225 s and 1.725 s into a 3 s run. Length: system 1's valve is then active
+  # 0.24 s per obstacle (paper: about 0.25 s). Spacing: the passive response to one obstacle has
+  # decayed below 1 % (e^-(zeta w t), zeta w = 3.3/s) before the next. Height: scaled so that
+  # the passive body RMS is the paper's 1.23 mm (the passive car is linear in the road).
+  bumps:
+    - {position: 5.0, height: 0.00942, length: 2.5}
+    - {position: 38.333, height: 0.00942, length: 2.5}
   iso8608: {road_class: C, length: 200.0, seed: 0}
   csv: {path: ""}            # two columns: distance [m], height [m]
 

@@ -21,16 +21,18 @@ def _fmt(v: float | None, spec: str) -> str:
 def table2(metrics: dict[str, dict], cases: dict[str, dict]) -> str:
     """Table 2 beside the paper's numbers, as aligned text."""
     head = (f"{'case':<9} {'index':>8} {'RMS body [m]':>13} {'paper':>9} {'reduction':>10} "
-            f"{'paper':>6} {'RMS wheel [m]':>14} {'active [s]':>10}")
+            f"{'paper':>6} {'RMS wheel [m]':>14} {'active [s]':>10}  per obstacle [s]")
     lines = [head, "-" * len(head)]
     for name, m in metrics.items():
         paper = PAPER_TABLE2.get(name, (None, None, None))
         index = cases[name].get("index")
+        red = m.get("reduction_pct")
         lines.append(
             f"{name:<9} {_fmt(index, '8.0e'):>8} {m['rms_body_m']:13.5f} {_fmt(paper[1], '9.5f'):>9} "
-            f"{_fmt(m.get('reduction_pct'), '9.1f') + ' %' if m.get('reduction_pct') is not None else '-':>10} "
+            f"{_fmt(red, '9.1f') + ' %' if red is not None else '-':>10} "
             f"{_fmt(paper[2], '5.0f') + ' %' if paper[2] is not None else '-':>6} "
-            f"{m['rms_wheel_m']:14.5f} {m.get('valve_active_s', 0.0):10.3f}")
+            f"{m['rms_wheel_m']:14.5f} {m.get('valve_active_s', 0.0):10.3f}  "
+            + " / ".join(f"{a:.2f}" for a in m.get("valve_active_per_obstacle_s", [])))
     return "\n".join(lines)
 
 
@@ -88,7 +90,7 @@ def paper_figures(out: Path, results: dict, road_name: str = "") -> list[Path]:
         axes[0].plot(p["t"], p["force"], "k--", lw=1, label="passive")
         axes[0].plot(s["t"], s["force"], "C0", lw=1, label=f"{name} bellows")
         axes[0].set(ylabel="damping force [N]")
-        axes[1].plot(s["t"], s["f_valve"], "C1", lw=1)
+        axes[1].plot(s["t"], s["f_valve"], "C1", lw=1, label=f"{name} valve core")
         axes[1].set(ylabel="valve-core force [N]")
         axes[2].plot(s["t"], s["gap"] * 1e6, "C2", lw=1, label="GAP")
         axes[2].plot(s["t"], s["gap_ref"] * 1e6, "C3", lw=0.8, alpha=0.7, label="GAP_ref")
