@@ -51,28 +51,31 @@ class ConfigError(ValueError):
     """A configuration that cannot be used; the message names the key."""
 
 
-def _where(mark: yaml.Mark | None) -> str:
-    return f" ({mark.name}:{mark.line + 1})" if mark is not None else ""
+Where = tuple[str, int]   # (file name, line number)
 
 
-def _compose(text: str, name: str) -> tuple[Any, dict[str, yaml.Mark]]:
+def _where(mark: Where | None) -> str:
+    return f" ({mark[0]}:{mark[1]})" if mark is not None else ""
+
+
+def _compose(text: str, name: str) -> tuple[Any, dict[str, Where]]:
     """Parse YAML keeping the line of every dotted key, for error messages."""
     try:
         node = yaml.compose(text, Loader=_Loader)
     except yaml.YAMLError as exc:
         raise ConfigError(f"{name}: not valid YAML: {exc}") from None
-    marks: dict[str, yaml.Mark] = {}
+    marks: dict[str, Where] = {}
 
     def walk(n: yaml.Node, path: str) -> None:
         if isinstance(n, yaml.MappingNode):
             for k, v in n.value:
                 p = f"{path}.{k.value}" if path else str(k.value)
-                marks[p] = k.start_mark
+                marks[p] = (name, k.start_mark.line + 1)
                 walk(v, p)
         elif isinstance(n, yaml.SequenceNode):
             for i, v in enumerate(n.value):
                 p = f"{path}.{i}"
-                marks[p] = v.start_mark
+                marks[p] = (name, v.start_mark.line + 1)
                 walk(v, p)
 
     if node is not None:
@@ -91,7 +94,7 @@ def _pattern(path: str) -> str:
     return ".".join("*" if part.isdigit() else part for part in path.split("."))
 
 
-def _merge(base: Any, over: Any, schema: Any, path: str, marks: dict[str, yaml.Mark]) -> Any:
+def _merge(base: Any, over: Any, schema: Any, path: str, marks: dict[str, Where]) -> Any:
     """Merge ``over`` into ``base`` after checking it against ``schema`` (a default value)."""
     where = _where(marks.get(path))
     if isinstance(schema, dict):
@@ -140,7 +143,7 @@ def _scalar(value: Any, schema: Any, path: str, where: str) -> Any:
     return value
 
 
-def _check_values(cfg: Config, marks: dict[str, yaml.Mark]) -> None:
+def _check_values(cfg: Config, marks: dict[str, Where]) -> None:
     def walk(node: Any, path: str) -> None:
         if isinstance(node, dict):
             for k, v in node.items():
@@ -227,7 +230,7 @@ def load(path: str | Path | None = None, sets: list[str] | None = None) -> Confi
     """Resolve the configuration: defaults, then ``path`` (any subset of keys), then ``sets``."""
     schema = defaults()
     cfg = copy.deepcopy(schema)
-    marks: dict[str, yaml.Mark] = {}
+    marks: dict[str, Where] = {}
     if path is not None:
         p = Path(path)
         try:

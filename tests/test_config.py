@@ -70,8 +70,6 @@ def test_file_errors_give_the_line(tmp_path) -> None:
         load(f)
 
 
-@pytest.mark.xfail(strict=True, reason="hil/config.py _compose: yaml.compose(text) marks carry "
-                   "'<unicode string>' instead of the file name")
 def test_file_errors_give_the_file_name(tmp_path) -> None:
     f = tmp_path / "bad.yaml"
     f.write_text("vehicle:\n  ms: 300.0\n  wheel_mass: 25.0\n")
