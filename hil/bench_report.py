@@ -15,7 +15,14 @@ def _pct(d: dict | None, unit: str = "µs", digits: int = 0) -> str:
 
 def _late_pct(m: dict) -> str:
     frac = m.get("late_fraction")
-    return f"  ({100 * frac:.1f} % of ticks late)" if frac is not None else ""
+    if frac is None:
+        return ""
+    st = m.get("tick_stalls") or {}
+    if st.get("stalls") is None:
+        return f"  ({100 * frac:.1f} % of ticks late)"
+    return (f"  ({100 * frac:.1f} % of ticks late: {st['late_after_stall']} catching up after "
+            f"{st['stalls']} stalls, max {st['stall_ms_max']:.0f} ms / total {st['stall_ms_total']:.0f} ms; "
+            f"{st['late_other']} other)")
 
 
 def _cycle_lines(m: dict) -> list[str]:

@@ -31,7 +31,7 @@ import numpy as np
 
 from hil import __version__
 from hil.bus.codec import Codec, Receiver
-from hil.timing import Series, TimingStats
+from hil.timing import LATE_FRACTION, Series, TimingStats
 
 # Heartbeat STATE values, as in the DBC.
 INIT, READY, RUNNING, STOPPED, FAULT = range(5)
@@ -173,18 +173,26 @@ class Runtime:
                 waiting_since = None
                 self._tick(now, deadline)
                 next_tick = max(next_tick + period, now) if lockstep else next_tick + period
+                if not self.tick_gated and time.perf_counter() >= next_tick:
+                    # Behind (catching up, or a tick longer than the period): take the frames
+                    # that came meanwhile before the next tick, as an RX interrupt would, so a
+                    # late node still answers — late, and measured as such — instead of never.
+                    self._receive(0.0)
                 continue
             self._receive(min(next_tick, next_hb) - now)
         self.heartbeat()
 
     def _tick(self, now: float, deadline: float) -> None:
+        # Timing counts the ticks of the run (RUNNING), not the idle ones before the start.
+        running = self.node.state == RUNNING
         lateness = now - deadline
-        if lateness > 0.5 * self.node.period:
+        if running and lateness > LATE_FRACTION * self.node.period:
             self.node.late_ticks += 1
         start = time.perf_counter()
         self.node.on_tick(now)
         if self.slow_tick:
             while time.perf_counter() - start < self.slow_tick:
                 pass
-        self.timing.record_tick(lateness, time.perf_counter() - start)
+        if running:
+            self.timing.record_tick(lateness, time.perf_counter() - start)
         self.receiver.check_timeouts(time.perf_counter())

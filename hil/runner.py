@@ -270,6 +270,8 @@ class BenchRun:
             "ticks_recorded": rec["ticks_recorded"],
             "late_ticks": timing.get("late_ticks"),
             "late_fraction": timing.get("late_fraction"),
+            "tick_stalls": {k: timing.get(k) for k in ("stalls", "stall_ms_total", "stall_ms_max",
+                                                       "late_after_stall", "late_other")},
             "tick_lateness_us": timing.get("lateness_us"),
             "tick_processing_us": timing.get("processing_us"),
             "stale_status": plant.get("stale_status"),

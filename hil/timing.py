@@ -12,6 +12,28 @@ import time
 import numpy as np
 
 LATE_FRACTION = 0.5  # a tick starting more than this many periods after its deadline is late
+STALL = 5e-3         # a tick starting this much later than the previous one's lateness: a stall
+
+
+def stall_accounting(lateness: np.ndarray, period: float, stall: float = STALL) -> dict:
+    """Which late ticks are the catch-up after a stall of the machine, which are not.
+
+    A stall is a tick whose lateness exceeds the previous tick's by more than ``stall`` (the
+    process did not run for that long: a VM pause, CPU contention). Its recovery is that tick and
+    the following ones until a tick is on time again (the back-to-back catch-up). ``late_other``
+    are the late ticks outside every recovery: a node too slow for its period shows there.
+    """
+    late = lateness > LATE_FRACTION * period
+    jumps = np.diff(lateness, prepend=0.0)
+    starts = np.flatnonzero(jumps > stall)
+    in_recovery = np.zeros(lateness.size, dtype=bool)
+    for i in starts:
+        on_time = np.flatnonzero(~late[i:])
+        in_recovery[i: i + (on_time[0] if on_time.size else lateness.size - i)] = True
+    after = int(np.count_nonzero(late & in_recovery))
+    return {"stalls": int(starts.size), "stall_ms_total": float(jumps[starts].sum() * 1e3),
+            "stall_ms_max": float(jumps[starts].max() * 1e3) if starts.size else 0.0,
+            "late_after_stall": after, "late_other": int(np.count_nonzero(late)) - after}
 
 
 def percentiles(samples: np.ndarray, scale: float = 1e6) -> dict[str, float | int]:
@@ -59,6 +81,7 @@ class TimingStats:
         return {"ticks": int(late.size),
                 "late_ticks": n_late,
                 "late_fraction": n_late / late.size if late.size else None,
+                **stall_accounting(late, self.period),
                 "lateness_us": percentiles(np.maximum(late, 0.0)),
                 "processing_us": percentiles(self.processing.values)}
 

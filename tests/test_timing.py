@@ -111,3 +111,24 @@ def test_gc_watch_counts_and_times_collections():
     assert s["pause_us"]["max"] > 0
     gc.collect()
     assert w.summary()["collections"] == 2      # removed: no longer counting
+
+
+def test_stall_accounting_separates_catch_up_from_slowness():
+    from hil.timing import stall_accounting
+
+    p = 1e-3
+    # 10 ticks on time, a 10 ms stall, catch-up gaining 0.5 ms a tick (late until back under 0.5 ms),
+    # then on time, then 3 ticks late by 0.8 ms with no stall (a slow tick).
+    catch_up = 10e-3 - 0.5e-3 * np.arange(19)            # 10, 9.5, ... 1 ms: all late
+    lateness = np.concatenate([np.full(10, 1e-4), catch_up, np.full(5, 1e-4), [0.6e-3, 0.8e-3, 0.8e-3],
+                               np.full(5, 1e-4)])
+    s = stall_accounting(lateness, p)
+    assert s["stalls"] == 1
+    assert s["stall_ms_max"] == pytest.approx(9.9)
+    assert s["late_after_stall"] == 19
+    assert s["late_other"] == 3
+    t = TimingStats(p)
+    for x in lateness:
+        t.record_tick(x, 0.0)
+    summary = t.summary()
+    assert summary["late_ticks"] == 22 and summary["late_after_stall"] == 19
