@@ -33,7 +33,7 @@ import numpy as np
 from numba import njit
 
 from hil.models import damper, fuzzy
-from hil.models.fuzzy import TSModel, ts_eval_arrays
+from hil.models.fuzzy import TSModel, ts_eval_arrays, ts_eval_pair
 
 FIT_FILE = "damper_fit.json"
 _FIT_GRID = 16          # samples per input for fitting
@@ -213,8 +213,6 @@ def direct_bellows_force(packed: tuple, gap: float, vx: float) -> float:
 def direct_valve_force(packed: tuple, gap: float, vx: float) -> float:
     """Valve-core force F_valve [N], positive closing, from ``DirectModel.packed``."""
     x1, x2 = _clip_inputs(packed[0], gap, vx)
-    odd = ts_eval_arrays(packed[7], packed[8], packed[9], packed[10], packed[11], packed[12],
-                         x1, x2, 0)
-    even = ts_eval_arrays(packed[7], packed[8], packed[9], packed[10], packed[11], packed[12],
-                          x1, x2, 1)
+    odd, even = ts_eval_pair(packed[7], packed[8], packed[9], packed[10], packed[11], packed[12],
+                             x1, x2, 0, 1)
     return vx * math.exp(odd) + vx * vx * math.exp(even)

@@ -137,9 +137,11 @@ def fit(x1: np.ndarray, x2: np.ndarray, y: np.ndarray, n_mfs: tuple[int, int] = 
 
 
 @njit(cache=True)
-def ts_eval_arrays(ranges: np.ndarray, c1: np.ndarray, s1: np.ndarray, c2: np.ndarray,
-                   s2: np.ndarray, theta: np.ndarray, x1: float, x2: float, k: int) -> float:
-    """Output ``k`` of a packed TS model at one point (per-step kernel)."""
+def ts_eval_pair(ranges: np.ndarray, c1: np.ndarray, s1: np.ndarray, c2: np.ndarray,
+                 s2: np.ndarray, theta: np.ndarray, x1: float, x2: float, k0: int,
+                 k1: int) -> tuple[float, float]:
+    """Outputs ``k0`` and ``k1`` of a packed TS model at one point, sharing the premises
+    (per-step kernel: the memberships are computed once for both)."""
     u1 = (x1 - ranges[0]) / (ranges[1] - ranges[0])
     u2 = (x2 - ranges[2]) / (ranges[3] - ranges[2])
     n1 = c1.shape[0]
@@ -148,18 +150,29 @@ def ts_eval_arrays(ranges: np.ndarray, c1: np.ndarray, s1: np.ndarray, c2: np.nd
     for j in range(n2):
         d = (u2 - c2[j]) / s2[j]
         m2[j] = math.exp(-0.5 * d * d)
-    base = k * n1 * n2 * 3
-    num = 0.0
+    base0 = k0 * n1 * n2 * 3
+    base1 = k1 * n1 * n2 * 3
+    num0 = 0.0
+    num1 = 0.0
     den = 0.0
     for i in range(n1):
         d = (u1 - c1[i]) / s1[i]
         m1 = math.exp(-0.5 * d * d)
         for j in range(n2):
             w = m1 * m2[j]
-            r = base + (i * n2 + j) * 3
-            num += w * (theta[r] + theta[r + 1] * u1 + theta[r + 2] * u2)
+            r0 = base0 + (i * n2 + j) * 3
+            r1 = base1 + (i * n2 + j) * 3
+            num0 += w * (theta[r0] + theta[r0 + 1] * u1 + theta[r0 + 2] * u2)
+            num1 += w * (theta[r1] + theta[r1 + 1] * u1 + theta[r1 + 2] * u2)
             den += w
-    return num / den
+    return num0 / den, num1 / den
+
+
+@njit(cache=True)
+def ts_eval_arrays(ranges: np.ndarray, c1: np.ndarray, s1: np.ndarray, c2: np.ndarray,
+                   s2: np.ndarray, theta: np.ndarray, x1: float, x2: float, k: int) -> float:
+    """Output ``k`` of a packed TS model at one point (per-step kernel)."""
+    return ts_eval_pair(ranges, c1, s1, c2, s2, theta, x1, x2, k, k)[0]
 
 
 @njit(cache=True)
