@@ -173,10 +173,12 @@ class Runtime:
                 waiting_since = None
                 self._tick(now, deadline)
                 next_tick = max(next_tick + period, now) if lockstep else next_tick + period
-                if not self.tick_gated and time.perf_counter() >= next_tick:
+                if time.perf_counter() >= next_tick:
                     # Behind (catching up, or a tick longer than the period): take the frames
                     # that came meanwhile before the next tick, as an RX interrupt would, so a
-                    # late node still answers — late, and measured as such — instead of never.
+                    # late node still hears BENCH_CONTROL and answers — late, and measured as
+                    # such — instead of never. (Lockstep is unchanged: the plant's gate decides
+                    # which answers a tick uses, not when other frames were read.)
                     self._receive(0.0)
                 continue
             self._receive(min(next_tick, next_hb) - now)

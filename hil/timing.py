@@ -12,6 +12,7 @@ import time
 import numpy as np
 
 LATE_FRACTION = 0.5  # a tick starting more than this many periods after its deadline is late
+CATCH_UP = 4.0      # a stall's catch-up lasts at most this many times the stall
 STALL = 5e-3         # a tick starting this much later than the previous one's lateness: a stall
 
 
@@ -20,16 +21,23 @@ def stall_accounting(lateness: np.ndarray, period: float, stall: float = STALL) 
 
     A stall is a tick whose lateness exceeds the previous tick's by more than ``stall`` (the
     process did not run for that long: a VM pause, CPU contention). Its recovery is that tick and
-    the following ones until a tick is on time again (the back-to-back catch-up). ``late_other``
+    the following ones until the lag it added is gone (the back-to-back catch-up), at most
+    ``CATCH_UP`` times the stall in ticks. ``late_other``
     are the late ticks outside every recovery: a node too slow for its period shows there.
     """
     late = lateness > LATE_FRACTION * period
-    jumps = np.diff(lateness, prepend=0.0)
+    # The first tick has no predecessor: a lag it starts with is not a stall of the run.
+    jumps = np.diff(lateness, prepend=lateness[:1]) if lateness.size else lateness
     starts = np.flatnonzero(jumps > stall)
     in_recovery = np.zeros(lateness.size, dtype=bool)
     for i in starts:
-        on_time = np.flatnonzero(~late[i:])
-        in_recovery[i: i + (on_time[0] if on_time.size else lateness.size - i)] = True
+        # Until the lag the stall added is gone (back within half a period of the lateness before
+        # it), at most CATCH_UP x the stall in ticks: a node that never catches up is slow.
+        before = lateness[i - 1] if i > 0 else 0.0
+        cap = int(np.ceil(CATCH_UP * jumps[i] / period))
+        window = lateness[i: i + cap]
+        back = np.flatnonzero((window - before <= LATE_FRACTION * period) | ~late[i: i + cap])
+        in_recovery[i: i + (back[0] if back.size else window.size)] = True
     after = int(np.count_nonzero(late & in_recovery))
     return {"stalls": int(starts.size), "stall_ms_total": float(jumps[starts].sum() * 1e3),
             "stall_ms_max": float(jumps[starts].max() * 1e3) if starts.size else 0.0,
