@@ -46,11 +46,12 @@ def hub():
     proc = subprocess.Popen([*HIL, "bus", "serve", "--json"], stdout=subprocess.PIPE,
                             stderr=subprocess.DEVNULL, text=True)
     try:
+        ready, _, _ = select.select([proc.stdout], [], [], 30)
+        assert ready, "hil bus serve printed no URL within 30 s"
         text = ""
-        while True:
-            ready, _, _ = select.select([proc.stdout], [], [], 30)
-            line = proc.stdout.readline() if ready else ""
-            assert line, f"hil bus serve printed no URL: {text!r}"
+        while True:   # the document is flushed whole: blocking reads are safe from here
+            line = proc.stdout.readline()
+            assert line, f"hil bus serve ended its output early: {text!r}"
             text += line
             try:
                 doc = json.loads(text)
