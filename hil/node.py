@@ -35,7 +35,6 @@ from hil.timing import LATE_FRACTION, Series, TimingStats
 
 # Heartbeat STATE values, as in the DBC.
 INIT, READY, RUNNING, STOPPED, FAULT = range(5)
-HEARTBEAT_PERIOD = 0.1
 
 Send = Callable[[str, dict[str, Any]], None]
 
@@ -151,6 +150,7 @@ class Runtime:
         node, period = self.node, self.node.period
         t0 = time.perf_counter()
         next_tick, next_hb = t0 + period, t0
+        hb_period = self.codec.cycle_time(self._hb_name)
         waiting_since: float | None = None
         while self._running and not node.finished():
             now = time.perf_counter()
@@ -158,7 +158,7 @@ class Runtime:
                 break
             if now >= next_hb:
                 self.heartbeat()
-                next_hb += HEARTBEAT_PERIOD * (1 + int((now - next_hb) / HEARTBEAT_PERIOD))
+                next_hb += hb_period * (1 + int((now - next_hb) / hb_period))
             lockstep = self.tick_gated and self.clock == "lockstep" and node.state == RUNNING
             if lockstep or now >= next_tick:
                 deadline = now if lockstep else next_tick

@@ -209,7 +209,9 @@ class BenchRun:
         return self._metrics(wall)
 
     def _monitor(self) -> str:
-        t0 = last_ctrl = last_progress = time.monotonic()
+        t0 = last_progress = time.monotonic()
+        ctrl_period = self.codec.cycle_time("BENCH_CONTROL")
+        next_ctrl = t0 + ctrl_period
         frames0 = 0
         limit = 5.0 * self.duration + 30.0
         while True:
@@ -232,10 +234,10 @@ class BenchRun:
                 return f"fault reported by {', '.join(faults)}"
             if now - t0 > limit:
                 return f"timeout: the plant did not finish within {limit:.0f} s"
-            if now - last_ctrl >= 0.1:
-                self._control(START)   # cyclic; ignored by nodes already running
+            if now >= next_ctrl:   # cyclic, on absolute deadlines; ignored by running nodes
+                self._control(START)
                 self.writer.file.flush()
-                last_ctrl = now
+                next_ctrl += ctrl_period * (1 + int((now - next_ctrl) / ctrl_period))
             if self.opts.progress and now - last_progress >= 0.5:
                 fps = (self.frames - frames0) / (now - last_progress)
                 frames0, last_progress = self.frames, now

@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from hil.bus.codec import load_database
 from hil.config import Config
 from hil.models.damper import DamperParams
 from hil.models.direct import load_direct_model
@@ -28,8 +29,6 @@ from hil.models.road import from_config as road_from_config
 from hil.models.vehicle import QuarterCar, car_accel, car_tick
 from hil.node import READY, RUNNING, STOPPED, Node
 from hil.simulate import sensor_noise
-
-ROAD_EVERY = 10  # PLANT_ROAD every 10 ticks (its DBC cycle time at the 1 ms tick)
 
 
 def case_names(cfg: Config) -> list[str]:
@@ -49,6 +48,8 @@ class PlantNode(Node):
         self.h = bench["tick"] / self.n_sub
         self.n_ticks = int(round((duration or cfg["simulation"]["duration"]) / bench["tick"]))
         self.answer_ticks = bench["answer_ticks"]
+        road_cycle = load_database().get_message_by_name("PLANT_ROAD").cycle_time / 1000.0
+        self.road_every = max(1, round(road_cycle / bench["tick"]))
         self.car = QuarterCar.from_config(cfg).packed()
         self.road_model = road_from_config(cfg)
         self.road = self.road_model.half_steps(self.h, self.n_ticks * self.n_sub)
@@ -131,7 +132,7 @@ class PlantNode(Node):
             "TICK": k, "YS": x[0], "YR": x[1], "DYS": x[2], "DYR": x[3], "VX": x[2] - x[3],
             "DEFLECTION": x[0] - x[1] + noise[0], "ACC_BODY": self.acc[0] + noise[1],
             "ACC_WHEEL": self.acc[1] + noise[2]})
-        if k % ROAD_EVERY == 0:
+        if k % self.road_every == 0:
             self.send("PLANT_ROAD", {"TICK": k, "ROAD_HEIGHT": yw, "ROAD_VELOCITY": dyw,
                                      "DISTANCE": k * self.period * self.road_model.speed})
         self.tick += 1
