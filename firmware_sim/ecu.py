@@ -94,10 +94,7 @@ class EcuNode(Node):
             self.cmd_tick[slot], self.cmd_gap[slot] = tick, values["GAP_REF"]
             self.latest_cmd = max(self.latest_cmd, tick)
         elif name == "BENCH_CONTROL":
-            if values["COMMAND"] == 1:
-                self.state = RUNNING
-            elif values["COMMAND"] == 2:
-                self.state = STOPPED
+            self.bench_control(values)
 
     def _command_for(self, plant_tick: int) -> float:
         want = plant_tick - self.answer_ticks

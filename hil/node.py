@@ -35,6 +35,8 @@ from hil.timing import LATE_FRACTION, Series, TimingStats
 
 # Heartbeat STATE values, as in the DBC.
 INIT, READY, RUNNING, STOPPED, FAULT = range(5)
+# BENCH_CONTROL.COMMAND values, as in the DBC.
+CMD_START, CMD_STOP = 1, 2
 
 Send = Callable[[str, dict[str, Any]], None]
 
@@ -60,6 +62,17 @@ class Node:
     def ready(self) -> bool:
         """Lockstep gate: True when the inputs the next tick needs have arrived."""
         return True
+
+    def reset(self, scenario: int) -> None:
+        """Prepare scenario ``scenario`` (BENCH_CONTROL.SCENARIO) before running it."""
+
+    def bench_control(self, values: dict[str, Any]) -> None:
+        """BENCH_CONTROL, the same for every node: start from READY, stop from anywhere."""
+        if values["COMMAND"] == CMD_START and self.state == READY:
+            self.reset(int(values["SCENARIO"]))
+            self.state = RUNNING
+        elif values["COMMAND"] == CMD_STOP:
+            self.state = STOPPED
 
     def finished(self) -> bool:
         """True when the node has nothing more to do and its runtime may stop."""

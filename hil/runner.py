@@ -25,6 +25,7 @@ from hil.bus.hub import EmbeddedHub
 from hil.config import Config, dump
 from hil.node import FAULT, READY, STOPPED
 from hil.nodes.plant import case_names
+from hil.process import terminate
 from hil.record import Recorder
 
 HEARTBEATS = {"plant": "HEARTBEAT_PLANT", "controller": "HEARTBEAT_CONTROLLER", "ecu": "HEARTBEAT_ECU"}
@@ -104,13 +105,9 @@ class BenchRun:
         for c in self.children:
             if c.proc.poll() is None:
                 os.kill(c.proc.pid, signal.SIGTERM)
-        deadline = time.monotonic() + grace
+        deadline = time.monotonic() + grace   # all were told at once: one grace for all
         for c in self.children:
-            try:
-                c.proc.wait(max(0.0, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                os.kill(c.proc.pid, signal.SIGKILL)
-                c.proc.wait()
+            terminate(c.proc, max(0.0, deadline - time.monotonic()))
 
     def _dead_child(self) -> Child | None:
         for c in self.children:

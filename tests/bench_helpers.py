@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import json
-import os
 import select
-import signal
 import subprocess
 import sys
 from contextlib import contextmanager
 from pathlib import Path
+
+from hil.process import terminate
 
 HIL = [sys.executable, "-m", "hil"]
 
@@ -31,13 +31,7 @@ def hil_json(*args: str, timeout: float = 240.0) -> tuple[int, dict | None, str]
 
 def end(proc: subprocess.Popen, grace: float = 5.0) -> None:
     """End a process started by a test: SIGTERM by pid, then SIGKILL."""
-    if proc.poll() is None:
-        os.kill(proc.pid, signal.SIGTERM)
-        try:
-            proc.wait(grace)
-        except subprocess.TimeoutExpired:
-            os.kill(proc.pid, signal.SIGKILL)
-            proc.wait()
+    terminate(proc, grace)
 
 
 @contextmanager

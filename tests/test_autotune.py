@@ -30,16 +30,6 @@ from hil.config import load
 DTS = (6.57e-5, 6.25e-5)
 
 
-@pytest.fixture(scope="module")
-def cfg():
-    return load()
-
-
-@pytest.fixture(scope="module")
-def valve(cfg):
-    return ValveParams.from_config(cfg)
-
-
 @pytest.mark.parametrize("dt", DTS)
 def test_relay_identification(valve, dt):
     v = dataclasses.replace(valve, dt=dt)

@@ -15,24 +15,12 @@ from firmware_sim.valve_loop import (
     INTEGRATOR,
     RATE,
     PidGains,
-    ValveParams,
     initial_state,
     pack_valve_loop,
     valve_pid_step,
 )
-from hil.config import load
 
 DTS = (6.57e-5, 6.25e-5)        # single-process simulation, ECU (1 ms tick / 16)
-
-
-@pytest.fixture(scope="module")
-def cfg():
-    return load()
-
-
-@pytest.fixture(scope="module")
-def valve(cfg):
-    return ValveParams.from_config(cfg)
 
 
 @pytest.fixture(scope="module")

@@ -35,6 +35,8 @@ from can_remote.protocol import (
 from can_remote.server import ClientRequestHandler, RemoteServer
 from can_remote.websocket import WebSocket, WebsocketClosed, get_accept_key
 
+from hil.process import terminate
+
 LOOPBACK = "127.0.0.1"
 CHANNEL = "hil"
 PROTOCOLS = ("can.binary+json.v1", "can.json.v1")
@@ -221,13 +223,7 @@ class EmbeddedHub:
         if proc is None:
             return
         try:
-            if proc.poll() is None:
-                os.kill(proc.pid, signal.SIGTERM)
-                try:
-                    proc.wait(timeout)
-                except subprocess.TimeoutExpired:
-                    os.kill(proc.pid, signal.SIGKILL)
-                    proc.wait()
+            terminate(proc, timeout)
         finally:
             proc.stdout.close()
 

@@ -16,7 +16,7 @@ from hil.config import Config
 from hil.lqr import kalman_from_config, lqr_from_config
 from hil.models.damper import DamperParams, pack_inverse
 from hil.models.direct import direct_bellows_force, load_direct_model
-from hil.node import READY, RUNNING, STOPPED, Node
+from hil.node import READY, RUNNING, Node
 from hil.nodes.plant import case_names
 from hil.supervisor import MODE_HOLD, SupervisorParams, kalman_step, supervisor_step
 
@@ -77,11 +77,7 @@ class ControllerNode(Node):
             self.status_tick[tick % STATUS_RING] = tick
             self.gap = values["GAP"]
         elif name == "BENCH_CONTROL":
-            if values["COMMAND"] == 1 and self.state == READY:
-                self.reset(int(values["SCENARIO"]))
-                self.state = RUNNING
-            elif values["COMMAND"] == 2:
-                self.state = STOPPED
+            self.bench_control(values)
         elif name == "PLANT_STATE" and self.state == RUNNING:
             tick = int(values["TICK"])
             if self.active and tick % self.every == 0:

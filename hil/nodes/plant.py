@@ -93,11 +93,7 @@ class PlantNode(Node):
         elif name == "GAP_CMD":
             self.command_tick = max(self.command_tick, int(values["TICK"]))
         elif name == "BENCH_CONTROL":
-            if values["COMMAND"] == 1 and self.state == READY:
-                self.reset(int(values["SCENARIO"]))
-                self.state = RUNNING
-            elif values["COMMAND"] == 2:
-                self.state = STOPPED
+            self.bench_control(values)
 
     def ready(self) -> bool:
         return min(self.status_tick, self.command_tick) >= self.tick - self.answer_ticks
