@@ -58,6 +58,7 @@ supervisor:                  # STEPS 2-3
     acc_body_noise: 0.05     # [m/s^2]
     acc_wheel_noise: 0.5     # [m/s^2]
     road_velocity_psd: 1.0e-2 # process noise intensity of the road velocity [m^2/s]
+    road_correlation_time: 0.5 # the estimator's road returns to its mean with this time [s] (chosen)
     seed: 1
 
 cases:                       # Table 2

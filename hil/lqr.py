@@ -76,7 +76,10 @@ def lqr_from_config(cfg: Config) -> LqrDesign:
 class KalmanDesign:
     """Current-estimate Kalman filter on xa = [yS, yR, dyS, dyR, yW] at period ``period``.
 
-    The road height is a random walk driven by dyW (white, intensity ``road_velocity_psd``); the
+    The road height is a first-order Gauss-Markov process, dyW = -yW / tau + w (w white, of
+    intensity ``road_velocity_psd``): the road returns to its mean. A random walk (tau -> inf)
+    would leave a common shift of yS, yR and yW unobservable from these relative sensors, and
+    the LQR gain on yR (12 258 N/m for the text Q) would act on an estimate that drifts. The
     damper force F is a known input (from the reported GAP and the measured Vx); the sensors
     y = [yS - yR, ddyS, ddyR] have white noise of the configured standard deviations.
     """
@@ -91,11 +94,12 @@ class KalmanDesign:
 
 
 def design_kalman(car: QuarterCar, period: float, noise_std: np.ndarray,
-                  road_velocity_psd: float) -> KalmanDesign:
+                  road_velocity_psd: float, road_correlation_time: float) -> KalmanDesign:
     ms, mr, kp, cp = car.ms, car.mr, car.kp, car.cp
     aa = np.zeros((5, 5))
     aa[:4, :4] = car.a(0.0)
     aa[3, 4] = kp / mr
+    aa[4, 4] = -1.0 / road_correlation_time
     ba = np.array([0.0, 0.0, -1.0 / ms, 1.0 / mr, 0.0])
     g = np.array([[0.0], [0.0], [0.0], [cp / mr], [1.0]])
     c = np.vstack([[1.0, -1.0, 0.0, 0.0, 0.0], aa[2], aa[3]])
@@ -113,4 +117,5 @@ def design_kalman(car: QuarterCar, period: float, noise_std: np.ndarray,
 def kalman_from_config(cfg: Config, period: float) -> KalmanDesign:
     k = cfg["supervisor"]["kalman"]
     std = np.array([k["deflection_noise"], k["acc_body_noise"], k["acc_wheel_noise"]])
-    return design_kalman(QuarterCar.from_config(cfg), period, std, k["road_velocity_psd"])
+    return design_kalman(QuarterCar.from_config(cfg), period, std, k["road_velocity_psd"],
+                         k["road_correlation_time"])
