@@ -136,7 +136,7 @@ def fit(x1: np.ndarray, x2: np.ndarray, y: np.ndarray, n_mfs: tuple[int, int] = 
     return TSModel(rng, c1, s1, c2, s2, theta.reshape(y2.shape[1], n1 * n2, 3))
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=True)
 def ts_eval_pair(ranges: np.ndarray, c1: np.ndarray, s1: np.ndarray, c2: np.ndarray,
                  s2: np.ndarray, theta: np.ndarray, x1: float, x2: float, k0: int,
                  k1: int) -> tuple[float, float]:
