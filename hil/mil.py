@@ -18,6 +18,7 @@ from hil.node import Node
 from hil.nodes.controller import ControllerNode
 from hil.nodes.plant import PlantNode, case_names
 from hil.record import Recorder
+from hil.simulate import CaseResult
 
 CLOCK_LOCKSTEP = 1
 
@@ -89,3 +90,9 @@ def run_bench_sim(cfg: Config, case: str, duration: float | None = None) -> Reco
         plant.on_tick(bus.now)
         bus.pump()
     return recorder
+
+
+def run_bench_case(cfg: Config, case: str) -> CaseResult:
+    """One case of the single-process bench, shaped like the paper-step simulation's result."""
+    recorder = run_bench_sim(cfg, case)
+    return CaseResult(case, recorder.signals(), recorder.metrics())

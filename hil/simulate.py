@@ -10,6 +10,7 @@ The bench-shaped simulation (rates, one-tick delays, DBC quantization) is :mod:`
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -178,10 +179,14 @@ def case_metrics(sig: dict[str, np.ndarray], dt: float) -> dict:
     }
 
 
-def run_all(cfg: Config, names: list[str] | None = None) -> dict[str, CaseResult]:
-    """All cases (passive first), with reductions against the passive body RMS."""
+def run_all(cfg: Config, names: list[str] | None = None,
+            run_one: Callable[[Config, str], CaseResult] = run_case) -> dict[str, CaseResult]:
+    """All cases (passive first), with reductions against the passive body RMS.
+
+    ``run_one`` runs one case: :func:`run_case` (the paper's step) or
+    :func:`hil.mil.run_bench_case` (the bench in one process)."""
     names = names or list(cfg["cases"])
-    results = {name: run_case(cfg, name) for name in names}
+    results = {name: run_one(cfg, name) for name in names}
     for r in results.values():
         r.metrics["valve_active_per_obstacle_s"] = active_per_obstacle(cfg, r.signals)
     passive = next((r for r in results.values() if cfg["cases"][r.name]["mode"] == "passive"), None)

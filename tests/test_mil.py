@@ -30,3 +30,16 @@ def test_pipeline_delay_is_part_of_the_model():
     two = run_bench_sim(load(sets=["bench.answer_ticks=2"]), "active2", 1.0).metrics()["rms_body_m"]
     assert one != two
     assert two == pytest.approx(one, rel=0.2)
+
+
+def test_simulate_bench_prints_table2_of_the_bench(capsys):
+    from hil.cli import main
+
+    assert main(["simulate", "--bench", "--json", "--set", "simulation.duration=1.5"]) == 0
+    import json
+
+    doc = json.loads(capsys.readouterr().out)
+    assert set(doc) == {"passive", "active1", "active2"}
+    assert doc["passive"]["reduction_pct"] is None
+    assert doc["active2"]["ticks_recorded"] == 1500
+    assert doc["active1"]["reduction_pct"] > 0 and doc["active2"]["reduction_pct"] > 0

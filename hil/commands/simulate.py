@@ -16,6 +16,9 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument("--case", action="append", dest="cases", metavar="NAME",
                    help="case from the configuration (repeatable; default: all)")
     p.add_argument("--out", metavar="DIR", help="write signals (CSV), figures (PNG) and metrics")
+    p.add_argument("--bench", action="store_true",
+                   help="simulate the bench instead: supervisor and ECU at their rates, one-tick "
+                        "answers, DBC quantization (what `hil run --clock lockstep` must equal)")
     p.set_defaults(func=run)
 
 
@@ -24,16 +27,21 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
 
     from hil.cli import UsageError, print_json
     from hil.report import paper_figures, table2, write_csv
-    from hil.simulate import run_all
+    from hil.simulate import run_all, run_case
 
     names = args.cases or list(cfg["cases"])
     unknown = [n for n in names if n not in cfg["cases"]]
     if unknown:
         raise UsageError(f"unknown case {unknown[0]!r}; known: {', '.join(cfg['cases'])}")
     t0 = time.perf_counter()
-    print(f"simulating {', '.join(names)} for {cfg['simulation']['duration']} s at "
-          f"dt = {cfg['simulation']['dt']:g} s ...", file=sys.stderr)
-    results = run_all(cfg, names)
+    if args.bench:
+        from hil.mil import run_bench_case
+        mode, run_one = f"as the bench, tick {cfg['bench']['tick']:g} s", run_bench_case
+    else:
+        mode, run_one = f"dt = {cfg['simulation']['dt']:g} s", run_case
+    print(f"simulating {', '.join(names)} for {cfg['simulation']['duration']} s, {mode} ...",
+          file=sys.stderr)
+    results = run_all(cfg, names, run_one)
     print(f"done in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
     metrics = {n: r.metrics for n, r in results.items()}
     if args.out:
@@ -44,7 +52,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
             write_csv(out / f"{name}.csv", r.signals, every)
         (out / "config.yaml").write_text(dump(cfg))
         (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
-        figs = paper_figures(out, results, cfg["road"]["profile"])
+        figs = [] if args.bench else paper_figures(out, results, cfg["road"]["profile"])
         print(f"wrote {len(results)} CSV files and {len(figs)} figures to {out}", file=sys.stderr)
     if args.json:
         print_json(metrics)
