@@ -22,6 +22,7 @@ up as fast as the answers come.
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable
 from typing import Any, ClassVar
@@ -154,11 +155,12 @@ class Runtime:
                 self.node.on_frame(name, self.receiver.values(name), now)
             msg = self.bus.recv(timeout=0.0)
 
-    def run(self, max_seconds: float | None = None) -> None:
+    def run(self, max_seconds: float | None = None, parent: int | None = None) -> None:
         """The scheduler loop: frames as they come, the tick and the heartbeat at their deadlines.
 
         A gated node's tick is due at its deadline (real time) or at once (lockstep), and runs
-        when :meth:`Node.ready` or after the bounded wait (``answer_wait``), counted.
+        when :meth:`Node.ready` or after the bounded wait (``answer_wait``), counted. With
+        ``parent`` (a pid), the loop ends once that process is gone (checked every heartbeat).
         """
         node, period = self.node, self.node.period
         t0 = time.perf_counter()
@@ -170,6 +172,8 @@ class Runtime:
             if max_seconds is not None and now - t0 > max_seconds:
                 break
             if now >= next_hb:
+                if parent is not None and os.getppid() != parent:
+                    break
                 self.heartbeat()
                 next_hb += hb_period * (1 + int((now - next_hb) / hb_period))
             lockstep = self.tick_gated and self.clock == "lockstep" and node.state == RUNNING

@@ -93,11 +93,15 @@ class BenchRun:
     def _spawn(self, name: str, spec: str, cfg_path: Path) -> Child:
         log, report = self.out / f"{name}.log", self.out / f"{name}.json"
         cmd = [sys.executable, "-m", "hil", name, "--bus", spec, "--config", str(cfg_path),
-               "--clock", self.opts.clock, "--report", str(report), *self.opts.extra_node_args]
+               "--clock", self.opts.clock, "--report", str(report), "--parent", str(os.getpid()),
+               *self.opts.extra_node_args]
         if name == "plant":
             cmd += ["--duration", str(self.duration)]
         fh = open(log, "w")  # noqa: SIM115  (the child owns it until it exits)
-        proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+        # A session of its own: Ctrl-C reaches the runner only, which stops the nodes in order;
+        # should the runner die, each node notices (--parent) and ends.
+        proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                start_new_session=True)
         fh.close()
         return Child(name, proc, log, report)
 
@@ -183,8 +187,10 @@ class BenchRun:
         try:
             nodes = ["plant", "controller"] + (["ecu"] if self.opts.ecu == "emulated" else [])
             self.children = [self._spawn(n, spec, cfg_path) for n in nodes]
-            (self.out / "nodes.json").write_text(json.dumps(
-                {c.name: c.proc.pid for c in self.children}))
+            pids = {c.name: c.proc.pid for c in self.children}
+            if self.hub is not None:
+                pids["hub"] = self.hub.pid
+            (self.out / "nodes.json").write_text(json.dumps(pids))
             _say(f"hil run: {self.opts.case}, {self.opts.clock} clock, {self.duration:g} s on {spec}; "
                  f"waiting for {', '.join(HEARTBEATS)} heartbeats ...")
             self._wait_heartbeats(list(HEARTBEATS), self.opts.startup_timeout)

@@ -102,3 +102,54 @@ def test_missing_socketcan_is_a_clear_error(tmp_path):
         pytest.skip("SocketCAN is present here: the error path cannot be shown")
     assert code == 1 and m is None
     assert "no SocketCAN" in err and "ip link add dev vcan0 type vcan" in err
+
+
+def _start_run(tmp_path):
+    proc = subprocess.Popen([*HIL, "run", "--clock", "realtime", "--duration", "30", "--out",
+                             str(tmp_path), "--no-figures"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None:
+        log = tmp_path / "bus.asc"
+        if (tmp_path / "nodes.json").exists() and log.exists() and log.stat().st_size > 100_000:
+            return proc, json.loads((tmp_path / "nodes.json").read_text())
+        time.sleep(0.2)
+    end(proc)
+    raise AssertionError("the run did not get going")
+
+
+def _gone(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().split(")")[-1].split()[0] == "Z"   # a zombie has ended
+    except FileNotFoundError:
+        return True
+
+
+def test_ctrl_c_stops_every_process(tmp_path):
+    proc, pids = _start_run(tmp_path)
+    try:
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        end(proc)
+    assert proc.returncode == 1
+    assert "interrupted" in out
+    assert all(_gone(pid) for pid in pids.values()), pids
+
+
+def test_nodes_and_hub_end_when_the_runner_dies(tmp_path):
+    proc, pids = _start_run(tmp_path)
+    try:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(10)
+        deadline = time.monotonic() + 5
+        while time.monotonic() < deadline and not all(_gone(p) for p in pids.values()):
+            time.sleep(0.1)
+        left = {n: p for n, p in pids.items() if not _gone(p)}
+    finally:
+        end(proc)
+        for pid in pids.values():
+            if not _gone(pid):
+                os.kill(pid, signal.SIGKILL)
+    assert not left, f"still running after the runner died: {left}"

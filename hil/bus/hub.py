@@ -145,9 +145,10 @@ class HubServer(RemoteServer):
     node is not sent frames it does not read.
     """
 
-    def __init__(self, host: str = LOOPBACK, port: int = 0) -> None:
+    def __init__(self, host: str = LOOPBACK, port: int = 0, parent: int | None = None) -> None:
         super().__init__(host, port)
         self.RequestHandlerClass = _Handler
+        self.parent = parent
         self.peers: tuple[_Peer, ...] = ()
         self._lock = threading.Lock()
         # Held while one frame is written to every peer: all peers see all frames in one order,
@@ -167,6 +168,11 @@ class HubServer(RemoteServer):
         host, port = self.server_address[:2]
         return f"ws://{host}:{port}/"
 
+    def service_actions(self) -> None:
+        """Between polls: end with the process that started us, if it is gone."""
+        if self.parent is not None and os.getppid() != self.parent:
+            raise KeyboardInterrupt
+
     def handle_error(self, request: object, client_address: tuple) -> None:
         exc = sys.exc_info()[1]
         _say(f"hub: peer {client_address[0]}:{client_address[1]} dropped "
@@ -177,10 +183,11 @@ def _interrupt(signum: int, frame: FrameType | None) -> None:
     raise KeyboardInterrupt
 
 
-def serve(host: str, port: int, on_ready: Callable[[HubServer], None]) -> None:
-    """Bind (``OSError`` if the address is bad or taken), call ``on_ready``, serve until Ctrl-C or
-    SIGTERM, then close."""
-    server = HubServer(host, port)
+def serve(host: str, port: int, on_ready: Callable[[HubServer], None],
+          parent: int | None = None) -> None:
+    """Bind (``OSError`` if the address is bad or taken), call ``on_ready``, serve until Ctrl-C,
+    SIGTERM or the end of process ``parent``, then close."""
+    server = HubServer(host, port, parent)
     signal.signal(signal.SIGTERM, _interrupt)
     # One reader thread per peer shares one GIL: hand it over every 0.2 ms rather than every
     # 5 ms, so a frame waiting to be forwarded is not held up behind another peer's thread.
@@ -207,8 +214,10 @@ class EmbeddedHub:
         return self._proc.pid if self._proc else None
 
     def start(self) -> EmbeddedHub:
-        cmd = [sys.executable, "-m", "hil.bus.hub", "--host", self.host, "--port", str(self.port)]
-        self._proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
+        cmd = [sys.executable, "-m", "hil.bus.hub", "--host", self.host, "--port", str(self.port),
+               "--parent", str(os.getpid())]
+        # Its own session: a Ctrl-C meant for the bench reaches the bench, which ends the hub last.
+        self._proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, start_new_session=True)
         ready, _, _ = select.select([self._proc.stdout], [], [], START_TIMEOUT)
         line = self._proc.stdout.readline() if ready else ""
         if not line:
@@ -238,13 +247,14 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m hil.bus.hub", description=__doc__.splitlines()[0])
     parser.add_argument("--host", default=LOOPBACK)
     parser.add_argument("--port", type=int, default=0)
+    parser.add_argument("--parent", type=int, help="end when process PARENT is gone")
     args = parser.parse_args(argv)
 
     def ready(server: HubServer) -> None:
         print(json.dumps({"url": server.url, "pid": os.getpid()}), flush=True)
 
     try:
-        serve(args.host, args.port, ready)
+        serve(args.host, args.port, ready, args.parent)
     except OSError as exc:
         _say(f"hub: cannot listen on {args.host}:{args.port}: {exc.strerror or exc}")
         return 2

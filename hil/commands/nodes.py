@@ -55,6 +55,8 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
             p.add_argument("--duration", type=float, help="simulated seconds (default: simulation.duration)")
         p.add_argument("--report", metavar="FILE", help="write the node's statistics (JSON) at the end")
         p.add_argument("--max-seconds", type=float, help="wall-clock limit of this process")
+        p.add_argument("--parent", type=int, metavar="PID",
+                       help="end when process PID is gone (hil run passes its own)")
         add_timing_arguments(p)
         p.set_defaults(func=run, node=name)
 
@@ -231,7 +233,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
           f"{' cpu ' + ','.join(map(str, rt['cpus'])) if 'cpus' in rt else ''}, gc {args.gc})",
           file=sys.stderr)
     try:
-        runtime.run(args.max_seconds)
+        runtime.run(args.max_seconds, args.parent)
     except KeyboardInterrupt:
         pass
     finally:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
 from pathlib import Path
 
@@ -30,6 +31,10 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.set_defaults(func=run)
 
 
+def _interrupted(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
+
+
 def run(args: argparse.Namespace, cfg: Config) -> int:
     from hil.bench_report import bench_figures, bench_summary
     from hil.cli import UsageError, print_json
@@ -47,6 +52,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                       startup_timeout=args.startup_timeout,
                       extra_node_args=timing_node_args(args))
     bench = BenchRun(cfg, opts)
+    signal.signal(signal.SIGTERM, _interrupted)   # `kill PID` stops the bench as Ctrl-C does
     try:
         metrics = bench.execute()
     except (RunError, BusUnavailable) as exc:
