@@ -180,7 +180,12 @@ class BenchRun:
             self.hub = EmbeddedHub().start()
             spec = f"remote:{self.hub.url}"
         self.spec = spec
-        self.bus = open_bus(spec, self.cfg["bus"])
+        try:
+            self.bus = open_bus(spec, self.cfg["bus"])
+        except BaseException:
+            if self.hub is not None:
+                self.hub.stop()
+            raise
         self.writer = can.ASCWriter(str(self.out / "bus.asc"))
         self.frames, self._started = 0, False
         t_start = time.monotonic()

@@ -8,7 +8,7 @@ import signal
 import sys
 from pathlib import Path
 
-from hil.bus.connect import BusUnavailable, add_bus_arguments, bus_from_args
+from hil.bus.connect import BusUnavailable, add_bus_arguments, bus_from_args, parse_spec
 from hil.commands.nodes import add_timing_arguments, timing_node_args
 from hil.config import Config
 
@@ -45,6 +45,8 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         raise UsageError(f"unknown case {args.case!r}; known: {', '.join(cfg['cases'])}")
     try:
         spec, cfg["bus"] = bus_from_args(args, cfg["bus"])
+        if spec is not None:
+            parse_spec(spec)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     opts = RunOptions(case=args.case, clock=args.clock, duration=args.duration, bus=spec,
