@@ -153,3 +153,9 @@ def test_nodes_and_hub_end_when_the_runner_dies(tmp_path):
             if not _gone(pid):
                 os.kill(pid, signal.SIGKILL)
     assert not left, f"still running after the runner died: {left}"
+
+
+def test_bad_bus_spec_is_a_usage_error(tmp_path):
+    code, m, err = hil_json("run", "--bus", "foo:bar", "--out", str(tmp_path))
+    assert code == 2 and m is None
+    assert "unknown python-can interface 'foo'" in err
