@@ -337,14 +337,6 @@ def continuous_metrics(valve: ValveParams, gains: PidGains, filtered: bool = Tru
                              tuple(complex(p) for p in sorted(poles, key=lambda p: (p.real, p.imag))))
 
 
-def closed_loop_poles(valve: ValveParams, gains: PidGains) -> np.ndarray:
-    """Continuous closed-loop poles: MV s^3 + (CV + KD) s^2 + (KV + KP) s + KI (filter omitted)."""
-    return np.roots([valve.mv, valve.cv + gains.kd, valve.kv + gains.kp, gains.ki])
-
-
-def dominant_zeta(valve: ValveParams, gains: PidGains) -> float:
-    """Smallest damping ratio of the continuous (unfiltered) closed-loop complex poles."""
-    return _least_damping(closed_loop_poles(valve, gains))
 
 
 # ---------------------------------------------------------------- tuning

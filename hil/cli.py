@@ -16,7 +16,7 @@ from typing import Any
 from hil import __version__
 from hil.config import Config, ConfigError, load
 
-EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
+EXIT_USAGE = 2
 
 # Each module defines ``register(subparsers, common)`` and sets ``func(args, cfg) -> int``.
 COMMAND_MODULES = [

@@ -75,11 +75,3 @@ def cycle_times(frames: Iterable[can.Message], codec: Codec) -> dict[str, dict]:
 def cycle_times_from_log(path: str | Path, codec: Codec) -> dict[str, dict]:
     """:func:`cycle_times` of a bus log (``.asc``, ``.blf``, ... — anything ``can.LogReader`` reads)."""
     return cycle_times(can.LogReader(str(path)), codec)
-
-
-def worst(stats: dict[str, dict]) -> tuple[str, dict] | None:
-    """The cyclic message with the most violations (ties: the larger p99 jitter)."""
-    cyclic = [(n, s) for n, s in stats.items() if "violations" in s]
-    if not cyclic:
-        return None
-    return max(cyclic, key=lambda item: (item[1]["violations"]["total"], item[1]["jitter_ms"]["p99"]))

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from hil.bus.codec import Codec, load_database
-from hil.cycle import FAST, SLOW, cycle_stats, cycle_times, cycle_times_from_log, worst
+from hil.cycle import FAST, SLOW, cycle_stats, cycle_times, cycle_times_from_log
 from hil.timing import GcWatch, Series, TimingStats, percentiles
 
 
@@ -88,7 +88,6 @@ def test_cycle_times_by_message_and_from_a_log(tmp_path):
     assert set(stats) == {"PLANT_STATE", "HEARTBEAT_PLANT"}
     assert stats["PLANT_STATE"]["violations"]["total"] == 0
     assert stats["HEARTBEAT_PLANT"]["violations"]["slow"] == 1
-    assert worst(stats)[0] == "HEARTBEAT_PLANT"
     log = tmp_path / "bus.asc"
     with can.ASCWriter(str(log)) as w:
         for m in frames:

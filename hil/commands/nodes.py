@@ -182,6 +182,8 @@ def node_report(node, runtime, extra: dict | None = None) -> dict:
            "rx": {k: v for k, v in runtime.receiver.stats().items() if k != "per_message"},
            "timing": runtime.timing.summary(), "answer_timeouts": runtime.answer_timeouts,
            **(extra or {})}
+    if node.name == "ECU":
+        doc.update(stale_commands=node.stale_commands, control_periods=node.periods)
     if node.name == "PLANT":
         lat = frame_loop_latency(node, runtime)
         from_tick = node.loop_latency()

@@ -75,13 +75,6 @@ def _accel(car: np.ndarray, ys: float, yr: float, dys: float, dyr: float, f: flo
             (spring + f - car[3] * (yr - yw) - car[4] * (dyr - dyw)) / car[1])
 
 
-@njit(cache=True)
-def _derivative(car: np.ndarray, x: np.ndarray, f: float, yw: float, dyw: float,
-                out: np.ndarray) -> None:
-    out[0] = x[2]
-    out[1] = x[3]
-    out[2], out[3] = _accel(car, x[0], x[1], x[2], x[3], f, yw, dyw)
-
 
 @njit(cache=True)
 def _rk4_linear(car: np.ndarray, x: np.ndarray, dt: float, c: float, road: np.ndarray, i: int,
