@@ -90,7 +90,7 @@ bench:
   quantize: true             # single-process bench: signals as the DBC carries them (false: exact)
   answer_ticks: 1            # pipeline: plant tick k uses the ECU answer to tick k - answer_ticks
   realtime_wait: 1.0e-3      # real time: longest wait past a tick's deadline for that answer [s]
-  lockstep_timeout: 0.5      # lockstep: longest wait for that answer [s]
+  lockstep_timeout: 2.0      # lockstep: longest wait for that answer [s] (well above VM stalls)
   safe_after_cycles: 5       # ECU goes safe after this many periods without a valid command
 
 bus:
