@@ -47,11 +47,14 @@ def test_relay_identification(valve, dt):
 def test_autotune_deterministic_and_fast(cfg, valve):
     spec = TuneSpec.from_config(cfg)
     first = autotune(valve, spec)                           # also compiles / loads the kernels
-    autotune.cache_clear()
-    t0 = time.perf_counter()
-    again = autotune(valve, spec)
-    assert time.perf_counter() - t0 < 1.0
-    assert again.gains == first.gains
+    times = []
+    for _ in range(3):                 # the median: one stall of the shared VM does not count
+        autotune.cache_clear()
+        t0 = time.perf_counter()
+        again = autotune(valve, spec)
+        times.append(time.perf_counter() - t0)
+        assert again.gains == first.gains
+    assert sorted(times)[1] < 1.0
     assert 0.68 <= first.closed_loop_zeta <= 0.74
     assert first.predicted.settling_time_s < 0.75 * 1.05 * spec.settling_time + 2 * valve.dt
 
