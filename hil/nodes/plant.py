@@ -107,9 +107,10 @@ class PlantNode(Node):
             self.gap = self.gaps[j]
         else:
             self.stale_status += 1
-            answered = self.gaps[:j][~np.isnan(self.gaps[:j])]
-            if answered.size:
-                self.gap = answered[-1]
+            for i in range(j - 1, -1, -1):      # the newest earlier answer: usually one step back
+                if not math.isnan(self.gaps[i]):
+                    self.gap = self.gaps[i]
+                    break
         return self.gap
 
     def on_tick(self, now: float) -> None:
