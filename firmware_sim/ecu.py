@@ -30,7 +30,7 @@ import numpy as np
 
 from firmware_sim.autotune import resolve_gains
 from firmware_sim.valve_loop import FORCE, GAP, ValveParams, initial_state, pack_valve_loop, valve_pid_run
-from hil.config import Config
+from hil.config import Config, sub_steps
 from hil.models.damper import DamperParams
 from hil.models.direct import direct_valve_force, load_direct_model
 from hil.node import READY, RUNNING, STOPPED, Node
@@ -48,7 +48,7 @@ class EcuNode(Node):
     def __init__(self, cfg: Config, clock: str = "realtime") -> None:
         bench = cfg["bench"]
         super().__init__(bench["tick"])
-        self.n_sub = math.ceil(bench["tick"] / cfg["valve"]["dt"] - 1e-9)
+        self.n_sub = sub_steps(bench["tick"], cfg["valve"]["dt"])
         valve = dataclasses.replace(ValveParams.from_config(cfg), dt=bench["tick"] / self.n_sub)
         self.coeffs = pack_valve_loop(valve, resolve_gains(cfg))
         self.force_limit = valve.force_limit

@@ -8,6 +8,7 @@ mappings follow its first item. Errors name the dotted key, and the file and lin
 from __future__ import annotations
 
 import copy
+import math
 import re
 from importlib import resources
 from pathlib import Path
@@ -249,3 +250,8 @@ def load(path: str | Path | None = None, sets: list[str] | None = None) -> Confi
 def dump(cfg: Config) -> str:
     """The resolved configuration as YAML, loadable again with ``--config``."""
     return yaml.safe_dump(cfg, sort_keys=False, default_flow_style=None, width=100)
+
+
+def sub_steps(period: float, max_step: float) -> int:
+    """Whole sub-steps no longer than ``max_step`` in one ``period`` (plant RK4, ECU PID)."""
+    return math.ceil(period / max_step - 1e-9)

@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from hil.config import Config
+from hil.config import Config, sub_steps
 
 GAIN_SETS = ("paper", "manual", "autotune")
 
@@ -25,7 +25,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
 def ecu_dt(cfg: Config) -> float:
     """The PID step inside the ECU: the bench tick split into whole sub-steps of valve.dt."""
     tick = cfg["bench"]["tick"]
-    return tick / math.ceil(tick / cfg["valve"]["dt"] - 1e-9)
+    return tick / sub_steps(tick, cfg["valve"]["dt"])
 
 
 def _num(x: float) -> float | None:

@@ -17,7 +17,7 @@ from hil.lqr import kalman_from_config, lqr_from_config
 from hil.models.damper import DamperParams, pack_inverse
 from hil.models.direct import direct_bellows_force, load_direct_model
 from hil.node import READY, RUNNING, Node
-from hil.nodes.plant import case_names
+from hil.nodes.plant import scenario_case
 from hil.supervisor import MODE_HOLD, SupervisorParams, kalman_step, supervisor_step
 
 STATUS_RING = 64
@@ -57,8 +57,7 @@ class ControllerNode(Node):
                         direct_bellows_force(self.damper, self.gap, 0.1))
 
     def reset(self, scenario: int) -> None:
-        names = case_names(self.cfg)
-        spec = self.cfg["cases"][names[scenario] if scenario < len(names) else names[0]]
+        spec = self.cfg["cases"][scenario_case(self.cfg, scenario)]
         self.active = spec["mode"] == "active"
         self.params = (SupervisorParams.from_config(self.cfg, spec["index"],
                                                      self.cfg["bench"]["controller_period"]).packed()

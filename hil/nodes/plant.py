@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from hil.bus.codec import load_database
-from hil.config import Config
+from hil.config import Config, sub_steps
 from hil.models.damper import DamperParams
 from hil.models.direct import load_direct_model
 from hil.models.road import from_config as road_from_config
@@ -36,6 +36,12 @@ def case_names(cfg: Config) -> list[str]:
     return list(cfg["cases"])
 
 
+def scenario_case(cfg: Config, scenario: int) -> str:
+    """The case BENCH_CONTROL.SCENARIO names (the first one for an index out of range)."""
+    names = case_names(cfg)
+    return names[scenario] if scenario < len(names) else names[0]
+
+
 class PlantNode(Node):
     name = "PLANT"
     rx = ("ECU_STATUS", "BENCH_CONTROL", "GAP_CMD")
@@ -44,7 +50,7 @@ class PlantNode(Node):
         bench = cfg["bench"]
         super().__init__(bench["tick"])
         self.cfg = cfg
-        self.n_sub = math.ceil(bench["tick"] / cfg["simulation"]["dt"] - 1e-9)
+        self.n_sub = sub_steps(bench["tick"], cfg["simulation"]["dt"])
         self.h = bench["tick"] / self.n_sub
         self.n_ticks = int(round((duration or cfg["simulation"]["duration"]) / bench["tick"]))
         self.answer_ticks = bench["answer_ticks"]
@@ -69,8 +75,7 @@ class PlantNode(Node):
         car_accel(self.car, x, self.damper, self.gap0, 0.0, 0.0, 0.0, acc)
 
     def reset(self, scenario: int) -> None:
-        names = case_names(self.cfg)
-        self.case = names[scenario] if scenario < len(names) else names[0]
+        self.case = scenario_case(self.cfg, scenario)
         spec = self.cfg["cases"][self.case]
         self.passive_c = spec["c"] if spec["mode"] == "passive" else None
         self.x = np.zeros(4)
