@@ -31,9 +31,9 @@ import numpy as np
 from firmware_sim.autotune import resolve_gains
 from firmware_sim.valve_loop import FORCE, GAP, ValveParams, initial_state, pack_valve_loop, valve_pid_run
 from hil.config import Config, sub_steps
-from hil.models.damper import DamperParams
-from hil.models.direct import direct_valve_force, load_direct_model
-from hil.node import READY, RUNNING, STOPPED, Node
+from hil.plant.damper import DamperParams
+from hil.plant.direct import direct_valve_force, load_direct_model
+from hil.runtime.node import READY, RUNNING, STOPPED, Node
 
 CMD_RING = 64
 # ECU_STATUS.STATE and .FAULT, as in the DBC.

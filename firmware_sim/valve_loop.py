@@ -5,7 +5,7 @@ float64 array, the loop state is a small float64 array updated in place, and the
 is a handful of multiply-adds in an ``@njit`` kernel.
 
 Valve, eq. (5): ``MV g'' + CV g' + KV g = U_PZT - F_valve`` with g = GAP [m], F_valve positive
-closing (see :mod:`hil.models.damper`). It is linear, so it is discretised exactly for a
+closing (see :mod:`hil.plant.damper`). It is linear, so it is discretised exactly for a
 zero-order-held input (matrix exponential): the closed loop has a pole near -6.6e4 rad/s, beyond
 the stability limit of explicit RK4 at dt = 6.57e-5 s, while the ZOH update is exact at any dt.
 GAP cannot go below 0: the core then sits on its seat, so a step that would cross 0 ends at 0
@@ -34,7 +34,7 @@ import numpy as np
 from numba import njit
 from scipy.linalg import expm
 
-from hil.models.direct import direct_valve_force
+from hil.plant.direct import direct_valve_force
 
 # coeffs layout
 _A00, _A01, _A10, _A11, _B0, _B1, _KP, _KI_DT, _KD_G, _D_POLE, _FMAX, _KV = range(12)

@@ -9,7 +9,7 @@ import sys
 from contextlib import contextmanager
 from pathlib import Path
 
-from hil.process import terminate
+from hil.runtime.process import terminate
 
 HIL = [sys.executable, "-m", "hil"]
 

@@ -19,10 +19,10 @@ import sys
 import time
 from collections import Counter
 
-from hil.bus.codec import Codec, Receiver, load_database
-from hil.bus.connect import open_bus
-from hil.bus.hub import EmbeddedHub
 from hil.config import load
+from hil.contract.codec import Codec, Receiver, load_database
+from hil.transport.connect import open_bus
+from hil.transport.hub import EmbeddedHub
 
 ANSWERS = {"controller": ("PLANT_STATE", "GAP_CMD"), "ecu": ("GAP_CMD", "ECU_STATUS")}
 WATCHED = ["PLANT_STATE", "GAP_CMD", "ECU_STATUS"]

@@ -97,7 +97,7 @@ def test_killed_node_ends_the_run(tmp_path):
 
 def test_missing_socketcan_is_a_clear_error(tmp_path):
     code, m, err = hil_json("run", "--bus", "vcan0", "--duration", "1", "--out", str(tmp_path))
-    from hil.bus.connect import socketcan_available
+    from hil.transport.connect import socketcan_available
     if socketcan_available():
         pytest.skip("SocketCAN is present here: the error path cannot be shown")
     assert code == 1 and m is None

@@ -10,8 +10,8 @@ from __future__ import annotations
 import pytest
 from bench_helpers import hil_json
 
-from hil.bus.connect import NO_SOCKETCAN, socketcan_available
 from hil.config import load
+from hil.transport.connect import NO_SOCKETCAN, socketcan_available
 
 pytestmark = pytest.mark.slow
 

@@ -14,15 +14,15 @@ from pathlib import Path
 import can
 import pytest
 
-from hil.bus.codec import Codec, load_database
-from hil.bus.connect import NO_SOCKETCAN, BusUnavailable, open_bus, parse_spec, socketcan_available
-from hil.bus.hub import EmbeddedHub
 from hil.config import load
+from hil.contract.codec import Codec, load_database
+from hil.transport.connect import NO_SOCKETCAN, BusUnavailable, open_bus, parse_spec, socketcan_available
+from hil.transport.hub import EmbeddedHub
 
 sys.path.insert(0, str(Path(__file__).parent))
 from bus_helpers import run_bench  # noqa: E402
 
-DBC = Path(__file__).resolve().parents[1] / "dbc" / "active_damper.dbc"
+DBC = Path(__file__).resolve().parents[1] / "hil" / "contract" / "active_damper.dbc"
 CFG_BUS = load()["bus"]
 # The entry point: `python -m hil.cli` would load hil.cli twice (__main__ and hil.cli).
 HIL = str(Path(sys.executable).parent / "hil")
@@ -88,7 +88,7 @@ def test_three_processes_over_hub_lose_nothing():
 
 
 def test_peer_drop_is_one_line():
-    hub = subprocess.Popen([sys.executable, "-m", "hil.bus.hub"], stdout=subprocess.PIPE,
+    hub = subprocess.Popen([sys.executable, "-m", "hil.transport.hub"], stdout=subprocess.PIPE,
                            stderr=subprocess.PIPE, text=True)
     try:
         url = json.loads(hub.stdout.readline())["url"]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import can
 import pytest
 
-from hil.bus.codec import E2E_SIGNALS, Codec, Receiver, load_database
+from hil.contract.codec import E2E_SIGNALS, Codec, Receiver, load_database
 
 
 @pytest.fixture(scope="module")

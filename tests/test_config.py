@@ -51,7 +51,7 @@ def test_errors_name_the_key(sets: list[str], key: str) -> None:
 
 
 def test_unknown_supervisor_rate_reading_is_refused() -> None:
-    from hil.supervisor import SupervisorParams
+    from hil.supervision.supervisor import SupervisorParams
     cfg = load(None, ["supervisor.rate_on=sometimes"])
     with pytest.raises(ConfigError, match="supervisor.rate_on"):
         SupervisorParams.from_config(cfg, 1e-2, 1e-3)

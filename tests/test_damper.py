@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from hil.config import load
-from hil.models import damper, direct
+from hil.plant import damper, direct
 
 
 @pytest.fixture(scope="module")

@@ -7,11 +7,11 @@ import json
 
 import pytest
 
-from hil.bus.codec import Codec, is_protected, load_database
-from hil.bus.load import bus_load, classic_frame_bits, fd_frame_time
 from hil.cli import main
 from hil.commands.dbc import check
 from hil.config import load
+from hil.contract.busload import bus_load, classic_frame_bits, fd_frame_time
+from hil.contract.codec import Codec, is_protected, load_database
 
 SIGNALS = {
     "BENCH_CONTROL": {"COMMAND", "SCENARIO", "CLOCK"},

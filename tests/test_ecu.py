@@ -6,7 +6,7 @@ import pytest
 
 from firmware_sim.ecu import FAULT_CMD_TIMEOUT, FAULT_NONE, FAULT_PLANT_TIMEOUT, ST_ACTIVE, ST_SAFE, EcuNode
 from hil.config import load
-from hil.node import RUNNING
+from hil.runtime.node import RUNNING
 
 START = {"COMMAND": 1, "SCENARIO": 2, "CLOCK": 0}
 

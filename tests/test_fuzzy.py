@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from hil.models import fuzzy
+from hil.plant import fuzzy
 
 
 def _grid(n: int = 15) -> tuple[np.ndarray, np.ndarray]:

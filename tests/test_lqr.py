@@ -7,8 +7,8 @@ import pytest
 from scipy.linalg import solve_continuous_are
 
 from hil.config import load
-from hil.lqr import PAPER_ORDER, design_lqr, lqr_from_config
-from hil.models.vehicle import QuarterCar
+from hil.plant.vehicle import QuarterCar
+from hil.supervision.lqr import PAPER_ORDER, design_lqr, lqr_from_config
 
 PAPER_K = np.array([61.91, 72.95, 8355.97, 8075.16])
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from hil.config import load
-from hil.mil import run_bench_sim
+from hil.studies.mil import run_bench_sim
 
 
 @pytest.mark.parametrize("case", ["passive", "active1", "active2"])

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from hil.config import ConfigError, load
-from hil.models import road as rd
+from hil.plant import road as rd
 
 
 def test_hanning_bump_height_and_length() -> None:

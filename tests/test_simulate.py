@@ -10,7 +10,14 @@ import pytest
 from hil.benchmarks.sim import passive_python_control
 from hil.cli import main
 from hil.config import load
-from hil.simulate import PASSIVE_TARGET_M, active_per_obstacle, calibrate_height, run_all, run_case, track
+from hil.studies.simulate import (
+    PASSIVE_TARGET_M,
+    active_per_obstacle,
+    calibrate_height,
+    run_all,
+    run_case,
+    track,
+)
 
 
 @pytest.fixture(scope="module")

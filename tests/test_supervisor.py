@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 
 from hil.config import load
-from hil.lqr import kalman_from_config
-from hil.models.damper import DamperParams, pack_inverse
-from hil.models.direct import load_direct_model
-from hil.models.road import hanning_bumps
-from hil.models.vehicle import QuarterCar, car_step
-from hil.supervisor import MODE_ACTIVE, MODE_OPEN, SupervisorParams, kalman_step, supervisor_step
+from hil.plant.damper import DamperParams, pack_inverse
+from hil.plant.direct import load_direct_model
+from hil.plant.road import hanning_bumps
+from hil.plant.vehicle import QuarterCar, car_step
+from hil.supervision.lqr import kalman_from_config
+from hil.supervision.supervisor import MODE_ACTIVE, MODE_OPEN, SupervisorParams, kalman_step, supervisor_step
 
 PERIOD = 1e-3
 

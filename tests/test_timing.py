@@ -8,9 +8,9 @@ import can
 import numpy as np
 import pytest
 
-from hil.bus.codec import Codec, load_database
-from hil.cycle import FAST, SLOW, cycle_stats, cycle_times, cycle_times_from_log
-from hil.timing import GcWatch, Series, TimingStats, percentiles
+from hil.bench.cycle import FAST, SLOW, cycle_stats, cycle_times, cycle_times_from_log
+from hil.contract.codec import Codec, load_database
+from hil.runtime.timing import GcWatch, Series, TimingStats, percentiles
 
 
 def test_percentiles_in_microseconds():
@@ -113,7 +113,7 @@ def test_gc_watch_counts_and_times_collections():
 
 
 def test_stall_accounting_separates_catch_up_from_slowness():
-    from hil.timing import stall_accounting
+    from hil.runtime.timing import stall_accounting
 
     p = 1e-3
     # 10 ticks on time, a 10 ms stall, catch-up gaining 0.5 ms a tick (late until back under 0.5 ms),

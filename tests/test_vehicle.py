@@ -7,9 +7,9 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from hil.config import load
-from hil.models.direct import load_direct_model
-from hil.models.road import hanning_bumps
-from hil.models.vehicle import QuarterCar, car_accel, car_step, car_tick
+from hil.plant.direct import load_direct_model
+from hil.plant.road import hanning_bumps
+from hil.plant.vehicle import QuarterCar, car_accel, car_step, car_tick
 
 DT = 6.57e-5
 

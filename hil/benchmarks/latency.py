@@ -35,9 +35,9 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.bus.connect import BusUnavailable, add_bus_arguments, bus_from_args
 from hil.config import Config
-from hil.timing import percentiles
+from hil.runtime.timing import percentiles
+from hil.transport.connect import BusUnavailable, add_bus_arguments, bus_from_args
 
 WARMUP = 200
 TICK = struct.Struct("<I")
@@ -70,7 +70,7 @@ def _say(msg: str) -> None:
 # --- the floor: bare python-can peers ---------------------------------------------------------
 
 def _ids() -> dict[str, tuple[int, int]]:
-    from hil.bus.codec import Codec, load_database
+    from hil.contract.codec import Codec, load_database
     codec = Codec(load_database())
     return {n: (codec.message(n).frame_id, codec.message(n).length)
             for n in ("PLANT_STATE", "GAP_CMD", "ECU_STATUS")}
@@ -88,8 +88,8 @@ def _frame(arb_id: int, length: int, tick: int, stop: bool = False):
 
 def peer(role: str, spec: str, ticks: int, period: float, out: str | None) -> int:
     """One floor peer (``python -m hil.benchmarks.latency ROLE SPEC TICKS PERIOD [OUT]``)."""
-    from hil.bus.connect import open_bus
     from hil.config import load
+    from hil.transport.connect import open_bus
 
     ids = _ids()
     ps, cmd, st = ids["PLANT_STATE"], ids["GAP_CMD"], ids["ECU_STATUS"]
@@ -154,7 +154,7 @@ def _ping(bus, ps: tuple[int, int], st: tuple[int, int], ticks: int, period: flo
 
 def floor(spec: str | None, ticks: int, period: float, work: Path) -> dict:
     """The ping-pong with the bench's topology on ``spec`` (None: a fresh embedded hub)."""
-    from hil.bus.hub import EmbeddedHub
+    from hil.transport.hub import EmbeddedHub
 
     hub = None
     if spec is None:
@@ -193,7 +193,7 @@ def floor(spec: str | None, ticks: int, period: float, work: Path) -> dict:
 
 def bench_run(cfg: Config, spec: str | None, case: str, duration: float, out: Path,
               node_args: list[str]) -> dict:
-    from hil.runner import BenchRun, RunOptions
+    from hil.bench.runner import BenchRun, RunOptions
 
     opts = RunOptions(case=case, clock="realtime", duration=duration, bus=spec, out=out,
                       progress=False, extra_node_args=node_args)
@@ -222,8 +222,8 @@ def _fmt(d: dict | None) -> str:
 
 
 def run(args: argparse.Namespace, cfg: Config) -> int:
+    from hil.bench.runner import RunError
     from hil.cli import UsageError, print_json
-    from hil.runner import RunError
 
     try:
         spec, cfg["bus"] = bus_from_args(args, cfg["bus"])

@@ -32,9 +32,9 @@ def passive_python_control(cfg: Config, c: float) -> tuple[dict, float]:
     """The passive case with python-control: (metrics, wall time [s])."""
     import control
 
-    from hil.models.road import from_config as road_from_config
-    from hil.models.vehicle import QuarterCar
-    from hil.simulate import steps
+    from hil.plant.road import from_config as road_from_config
+    from hil.plant.vehicle import QuarterCar
+    from hil.studies.simulate import steps
 
     dt, n = cfg["simulation"]["dt"], steps(cfg)
     car = QuarterCar.from_config(cfg)
@@ -61,7 +61,7 @@ def _time(fn, repeat: int) -> tuple[float, object]:
 
 def run(args: argparse.Namespace, cfg: Config) -> int:
     from hil.cli import print_json
-    from hil.simulate import run_case
+    from hil.studies.simulate import run_case
 
     duration, dt = cfg["simulation"]["duration"], cfg["simulation"]["dt"]
     print(f"hil bench sim: {duration} s at dt = {dt:g} s, median of {args.repeat} runs after a "

@@ -7,8 +7,8 @@ import ipaddress
 import os
 import sys
 
-from hil.bus.hub import LOOPBACK, HubServer, serve
 from hil.config import Config
+from hil.transport.hub import LOOPBACK, HubServer, serve
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:

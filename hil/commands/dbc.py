@@ -8,9 +8,9 @@ from typing import Any
 import cantools
 from cantools.database import Database
 
-from hil.bus.codec import Codec, is_protected, load_database
-from hil.bus.load import bus_load, required_ranges
 from hil.config import Config
+from hil.contract.busload import bus_load, required_ranges
+from hil.contract.codec import Codec, is_protected, load_database
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:

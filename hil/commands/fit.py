@@ -6,7 +6,7 @@ import argparse
 import sys
 
 from hil.config import Config
-from hil.models import damper, direct
+from hil.plant import damper, direct
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:

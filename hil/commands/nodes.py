@@ -37,8 +37,8 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.bus.connect import BusUnavailable, add_bus_arguments, bus_from_args, open_bus
 from hil.config import Config
+from hil.transport.connect import BusUnavailable, add_bus_arguments, bus_from_args, open_bus
 
 NODES = ("plant", "controller", "ecu")
 # --rt: the ECU answers each PLANT_STATE first, the plant takes the answer before the controller
@@ -176,7 +176,7 @@ def frame_loop_latency(node, runtime) -> np.ndarray:
 
 def node_report(node, runtime, extra: dict | None = None) -> dict:
     """What a node measured about itself, for the runner's metrics."""
-    from hil.timing import percentiles
+    from hil.runtime.timing import percentiles
 
     doc = {"node": node.name, "state": node.state, "tx_frames": runtime.tx_frames,
            "rx": {k: v for k, v in runtime.receiver.stats().items() if k != "per_message"},
@@ -195,9 +195,9 @@ def node_report(node, runtime, extra: dict | None = None) -> dict:
 
 
 def run(args: argparse.Namespace, cfg: Config) -> int:
-    from hil.bus.codec import Codec, load_database
     from hil.cli import UsageError, print_json
-    from hil.node import Runtime
+    from hil.contract.codec import Codec, load_database
+    from hil.runtime.node import Runtime
 
     try:
         spec, cfg_bus = bus_from_args(args, cfg["bus"])
@@ -223,7 +223,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     if args.slow_tick_us and args.slow_node in (None, args.node):
         runtime.slow_tick = args.slow_tick_us * 1e-6
         _warn(args.node, f"fault injection: every tick takes at least {args.slow_tick_us:g} µs")
-    from hil.timing import GcWatch
+    from hil.runtime.timing import GcWatch
 
     gc.collect()
     gc.freeze()   # everything built so far is permanent: keep the collector out of the tick

@@ -8,9 +8,9 @@ import signal
 import sys
 from pathlib import Path
 
-from hil.bus.connect import BusUnavailable, add_bus_arguments, bus_from_args, parse_spec
 from hil.commands.nodes import add_timing_arguments, timing_node_args
 from hil.config import Config
+from hil.transport.connect import BusUnavailable, add_bus_arguments, bus_from_args, parse_spec
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
@@ -36,10 +36,10 @@ def _interrupted(signum: int, frame: object) -> None:
 
 
 def run(args: argparse.Namespace, cfg: Config) -> int:
-    from hil.bench_report import bench_figures, bench_summary
+    from hil.bench.runner import BenchRun, RunError, RunOptions
     from hil.cli import UsageError, print_json
-    from hil.report import write_csv
-    from hil.runner import BenchRun, RunError, RunOptions
+    from hil.report.bench import bench_figures, bench_summary
+    from hil.report.paper import write_csv
 
     if args.case not in cfg["cases"]:
         raise UsageError(f"unknown case {args.case!r}; known: {', '.join(cfg['cases'])}")
@@ -63,7 +63,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     ok = metrics["exit_reason"] == "completed"
     metrics["mil_rms_body_m"] = metrics["rms_body_diff_pct"] = None
     if ok:
-        from hil.mil import run_bench_sim
+        from hil.studies.mil import run_bench_sim
 
         print("hil run: single-process simulation of the same bench for comparison ...",
               file=sys.stderr)

@@ -26,8 +26,8 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     import json
 
     from hil.cli import UsageError, print_json
-    from hil.report import paper_figures, table2, write_csv
-    from hil.simulate import run_all, run_case
+    from hil.report.paper import paper_figures, table2, write_csv
+    from hil.studies.simulate import run_all, run_case
 
     names = args.cases or list(cfg["cases"])
     unknown = [n for n in names if n not in cfg["cases"]]
@@ -35,7 +35,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         raise UsageError(f"unknown case {unknown[0]!r}; known: {', '.join(cfg['cases'])}")
     t0 = time.perf_counter()
     if args.bench:
-        from hil.mil import run_bench_case
+        from hil.studies.mil import run_bench_case
         mode, run_one = f"as the bench, tick {cfg['bench']['tick']:g} s", run_bench_case
     else:
         mode, run_one = f"dt = {cfg['simulation']['dt']:g} s", run_case

@@ -27,7 +27,7 @@ def _names(text: str) -> list[str]:
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
-    from hil.simulate import READINGS
+    from hil.studies.simulate import READINGS
 
     p = sub.add_parser("sweep", parents=[common],
                        help="map of the Table 2 reductions over track geometry and readings")
@@ -58,7 +58,7 @@ def _line(r: dict) -> str:
 
 def run(args: argparse.Namespace, cfg: Config) -> int:
     from hil.cli import UsageError, print_json
-    from hil.simulate import READINGS, sweep
+    from hil.studies.simulate import READINGS, sweep
 
     bad = [r for r in args.reading if r not in READINGS]
     if bad:

@@ -13,12 +13,12 @@ from typing import Any
 import numpy as np
 
 from hil.config import Config
-from hil.lqr import kalman_from_config, lqr_from_config
-from hil.models.damper import DamperParams, pack_inverse
-from hil.models.direct import direct_bellows_force, load_direct_model
-from hil.node import READY, RUNNING, Node
 from hil.nodes.plant import scenario_case
-from hil.supervisor import MODE_HOLD, SupervisorParams, kalman_step, supervisor_step
+from hil.plant.damper import DamperParams, pack_inverse
+from hil.plant.direct import direct_bellows_force, load_direct_model
+from hil.runtime.node import READY, RUNNING, Node
+from hil.supervision.lqr import kalman_from_config, lqr_from_config
+from hil.supervision.supervisor import MODE_HOLD, SupervisorParams, kalman_step, supervisor_step
 
 STATUS_RING = 64
 

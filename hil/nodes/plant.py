@@ -21,14 +21,14 @@ from typing import Any
 
 import numpy as np
 
-from hil.bus.codec import load_database
 from hil.config import Config, sub_steps
-from hil.models.damper import DamperParams
-from hil.models.direct import load_direct_model
-from hil.models.road import from_config as road_from_config
-from hil.models.vehicle import QuarterCar, car_accel, car_tick
-from hil.node import READY, RUNNING, STOPPED, Node
-from hil.simulate import sensor_noise
+from hil.contract.codec import load_database
+from hil.plant.damper import DamperParams
+from hil.plant.direct import load_direct_model
+from hil.plant.road import from_config as road_from_config
+from hil.plant.vehicle import QuarterCar, car_accel, car_tick
+from hil.runtime.node import READY, RUNNING, STOPPED, Node
+from hil.studies.simulate import sensor_noise
 
 
 def case_names(cfg: Config) -> list[str]:

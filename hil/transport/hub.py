@@ -2,7 +2,7 @@
 
 Every client connection is a peer; a frame sent by one reaches every other peer whose filters
 accept it (not itself), like a real bus. The hub runs in its own process (``python -m
-hil.bus.hub``, started by :class:`EmbeddedHub`) so it never competes with a node for a GIL.
+hil.transport.hub``, started by :class:`EmbeddedHub`) so it never competes with a node for a GIL.
 Bound to 127.0.0.1 unless told otherwise; port 0 picks a free port.
 
 Upstream prints tracebacks when a peer drops (from the request handler and from the per-client
@@ -35,7 +35,7 @@ from can_remote.protocol import (
 from can_remote.server import ClientRequestHandler, RemoteServer
 from can_remote.websocket import WebSocket, WebsocketClosed, get_accept_key
 
-from hil.process import terminate
+from hil.runtime.process import terminate
 
 LOOPBACK = "127.0.0.1"
 CHANNEL = "hil"
@@ -214,7 +214,7 @@ class EmbeddedHub:
         return self._proc.pid if self._proc else None
 
     def start(self) -> EmbeddedHub:
-        cmd = [sys.executable, "-m", "hil.bus.hub", "--host", self.host, "--port", str(self.port),
+        cmd = [sys.executable, "-m", "hil.transport.hub", "--host", self.host, "--port", str(self.port),
                "--parent", str(os.getpid())]
         # Its own session: a Ctrl-C meant for the bench reaches the bench, which ends the hub last.
         self._proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, start_new_session=True)
@@ -244,7 +244,7 @@ class EmbeddedHub:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m hil.bus.hub", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m hil.transport.hub", description=__doc__.splitlines()[0])
     parser.add_argument("--host", default=LOOPBACK)
     parser.add_argument("--port", type=int, default=0)
     parser.add_argument("--parent", type=int, help="end when process PARENT is gone")

@@ -5,7 +5,7 @@ state and Vx and sets GAP_ref; the PID moves the valve one step against the valv
 the last GAP and the actual Vx; the direct model gives the bellows force at the new GAP; the car
 advances one RK4 step. The passive case is the car with C fixed (no valve, as in the paper).
 
-The bench-shaped simulation (rates, one-tick delays, DBC quantization) is :mod:`hil.mil`.
+The bench-shaped simulation (rates, one-tick delays, DBC quantization) is :mod:`hil.studies.mil`.
 """
 
 from __future__ import annotations
@@ -19,12 +19,12 @@ from numba import njit
 from firmware_sim.autotune import resolve_gains
 from firmware_sim.valve_loop import GAP, ValveParams, initial_state, pack_valve_loop, valve_pid_step
 from hil.config import Config
-from hil.lqr import kalman_from_config, lqr_from_config
-from hil.models.damper import DamperParams, pack_inverse
-from hil.models.direct import direct_bellows_force, direct_valve_force, load_direct_model
-from hil.models.road import from_config as road_from_config
-from hil.models.vehicle import QuarterCar, car_step
-from hil.supervisor import MODE_ACTIVE, SupervisorParams, kalman_step, supervisor_step
+from hil.plant.damper import DamperParams, pack_inverse
+from hil.plant.direct import direct_bellows_force, direct_valve_force, load_direct_model
+from hil.plant.road import from_config as road_from_config
+from hil.plant.vehicle import QuarterCar, car_step
+from hil.supervision.lqr import kalman_from_config, lqr_from_config
+from hil.supervision.supervisor import MODE_ACTIVE, SupervisorParams, kalman_step, supervisor_step
 
 SIGNALS = ("t", "ys", "yr", "dys", "dyr", "yw", "vx", "force", "gap", "gap_ref", "c_opt",
            "mode", "f_valve", "f_pzt", "acc_body", "acc_wheel")
@@ -184,7 +184,7 @@ def run_all(cfg: Config, names: list[str] | None = None,
     """All cases (passive first), with reductions against the passive body RMS.
 
     ``run_one`` runs one case: :func:`run_case` (the paper's step) or
-    :func:`hil.mil.run_bench_case` (the bench in one process)."""
+    :func:`hil.studies.mil.run_bench_case` (the bench in one process)."""
     names = names or list(cfg["cases"])
     results = {name: run_one(cfg, name) for name in names}
     for r in results.values():

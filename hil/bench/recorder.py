@@ -11,8 +11,8 @@ from typing import Any
 
 import numpy as np
 
-from hil.simulate import active_intervals
-from hil.supervisor import MODE_ACTIVE
+from hil.studies.simulate import active_intervals
+from hil.supervision.supervisor import MODE_ACTIVE
 
 # (message, signal) -> column name
 COLUMNS = {

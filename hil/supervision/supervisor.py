@@ -29,8 +29,8 @@ import numpy as np
 from numba import njit
 
 from hil.config import Config, ConfigError
-from hil.models.damper import inverse_gap
-from hil.models.direct import direct_coefficient
+from hil.plant.damper import inverse_gap
+from hil.plant.direct import direct_coefficient
 
 MODE_OPEN, MODE_ACTIVE, MODE_HOLD = 0, 1, 2   # as GAP_CMD.MODE in the DBC
 

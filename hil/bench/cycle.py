@@ -25,7 +25,7 @@ from pathlib import Path
 import can
 import numpy as np
 
-from hil.bus.codec import Codec
+from hil.contract.codec import Codec
 
 SLOW = 1.5   # period > SLOW * cycle time: a "slow" violation
 FAST = 0.5   # period < FAST * cycle time: a "fast" violation

@@ -1,7 +1,7 @@
 """Timing statistics cheap enough to leave on: samples go into preallocated arrays.
 
 A tick is *late* when it starts more than half a period after its absolute deadline (the rule of
-:class:`hil.node.Runtime`); lateness is reported in µs, clipped at 0 (a tick never starts early).
+:class:`hil.runtime.node.Runtime`); lateness is reported in µs, clipped at 0 (a tick never starts early).
 """
 
 from __future__ import annotations

@@ -12,13 +12,13 @@ from collections import deque
 import can
 
 from firmware_sim.ecu import EcuNode
-from hil.bus.codec import Codec, Receiver, load_database
+from hil.bench.recorder import Recorder
 from hil.config import Config
-from hil.node import Node
+from hil.contract.codec import Codec, Receiver, load_database
 from hil.nodes.controller import ControllerNode
 from hil.nodes.plant import PlantNode, case_names
-from hil.record import Recorder
-from hil.simulate import CaseResult
+from hil.runtime.node import Node
+from hil.studies.simulate import CaseResult
 
 CLOCK_LOCKSTEP = 1
 

@@ -1,7 +1,7 @@
 """Direct neural-fuzzy model of the damper: bellows and valve-core forces over (GAP, Vx).
 
 As in the paper, the simulation and the supervisor evaluate the forces with fast Takagi-Sugeno
-models fitted to the hydrodynamic reference (:mod:`hil.models.damper`), and the GAP command with
+models fitted to the hydrodynamic reference (:mod:`hil.plant.damper`), and the GAP command with
 the analytical inverse. The transforms are chosen so that the fit is accurate where it matters:
 
 - inputs: x1 = ln GAP (the coefficient goes as h^-3 .. h^-2, a straight line in ln h) and
@@ -32,8 +32,8 @@ from typing import Any
 import numpy as np
 from numba import njit
 
-from hil.models import damper, fuzzy
-from hil.models.fuzzy import TSModel, ts_eval_arrays, ts_eval_pair
+from hil.plant import damper, fuzzy
+from hil.plant.fuzzy import TSModel, ts_eval_arrays, ts_eval_pair
 
 FIT_FILE = "damper_fit.json"
 _FIT_GRID = 16          # samples per input for fitting
@@ -162,7 +162,7 @@ def error_report(model: DirectModel) -> dict[str, Any]:
 
 
 def _packaged_path() -> Path:
-    return Path(str(resources.files("hil.models").joinpath(FIT_FILE)))
+    return Path(str(resources.files("hil.plant").joinpath(FIT_FILE)))
 
 
 def save(model: DirectModel, path: str | Path | None = None) -> Path:

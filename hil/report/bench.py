@@ -134,14 +134,14 @@ def bench_figures(out: Path, sig: dict[str, np.ndarray], metrics: dict) -> list[
 
 def cycle_figure(log: Path, path: Path) -> Path:
     """Histogram of period / DBC cycle time of every cyclic message in a bus log, with the
-    violation limits of :mod:`hil.cycle`."""
+    violation limits of :mod:`hil.bench.cycle`."""
     import matplotlib
     matplotlib.use("Agg")
     import can
     import matplotlib.pyplot as plt
 
-    from hil.bus.codec import Codec, load_database
-    from hil.cycle import FAST, SLOW, timestamps_by_message
+    from hil.bench.cycle import FAST, SLOW, timestamps_by_message
+    from hil.contract.codec import Codec, load_database
 
     codec = Codec(load_database())
     times = timestamps_by_message(can.LogReader(str(log)), codec)

@@ -19,14 +19,14 @@ from pathlib import Path
 
 import can
 
-from hil.bus.codec import Codec, Receiver, load_database
-from hil.bus.connect import open_bus
-from hil.bus.hub import EmbeddedHub
+from hil.bench.recorder import Recorder
 from hil.config import Config, dump
-from hil.node import FAULT, READY, STOPPED
+from hil.contract.codec import Codec, Receiver, load_database
 from hil.nodes.plant import case_names
-from hil.process import terminate
-from hil.record import Recorder
+from hil.runtime.node import FAULT, READY, STOPPED
+from hil.runtime.process import terminate
+from hil.transport.connect import open_bus
+from hil.transport.hub import EmbeddedHub
 
 HEARTBEATS = {"plant": "HEARTBEAT_PLANT", "controller": "HEARTBEAT_CONTROLLER", "ecu": "HEARTBEAT_ECU"}
 CLOCKS = {"realtime": 0, "lockstep": 1}
@@ -267,7 +267,7 @@ class BenchRun:
         plant = reports.get("plant") or {}
         timing = plant.get("timing", {})
         node_rx = [r["rx"] for r in reports.values() if r]
-        from hil.cycle import RULE, cycle_times_from_log
+        from hil.bench.cycle import RULE, cycle_times_from_log
         log = self.out / "bus.asc"
         cycles = cycle_times_from_log(log, self.codec) if log.exists() else {}
         return {

@@ -31,8 +31,8 @@ import can
 import numpy as np
 
 from hil import __version__
-from hil.bus.codec import Codec, Receiver
-from hil.timing import LATE_FRACTION, Series, TimingStats
+from hil.contract.codec import Codec, Receiver
+from hil.runtime.timing import LATE_FRACTION, Series, TimingStats
 
 # Heartbeat STATE values, as in the DBC.
 INIT, READY, RUNNING, STOPPED, FAULT = range(5)

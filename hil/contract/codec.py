@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 from collections import Counter
 from dataclasses import dataclass, field
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -21,16 +22,20 @@ import can
 import cantools
 from cantools.database import Database, Message
 
-from hil.bus import e2e
+from hil.contract import e2e
 
-DEFAULT_DBC = Path(__file__).resolve().parents[2] / "dbc" / "active_damper.dbc"
+DBC_FILE = "active_damper.dbc"
 E2E_SIGNALS = ("E2E_CRC", "E2E_COUNTER")
 DATA_ID_ATTRIBUTE = "E2EDataID"
 
 
 def load_database(path: str | Path | None = None) -> Database:
-    """Load the bench DBC (default ``dbc/active_damper.dbc`` of the repository)."""
-    return cantools.database.load_file(str(path or DEFAULT_DBC), strict=True)
+    """Load the bench DBC: ``path``, or the one shipped in this package (package data, so a wheel
+    carries it; ``dbc/active_damper.dbc`` in the repository links to it)."""
+    if path is not None:
+        return cantools.database.load_file(str(path), strict=True)
+    text = resources.files("hil.contract").joinpath(DBC_FILE).read_text(encoding="utf-8")
+    return cantools.database.load_string(text, database_format="dbc", strict=True)
 
 
 def _limits(message: Message) -> dict[str, tuple[float, float, float]]:

@@ -18,7 +18,7 @@ import control
 import numpy as np
 
 from hil.config import Config
-from hil.models.vehicle import QuarterCar
+from hil.plant.vehicle import QuarterCar
 
 # z = T x with z = [yS - yR, dyR, yR, dyS - dyR]: the ordering the paper's gains refer to.
 PAPER_ORDER = np.array([

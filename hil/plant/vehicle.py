@@ -19,7 +19,7 @@ import numpy as np
 from numba import njit
 
 from hil.config import Config
-from hil.models.direct import direct_bellows_force, direct_coefficient
+from hil.plant.direct import direct_bellows_force, direct_coefficient
 
 
 @dataclass(frozen=True)
