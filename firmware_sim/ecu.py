@@ -31,14 +31,16 @@ import numpy as np
 from firmware_sim.autotune import resolve_gains
 from firmware_sim.valve_loop import FORCE, GAP, ValveParams, initial_state, pack_valve_loop, valve_pid_run
 from hil.config import Config, sub_steps
+from hil.contract.enums import EcuFault, EcuState
 from hil.plant.damper import DamperParams
 from hil.plant.direct import direct_valve_force, load_direct_model
 from hil.runtime.node import READY, RUNNING, STOPPED, Node
 
 CMD_RING = 64
-# ECU_STATUS.STATE and .FAULT, as in the DBC.
-ST_INIT, ST_READY, ST_ACTIVE, ST_SAFE = range(4)
-FAULT_NONE, FAULT_CMD_TIMEOUT, FAULT_CMD_INVALID, FAULT_PLANT_TIMEOUT, FAULT_FORCE_LIMIT = range(5)
+# ECU_STATUS.STATE and .FAULT, by their DBC labels.
+ST_INIT, ST_READY, ST_ACTIVE, ST_SAFE = EcuState.INIT, EcuState.READY, EcuState.ACTIVE, EcuState.SAFE
+FAULT_NONE, FAULT_CMD_TIMEOUT, FAULT_PLANT_TIMEOUT, FAULT_FORCE_LIMIT = (
+    EcuFault.NONE, EcuFault.COMMAND_TIMEOUT, EcuFault.PLANT_TIMEOUT, EcuFault.FORCE_LIMIT)
 
 
 class EcuNode(Node):

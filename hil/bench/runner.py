@@ -22,6 +22,7 @@ import can
 from hil.bench.recorder import Recorder
 from hil.config import Config, dump
 from hil.contract.codec import Codec, Receiver, load_database
+from hil.contract.enums import Clock, Command
 from hil.nodes.plant import case_names
 from hil.runtime.node import FAULT, READY, STOPPED
 from hil.runtime.process import terminate
@@ -29,8 +30,6 @@ from hil.transport.connect import open_bus
 from hil.transport.hub import EmbeddedHub
 
 HEARTBEATS = {"plant": "HEARTBEAT_PLANT", "controller": "HEARTBEAT_CONTROLLER", "ecu": "HEARTBEAT_ECU"}
-CLOCKS = {"realtime": 0, "lockstep": 1}
-START, STOP = 1, 2
 
 
 class RunError(RuntimeError):
@@ -128,7 +127,7 @@ class BenchRun:
     def _control(self, command: int) -> None:
         scenario = case_names(self.cfg).index(self.opts.case)
         msg = self.codec.encode("BENCH_CONTROL", {"COMMAND": command, "SCENARIO": scenario,
-                                                  "CLOCK": CLOCKS[self.opts.clock]})
+                                                  "CLOCK": Clock[self.opts.clock.upper()]})
         msg.timestamp = time.time()
         self.bus.send(msg)
         self.writer.on_message_received(msg)
@@ -199,14 +198,14 @@ class BenchRun:
             _say(f"hil run: {self.opts.case}, {self.opts.clock} clock, {self.duration:g} s on {spec}; "
                  f"waiting for {', '.join(HEARTBEATS)} heartbeats ...")
             self._wait_heartbeats(list(HEARTBEATS), self.opts.startup_timeout)
-            self._control(START)
+            self._control(Command.START)
             self._started = True
             self.exit_reason = self._monitor()
         except KeyboardInterrupt:
             self.exit_reason = "interrupted (Ctrl-C)"
         finally:
             if self._started:
-                self._control(STOP)
+                self._control(Command.STOP)
             self._stop_children()
             self.writer.stop()
             self.bus.shutdown()
@@ -243,7 +242,7 @@ class BenchRun:
             if now - t0 > limit:
                 return f"timeout: the plant did not finish within {limit:.0f} s"
             if now >= next_ctrl:   # cyclic, on absolute deadlines; ignored by running nodes
-                self._control(START)
+                self._control(Command.START)
                 self.writer.file.flush()
                 next_ctrl += ctrl_period * (1 + int((now - next_ctrl) / ctrl_period))
             if self.opts.progress and now - last_progress >= 0.5:

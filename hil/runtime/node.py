@@ -32,12 +32,12 @@ import numpy as np
 
 from hil import __version__
 from hil.contract.codec import Codec, Receiver
+from hil.contract.enums import Command, NodeState
 from hil.runtime.timing import LATE_FRACTION, Series, TimingStats
 
-# Heartbeat STATE values, as in the DBC.
-INIT, READY, RUNNING, STOPPED, FAULT = range(5)
-# BENCH_CONTROL.COMMAND values, as in the DBC.
-CMD_START, CMD_STOP = 1, 2
+# Heartbeat STATE values, by their DBC labels.
+INIT, READY, RUNNING, STOPPED, FAULT = (NodeState.INIT, NodeState.READY, NodeState.RUNNING,
+                                        NodeState.STOPPED, NodeState.FAULT)
 
 Send = Callable[[str, dict[str, Any]], None]
 
@@ -69,10 +69,10 @@ class Node:
 
     def bench_control(self, values: dict[str, Any]) -> None:
         """BENCH_CONTROL, the same for every node: start from READY, stop from anywhere."""
-        if values["COMMAND"] == CMD_START and self.state == READY:
+        if values["COMMAND"] == Command.START and self.state == READY:
             self.reset(int(values["SCENARIO"]))
             self.state = RUNNING
-        elif values["COMMAND"] == CMD_STOP:
+        elif values["COMMAND"] == Command.STOP:
             self.state = STOPPED
 
     def finished(self) -> bool:

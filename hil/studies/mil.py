@@ -15,12 +15,11 @@ from firmware_sim.ecu import EcuNode
 from hil.bench.recorder import Recorder
 from hil.config import Config
 from hil.contract.codec import Codec, Receiver, load_database
+from hil.contract.enums import Clock, Command
 from hil.nodes.controller import ControllerNode
 from hil.nodes.plant import PlantNode, case_names
 from hil.runtime.node import Node
 from hil.studies.simulate import CaseResult
-
-CLOCK_LOCKSTEP = 1
 
 
 class LoopbackBus:
@@ -83,7 +82,8 @@ def run_bench_sim(cfg: Config, case: str, duration: float | None = None) -> Reco
     for node in nodes:
         node.on_tick(0.0)          # power-up tick (the ECU leaves INIT)
     scenario = case_names(cfg).index(case)
-    bus.post(None, "BENCH_CONTROL", {"COMMAND": 1, "SCENARIO": scenario, "CLOCK": CLOCK_LOCKSTEP})
+    bus.post(None, "BENCH_CONTROL", {"COMMAND": Command.START, "SCENARIO": scenario,
+                                      "CLOCK": Clock.LOCKSTEP})
     bus.pump()
     while not plant.finished():
         bus.now = plant.tick * plant.period

@@ -29,10 +29,12 @@ import numpy as np
 from numba import njit
 
 from hil.config import Config, ConfigError
+from hil.contract.enums import Mode
 from hil.plant.damper import inverse_gap
 from hil.plant.direct import direct_coefficient
 
-MODE_OPEN, MODE_ACTIVE, MODE_HOLD = 0, 1, 2   # as GAP_CMD.MODE in the DBC
+# GAP_CMD.MODE, by its DBC labels (ints: numba kernels freeze them as constants).
+MODE_OPEN, MODE_ACTIVE, MODE_HOLD = int(Mode.OPEN), int(Mode.ACTIVE), int(Mode.HOLD)
 
 # Layout of the packed parameters of supervisor_step.
 P_INDEX, P_DC_MAX, P_C_MIN, P_C_MAX, P_ACCUMULATE, P_OPEN_INSTANT, P_RATE_ON_COMMAND = range(7)
