@@ -5,7 +5,8 @@ from __future__ import annotations
 import can
 import pytest
 
-from hil.contract.codec import E2E_SIGNALS, Codec, Receiver, load_database
+from hil.contract import e2e
+from hil.contract.codec import E2E_SIGNALS, Codec, Receiver, RxPolicy, load_database
 
 
 @pytest.fixture(scope="module")
@@ -67,6 +68,45 @@ def test_repeated_counter_dropped(db):
     assert rx.update(msg, 0.0) == "ECU_STATUS"
     assert rx.update(msg, 0.0) is None
     assert rx.stats()["repeated"] == 1 and rx.stats()["lost"] == 0
+
+
+def frozen(codec: Codec, msg: can.Message, counter: int) -> can.Message:
+    """``msg`` re-protected with ``counter``: what a counter-freeze fault puts on the bus."""
+    data = bytearray(msg.data)
+    e2e.protect(data, codec.data_id(codec.name_of(msg)), counter)
+    return can.Message(arbitration_id=msg.arbitration_id, is_extended_id=False, is_fd=True, data=data)
+
+
+@pytest.mark.parametrize("drop", [True, False])
+def test_frozen_counter_is_not_new_and_counted(db, drop):
+    """ECU-E06: frames with new content whose counter did not advance are not new (dropped) and
+    each one is an E2E error; once the counter advances again, frames are accepted."""
+    codec = Codec(db)
+    rx = Receiver(codec, ["GAP_CMD"], policy=RxPolicy(drop_repeated=drop))
+    values = payload(codec, "GAP_CMD", "zero")
+    first = codec.encode("GAP_CMD", values)
+    assert rx.update(first, 0.0) == "GAP_CMD"
+    n_frozen = 7
+    for i in range(n_frozen):
+        msg = frozen(codec, codec.encode("GAP_CMD", {**values, "TICK": i + 1}), e2e.counter(first.data))
+        assert (rx.update(msg, 0.0) == "GAP_CMD") is not drop
+    stats = rx.stats()
+    assert stats["repeated"] == stats["e2e_errors"] == n_frozen and stats["crc_errors"] == 0
+    assert rx.values("GAP_CMD")["TICK"] == (0 if drop else n_frozen)
+    nxt = frozen(codec, codec.encode("GAP_CMD", {**values, "TICK": 99}), e2e.counter(first.data) + 1)
+    assert rx.update(nxt, 0.0) == "GAP_CMD" and rx.values("GAP_CMD")["TICK"] == 99
+    assert rx.stats()["lost"] == 0
+
+
+def test_bad_crc_policy_counts_but_delivers(db):
+    codec = Codec(db)
+    rx = Receiver(codec, ["GAP_CMD"], policy=RxPolicy(drop_bad_crc=False))
+    msg = codec.encode("GAP_CMD", payload(codec, "GAP_CMD", "zero"))
+    data = bytearray(msg.data)
+    data[e2e.CRC_BYTE] ^= 0xFF
+    bad = can.Message(arbitration_id=msg.arbitration_id, is_extended_id=False, is_fd=True, data=data)
+    assert rx.update(bad, 0.0) == "GAP_CMD"
+    assert rx.stats()["crc_errors"] == rx.stats()["e2e_errors"] == 1
 
 
 def test_timeout_and_recovery(db):

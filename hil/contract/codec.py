@@ -16,7 +16,7 @@ from collections import Counter
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import can
 import cantools
@@ -171,13 +171,25 @@ class _RxState:
     stats: Counter[str] = field(default_factory=Counter)
 
 
+class RxPolicy(NamedTuple):
+    """What a receiver drops. The bench always uses the default; the emulated ECU's seeded
+    defects (``accept_bad_crc``, ``ignore_frozen_counter``) turn a check off, counting still on."""
+
+    drop_bad_crc: bool = True
+    drop_repeated: bool = True
+
+
 class Receiver:
     """Accepts fresh, intact frames of ``names`` (like opendbc's CANParser); never raises on a bad
-    frame, it counts it.
+    frame, it counts it. The rule (docs/ecu_interface.md, ECU-E05..E09):
 
     - CRC fails → dropped, ``crc_errors``; wrong length / undecodable → dropped, ``malformed``.
-    - Counter: ``lost`` += steps − 1 between consecutive counters; a repeated counter is dropped
-      (``repeated``). After a timeout (or at start) the first frame resynchronizes, no loss counted.
+    - Counter: a frame is new only if its counter advanced. The same counter as the last accepted
+      frame → not new: dropped and counted (``repeated``), the receiver stays on that counter;
+      ``lost`` += steps − 1 between consecutive counters otherwise. After a timeout (or at start)
+      the first frame resynchronizes, no loss counted.
+    - ``e2e_errors`` in :meth:`stats` = ``crc_errors`` + ``repeated`` + ``malformed``: every frame
+      dropped by the E2E and length checks (what HEARTBEAT_*.E2E_ERRORS carries).
     - A message not received for ``timeout_cycles`` × its cycle time is invalid (``timeouts`` += 1)
       until the next accepted frame. Timeouts are checked on every update and by
       :meth:`check_timeouts`.
@@ -186,8 +198,10 @@ class Receiver:
 
     COUNTS = ("received", "crc_errors", "lost", "repeated", "timeouts", "malformed")
 
-    def __init__(self, codec: Codec, names: list[str], timeout_cycles: float = 3) -> None:
+    def __init__(self, codec: Codec, names: list[str], timeout_cycles: float = 3,
+                 policy: RxPolicy = RxPolicy()) -> None:
         self.codec = codec
+        self.policy = policy
         self._state = {n: _RxState(codec.initial_values(n)) for n in names}
         self._timeout = {n: (timeout_cycles * c if (c := codec.cycle_time(n)) else None) for n in names}
         self.unknown = 0
@@ -213,14 +227,16 @@ class Receiver:
         if data_id is not None:
             if not e2e.check(msg.data, data_id):
                 st.stats["crc_errors"] += 1
-                return None
+                if self.policy.drop_bad_crc:
+                    return None
             count = e2e.counter(msg.data)
             if st.counter is not None:
                 step = e2e.counter_delta(st.counter, count)
                 if step == 0:
                     st.stats["repeated"] += 1
-                    return None
-                st.stats["lost"] += step - 1
+                    if self.policy.drop_repeated:
+                        return None
+                st.stats["lost"] += max(step - 1, 0)
             st.counter = count
         st.values = self.codec.clamp(name, decoded[1], self.out_of_range, 1.0)
         st.valid, st.last_time = True, now
@@ -252,6 +268,7 @@ class Receiver:
         """Totals of every count, plus ``per_message`` and ``out_of_range`` by ``MESSAGE.SIGNAL``."""
         per = {n: {k: st.stats[k] for k in self.COUNTS} for n, st in self._state.items()}
         totals = {k: sum(p[k] for p in per.values()) for k in self.COUNTS}
+        totals["e2e_errors"] = totals["crc_errors"] + totals["repeated"] + totals["malformed"]
         return {**totals, "out_of_range": sum(self.out_of_range.values()), "unknown": self.unknown,
                 "ignored": self.ignored, "per_message": per,
                 "out_of_range_signals": dict(self.out_of_range)}

@@ -31,7 +31,7 @@ import can
 import numpy as np
 
 from hil import __version__
-from hil.contract.codec import Codec, Receiver
+from hil.contract.codec import Codec, Receiver, RxPolicy
 from hil.contract.enums import Command, NodeState
 from hil.runtime.timing import LATE_FRACTION, Series, TimingStats
 
@@ -47,6 +47,7 @@ class Node:
 
     name: ClassVar[str]            # DBC node name: PLANT, CONTROLLER, ECU
     rx: ClassVar[tuple[str, ...]]  # DBC messages this node receives
+    rx_policy: RxPolicy = RxPolicy()  # what its receiver drops (the E2E rule; defects relax it)
 
     def __init__(self, period: float) -> None:
         self.period = period
@@ -98,7 +99,7 @@ class Runtime:
         self.node, self.bus, self.codec, self.clock = node, bus, codec, clock
         self.answer_wait = answer_wait
         self.tick_gated = tick_gated
-        self.receiver = Receiver(codec, list(node.rx))
+        self.receiver = Receiver(codec, list(node.rx), policy=node.rx_policy)
         self.timing = TimingStats(node.period)
         self.answer_timeouts = 0
         self.tx_frames = 0
@@ -140,7 +141,7 @@ class Runtime:
         major, minor = version_parts()
         self._send(self._hb_name, {
             "STATE": self.node.state, "VERSION_MAJOR": major, "VERSION_MINOR": minor,
-            "E2E_ERRORS": min(stats["crc_errors"] + stats["malformed"], 65535),
+            "E2E_ERRORS": min(stats["e2e_errors"], 65535),
             "LOST_FRAMES": min(stats["lost"], 65535),
             "LATE_TICKS": min(self.node.late_ticks, 65535)})
 
