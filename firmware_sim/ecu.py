@@ -1,141 +1,211 @@
-"""Emulated piezo-driver ECU, structured like its firmware.
+"""Emulated piezo-driver ECU, structured like its firmware: the reference implementation of
+docs/ecu_interface.md (requirement ids ECU-xxx in the comments).
 
-RX handlers store what arrived; the control task runs one bus period of the valve loop (PID +
-valve 1-DOF at the fine step, :mod:`firmware_sim.valve_loop`) and the TX handler sends
-ECU_STATUS answering the plant tick the period belongs to.
+RX handlers validate and store what arrived; the control task, released by each PLANT_STATE, runs
+one bus period of the valve position loop (the injected :class:`~firmware_sim.hal.ValveDriver`)
+and the TX handler answers that PLANT_STATE with ECU_STATUS echoing its TICK.
 
-The control task is released by each PLANT_STATE (so the valve advances in the plant's time, one
-period per plant tick, in real time and in lockstep alike). For PLANT_STATE j it tracks the
-GAP_REF of the command answering tick j - ``bench.answer_ticks`` — the bench's fixed pipeline,
-which keeps the bench deterministic — or, if that one is missing, the latest command it has
-(counted in ``stale_commands``). A real ECU simply applies the latest command. Watchdogs:
+Command selection, as a real ECU does it: the control task applies the newest valid GAP_CMD
+received so far (ECU-C01). In lockstep the plant sends PLANT_STATE k only after GAP_CMD k - 1 is
+on the bus, so the newest is always GAP_CMD k - 1 and the bench stays deterministic.
 
-* command: after ``safe_after_cycles`` PLANT_STATE frames with no valid GAP_CMD, the ECU enters
-  SAFE (FAULT = command timeout): the valve is driven fully open;
-* plant (real-time clock only): no frame at all for ``safe_after_cycles`` periods of wall time ->
-  SAFE (FAULT = plant timeout), the timer releases the task with the valve fully open.
-
-State machine: INIT -(first tick)-> READY -(valid GAP_CMD)-> ACTIVE -(watchdog)-> SAFE
--(valid GAP_CMD)-> ACTIVE. SAFE is the valve fully open: the smallest damping, never a stiff
-suspension the car did not ask for.
+State machine (ECU-S01..S08): INIT -(power-up done, first timer tick)-> READY -(valid GAP_CMD)->
+ACTIVE -(command timeout, invalid command, plant timeout)-> SAFE -(valid GAP_CMD)-> ACTIVE. SAFE is
+the valve fully open: the smallest damping, never a stiff suspension the car did not ask for.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import math
-from typing import Any
+from collections import deque
+from typing import Any, NamedTuple
 
-import numpy as np
+from firmware_sim.defects import (
+    BABBLE_FRAMES,
+    CLEAN,
+    LATE_ANSWER_PERIODS,
+    LATE_SAFE_FACTOR,
+    SLOW_TRACKING_TAU,
+    Defects,
+)
+from firmware_sim.hal import ValveDriver, ValveReading
+from hil.contract.codec import load_database
+from hil.contract.enums import EcuFault, EcuState, Mode
+from hil.runtime.node import READY, RUNNING, STOPPED, Node, version_parts
 
-from firmware_sim.autotune import resolve_gains
-from firmware_sim.valve_loop import FORCE, GAP, ValveParams, initial_state, pack_valve_loop, valve_pid_run
-from hil.config import Config, sub_steps
-from hil.contract.enums import EcuFault, EcuState
-from hil.plant.damper import DamperParams
-from hil.plant.direct import direct_valve_force, load_direct_model
-from hil.runtime.node import READY, RUNNING, STOPPED, Node
+MODES = frozenset(int(m) for m in Mode)
 
-CMD_RING = 64
-# ECU_STATUS.STATE and .FAULT, by their DBC labels.
-ST_INIT, ST_READY, ST_ACTIVE, ST_SAFE = EcuState.INIT, EcuState.READY, EcuState.ACTIVE, EcuState.SAFE
-FAULT_NONE, FAULT_CMD_TIMEOUT, FAULT_PLANT_TIMEOUT, FAULT_FORCE_LIMIT = (
-    EcuFault.NONE, EcuFault.COMMAND_TIMEOUT, EcuFault.PLANT_TIMEOUT, EcuFault.FORCE_LIMIT)
+
+class EcuParams(NamedTuple):
+    """The ECU's calibration."""
+
+    period: float              # bus tick = PLANT_STATE cycle [s]
+    safe_after_cycles: int     # command watchdog, in PLANT_STATE frames; plant watchdog, periods
+    plant_watchdog: bool       # wall-time watchdog on PLANT_STATE (real-time clock only)
+
+
+class CommandRules(NamedTuple):
+    """What the contract allows in a GAP_CMD, from the DBC and the valve's range."""
+
+    gap_min: float
+    gap_max: float
+    tick_window: int           # |GAP_CMD.TICK - newest PLANT_STATE.TICK| allowed
+    vx_limit: float            # PLANT_STATE.VX at this magnitude is at its DBC limit
+
+    @classmethod
+    def for_valve(cls, driver: ValveDriver, safe_after_cycles: int) -> CommandRules:
+        db = load_database()
+        half = db.get_message_by_name("GAP_CMD").get_signal_by_name("GAP_REF").scale / 2
+        vx = db.get_message_by_name("PLANT_STATE").get_signal_by_name("VX")
+        return cls(driver.limits.gap_min - half, driver.limits.gap_open + half, safe_after_cycles,
+                   min(abs(vx.minimum), abs(vx.maximum)))
 
 
 class EcuNode(Node):
     name = "ECU"
     rx = ("GAP_CMD", "PLANT_STATE", "BENCH_CONTROL")
 
-    def __init__(self, cfg: Config, clock: str = "realtime") -> None:
-        bench = cfg["bench"]
-        super().__init__(bench["tick"])
-        self.n_sub = sub_steps(bench["tick"], cfg["valve"]["dt"])
-        valve = dataclasses.replace(ValveParams.from_config(cfg), dt=bench["tick"] / self.n_sub)
-        self.coeffs = pack_valve_loop(valve, resolve_gains(cfg))
-        self.force_limit = valve.force_limit
-        self.damper = load_direct_model(cfg).packed
-        self.gap_open = DamperParams.from_config(cfg).gap_max
-        self.safe_after = bench["safe_after_cycles"]
-        self.wall_watchdog = clock == "realtime"
-        self.valve = initial_state(self.coeffs, self.gap_open)
-        self.ecu_state = ST_INIT
-        self.fault = FAULT_NONE
+    def __init__(self, params: EcuParams, valve: ValveDriver, defects: Defects = CLEAN) -> None:
+        super().__init__(params.period)
+        self.p = params
+        self.valve = valve
+        self.defects = defects
+        self.rx_policy = defects.rx_policy
+        self.rules = CommandRules.for_valve(valve, params.safe_after_cycles)
+        self.gap_open = valve.limits.gap_open
+        self.watchdog_limit = params.safe_after_cycles * (LATE_SAFE_FACTOR if defects.late_safe else 1)
+        self.ecu_state = EcuState.INIT
+        self.safe_reason = EcuFault.NONE
+        self.fault = EcuFault.NONE
+        # the newest valid command
+        self.has_command = False
+        self.mode = Mode.OPEN
+        self.gap_ref = self.gap_open
+        self.hold_ref = self.gap_open
+        self.applied_ref = self.gap_open
+        self.stuck_ref = math.nan
         self.vx = 0.0
-        self.answer_ticks = bench["answer_ticks"]
-        # Ring of received commands by plant tick: preallocated, no allocation in the handlers.
-        self.cmd_tick = np.full(CMD_RING, -1, dtype=np.int64)
-        self.cmd_gap = np.zeros(CMD_RING)
-        self.latest_cmd = -1
-        self.stale_commands = 0
-        self.plant_tick = 0
+        self.vx_at_limit = False
+        self.plant_tick = -1
         self.frames_since_cmd = 0
         self.last_rx = math.inf
-        self.f_pzt = 0.0
+        self.reading = ValveReading(self.gap_open, 0.0, 0.0)
+        self.stale_commands = 0
+        self.invalid_commands = 0
         self.periods = 0
-        # Load the compiled kernels at power-up, not in the first control period.
-        valve_pid_run(self.valve.copy(), self.coeffs, self.gap_open, 0.0, 1, self.damper)
-        direct_valve_force(self.damper, self.gap_open, 0.0)
+        self.pending: deque[tuple[float, dict[str, Any]]] = deque()
+        self.next_extra_hb = 0.0
 
     # --- RX handlers -------------------------------------------------------------------------
     def on_frame(self, name: str, values: dict[str, Any], now: float) -> None:
         self.last_rx = now
         if name == "PLANT_STATE":
-            self.vx = values["VX"]
-            self.plant_tick = int(values["TICK"])
-            self.frames_since_cmd += 1
-            if self.frames_since_cmd > self.safe_after and self.ecu_state != ST_SAFE:
-                self._enter_safe(FAULT_CMD_TIMEOUT)
-            gap_ref = self.gap_open if self.ecu_state == ST_SAFE else self._command_for(self.plant_tick)
-            self._control_task(gap_ref, self.plant_tick)
+            self._rx_plant_state(values, now)
         elif name == "GAP_CMD":
-            self.frames_since_cmd = 0
-            self.ecu_state, self.fault = ST_ACTIVE, FAULT_NONE
-            tick = int(values["TICK"])
-            slot = tick % CMD_RING
-            self.cmd_tick[slot], self.cmd_gap[slot] = tick, values["GAP_REF"]
-            self.latest_cmd = max(self.latest_cmd, tick)
+            self._rx_gap_cmd(values)
         elif name == "BENCH_CONTROL":
             self.bench_control(values)
 
-    def _command_for(self, plant_tick: int) -> float:
-        want = plant_tick - self.answer_ticks
-        if want < 0 or self.latest_cmd < 0:
+    def _rx_plant_state(self, values: dict[str, Any], now: float) -> None:
+        if self.ecu_state == EcuState.INIT:
+            return                                          # ECU-S01: no answer before READY
+        self.vx = values["VX"]
+        self.vx_at_limit = abs(self.vx) >= self.rules.vx_limit      # ECU-F06
+        self.plant_tick = int(values["TICK"])
+        self.frames_since_cmd += 1
+        if self.frames_since_cmd > self.watchdog_limit and self.ecu_state != EcuState.SAFE:
+            self._enter_safe(EcuFault.COMMAND_TIMEOUT)             # ECU-S05
+        self._control_task(self._reference(), self.plant_tick, now)
+
+    def _rx_gap_cmd(self, values: dict[str, Any]) -> None:
+        if self.ecu_state == EcuState.INIT:
+            return
+        tick = int(values["TICK"])
+        if abs(tick - self.plant_tick) > self.rules.tick_window:
+            self.stale_commands += 1                                # ECU-C03: not valid, ignored
+            return
+        mode, gap_ref = int(values["MODE"]), float(values["GAP_REF"])
+        if mode not in MODES or (mode != Mode.OPEN
+                                 and not self.rules.gap_min <= gap_ref <= self.rules.gap_max):
+            self.invalid_commands += 1                              # ECU-C04
+            self._enter_safe(EcuFault.COMMAND_INVALID)
+            return
+        if mode == Mode.HOLD and not (self.has_command and self.mode == Mode.HOLD):
+            self.hold_ref = gap_ref                                 # ECU-M03: latched on entry
+        self.has_command, self.mode, self.gap_ref = True, Mode(mode), gap_ref
+        self.frames_since_cmd = 0
+        if self.ecu_state == EcuState.SAFE and self.defects.stuck_safe:
+            return
+        if self.ecu_state != EcuState.ACTIVE:                       # ECU-S03, ECU-S07
+            self.ecu_state, self.safe_reason = EcuState.ACTIVE, EcuFault.NONE
+
+    def _reference(self) -> float:
+        """The GAP reference of this period (ECU-M01..M03, ECU-S06)."""
+        if self.ecu_state != EcuState.ACTIVE or self.mode == Mode.OPEN:
             return self.gap_open
-        slot = want % CMD_RING
-        if self.cmd_tick[slot] == want:
-            return self.cmd_gap[slot]
-        self.stale_commands += 1
-        return self.cmd_gap[self.latest_cmd % CMD_RING]
+        return self.hold_ref if self.mode == Mode.HOLD else self.gap_ref
 
     # --- timer tick --------------------------------------------------------------------------
     def on_tick(self, now: float) -> None:
-        if self.ecu_state == ST_INIT:
-            self.ecu_state = ST_READY
+        if self.ecu_state == EcuState.INIT:
+            self.ecu_state = EcuState.READY                         # ECU-S02
             if self.state != RUNNING:
                 self.state = READY
             return
-        if (self.wall_watchdog and self.ecu_state == ST_ACTIVE
-                and now - self.last_rx > self.safe_after * self.period):
-            self._enter_safe(FAULT_PLANT_TIMEOUT)
-        if self.ecu_state == ST_SAFE and self.fault == FAULT_PLANT_TIMEOUT:
-            self._control_task(self.gap_open, self.plant_tick)
+        if (self.p.plant_watchdog and self.ecu_state == EcuState.ACTIVE
+                and now - self.last_rx > self.p.safe_after_cycles * self.period):
+            self._enter_safe(EcuFault.PLANT_TIMEOUT)                # ECU-S05
+        if self.ecu_state == EcuState.SAFE and self.safe_reason == EcuFault.PLANT_TIMEOUT:
+            self._control_task(self.gap_open, self.plant_tick, now)
+        while self.pending and self.pending[0][0] <= now:
+            self.send("ECU_STATUS", self.pending.popleft()[1])
+        if self.defects.wrong_heartbeat_cycle and now >= self.next_extra_hb:
+            self._extra_heartbeat()
+            self.next_extra_hb = now + 0.05
 
     # --- control task and TX -----------------------------------------------------------------
-    def _enter_safe(self, fault: int) -> None:
-        self.ecu_state, self.fault = ST_SAFE, fault
+    def _enter_safe(self, reason: EcuFault) -> None:
+        self.ecu_state, self.safe_reason = EcuState.SAFE, reason
 
-    def _control_task(self, gap_ref: float, tick: int) -> None:
-        valve_pid_run(self.valve, self.coeffs, gap_ref, self.vx, self.n_sub, self.damper)
-        self.f_pzt = self.valve[FORCE]
+    def _control_task(self, gap_ref: float, tick: int, now: float) -> None:
+        gap_ref = self._defective_reference(gap_ref)
+        self.applied_ref = gap_ref
+        self.reading = self.valve.run_period(gap_ref, self.vx)
         self.periods += 1
-        if abs(self.f_pzt) >= self.force_limit and self.fault == FAULT_NONE:
-            self.fault = FAULT_FORCE_LIMIT
-        gap = self.valve[GAP]
-        self.send("ECU_STATUS", {
-            "STATE": self.ecu_state, "FAULT": self.fault, "TICK": tick, "GAP": gap,
-            "F_VALVE": direct_valve_force(self.damper, gap, self.vx), "F_PZT": self.f_pzt})
+        self.fault = self._fault_code()
+        status = {"STATE": self.ecu_state, "FAULT": self.fault, "TICK": tick,
+                  "GAP": self.reading.gap, "F_VALVE": self.reading.f_valve, "F_PZT": self.reading.f_pzt}
+        if self.defects.late_answer:
+            self.pending.append((now + LATE_ANSWER_PERIODS * self.period, status))
+            return
+        for _ in range(BABBLE_FRAMES if self.defects.babble else 1):
+            self.send("ECU_STATUS", status)
+
+    def _fault_code(self) -> EcuFault:
+        """FAULT of this period: the SAFE reason, else out_of_range, else force_limit (ECU-F01)."""
+        if self.ecu_state == EcuState.SAFE:
+            return self.safe_reason
+        if self.vx_at_limit:
+            return EcuFault.OUT_OF_RANGE
+        if abs(self.reading.f_pzt) >= self.valve.limits.force_limit:
+            return EcuFault.FORCE_LIMIT
+        return EcuFault.NONE
+
+    def _defective_reference(self, gap_ref: float) -> float:
+        if self.defects.gap_stuck:
+            if math.isnan(self.stuck_ref) and self.has_command:
+                self.stuck_ref = gap_ref
+            return gap_ref if math.isnan(self.stuck_ref) else self.stuck_ref
+        if self.defects.slow_tracking:
+            a = self.period / (self.period + SLOW_TRACKING_TAU)
+            return self.applied_ref + a * (gap_ref - self.applied_ref)
+        return gap_ref
+
+    def _extra_heartbeat(self) -> None:
+        major, minor = version_parts()
+        self.send("HEARTBEAT_ECU", {"STATE": self.state, "VERSION_MAJOR": major,
+                                    "VERSION_MINOR": minor, "E2E_ERRORS": 0, "LOST_FRAMES": 0,
+                                    "LATE_TICKS": 0})
 
     def finished(self) -> bool:
         return self.state == STOPPED
-

@@ -1,5 +1,9 @@
 """Valve position loop of the piezo-driver ECU: valve 1-DOF (eq. 5) and PID (eq. 6).
 
+The firmware's side of the position loop: the PID law, and the valve's linear model that the
+auto-tune identifies and tunes on. The valve hardware the ECU drives on the bench (this model with
+the true parameters and the hydraulic force on the core) is :mod:`hil.plant.valve`.
+
 Written like firmware: all coefficients are computed once (:func:`pack_valve_loop`) into a flat
 float64 array, the loop state is a small float64 array updated in place, and the per-sample work
 is a handful of multiply-adds in an ``@njit`` kernel.
@@ -33,8 +37,6 @@ from typing import Any
 import numpy as np
 from numba import njit
 from scipy.linalg import expm
-
-from hil.plant.direct import direct_valve_force
 
 # coeffs layout
 _A00, _A01, _A10, _A11, _B0, _B1, _KP, _KI_DT, _KD_G, _D_POLE, _FMAX, _KV = range(12)
@@ -146,12 +148,3 @@ def valve_pid_step(state: np.ndarray, coeffs: np.ndarray, gap_ref: float, f_valv
     state[RATE] = r1
     state[FORCE] = u
     return u
-
-
-@njit(cache=True)
-def valve_pid_run(state: np.ndarray, coeffs: np.ndarray, gap_ref: float, vx: float,
-                  n_steps: int, damper_packed: tuple) -> None:
-    """``n_steps`` PID samples with the core force of the direct model at the current GAP."""
-    for _ in range(n_steps):
-        f_valve = direct_valve_force(damper_packed, state[GAP], vx)
-        valve_pid_step(state, coeffs, gap_ref, f_valve)

@@ -158,3 +158,16 @@ def test_bad_frames_never_raise(db):
     s = rx.stats()
     assert (s["malformed"], s["unknown"], s["ignored"], s["received"]) == (1, 1, 1, 1)
     assert codec.decode(short) is None and codec.decode(good)[0] == "GAP_CMD"
+
+
+def test_value_table_signal_out_of_range_is_counted_and_passed_raw(db):
+    """ECU-E07: a scaled signal is clamped to its nearest limit; an enum has none, it stays raw
+    (the application rejects it) and is counted."""
+    codec = Codec(db)
+    rx = Receiver(codec, ["GAP_CMD"])
+    values = {**payload(codec, "GAP_CMD", "zero"), "MODE": 7, "GAP_REF": 1.68e-3}
+    assert rx.update(codec.encode("GAP_CMD", values), 0.0) == "GAP_CMD"
+    got = rx.values("GAP_CMD")
+    gap_ref = codec.message("GAP_CMD").get_signal_by_name("GAP_REF")
+    assert got["MODE"] == 7 and got["GAP_REF"] == pytest.approx(gap_ref.maximum)
+    assert codec.out_of_range == {"GAP_CMD.MODE": 1, "GAP_CMD.GAP_REF": 1}

@@ -1,25 +1,52 @@
-"""The emulated ECU's state machine, watchdogs and safe state, driven frame by frame."""
+"""The emulated ECU against docs/ecu_interface.md, frame by frame: each test names the statements
+(ECU-xxx) it checks; tests/test_ecu_interface.py checks that every statement maps to a test."""
 
 from __future__ import annotations
 
 import pytest
 
-from firmware_sim.ecu import FAULT_CMD_TIMEOUT, FAULT_NONE, FAULT_PLANT_TIMEOUT, ST_ACTIVE, ST_SAFE, EcuNode
+from firmware_sim.defects import CLEAN, LATE_SAFE_FACTOR, Defects
+from firmware_sim.ecu import EcuNode, EcuParams
+from firmware_sim.hal import ValveLimits, ValveReading
 from hil.config import load
-from hil.runtime.node import RUNNING
+from hil.contract.codec import load_database
+from hil.contract.enums import Clock, Command, EcuFault, EcuState, Mode, Scenario
+from hil.nodes.ecu import emulated_ecu
+from hil.runtime.node import RUNNING, STOPPED
 
-START = {"COMMAND": 1, "SCENARIO": 2, "CLOCK": 0}
+START = {"COMMAND": Command.START, "SCENARIO": Scenario.ACTIVE2, "CLOCK": Clock.LOCKSTEP}
+CFG = load()
+SAFE_AFTER = CFG["bench"]["safe_after_cycles"]
+GAP_MIN, GAP_MAX = CFG["damper"]["gap_min"], CFG["damper"]["gap_max"]
+TICK = CFG["bench"]["tick"]
 
 
-def make_ecu(clock="lockstep"):
-    cfg = load()
-    ecu = EcuNode(cfg, clock=clock)
-    sent = []
+class RecordingValve:
+    """A valve that is wherever it is told to be: the references the firmware applied, exactly."""
+
+    def __init__(self, force: float = 0.0) -> None:
+        self.limits = ValveLimits(GAP_MIN, GAP_MAX, CFG["valve"]["force_limit"])
+        self.refs: list[float] = []
+        self.force = force
+
+    def run_period(self, gap_ref: float, vx: float) -> ValveReading:
+        self.refs.append(gap_ref)
+        return ValveReading(gap_ref, self.force, 0.0)
+
+
+def started(ecu: EcuNode) -> tuple[EcuNode, list]:
+    sent: list = []
     ecu.send = lambda name, values: sent.append((name, dict(values)))
     ecu.on_tick(0.0)                       # leaves INIT
     ecu.on_frame("BENCH_CONTROL", START, 0.0)
     assert ecu.state == RUNNING
-    return cfg, ecu, sent
+    return ecu, sent
+
+
+def logic_ecu(defects: Defects = CLEAN, force: float = 0.0, realtime: bool = False):
+    valve = RecordingValve(force)
+    ecu, sent = started(EcuNode(EcuParams(TICK, SAFE_AFTER, realtime), valve, defects))
+    return ecu, sent, valve
 
 
 def plant_state(k, vx=0.05):
@@ -27,45 +54,250 @@ def plant_state(k, vx=0.05):
             "ACC_BODY": 0.0, "ACC_WHEEL": 0.0}
 
 
-def test_answers_every_plant_frame_and_tracks_the_command():
-    cfg, ecu, sent = make_ecu()
+def gap_cmd(k, gap_ref=100e-6, mode=Mode.ACTIVE):
+    return {"TICK": k, "MODE": mode, "GAP_REF": gap_ref, "C_OPT": 900.0}
+
+
+def status(sent):
+    return [v for n, v in sent if n == "ECU_STATUS"]
+
+
+def lockstep(ecu, ticks, command=gap_cmd, vx=0.05):
+    """PLANT_STATE k then GAP_CMD k, the bench's frame order; ``command(k)`` None sends none."""
+    for k in ticks:
+        ecu.on_frame("PLANT_STATE", plant_state(k, vx), k * TICK)
+        cmd = command(k)
+        if cmd is not None:
+            ecu.on_frame("GAP_CMD", cmd, k * TICK)
+
+
+def test_init_answers_nothing_then_ready():
+    """ECU-S01, ECU-S02, ECU-S04."""
+    ecu = EcuNode(EcuParams(TICK, SAFE_AFTER, False), RecordingValve())
+    sent: list = []
+    ecu.send = lambda name, values: sent.append((name, values))
+    ecu.on_frame("PLANT_STATE", plant_state(0), 0.0)
+    assert sent == [] and ecu.ecu_state == EcuState.INIT
+    ecu.on_tick(0.0)
+    assert ecu.ecu_state == EcuState.READY
+    ecu.on_frame("PLANT_STATE", plant_state(1), 0.001)
+    assert status(sent)[-1]["STATE"] == EcuState.READY and status(sent)[-1]["GAP"] == GAP_MAX
+
+
+def test_answers_every_plant_state_echoing_its_tick_and_tracks_the_command():
+    """ECU-T01, ECU-S03, ECU-M02 (on the simulated valve)."""
+    ecu, sent = started(emulated_ecu(CFG, "lockstep"))
     target = 100e-6
-    for k in range(40):
-        ecu.on_frame("PLANT_STATE", plant_state(k), k * 1e-3)
-        ecu.on_frame("GAP_CMD", {"TICK": k, "MODE": 1, "GAP_REF": target, "C_OPT": 900.0}, k * 1e-3)
-    status = [v for n, v in sent if n == "ECU_STATUS"]
-    assert [s["TICK"] for s in status] == list(range(40))
-    assert status[-1]["STATE"] == ST_ACTIVE and status[-1]["FAULT"] == FAULT_NONE
-    assert status[-1]["GAP"] == pytest.approx(target, rel=0.02)
-    assert abs(status[-1]["F_PZT"]) <= cfg["valve"]["force_limit"]
+    lockstep(ecu, range(40), lambda k: gap_cmd(k, target))
+    st = status(sent)
+    assert [s["TICK"] for s in st] == list(range(40))
+    assert st[-1]["STATE"] == EcuState.ACTIVE and st[-1]["FAULT"] == EcuFault.NONE
+    assert st[-1]["GAP"] == pytest.approx(target, rel=0.02)
+    assert abs(st[-1]["F_PZT"]) <= CFG["valve"]["force_limit"]
 
 
-def test_goes_safe_without_commands_and_opens_the_valve():
-    cfg, ecu, sent = make_ecu()
-    for k in range(20):
-        ecu.on_frame("PLANT_STATE", plant_state(k), k * 1e-3)
-        ecu.on_frame("GAP_CMD", {"TICK": k, "MODE": 1, "GAP_REF": 60e-6, "C_OPT": 1800.0}, k * 1e-3)
-    limit = cfg["bench"]["safe_after_cycles"]
-    for k in range(20, 60):
-        ecu.on_frame("PLANT_STATE", plant_state(k), k * 1e-3)
-    status = [v for n, v in sent if n == "ECU_STATUS"]
-    states = [s["STATE"] for s in status[20:]]
-    assert ST_SAFE not in states[:limit]            # not before the watchdog limit ...
-    assert states[limit] == ST_SAFE                 # ... and right after it
-    assert status[-1]["FAULT"] == FAULT_CMD_TIMEOUT
-    assert status[-1]["GAP"] == pytest.approx(cfg["damper"]["gap_max"], rel=0.02)
-    ecu.on_frame("GAP_CMD", {"TICK": 60, "MODE": 1, "GAP_REF": 60e-6, "C_OPT": 1800.0}, 0.06)
-    ecu.on_frame("PLANT_STATE", plant_state(61), 0.061)
-    assert sent[-1][1]["STATE"] == ST_ACTIVE and sent[-1][1]["FAULT"] == FAULT_NONE
+def test_applies_the_newest_valid_command():
+    """ECU-C01: PLANT_STATE k uses the newest valid GAP_CMD received before it, whatever its TICK."""
+    ecu, sent, valve = logic_ecu()
+    refs = [50e-6 + 1e-6 * k for k in range(20)]
+    lockstep(ecu, range(20), lambda k: gap_cmd(k, refs[k]))
+    assert valve.refs == [GAP_MAX] + refs[:-1]
+    ecu.on_frame("GAP_CMD", gap_cmd(18, 200e-6), 0.02)    # older TICK, but newest received
+    ecu.on_frame("PLANT_STATE", plant_state(20), 0.02)
+    assert valve.refs[-1] == 200e-6
+
+
+def test_tick_outside_the_window_is_ignored():
+    """ECU-C03: a stale (or future) TICK is not a valid command: ignored, the watchdog runs on."""
+    ecu, sent, valve = logic_ecu()
+    lockstep(ecu, range(10), lambda k: gap_cmd(k, 80e-6))
+    for k in range(10, 10 + SAFE_AFTER + 1):
+        ecu.on_frame("PLANT_STATE", plant_state(k), k * TICK)
+        ecu.on_frame("GAP_CMD", gap_cmd(k - SAFE_AFTER - 1, 150e-6), k * TICK)
+        ecu.on_frame("GAP_CMD", gap_cmd(k + SAFE_AFTER + 1, 150e-6), k * TICK)
+    assert 150e-6 not in valve.refs
+    assert ecu.stale_commands == 2 * (SAFE_AFTER + 1)
+    ecu.on_frame("PLANT_STATE", plant_state(10 + SAFE_AFTER + 1), 0.1)
+    assert status(sent)[-1]["STATE"] == EcuState.SAFE
+    assert status(sent)[-1]["FAULT"] == EcuFault.COMMAND_TIMEOUT
+
+
+@pytest.mark.parametrize("gap_ref", [1.0e-3, 1.68e-3, 0.0, GAP_MIN * 0.99, GAP_MAX * 1.01])
+def test_command_outside_the_valve_range_is_invalid_and_safe_at_once(gap_ref):
+    """ECU-C02, ECU-C04, ECU-F03, ECU-S05, ECU-S06, ECU-S07: GAP_REF outside the valve's range
+    (1.68 mm arrives clamped to the DBC's 1 mm) -> FAULT command_invalid, SAFE, valve open, in the
+    very next answer; the next valid command leaves SAFE and clears the fault."""
+    ecu, sent, valve = logic_ecu()
+    lockstep(ecu, range(5), lambda k: gap_cmd(k, 80e-6))
+    ecu.on_frame("GAP_CMD", gap_cmd(5, gap_ref), 0.005)
+    ecu.on_frame("PLANT_STATE", plant_state(6), 0.006)
+    assert status(sent)[-1]["STATE"] == EcuState.SAFE
+    assert status(sent)[-1]["FAULT"] == EcuFault.COMMAND_INVALID
+    assert valve.refs[-1] == GAP_MAX and ecu.invalid_commands == 1
+    ecu.on_frame("GAP_CMD", gap_cmd(6, 90e-6), 0.006)
+    ecu.on_frame("PLANT_STATE", plant_state(7), 0.007)
+    assert status(sent)[-1]["STATE"] == EcuState.ACTIVE and status(sent)[-1]["FAULT"] == EcuFault.NONE
+    assert valve.refs[-1] == 90e-6
+
+
+def test_valve_range_edges_are_valid():
+    """ECU-C02: gap_min and gap_max themselves, as the DBC quantizes them, are valid."""
+    db = load_database()
+    scale = db.get_message_by_name("GAP_CMD").get_signal_by_name("GAP_REF").scale
+    for edge in (GAP_MIN, GAP_MAX):
+        ecu, sent, valve = logic_ecu()
+        quantized = round(edge / scale) * scale
+        lockstep(ecu, range(3), lambda k, q=quantized: gap_cmd(k, q))
+        assert status(sent)[-1]["STATE"] == EcuState.ACTIVE and valve.refs[-1] == quantized
+
+
+def test_unknown_mode_is_invalid():
+    """ECU-C04: a MODE outside its value table (passed raw by the receiver) is invalid."""
+    ecu, sent, _ = logic_ecu()
+    lockstep(ecu, range(3))
+    ecu.on_frame("GAP_CMD", gap_cmd(3, mode=max(Mode) + 1), 0.003)
+    ecu.on_frame("PLANT_STATE", plant_state(4), 0.004)
+    assert status(sent)[-1]["FAULT"] == EcuFault.COMMAND_INVALID
+
+
+def test_mode_open_opens_and_ignores_gap_ref():
+    """ECU-M01: open -> valve fully open; GAP_REF is neither used nor checked."""
+    ecu, sent, valve = logic_ecu()
+    lockstep(ecu, range(6), lambda k: gap_cmd(k, 0.0, Mode.OPEN))
+    assert valve.refs[1:] == [GAP_MAX] * 5
+    assert status(sent)[-1]["STATE"] == EcuState.ACTIVE and status(sent)[-1]["FAULT"] == EcuFault.NONE
+
+
+def test_mode_hold_keeps_the_reference_it_entered_with():
+    """ECU-M03: hold latches GAP_REF of its first command; back to active tracks again."""
+    ecu, sent, valve = logic_ecu()
+    modes = [Mode.ACTIVE] * 3 + [Mode.HOLD] * 4 + [Mode.ACTIVE] * 2
+    refs = [60e-6 + 10e-6 * k for k in range(len(modes))]
+    lockstep(ecu, range(len(modes) + 1),
+             lambda k: gap_cmd(k, refs[k], modes[k]) if k < len(modes) else None)
+    assert valve.refs[1:] == refs[:3] + [refs[3]] * 4 + refs[7:]
+
+
+def test_goes_safe_without_commands_opens_the_valve_and_leaves_on_a_valid_one():
+    """ECU-S05, ECU-S06, ECU-S07, ECU-F02 (on the simulated valve)."""
+    ecu, sent = started(emulated_ecu(CFG, "lockstep"))
+    lockstep(ecu, range(20), lambda k: gap_cmd(k, 60e-6))
+    lockstep(ecu, range(20, 60), lambda k: None)
+    st = status(sent)
+    states = [s["STATE"] for s in st[20:]]
+    assert EcuState.SAFE not in states[:SAFE_AFTER]      # not before the watchdog limit ...
+    assert states[SAFE_AFTER] == EcuState.SAFE           # ... and right after it
+    assert st[-1]["FAULT"] == EcuFault.COMMAND_TIMEOUT
+    assert st[-1]["GAP"] == pytest.approx(GAP_MAX, rel=0.02)
+    ecu.on_frame("GAP_CMD", gap_cmd(59, 60e-6), 0.06)
+    ecu.on_frame("PLANT_STATE", plant_state(60), 0.061)
+    assert sent[-1][1]["STATE"] == EcuState.ACTIVE and sent[-1][1]["FAULT"] == EcuFault.NONE
 
 
 def test_plant_silence_goes_safe_on_the_wall_clock_in_real_time():
-    cfg, ecu, sent = make_ecu(clock="realtime")
-    ecu.on_frame("PLANT_STATE", plant_state(0), 0.0)
-    ecu.on_frame("GAP_CMD", {"TICK": 0, "MODE": 1, "GAP_REF": 60e-6, "C_OPT": 1800.0}, 0.0)
-    quiet = cfg["bench"]["safe_after_cycles"] * cfg["bench"]["tick"]
+    """ECU-S05, ECU-F04: no frame for safe_after_cycles periods of wall time -> SAFE plant_timeout,
+    the timer runs the valve open; only in real time."""
+    ecu, sent, valve = logic_ecu(realtime=True)
+    lockstep(ecu, [0])
+    quiet = SAFE_AFTER * TICK
     ecu.on_tick(0.5 * quiet)
-    assert ecu.ecu_state == ST_ACTIVE
+    assert ecu.ecu_state == EcuState.ACTIVE
     ecu.on_tick(2.0 * quiet)
-    assert ecu.ecu_state == ST_SAFE and ecu.fault == FAULT_PLANT_TIMEOUT
-    assert sent[-1][0] == "ECU_STATUS" and sent[-1][1]["STATE"] == ST_SAFE
+    assert ecu.ecu_state == EcuState.SAFE
+    assert sent[-1][0] == "ECU_STATUS" and sent[-1][1]["FAULT"] == EcuFault.PLANT_TIMEOUT
+    assert valve.refs[-1] == GAP_MAX
+    ecu.on_frame("PLANT_STATE", plant_state(1), 2.0 * quiet)
+    ecu.on_frame("GAP_CMD", gap_cmd(1), 2.0 * quiet)
+    ecu.on_frame("PLANT_STATE", plant_state(2), 2.0 * quiet)
+    assert status(sent)[-1]["STATE"] == EcuState.ACTIVE and status(sent)[-1]["FAULT"] == EcuFault.NONE
+    lock, _, _ = logic_ecu(realtime=False)
+    lockstep(lock, [0])
+    lock.on_tick(100 * quiet)
+    assert lock.ecu_state == EcuState.ACTIVE
+
+
+def test_force_limit_is_set_and_cleared_by_the_force_not_by_commands():
+    """ECU-F01, ECU-F05."""
+    ecu, sent, valve = logic_ecu(force=CFG["valve"]["force_limit"])
+    lockstep(ecu, range(5))
+    assert [s["FAULT"] for s in status(sent)[1:]] == [EcuFault.FORCE_LIMIT] * 4
+    assert status(sent)[-1]["STATE"] == EcuState.ACTIVE
+    valve.force = 0.5 * CFG["valve"]["force_limit"]
+    lockstep(ecu, [5])
+    assert status(sent)[-1]["FAULT"] == EcuFault.NONE
+
+
+def test_vx_at_its_dbc_limit_is_out_of_range():
+    """ECU-F01, ECU-F06: FAULT out_of_range while VX sits at its DBC limit, control goes on."""
+    vx_max = load_database().get_message_by_name("PLANT_STATE").get_signal_by_name("VX").maximum
+    ecu, sent, valve = logic_ecu()
+    lockstep(ecu, range(3))
+    lockstep(ecu, [3], vx=vx_max)
+    assert status(sent)[-1]["FAULT"] == EcuFault.OUT_OF_RANGE
+    assert status(sent)[-1]["STATE"] == EcuState.ACTIVE and valve.refs[-1] == 100e-6
+    lockstep(ecu, [4])
+    assert status(sent)[-1]["FAULT"] == EcuFault.NONE
+
+
+def test_safe_reason_wins_over_the_other_faults():
+    """ECU-F01."""
+    ecu, sent, _ = logic_ecu(force=CFG["valve"]["force_limit"])
+    lockstep(ecu, range(2))
+    lockstep(ecu, range(2, 3 + SAFE_AFTER), lambda k: None)
+    assert status(sent)[-1]["FAULT"] == EcuFault.COMMAND_TIMEOUT
+
+
+def test_stop_ends_the_ecu():
+    """ECU-S08."""
+    ecu, _, _ = logic_ecu()
+    ecu.on_frame("BENCH_CONTROL", {**START, "COMMAND": Command.STOP}, 0.0)
+    assert ecu.state == STOPPED and ecu.finished()
+
+
+# --- seeded defects: each breaks the statement it names -------------------------------------
+
+def test_defect_late_safe_and_stuck_safe():
+    late, sent, _ = logic_ecu(Defects(late_safe=True))
+    lockstep(late, range(3))
+    lockstep(late, range(3, 3 + SAFE_AFTER + 1), lambda k: None)
+    assert status(sent)[-1]["STATE"] == EcuState.ACTIVE
+    lockstep(late, range(9, 9 + LATE_SAFE_FACTOR * SAFE_AFTER), lambda k: None)
+    assert status(sent)[-1]["STATE"] == EcuState.SAFE
+    stuck, sent, _ = logic_ecu(Defects(stuck_safe=True))
+    lockstep(stuck, range(3))
+    lockstep(stuck, range(3, 4 + SAFE_AFTER), lambda k: None)
+    lockstep(stuck, range(10, 20))
+    assert status(sent)[-1]["STATE"] == EcuState.SAFE
+
+
+def test_defect_gap_stuck_and_slow_tracking():
+    stuck, _, valve = logic_ecu(Defects(gap_stuck=True))
+    lockstep(stuck, range(10), lambda k: gap_cmd(k, 50e-6 if k < 5 else 150e-6))
+    assert valve.refs[-1] == 50e-6
+    slow, _, valve = logic_ecu(Defects(slow_tracking=True))
+    lockstep(slow, range(10), lambda k: gap_cmd(k, 50e-6))
+    assert GAP_MAX > valve.refs[-1] > 50e-6 + 0.25 * (GAP_MAX - 50e-6)   # 9 ms in, tau 10 ms
+
+
+def test_defect_answer_timing_and_babble():
+    late, sent, _ = logic_ecu(Defects(late_answer=True))
+    late.on_frame("PLANT_STATE", plant_state(0), 0.0)
+    late.on_tick(0.001)
+    assert status(sent) == []
+    late.on_tick(0.002)
+    assert [s["TICK"] for s in status(sent)] == [0]
+    babble, sent, _ = logic_ecu(Defects(babble=True))
+    lockstep(babble, [0])
+    assert len(status(sent)) > 1
+    hb, sent, _ = logic_ecu(Defects(wrong_heartbeat_cycle=True))
+    for i in range(1, 11):
+        hb.on_tick(i * 0.01)
+    assert sum(n == "HEARTBEAT_ECU" for n, _ in sent) == 2
+
+
+def test_defect_names_and_rx_policy():
+    assert Defects.from_names(["accept_bad_crc"]).rx_policy.drop_bad_crc is False
+    assert Defects.from_names(["ignore_frozen_counter"]).rx_policy.drop_repeated is False
+    assert Defects().rx_policy.drop_bad_crc and Defects().rx_policy.drop_repeated
+    with pytest.raises(ValueError, match="unknown ECU defect"):
+        Defects.from_names(["nope"])

@@ -37,6 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
+from firmware_sim.defects import DEFECT_NAMES
 from hil.config import Config
 from hil.transport.connect import BusUnavailable, add_bus_arguments, bus_from_args, open_bus
 
@@ -57,6 +58,10 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         p.add_argument("--max-seconds", type=float, help="wall-clock limit of this process")
         p.add_argument("--parent", type=int, metavar="PID",
                        help="end when process PID is gone (hil run passes its own)")
+        if name == "ecu":
+            p.add_argument("--defect", action="append", default=[], choices=DEFECT_NAMES,
+                           metavar="NAME", help="seed a defect in the emulated ECU (repeatable): "
+                                                + ", ".join(DEFECT_NAMES))
         add_timing_arguments(p)
         p.set_defaults(func=run, node=name)
 
@@ -154,8 +159,20 @@ def build_node(name: str, cfg: Config, args: argparse.Namespace):
     if name == "controller":
         from hil.nodes.controller import ControllerNode
         return ControllerNode(cfg)
-    from firmware_sim.ecu import EcuNode
-    return EcuNode(cfg, clock=args.clock)
+    from firmware_sim.defects import Defects
+    from hil.nodes.ecu import emulated_ecu
+    return emulated_ecu(cfg, args.clock, Defects.from_names(args.defect))
+
+
+def build_codec(args: argparse.Namespace):
+    """The node's codec; ``--defect wrong_data_id`` gives the ECU's ECU_STATUS a wrong DataID."""
+    from firmware_sim.defects import WRONG_DATA_ID_XOR
+    from hil.contract.codec import Codec, load_database
+
+    codec = Codec(load_database())
+    if "wrong_data_id" in getattr(args, "defect", ()):
+        codec = Codec(codec.db, {"ECU_STATUS": codec.data_id("ECU_STATUS") ^ WRONG_DATA_ID_XOR})
+    return codec
 
 
 def frame_loop_latency(node, runtime) -> np.ndarray:
@@ -183,7 +200,8 @@ def node_report(node, runtime, extra: dict | None = None) -> dict:
            "timing": runtime.timing.summary(), "answer_timeouts": runtime.answer_timeouts,
            **(extra or {})}
     if node.name == "ECU":
-        doc.update(stale_commands=node.stale_commands, control_periods=node.periods)
+        doc.update(stale_commands=node.stale_commands, invalid_commands=node.invalid_commands,
+                   control_periods=node.periods, defects=node.defects.names)
     if node.name == "PLANT":
         lat = frame_loop_latency(node, runtime)
         from_tick = node.loop_latency()
@@ -196,7 +214,6 @@ def node_report(node, runtime, extra: dict | None = None) -> dict:
 
 def run(args: argparse.Namespace, cfg: Config) -> int:
     from hil.cli import UsageError, print_json
-    from hil.contract.codec import Codec, load_database
     from hil.runtime.node import Runtime
 
     try:
@@ -205,7 +222,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
             raise UsageError("give --bus (e.g. remote:ws://127.0.0.1:PORT/ from `hil bus serve`, or vcan0)")
         if args.cpu:
             parse_cpus(args.cpu)
-        codec = Codec(load_database())
+        codec = build_codec(args)
         node = build_node(args.node, cfg, args)
         bus = open_bus(spec, cfg_bus, receive_ids=[codec.message(n).frame_id for n in node.rx])
     except ValueError as exc:

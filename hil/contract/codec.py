@@ -2,7 +2,9 @@
 
 Range rule (one for both directions): every signal has ``[minimum, maximum]`` in the DBC. A value
 outside is replaced by the nearest limit and counted under ``"MESSAGE.SIGNAL"``; the frame is still
-sent / accepted, because a saturated sensor is information and a dropped frame is not. On receive a
+sent / accepted, because a saturated sensor is information and a dropped frame is not. A signal
+with a value table (an enum: MODE, STATE, ...) has no nearest value: outside its range it is
+counted and passed on raw, and the application rejects it (the ECU: FAULT command_invalid). On receive a
 value counts as outside only when it exceeds a limit by more than half a step (quantization).
 ``NaN`` has no nearest limit: :meth:`Codec.encode` raises ``ValueError`` for it (a sender bug).
 
@@ -13,6 +15,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -38,10 +41,17 @@ def load_database(path: str | Path | None = None) -> Database:
     return cantools.database.load_string(text, database_format="dbc", strict=True)
 
 
-def _limits(message: Message) -> dict[str, tuple[float, float, float]]:
-    """``signal -> (minimum, maximum, half step)`` for every signal with both limits."""
-    return {s.name: (s.minimum, s.maximum, abs(s.scale) / 2) for s in message.signals
-            if s.minimum is not None and s.maximum is not None}
+class _Limit(NamedTuple):
+    lo: float
+    hi: float
+    half: float           # half a quantization step
+    enum: bool            # a value-table signal: outside its range counted, passed on raw
+
+
+def _limits(message: Message) -> dict[str, _Limit]:
+    """The limits of every signal that has both."""
+    return {s.name: _Limit(s.minimum, s.maximum, abs(s.scale) / 2, bool(s.choices))
+            for s in message.signals if s.minimum is not None and s.maximum is not None}
 
 
 def _data_id(message: Message) -> int | None:
@@ -61,7 +71,7 @@ def is_protected(message: Message) -> bool:
 class _Spec:
     message: Message
     data_id: int | None
-    limits: dict[str, tuple[float, float, float]]
+    limits: dict[str, _Limit]
     signals: frozenset[str] = field(init=False)
 
     def __post_init__(self) -> None:
@@ -71,11 +81,14 @@ class _Spec:
 class Codec:
     """Encode/decode by name; keeps one TX counter per message and the clamp counts."""
 
-    def __init__(self, db: Database) -> None:
+    def __init__(self, db: Database, data_ids: Mapping[str, int] | None = None) -> None:
+        """``data_ids`` overrides the DBC's DataID of some messages (a seeded ECU defect only)."""
         self.db = db
         self._specs: dict[str, _Spec] = {}
         for m in db.messages:
             data_id = _data_id(m) if is_protected(m) else None
+            if data_id is not None and data_ids and m.name in data_ids:
+                data_id = data_ids[m.name]
             self._specs[m.name] = _Spec(m, data_id, _limits(m))
         self._by_id = {(m.frame_id, m.is_extended_frame): m.name for m in db.messages}
         self._tx_counter: Counter[str] = Counter()
@@ -106,14 +119,15 @@ class Codec:
         """Apply the range rule to a copy of ``values``, counting into ``counts``;
         ``tolerance_steps`` half steps beyond a limit are still inside."""
         out = dict(values)
-        for sig, (lo, hi, half) in self._specs[name].limits.items():
+        for sig, (lo, hi, half, enum) in self._specs[name].limits.items():
             v = out.get(sig)
             if v is None:
                 continue
             tol = half * tolerance_steps
             if v < lo - tol or v > hi + tol:
                 counts[f"{name}.{sig}"] += 1
-                out[sig] = lo if v < lo else hi
+                if not enum:
+                    out[sig] = lo if v < lo else hi
         return out
 
     def initial_values(self, name: str) -> dict[str, float]:
@@ -179,6 +193,9 @@ class RxPolicy(NamedTuple):
     drop_repeated: bool = True
 
 
+STRICT = RxPolicy()
+
+
 class Receiver:
     """Accepts fresh, intact frames of ``names`` (like opendbc's CANParser); never raises on a bad
     frame, it counts it. The rule (docs/ecu_interface.md, ECU-E05..E09):
@@ -199,7 +216,7 @@ class Receiver:
     COUNTS = ("received", "crc_errors", "lost", "repeated", "timeouts", "malformed")
 
     def __init__(self, codec: Codec, names: list[str], timeout_cycles: float = 3,
-                 policy: RxPolicy = RxPolicy()) -> None:
+                 policy: RxPolicy = STRICT) -> None:
         self.codec = codec
         self.policy = policy
         self._state = {n: _RxState(codec.initial_values(n)) for n in names}

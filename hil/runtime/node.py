@@ -31,7 +31,7 @@ import can
 import numpy as np
 
 from hil import __version__
-from hil.contract.codec import Codec, Receiver, RxPolicy
+from hil.contract.codec import STRICT, Codec, Receiver, RxPolicy
 from hil.contract.enums import Command, NodeState
 from hil.runtime.timing import LATE_FRACTION, Series, TimingStats
 
@@ -47,7 +47,7 @@ class Node:
 
     name: ClassVar[str]            # DBC node name: PLANT, CONTROLLER, ECU
     rx: ClassVar[tuple[str, ...]]  # DBC messages this node receives
-    rx_policy: RxPolicy = RxPolicy()  # what its receiver drops (the E2E rule; defects relax it)
+    rx_policy: RxPolicy = STRICT  # what its receiver drops (the E2E rule; defects relax it)
 
     def __init__(self, period: float) -> None:
         self.period = period

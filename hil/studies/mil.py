@@ -11,12 +11,12 @@ from collections import deque
 
 import can
 
-from firmware_sim.ecu import EcuNode
 from hil.bench.recorder import Recorder
 from hil.config import Config
 from hil.contract.codec import Codec, Receiver, load_database
 from hil.contract.enums import Clock, Command
 from hil.nodes.controller import ControllerNode
+from hil.nodes.ecu import emulated_ecu
 from hil.nodes.plant import PlantNode, case_names
 from hil.runtime.node import Node
 from hil.studies.simulate import CaseResult
@@ -39,7 +39,7 @@ class LoopbackBus:
         self.now = 0.0
 
     def attach(self, node: Node) -> None:
-        self.nodes.append((node, Receiver(self.codec, list(node.rx))))
+        self.nodes.append((node, Receiver(self.codec, list(node.rx), policy=node.rx_policy)))
         node.send = lambda name, values, sender=node: self.post(sender, name, values)
 
     def post(self, sender: Node | None, name: str, values: dict) -> None:
@@ -74,7 +74,7 @@ class LoopbackBus:
 def run_bench_sim(cfg: Config, case: str, duration: float | None = None) -> Recorder:
     """The bench of ``cfg`` for one case, in one process; returns what a bus recorder would see."""
     plant = PlantNode(cfg, duration)
-    nodes = [plant, ControllerNode(cfg), EcuNode(cfg, clock="lockstep")]
+    nodes = [plant, ControllerNode(cfg), emulated_ecu(cfg, clock="lockstep")]
     recorder = Recorder(plant.n_ticks, plant.period)
     bus = LoopbackBus(Codec(load_database()), recorder.add, cfg["bench"]["quantize"])
     for node in nodes:
