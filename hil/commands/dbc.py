@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 from typing import Any
 
 import cantools
@@ -11,6 +12,9 @@ from cantools.database import Database
 from hil.config import Config
 from hil.contract.busload import bus_load, required_ranges
 from hil.contract.codec import Codec, is_protected, load_database
+from hil.contract.icd import render, splice
+
+ICD_FILE = Path("docs") / "ecu_interface.md"
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
@@ -20,6 +24,13 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
                         help="bus load, E2E protection and signal ranges; exit 1 on a problem")
     c.add_argument("--dbc", metavar="FILE", help="DBC file (default: dbc/active_damper.dbc)")
     c.set_defaults(func=run)
+    d = dsub.add_parser("doc", parents=[common],
+                        help="write the DBC's frame and signal tables into the ECU interface document")
+    d.add_argument("--out", metavar="FILE", default=str(ICD_FILE),
+                   help=f"the document (default: {ICD_FILE}); its generated section is replaced")
+    d.add_argument("--check", action="store_true",
+                   help="write nothing; exit 1 if the document's tables differ from the DBC")
+    d.set_defaults(func=run_doc)
 
 
 def check(db: Database, cfg: Config) -> dict[str, Any]:
@@ -86,3 +97,26 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     else:
         _print_text(doc)
     return 1 if doc["problems"] else 0
+
+
+def run_doc(args: argparse.Namespace, cfg: Config) -> int:
+    """``hil dbc doc``: regenerate (or, with ``--check``, compare) the document's DBC tables."""
+    from hil.cli import UsageError, print_json
+    path = Path(args.out)
+    try:
+        text = path.read_text(encoding="utf-8")
+        updated = splice(text, render(load_database()))
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise UsageError(f"{path}: {exc}") from None
+    current = updated == text
+    if not args.check and not current:
+        try:
+            path.write_text(updated, encoding="utf-8")
+        except OSError as exc:
+            raise UsageError(f"cannot write {path}: {exc}") from None
+    verdict = "up to date" if current else ("out of date" if args.check else "updated")
+    if args.json:
+        print_json({"file": str(path), "up_to_date": current, "written": not args.check and not current})
+    else:
+        print(f"{path}: {verdict}")
+    return 1 if args.check and not current else 0
