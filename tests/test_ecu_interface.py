@@ -106,9 +106,8 @@ def test_heartbeat_counts_every_dropped_frame():
         good = codec.encode("GAP_CMD", {"TICK": 0, "MODE": 1, "GAP_REF": 1e-4, "C_OPT": 0.0})
         bad = bytearray(good.data)
         bad[e2e.CRC_BYTE] ^= 1
-        frames = [good, good, can.Message(arbitration_id=good.arbitration_id, is_extended_id=False, is_fd=True, data=bad),
-                  can.Message(arbitration_id=good.arbitration_id, is_extended_id=False, is_fd=True,
-                              data=good.data[:8])]
+        frames = [good, good, *(can.Message(arbitration_id=good.arbitration_id, is_extended_id=False,
+                                            is_fd=True, data=d) for d in (bad, good.data[:8]))]
         for msg in frames:
             runtime.receiver.update(msg, 0.0)
         runtime.heartbeat()
