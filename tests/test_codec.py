@@ -7,6 +7,7 @@ import pytest
 
 from hil.contract import e2e
 from hil.contract.codec import E2E_SIGNALS, Codec, Receiver, RxPolicy, load_database
+from hil.contract.enums import Mode
 
 
 @pytest.fixture(scope="module")
@@ -165,9 +166,10 @@ def test_value_table_signal_out_of_range_is_counted_and_passed_raw(db):
     (the application rejects it) and is counted."""
     codec = Codec(db)
     rx = Receiver(codec, ["GAP_CMD"])
-    values = {**payload(codec, "GAP_CMD", "zero"), "MODE": 7, "GAP_REF": 1.68e-3}
+    unknown = max(Mode) + 5
+    values = {**payload(codec, "GAP_CMD", "zero"), "MODE": unknown, "GAP_REF": 1.68e-3}
     assert rx.update(codec.encode("GAP_CMD", values), 0.0) == "GAP_CMD"
     got = rx.values("GAP_CMD")
     gap_ref = codec.message("GAP_CMD").get_signal_by_name("GAP_REF")
-    assert got["MODE"] == 7 and got["GAP_REF"] == pytest.approx(gap_ref.maximum)
+    assert got["MODE"] == unknown and got["GAP_REF"] == pytest.approx(gap_ref.maximum)
     assert codec.out_of_range == {"GAP_CMD.MODE": 1, "GAP_CMD.GAP_REF": 1}

@@ -15,6 +15,7 @@ from firmware_sim.defects import DEFECT_NAMES
 from hil.cli import main
 from hil.contract import e2e
 from hil.contract.codec import Codec, load_database
+from hil.contract.enums import Mode
 from hil.contract.icd import BEGIN, END, ecu_messages, render, splice
 from hil.runtime.node import Runtime
 
@@ -103,7 +104,8 @@ def test_heartbeat_counts_every_dropped_frame():
     ecu, _, _ = logic_ecu()
     with can.Bus(interface="virtual", channel="icd") as a, can.Bus(interface="virtual", channel="icd") as b:
         runtime = Runtime(ecu, a, codec, clock="lockstep")
-        good = codec.encode("GAP_CMD", {"TICK": 0, "MODE": 1, "GAP_REF": 1e-4, "C_OPT": 0.0})
+        good = codec.encode("GAP_CMD", {"TICK": 0, "MODE": Mode.ACTIVE, "GAP_REF": 1e-4,
+                                        "C_OPT": 0.0})
         bad = bytearray(good.data)
         bad[e2e.CRC_BYTE] ^= 1
         frames = [good, good, *(can.Message(arbitration_id=good.arbitration_id, is_extended_id=False,

@@ -22,8 +22,7 @@ import can
 from hil.bench.recorder import Recorder
 from hil.config import Config, dump
 from hil.contract.codec import Codec, Receiver, load_database
-from hil.contract.enums import Clock, Command
-from hil.nodes.plant import case_names
+from hil.contract.enums import Clock, Command, scenario_of
 from hil.runtime.node import FAULT, READY, STOPPED
 from hil.runtime.process import terminate
 from hil.transport.connect import open_bus
@@ -125,8 +124,8 @@ class BenchRun:
 
     # --- bus ---------------------------------------------------------------------------------
     def _control(self, command: int) -> None:
-        scenario = case_names(self.cfg).index(self.opts.case)
-        msg = self.codec.encode("BENCH_CONTROL", {"COMMAND": command, "SCENARIO": scenario,
+        msg = self.codec.encode("BENCH_CONTROL", {"COMMAND": command,
+                                                  "SCENARIO": scenario_of(self.opts.case),
                                                   "CLOCK": Clock[self.opts.clock.upper()]})
         msg.timestamp = time.time()
         self.bus.send(msg)

@@ -60,8 +60,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
                        help="end when process PID is gone (hil run passes its own)")
         if name == "ecu":
             p.add_argument("--defect", action="append", default=[], choices=DEFECT_NAMES,
-                           metavar="NAME", help="seed a defect in the emulated ECU (repeatable): "
-                                                + ", ".join(DEFECT_NAMES))
+                           metavar="NAME", help="seed a defect (repeatable; = --ecu-defect)")
         add_timing_arguments(p)
         p.set_defaults(func=run, node=name)
 
@@ -85,6 +84,9 @@ def add_timing_arguments(p: argparse.ArgumentParser) -> None:
                    help="make every tick take at least N µs (busy wait): a deliberately slow node")
     g.add_argument("--slow-node", choices=NODES,
                    help="with --slow-tick-us: only this node is slowed (default: every node given it)")
+    g.add_argument("--ecu-defect", action="append", default=[], choices=DEFECT_NAMES, metavar="NAME",
+                   help="seed a defect in the emulated ECU (repeatable; the other nodes ignore it): "
+                        + ", ".join(DEFECT_NAMES))
 
 
 def timing_node_args(args: argparse.Namespace) -> list[str]:
@@ -100,6 +102,8 @@ def timing_node_args(args: argparse.Namespace) -> list[str]:
         out += ["--slow-tick-us", f"{args.slow_tick_us:g}"]
         if args.slow_node:
             out += ["--slow-node", args.slow_node]
+    for name in args.ecu_defect:
+        out += ["--ecu-defect", name]
     return out
 
 
@@ -161,7 +165,12 @@ def build_node(name: str, cfg: Config, args: argparse.Namespace):
         return ControllerNode(cfg)
     from firmware_sim.defects import Defects
     from hil.nodes.ecu import emulated_ecu
-    return emulated_ecu(cfg, args.clock, Defects.from_names(args.defect))
+    return emulated_ecu(cfg, args.clock, Defects.from_names(ecu_defects(args)))
+
+
+def ecu_defects(args: argparse.Namespace) -> list[str]:
+    """The defects ``hil ecu`` was given, by ``--defect`` or (from ``hil run``) ``--ecu-defect``."""
+    return [*getattr(args, "defect", []), *args.ecu_defect]
 
 
 def build_codec(args: argparse.Namespace):
@@ -170,7 +179,7 @@ def build_codec(args: argparse.Namespace):
     from hil.contract.codec import Codec, load_database
 
     codec = Codec(load_database())
-    if "wrong_data_id" in getattr(args, "defect", ()):
+    if args.node == "ecu" and "wrong_data_id" in ecu_defects(args):
         codec = Codec(codec.db, {"ECU_STATUS": codec.data_id("ECU_STATUS") ^ WRONG_DATA_ID_XOR})
     return codec
 

@@ -10,6 +10,7 @@ from pathlib import Path
 
 from hil.commands.nodes import add_timing_arguments, timing_node_args
 from hil.config import Config
+from hil.contract.enums import scenario_of
 from hil.transport.connect import BusUnavailable, add_bus_arguments, bus_from_args, parse_spec
 
 
@@ -43,6 +44,12 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
 
     if args.case not in cfg["cases"]:
         raise UsageError(f"unknown case {args.case!r}; known: {', '.join(cfg['cases'])}")
+    try:
+        scenario_of(args.case)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    if args.ecu_defect and args.ecu == "external":
+        raise UsageError("--ecu-defect seeds the emulated ECU: not with --ecu external")
     try:
         spec, cfg["bus"] = bus_from_args(args, cfg["bus"])
         if spec is not None:

@@ -37,3 +37,20 @@ Mode = value_enum("Mode", "GAP_CMD", "MODE")
 #: ECU_STATUS.STATE and .FAULT.
 EcuState = value_enum("EcuState", "ECU_STATUS", "STATE")
 EcuFault = value_enum("EcuFault", "ECU_STATUS", "FAULT")
+
+
+def scenario_of(case: str) -> Scenario:
+    """BENCH_CONTROL.SCENARIO of a configuration case: the value the DBC labels with its name."""
+    try:
+        return Scenario[case.upper()]
+    except KeyError:
+        raise ValueError(f"case {case!r} has no BENCH_CONTROL.SCENARIO label in the DBC "
+                         f"(labelled: {', '.join(label(s) for s in Scenario)})") from None
+
+
+def case_of(scenario: int) -> str:
+    """The case a BENCH_CONTROL.SCENARIO value names; ``ValueError`` for a value without a label."""
+    try:
+        return label(Scenario(scenario))
+    except ValueError:
+        raise ValueError(f"BENCH_CONTROL.SCENARIO {scenario} has no label in the DBC") from None

@@ -23,6 +23,7 @@ import numpy as np
 
 from hil.config import Config, sub_steps
 from hil.contract.codec import load_database
+from hil.contract.enums import case_of
 from hil.plant.damper import DamperParams
 from hil.plant.direct import load_direct_model
 from hil.plant.road import from_config as road_from_config
@@ -31,15 +32,13 @@ from hil.runtime.node import READY, RUNNING, STOPPED, Node
 from hil.studies.simulate import sensor_noise
 
 
-def case_names(cfg: Config) -> list[str]:
-    """Cases in configuration order: BENCH_CONTROL.SCENARIO is the index into this list."""
-    return list(cfg["cases"])
-
-
 def scenario_case(cfg: Config, scenario: int) -> str:
-    """The case BENCH_CONTROL.SCENARIO names (the first one for an index out of range)."""
-    names = case_names(cfg)
-    return names[scenario] if scenario < len(names) else names[0]
+    """The case BENCH_CONTROL.SCENARIO names, by its DBC label; ``ValueError`` if it names none
+    of the configuration's cases."""
+    case = case_of(scenario)
+    if case not in cfg["cases"]:
+        raise ValueError(f"BENCH_CONTROL.SCENARIO {scenario} ({case}) is not a configured case")
+    return case
 
 
 class PlantNode(Node):

@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
+from hil.contract.enums import Mode
+
 PAPER_TABLE2 = {  # case: (performance index, body RMS [m], reduction [%])
     "passive": (None, 0.00123, None),
     "active1": (1e-2, 0.00077, 38.0),
@@ -100,7 +102,7 @@ def paper_figures(out: Path, results: dict, road_name: str = "") -> list[Path]:
             ax.legend(loc="upper right")
         axes[0].set_title(f"Forces and valve position, {name}")
         save(fig, f"fig_forces_{name}.png")
-        active = np.flatnonzero(s["mode"] == 1)
+        active = np.flatnonzero(s["mode"] == Mode.ACTIVE)
         if active.size:
             a = active[0]
             b = min(a + max(50, int(0.05 / max(t[1] - t[0], 1e-9))), t.size)

@@ -71,7 +71,11 @@ class Node:
     def bench_control(self, values: dict[str, Any]) -> None:
         """BENCH_CONTROL, the same for every node: start from READY, stop from anywhere."""
         if values["COMMAND"] == Command.START and self.state == READY:
-            self.reset(int(values["SCENARIO"]))
+            try:
+                self.reset(int(values["SCENARIO"]))
+            except ValueError:          # a SCENARIO the contract or the configuration lacks
+                self.state = FAULT
+                return
             self.state = RUNNING
         elif values["COMMAND"] == Command.STOP:
             self.state = STOPPED

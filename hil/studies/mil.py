@@ -14,10 +14,10 @@ import can
 from hil.bench.recorder import Recorder
 from hil.config import Config
 from hil.contract.codec import Codec, Receiver, load_database
-from hil.contract.enums import Clock, Command
+from hil.contract.enums import Clock, Command, scenario_of
 from hil.nodes.controller import ControllerNode
 from hil.nodes.ecu import emulated_ecu
-from hil.nodes.plant import PlantNode, case_names
+from hil.nodes.plant import PlantNode
 from hil.runtime.node import Node
 from hil.studies.simulate import CaseResult
 
@@ -81,7 +81,7 @@ def run_bench_sim(cfg: Config, case: str, duration: float | None = None) -> Reco
         bus.attach(node)
     for node in nodes:
         node.on_tick(0.0)          # power-up tick (the ECU leaves INIT)
-    scenario = case_names(cfg).index(case)
+    scenario = scenario_of(case)
     bus.post(None, "BENCH_CONTROL", {"COMMAND": Command.START, "SCENARIO": scenario,
                                       "CLOCK": Clock.LOCKSTEP})
     bus.pump()
