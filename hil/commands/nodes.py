@@ -22,7 +22,9 @@ report is written):
 
 Fault injection, for the tests: ``--slow-tick-us N`` makes each tick of this node take at least N µs
 (a busy wait after the tick's work), ``--slow-node NAME`` restricts it to one node when the option
-is given to all of them (``hil run`` passes node options to every node).
+is given to all of them (``hil run`` passes node options to every node). ``--ecu-defect NAME``
+(repeatable; ``hil ecu --defect NAME`` is the same) seeds a defect in the emulated ECU
+(:mod:`firmware_sim.defects`, docs/ecu_interface.md); the other nodes ignore it.
 """
 
 from __future__ import annotations
