@@ -29,3 +29,14 @@ def test_unknown_defect_or_defect_on_an_external_ecu_is_a_usage_error(argv, caps
         raise SystemExit(main(argv))
     assert exc.value.code == 2
     assert capsys.readouterr().err.strip()
+
+
+def test_wrong_data_id_changes_only_the_ecu_status_data_id():
+    import argparse
+
+    from hil.commands.nodes import build_codec
+
+    clean = build_codec(argparse.Namespace(node="ecu", defect=[], ecu_defect=[]))
+    bad = build_codec(argparse.Namespace(node="ecu", defect=["wrong_data_id"], ecu_defect=[]))
+    assert bad.data_id("ECU_STATUS") != clean.data_id("ECU_STATUS")
+    assert all(bad.data_id(n) == clean.data_id(n) for n in clean.names if n != "ECU_STATUS")

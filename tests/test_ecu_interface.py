@@ -5,6 +5,7 @@ from __future__ import annotations
 import ast
 import re
 import shutil
+import time
 from pathlib import Path
 
 import can
@@ -15,7 +16,7 @@ from firmware_sim.defects import DEFECT_NAMES
 from hil.cli import main
 from hil.contract import e2e
 from hil.contract.codec import Codec, load_database
-from hil.contract.enums import Mode
+from hil.contract.enums import EcuState, Mode, NodeState
 from hil.contract.icd import BEGIN, END, ecu_messages, render, splice
 from hil.runtime.node import Runtime
 
@@ -121,3 +122,27 @@ def test_heartbeat_counts_every_dropped_frame():
 @pytest.mark.parametrize("name", ["ECU_STATUS", "GAP_CMD", "PLANT_STATE"])
 def test_dbc_comment_of_every_cyclic_ecu_frame_states_its_tick(name):
     assert "TICK" in load_database().get_message_by_name(name).comment
+
+
+def test_heartbeat_every_cycle_init_then_ready():
+    """ECU-T03: HEARTBEAT_ECU at its GenMsgCycleTime, STATE init before power-up is done, then
+    ready (counted against the run's own wall time: the machine may be loaded)."""
+    codec = Codec(load_database())
+    cycle = codec.cycle_time("HEARTBEAT_ECU")
+    ecu, _, _ = logic_ecu()
+    ecu.state = NodeState.INIT
+    ecu.ecu_state = EcuState.INIT
+    with can.Bus(interface="virtual", channel="hb") as a, can.Bus(interface="virtual", channel="hb") as b:
+        runtime = Runtime(ecu, a, codec, clock="lockstep")
+        t0 = time.perf_counter()
+        runtime.run(max_seconds=3.5 * cycle)
+        wall = time.perf_counter() - t0
+        beats = []
+        while (msg := b.recv(timeout=0.0)) is not None:
+            decoded = codec.decode(msg)
+            if decoded and decoded[0] == "HEARTBEAT_ECU":
+                beats.append(decoded[1]["STATE"])
+    due = int(wall / cycle) + 1                 # at 0, cycle, 2 cycle, ... while running
+    # plus the one sent on the way out; a stall of the machine may skip one, never add one
+    assert due - 2 <= len(beats) - 1 <= due
+    assert beats[0] == NodeState.INIT and set(beats[1:]) == {NodeState.READY}
