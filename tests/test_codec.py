@@ -99,6 +99,22 @@ def test_frozen_counter_is_not_new_and_counted(db, drop):
     assert rx.stats()["lost"] == 0
 
 
+def test_frozen_counter_stays_out_after_a_timeout(db):
+    """ECU-E05, ECU-E08: outlasting the timeout does not make a repeated counter new."""
+    codec = Codec(db)
+    rx = Receiver(codec, ["GAP_CMD"])
+    values = payload(codec, "GAP_CMD", "zero")
+    first = codec.encode("GAP_CMD", values)
+    assert rx.update(first, 0.0) == "GAP_CMD"
+    for i in range(1, 20):
+        again = frozen(codec, codec.encode("GAP_CMD", values), e2e.counter(first.data))
+        assert rx.update(again, i * 1e-3) is None
+    stats = rx.stats()
+    assert stats["timeouts"] == 1 and stats["repeated"] == 19 and not rx.valid("GAP_CMD")
+    resumed = frozen(codec, codec.encode("GAP_CMD", values), e2e.counter(first.data) + 5)
+    assert rx.update(resumed, 0.02) == "GAP_CMD" and rx.stats()["lost"] == 0
+
+
 def test_bad_crc_policy_counts_but_delivers(db):
     codec = Codec(db)
     rx = Receiver(codec, ["GAP_CMD"], policy=RxPolicy(drop_bad_crc=False))

@@ -301,3 +301,36 @@ def test_defect_names_and_rx_policy():
     assert Defects().rx_policy.drop_bad_crc and Defects().rx_policy.drop_repeated
     with pytest.raises(ValueError, match="unknown ECU defect"):
         Defects.from_names(["nope"])
+
+
+@pytest.mark.parametrize("defect", [False, True])
+def test_frozen_gap_cmd_counter_takes_the_ecu_safe_and_is_counted(defect):
+    """ECU-E05 through the ECU's receiver: GAP_CMD frames whose counter is frozen are not new,
+    each is an E2E error, and the command watchdog takes the ECU SAFE; with the seeded defect
+    ignore_frozen_counter the ECU keeps using them."""
+    import can
+
+    from hil.contract import e2e
+    from hil.contract.codec import Codec, Receiver
+
+    codec = Codec(load_database())
+    ecu, sent, _ = logic_ecu(Defects(ignore_frozen_counter=defect))
+    rx = Receiver(codec, list(ecu.rx), policy=ecu.rx_policy)
+    frozen_from, n = 10, 10 + 3 * SAFE_AFTER
+    for k in range(n):
+        cmd = codec.encode("GAP_CMD", gap_cmd(k))
+        if k >= frozen_from:
+            data = bytearray(cmd.data)
+            e2e.protect(data, codec.data_id("GAP_CMD"), frozen_from - 1)
+            cmd = can.Message(arbitration_id=cmd.arbitration_id, is_extended_id=False, is_fd=True,
+                              data=data)
+        for msg in (codec.encode("PLANT_STATE", plant_state(k)), cmd):
+            name = rx.update(msg, k * TICK)
+            if name is not None:
+                ecu.on_frame(name, rx.values(name), k * TICK)
+    assert rx.stats()["e2e_errors"] == n - frozen_from
+    last = status(sent)[-1]
+    if defect:
+        assert last["STATE"] == EcuState.ACTIVE
+    else:
+        assert last["STATE"] == EcuState.SAFE and last["FAULT"] == EcuFault.COMMAND_TIMEOUT

@@ -182,6 +182,7 @@ class _RxState:
     valid: bool = False
     last_time: float | None = None
     counter: int | None = None
+    resync: bool = True         # the next new frame sets the counter, no loss counted
     stats: Counter[str] = field(default_factory=Counter)
 
 
@@ -204,7 +205,8 @@ class Receiver:
     - Counter: a frame is new only if its counter advanced. The same counter as the last accepted
       frame → not new: dropped and counted (``repeated``), the receiver stays on that counter;
       ``lost`` += steps − 1 between consecutive counters otherwise. After a timeout (or at start)
-      the first frame resynchronizes, no loss counted.
+      the first new frame resynchronizes, no loss counted; a frame repeating the last accepted
+      counter is not new even then (a frozen counter must not get through once per timeout).
     - ``e2e_errors`` in :meth:`stats` = ``crc_errors`` + ``repeated`` + ``malformed``: every frame
       dropped by the E2E and length checks (what HEARTBEAT_*.E2E_ERRORS carries).
     - A message not received for ``timeout_cycles`` × its cycle time is invalid (``timeouts`` += 1)
@@ -253,8 +255,9 @@ class Receiver:
                     st.stats["repeated"] += 1
                     if self.policy.drop_repeated:
                         return None
-                st.stats["lost"] += max(step - 1, 0)
-            st.counter = count
+                if not st.resync:
+                    st.stats["lost"] += max(step - 1, 0)
+            st.counter, st.resync = count, False
         st.values = self.codec.clamp(name, decoded[1], self.out_of_range, 1.0)
         st.valid, st.last_time = True, now
         st.stats["received"] += 1
@@ -266,7 +269,7 @@ class Receiver:
         for name, st in self._state.items():
             limit = self._timeout[name]
             if st.valid and limit is not None and now - st.last_time > limit:
-                st.valid, st.counter = False, None
+                st.valid, st.resync = False, True
                 st.stats["timeouts"] += 1
                 expired.append(name)
         return expired
