@@ -25,8 +25,7 @@ from hil.contract.codec import Codec, Receiver, load_database
 from hil.contract.enums import Clock, Command, scenario_of
 from hil.runtime.node import FAULT, READY, STOPPED
 from hil.runtime.process import terminate
-from hil.transport.connect import open_bus
-from hil.transport.hub import EmbeddedHub
+from hil.transport.connect import EmbeddedBus, embedded_bus, open_bus
 
 HEARTBEATS = {"plant": "HEARTBEAT_PLANT", "controller": "HEARTBEAT_CONTROLLER", "ecu": "HEARTBEAT_ECU"}
 
@@ -84,7 +83,7 @@ class BenchRun:
         self.plant_frames = 0
         self.children: list[Child] = []
         self.heartbeat: dict[str, dict] = {}
-        self.hub: EmbeddedHub | None = None
+        self.hub: EmbeddedBus | None = None
         self.exit_reason = "not started"
 
     # --- processes ---------------------------------------------------------------------------
@@ -175,8 +174,8 @@ class BenchRun:
         cfg_path.write_text(dump(self.cfg))
         spec = self.opts.bus
         if spec is None:
-            self.hub = EmbeddedHub().start()
-            spec = f"remote:{self.hub.url}"
+            self.hub = embedded_bus()
+            spec = self.hub.spec
         self.spec = spec
         try:
             self.bus = open_bus(spec, self.cfg["bus"])
@@ -191,7 +190,7 @@ class BenchRun:
             nodes = ["plant", "controller"] + (["ecu"] if self.opts.ecu == "emulated" else [])
             self.children = [self._spawn(n, spec, cfg_path) for n in nodes]
             pids = {c.name: c.proc.pid for c in self.children}
-            if self.hub is not None:
+            if self.hub is not None and self.hub.pid is not None:
                 pids["hub"] = self.hub.pid
             (self.out / "nodes.json").write_text(json.dumps(pids))
             _say(f"hil run: {self.opts.case}, {self.opts.clock} clock, {self.duration:g} s on {spec}; "

@@ -1,9 +1,18 @@
 """``--bus`` spec → python-can bus.
 
 Specs: ``vcan0`` / ``can1`` / ... → socketcan; ``INTERFACE:CHANNEL`` → any python-can interface
-(``pcan:PCAN_USBBUS1``, ``kvaser:0``, ``virtual:foo``); ``remote:ws://HOST:PORT/`` → a
-python-can-remote hub; no spec → the embedded hub at ``hub_url``. Bit rates and FD come from the
-``bus`` configuration section (``--bitrate``, ``--data-bitrate``, ``--fd/--no-fd`` override it).
+(``pcan:PCAN_USBBUS1``, ``kvaser:0``, ``udp_multicast:239.74.163.2``); for the two multicast
+interfaces an IPv4 group may carry its UDP port, ``udp_loopback:239.74.163.2:43113``. No spec →
+the embedded bus, :func:`embedded_bus`. Bit rates and FD come from the ``bus`` configuration
+section (``--bitrate``, ``--data-bitrate``, ``--fd/--no-fd`` override it).
+
+The embedded bus is :mod:`hil.transport.multicast` (``udp_loopback``): python-can's
+``udp_multicast`` frames on one multicast group pinned to the loopback, a fresh UDP port per
+run. It was chosen on ``hil bench latency`` (README, "Timing"): against python-can-remote's hub
+it has no hub process (no second hop, no CPU of its own), keeps every frame and one global frame
+order, and needs no network route; python-can's stock ``udp_multicast`` stays selectable
+(``--bus udp_multicast:239.74.163.2``) but needs a multicast route and sends on the interface
+that route names.
 """
 
 from __future__ import annotations
@@ -12,9 +21,12 @@ import argparse
 import errno
 import re
 import socket
+from dataclasses import dataclass
 from typing import Any
 
 import can
+
+from hil.transport.multicast import DEFAULT_GROUP, free_port
 
 SOCKETCAN_NAME = re.compile(r"^v?can\d+$")
 NO_SOCKETCAN = "no SocketCAN: CONFIG_CAN unset (AF_CAN errno 97)"
@@ -22,6 +34,12 @@ SOCKETCAN_HELP = (
     "no SocketCAN on this machine (CONFIG_CAN unset / AF_CAN errno 97); create it with "
     "`sudo modprobe vcan && sudo ip link add dev vcan0 type vcan && sudo ip link set vcan0 mtu 72 up`, "
     "or leave out --bus to use the embedded virtual bus")
+MULTICAST = ("udp_loopback", "udp_multicast")
+GROUP_PORT = re.compile(r"^(\d+\.\d+\.\d+\.\d+):(\d+)$")
+NO_MULTICAST_ROUTE = (
+    "python-can's udp_multicast needs a route for its group (none here: errno 19, no such device);"
+    " leave out --bus for the embedded bus, which stays on the loopback and needs no route, or add"
+    " one: `ip route add 224.0.0.0/4 dev lo`")
 
 
 class BusUnavailable(RuntimeError):
@@ -48,31 +66,53 @@ def parse_spec(spec: str) -> tuple[str, str]:
         return "socketcan", spec
     interface, sep, channel = spec.partition(":")
     if not sep or not interface or not channel:
-        raise ValueError(f"--bus {spec!r}: expected vcanN/canN, INTERFACE:CHANNEL or remote:ws://HOST:PORT/")
+        raise ValueError(f"--bus {spec!r}: expected vcanN/canN or INTERFACE:CHANNEL")
     if interface not in can.VALID_INTERFACES:
         raise ValueError(f"--bus {spec!r}: unknown python-can interface {interface!r}")
     return interface, channel
 
 
-def open_bus(spec: str | None, cfg_bus: dict[str, Any], hub_url: str | None = None,
-             receive_ids: list[int] | None = None) -> can.BusABC:
-    """Open the bus named by ``spec``, or the hub at ``hub_url`` when ``spec`` is None.
+@dataclass(frozen=True)
+class EmbeddedBus:
+    """The bench's own bus: ``spec`` names it for every node (``--bus``); ``stop()`` releases it.
+
+    The loopback multicast bus has no process or socket of its own to stop (members join and
+    leave the group), so ``stop`` has nothing to do today; it is kept so that the runner's code
+    does not depend on which embedded bus this is.
+    """
+
+    spec: str
+    pid: int | None = None
+
+    def stop(self) -> None:
+        """Nothing to release for the loopback multicast bus."""
+
+    def __enter__(self) -> EmbeddedBus:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+def embedded_bus() -> EmbeddedBus:
+    """A fresh embedded bus for one run: the loopback multicast group on a free UDP port."""
+    return EmbeddedBus(f"udp_loopback:{DEFAULT_GROUP}:{free_port()}")
+
+
+def open_bus(spec: str | None, cfg_bus: dict[str, Any], receive_ids: list[int] | None = None) -> can.BusABC:
+    """Open the bus named by ``spec`` (None: a fresh :func:`embedded_bus`, only useful alone).
 
     ``receive_ids`` (standard ids) become acceptance filters: in the kernel for SocketCAN, in the
-    controller for hardware interfaces, in the hub for the embedded bus — there they also spare
-    the websocket every frame this node does not read.
+    controller for hardware interfaces, before a frame is unpacked on the embedded bus.
 
     Raises ``ValueError`` for a bad spec and :class:`BusUnavailable` when it cannot be opened.
     """
-    if spec is None:
-        if hub_url is None:
-            raise BusUnavailable("no bus: give --bus, or start the embedded hub (hil bus serve)")
-        interface, channel = "remote", hub_url
-    else:
-        interface, channel = parse_spec(spec)
+    interface, channel = parse_spec(spec if spec is not None else embedded_bus().spec)
     if interface == "socketcan" and not socketcan_available():
         raise BusUnavailable(SOCKETCAN_HELP)
     kwargs: dict[str, Any] = {"fd": bool(cfg_bus["fd"])}
+    if interface in MULTICAST and (m := GROUP_PORT.match(channel)):
+        channel, kwargs["port"] = m.group(1), int(m.group(2))
     if receive_ids is not None:
         kwargs["can_filters"] = [{"can_id": i, "can_mask": 0x7FF, "extended": False}
                                  for i in receive_ids]
@@ -81,14 +121,12 @@ def open_bus(spec: str | None, cfg_bus: dict[str, Any], hub_url: str | None = No
         if cfg_bus["fd"]:
             kwargs["data_bitrate"] = int(cfg_bus["data_bitrate"])
     try:
-        bus = can.Bus(interface=interface, channel=channel, **kwargs)
+        return can.Bus(interface=interface, channel=channel, **kwargs)
     except (can.CanError, OSError, ImportError) as exc:
+        cause = exc.__cause__
+        if interface == "udp_multicast" and isinstance(cause, OSError) and cause.errno == errno.ENODEV:
+            raise BusUnavailable(NO_MULTICAST_ROUTE) from exc
         raise BusUnavailable(f"cannot open {interface} bus {channel!r}: {exc}") from exc
-    if interface == "remote":
-        # python-can-remote leaves Nagle's algorithm on in the client: a small frame written
-        # while the previous one is unacknowledged would wait for the delayed ACK (milliseconds).
-        bus.socket.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-    return bus
 
 
 def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
@@ -96,8 +134,8 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     ``--bitrate``, ``--data-bitrate``, ``--fd/--no-fd``."""
     g = parser.add_argument_group("bus")
     g.add_argument("--bus", metavar="SPEC",
-                   help="vcan0 | can0 | INTERFACE:CHANNEL (e.g. pcan:PCAN_USBBUS1) | remote:ws://HOST:PORT/;"
-                        " default: the embedded virtual bus")
+                   help="vcan0 | can0 | INTERFACE:CHANNEL (e.g. pcan:PCAN_USBBUS1, "
+                        "udp_multicast:239.74.163.2); default: the embedded bus (udp_loopback)")
     g.add_argument("-i", "--interface", help="python-can interface (with -c), instead of --bus")
     g.add_argument("-c", "--channel", help="python-can channel (with -i)")
     g.add_argument("--bitrate", type=int, help="nominal bit rate [bit/s] (default: bus.bitrate)")

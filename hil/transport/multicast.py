@@ -1,0 +1,171 @@
+"""The embedded bus: python-can's ``udp_multicast`` wire format, kept on this machine's loopback.
+
+Every frame is one UDP datagram to a multicast group (python-can's own msgpack record, so a stock
+``-i udp_multicast`` peer reads and writes the same frames); the kernel hands each datagram to
+every member's socket. There is no hub process and no server: nothing listens on a TCP port,
+nothing serves files, and a member that stops reading only fills its own socket buffer — the
+kernel drops frames for that member alone (counted in :attr:`LoopbackMulticastBus.dropped`),
+every other member goes on at full speed.
+
+Unlike the stock interface, the socket is pinned to the loopback interface (sent with
+``IP_MULTICAST_IF`` 127.0.0.1, TTL 0, joined on 127.0.0.1), so frames never leave the machine
+and no network route is needed. Registered with python-can as the interface ``udp_loopback``:
+``python -m can.logger -i udp_loopback -c 239.74.163.2 --port=PORT`` joins a running bench.
+
+Received datagrams are bounded before anything is allocated (a fixed receive buffer of
+:data:`MAX_DATAGRAM` bytes); a datagram that does not unpack into a valid CAN frame (longer than
+64 bytes, DLC ≠ length, bad flags, bad id) is refused and counted in :attr:`~LoopbackMulticastBus.
+rejected`, never raised to the reader. Acceptance filters of simple ``(id, mask)`` form are applied
+to the unpacked record before a :class:`can.Message` is built. ``send_periodic`` is python-can's
+own (a thread per task).
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import socket
+import struct
+import time
+from typing import Any
+
+import can
+import msgpack
+from can.interfaces.udp_multicast.utils import pack_message
+from can.typechecking import CanFilters
+
+LOOPBACK = "127.0.0.1"
+DEFAULT_GROUP = "239.74.163.2"
+DEFAULT_PORT = 43113
+#: Largest datagram read: a 64-byte CAN FD frame packs into ~250 bytes.
+MAX_DATAGRAM = 1024
+RCVBUF = 1 << 20
+SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40)
+_OVFL = struct.Struct("@I")
+_MESSAGE_KEYS = frozenset(("timestamp", "arbitration_id", "is_extended_id", "is_remote_frame",
+                           "is_error_frame", "channel", "dlc", "data", "is_fd", "bitrate_switch",
+                           "error_state_indicator"))
+
+
+def free_port() -> int:
+    """A UDP port no socket on this machine is bound to right now (one bus per run)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind((LOOPBACK, 0))
+        return int(s.getsockname()[1])
+
+
+class LoopbackMulticastBus(can.BusABC):
+    """A CAN bus between the processes of this machine: one multicast group on the loopback.
+
+    :param channel: IPv4 multicast group (``239.0.0.0/8``: administratively scoped).
+    :param port: UDP port; one port per bench run keeps two runs apart.
+    :param fd: accept CAN FD frames (always carried; ``False`` refuses to send them).
+    """
+
+    def __init__(self, channel: str = DEFAULT_GROUP, port: int = DEFAULT_PORT, fd: bool = True,
+                 receive_own_messages: bool = False, **kwargs: Any) -> None:
+        group = ipaddress.IPv4Address(channel)
+        if not group.is_multicast:
+            raise can.CanInitializationError(f"udp_loopback: {channel} is not an IPv4 multicast group")
+        if receive_own_messages:
+            raise can.CanInterfaceNotImplementedError("udp_loopback: receive_own_messages")
+        self.group, self.port, self._fd = str(group), int(port), fd
+        kwargs.pop("bitrate", None)
+        kwargs.pop("data_bitrate", None)
+        self.channel_info = f"udp multicast {self.group}:{self.port} on loopback"
+        self._sock = self._open()
+        self._buf = bytearray(MAX_DATAGRAM)
+        self._view = memoryview(self._buf)
+        self._ancillary = socket.CMSG_SPACE(_OVFL.size)
+        self._ids: frozenset[int] | None = None
+        self._timeout: float | None = None
+        #: Frames the kernel dropped for this member because it did not read them in time.
+        self.dropped = 0
+        #: Datagrams refused: too long, not a python-can record, or not a valid CAN frame.
+        self.rejected = 0
+        super().__init__(channel=self.group, **kwargs)
+
+    def _open(self) -> socket.socket:
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF)
+            sock.setsockopt(socket.SOL_SOCKET, SO_RXQ_OVFL, 1)
+            loop = socket.inet_aton(LOOPBACK)
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, loop)
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
+            # Bound to the group, not to any address: datagrams for other groups on this port
+            # (Linux delivers those too, IP_MULTICAST_ALL) are not ours.
+            sock.bind((self.group, self.port))
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP,
+                            socket.inet_aton(self.group) + loop)
+        except OSError as exc:
+            sock.close()
+            raise can.CanInitializationError(
+                f"udp_loopback: cannot join {self.group}:{self.port} on {LOOPBACK}: {exc}") from exc
+        return sock
+
+    @property
+    def protocol(self) -> can.CanProtocol:
+        return can.CanProtocol.CAN_FD if self._fd else can.CanProtocol.CAN_20
+
+    def fileno(self) -> int:
+        return self._sock.fileno()
+
+    def _apply_filters(self, filters: CanFilters | None) -> None:
+        """Standard-id filters with the full 11-bit mask become a set looked up before a Message
+        is built; anything else falls back to python-can's filtering of the Message."""
+        self._ids = None
+        if filters and all(f.get("can_mask") == 0x7FF and not f.get("extended") for f in filters):
+            self._ids = frozenset(int(f["can_id"]) for f in filters)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        if timeout != self._timeout:
+            self._sock.settimeout(timeout)
+            self._timeout = timeout
+        try:
+            nbytes, ancdata, flags, _ = self._sock.recvmsg_into([self._view], self._ancillary)
+        except (TimeoutError, BlockingIOError):
+            return None, False
+        except OSError as exc:
+            raise can.CanOperationError(f"udp_loopback: receive failed: {exc}") from exc
+        for level, kind, data in ancdata:
+            if level == socket.SOL_SOCKET and kind == SO_RXQ_OVFL and len(data) >= _OVFL.size:
+                self.dropped = _OVFL.unpack_from(data)[0]
+        # Filtered here when the filters are a set of ids; otherwise python-can filters the Message.
+        return self._unpack(nbytes, flags), self._ids is not None
+
+    def _unpack(self, nbytes: int, flags: int) -> can.Message | None:
+        """The frame in the receive buffer, or None (counted) if it is not one we accept."""
+        if flags & socket.MSG_TRUNC or nbytes >= MAX_DATAGRAM:
+            self.rejected += 1
+            return None
+        try:
+            record = msgpack.unpackb(self._view[:nbytes], raw=False)
+            if not isinstance(record, dict) or not _MESSAGE_KEYS.issuperset(record):
+                raise ValueError("not a python-can record")
+            if self._ids is not None and (record.get("is_extended_id")
+                                          or record.get("arbitration_id") not in self._ids):
+                return None
+            record["timestamp"] = time.time()
+            msg = can.Message(check=True, **record)
+        except (ValueError, TypeError, msgpack.UnpackException):
+            self.rejected += 1
+            return None
+        if msg.is_fd and not self._fd:
+            return None
+        return msg
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if msg.is_fd and not self._fd:
+            raise can.CanOperationError("udp_loopback: CAN FD frame on a bus opened with fd=False")
+        try:
+            self._sock.sendto(pack_message(msg), (self.group, self.port))
+        except OSError as exc:
+            raise can.CanOperationError(f"udp_loopback: send failed: {exc}") from exc
+
+    def shutdown(self) -> None:
+        super().shutdown()
+        self._sock.close()
+
