@@ -9,11 +9,18 @@ value counts as outside only when it exceeds a limit by more than half a step (q
 ``NaN`` has no nearest limit: :meth:`Codec.encode` raises ``ValueError`` for it (a sender bug).
 
 Node code uses message and signal names only, never raw ids.
+
+Speed: each message's layout is compiled once from the DBC into a :class:`Layout` (bit position,
+mask, sign and cantools' own conversion of every signal), so a frame is one ``int.from_bytes``
+and a shift and mask per signal, instead of cantools' generic per-frame encode/decode. cantools
+stays the source of truth (the layout is read from its database, values go through its
+conversions) and the reference: tests/test_codec.py checks both directions against cantools
+over random values for every message. A message the layout cannot express (big-endian or float
+signals, multiplexing) is encoded and decoded by cantools itself.
 """
 
 from __future__ import annotations
 
-import math
 from collections import Counter
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -24,6 +31,7 @@ from typing import Any, NamedTuple
 import can
 import cantools
 from cantools.database import Database, Message
+from cantools.database.conversion import IdentityConversion, LinearConversion
 
 from hil.contract import e2e
 
@@ -67,15 +75,73 @@ def is_protected(message: Message) -> bool:
             and (cnt.start, cnt.length) == (8, 4) and crc.byte_order == cnt.byte_order == "little_endian")
 
 
+class Layout:
+    """One message's signals as shifts and masks over the frame read as a little-endian integer.
+
+    Each signal is ``(name, start, mask, sign bit or 0, scale, offset, kind)``; ``kind`` says which
+    of cantools' conversions it is, whose arithmetic is repeated here operation for operation
+    (identity: the raw value; linear: ``raw * scale + offset`` and ``round((v - offset) / scale)``);
+    any other conversion is called through cantools' own ``numeric_scaled_to_raw``.
+    """
+
+    def __init__(self, message: Message) -> None:
+        self.length = message.length
+        self.fields = tuple(
+            (s.name, s.start, (1 << s.length) - 1, (1 << (s.length - 1)) if s.is_signed else 0,
+             s.conversion.scale, s.conversion.offset, self._kind(s.conversion))
+            for s in message.signals)
+        self._to_raw = {s.name: s.conversion.numeric_scaled_to_raw for s in message.signals}
+
+    @staticmethod
+    def _kind(conversion: Any) -> str:
+        if isinstance(conversion, IdentityConversion):
+            return "identity"
+        return "linear" if isinstance(conversion, LinearConversion) else "other"
+
+    @staticmethod
+    def fits(message: Message) -> bool:
+        """True if every signal is a little-endian integer of a plain (not multiplexed) message."""
+        return not message.is_multiplexed() and all(
+            s.byte_order == "little_endian" and not s.is_float and s.multiplexer_ids is None
+            for s in message.signals)
+
+    def encode(self, values: dict[str, float]) -> bytearray:
+        raw = 0
+        for name, start, mask, _, scale, offset, kind in self.fields:
+            v = values[name]
+            if kind == "identity":
+                r = round(v)
+            elif kind == "linear":
+                r = round((v - offset) / scale)
+            else:
+                r = self._to_raw[name](v)
+            raw |= (r & mask) << start
+        return bytearray(raw.to_bytes(self.length, "little"))
+
+    def decode(self, data: bytes | bytearray) -> dict[str, Any]:
+        raw = int.from_bytes(data, "little")
+        out = {}
+        for name, start, mask, sign, scale, offset, kind in self.fields:
+            v = (raw >> start) & mask
+            if v & sign:
+                v -= sign << 1
+            out[name] = v if kind == "identity" else v * scale + offset
+        return out
+
+
 @dataclass
 class _Spec:
     message: Message
     data_id: int | None
     limits: dict[str, _Limit]
     signals: frozenset[str] = field(init=False)
+    given: frozenset[str] = field(init=False)     # the signals a sender gives (not E2E's)
+    layout: Layout | None = field(init=False)
 
     def __post_init__(self) -> None:
         self.signals = frozenset(s.name for s in self.message.signals)
+        self.given = self.signals - set(E2E_SIGNALS)
+        self.layout = Layout(self.message) if Layout.fits(self.message) else None
 
 
 class Codec:
@@ -118,17 +184,20 @@ class Codec:
               tolerance_steps: float = 0.0) -> dict[str, Any]:
         """Apply the range rule to a copy of ``values``, counting into ``counts``;
         ``tolerance_steps`` half steps beyond a limit are still inside."""
-        out = dict(values)
+        return self._clamp_in_place(name, dict(values), counts, tolerance_steps)
+
+    def _clamp_in_place(self, name: str, values: dict[str, Any], counts: Counter[str],
+                        tolerance_steps: float) -> dict[str, Any]:
         for sig, (lo, hi, half, enum) in self._specs[name].limits.items():
-            v = out.get(sig)
+            v = values.get(sig)
             if v is None:
                 continue
             tol = half * tolerance_steps
             if v < lo - tol or v > hi + tol:
                 counts[f"{name}.{sig}"] += 1
                 if not enum:
-                    out[sig] = lo if v < lo else hi
-        return out
+                    values[sig] = lo if v < lo else hi
+        return values
 
     def initial_values(self, name: str) -> dict[str, float]:
         """Zero for every signal, or the nearest limit when zero is outside its range."""
@@ -143,16 +212,16 @@ class Codec:
         """
         spec = self._specs[name]
         payload = {k: v for k, v in values.items() if k not in E2E_SIGNALS}
-        missing = spec.signals - set(payload) - set(E2E_SIGNALS)
-        unknown = set(payload) - spec.signals
-        if missing or unknown:
+        if payload.keys() != spec.given:
+            missing, unknown = spec.given - set(payload), set(payload) - spec.signals
             raise ValueError(f"{name}: missing signals {sorted(missing)}, unknown {sorted(unknown)}")
         for sig, value in payload.items():
-            if isinstance(value, float) and math.isnan(value):
+            if value != value:        # NaN, the one value unequal to itself
                 raise ValueError(f"{name}.{sig} is NaN")
-        payload = self.clamp(name, payload, self.out_of_range)
+        payload = self._clamp_in_place(name, payload, self.out_of_range, 0.0)
         payload.update(dict.fromkeys(E2E_SIGNALS, 0) if spec.data_id is not None else {})
-        data = bytearray(spec.message.encode(payload, scaling=True, padding=False, strict=False))
+        data = (spec.layout.encode(payload) if spec.layout is not None else
+                bytearray(spec.message.encode(payload, scaling=True, padding=False, strict=False)))
         if spec.data_id is not None:
             e2e.protect(data, spec.data_id, self._tx_counter[name])
             self._tx_counter[name] = (self._tx_counter[name] + 1) % e2e.COUNTER_MODULO
@@ -170,6 +239,8 @@ class Codec:
         spec = self._specs[name]
         if len(msg.data) != spec.message.length:
             return None
+        if spec.layout is not None:
+            return name, spec.layout.decode(msg.data)
         try:
             return name, spec.message.decode(bytes(msg.data), decode_choices=False, scaling=True)
         except (cantools.database.DecodeError, ValueError):
@@ -258,7 +329,7 @@ class Receiver:
                 if not st.resync:
                     st.stats["lost"] += max(step - 1, 0)
             st.counter, st.resync = count, False
-        st.values = self.codec.clamp(name, decoded[1], self.out_of_range, 1.0)
+        st.values = self.codec._clamp_in_place(name, decoded[1], self.out_of_range, 1.0)
         st.valid, st.last_time = True, now
         st.stats["received"] += 1
         return name

@@ -22,10 +22,12 @@ own (a thread per task).
 
 from __future__ import annotations
 
+import ctypes
 import ipaddress
 import socket
 import struct
 import time
+from collections.abc import Iterable
 from typing import Any
 
 import can
@@ -41,6 +43,8 @@ MAX_DATAGRAM = 1024
 RCVBUF = 1 << 20
 SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40)
 _OVFL = struct.Struct("@I")
+_TRUNC = int(socket.MSG_TRUNC)
+SO_ATTACH_FILTER = getattr(socket, "SO_ATTACH_FILTER", 26)
 _MESSAGE_KEYS = frozenset(("timestamp", "arbitration_id", "is_extended_id", "is_remote_frame",
                            "is_error_frame", "channel", "dlc", "data", "is_fd", "bitrate_switch",
                            "error_state_indicator"))
@@ -51,6 +55,63 @@ def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind((LOOPBACK, 0))
         return int(s.getsockname()[1])
+
+
+# --- the kernel's receive filter ------------------------------------------------------------
+# A classic BPF program on the member's socket (it sees the UDP header, then the datagram): drop
+# this member's own frames (their source port is its send socket's) and, given a set of standard
+# ids, every frame whose python-can record has an id outside it. Only records laid out exactly as
+# python-can's pack_message writes them are judged (map of 11, "timestamp" float64 first, then
+# "arbitration_id"); any other datagram is passed up and judged in Python. The kernel thus wakes a
+# node only for frames it reads.
+_LDH, _LDB, _JEQ, _JGE, _RET = 0x28, 0x30, 0x15, 0x35, 0x06
+_UDP = 8                                    # the record starts after the UDP header
+_LAYOUT = ((0, 0x8B), (1, 0xA9), (11, 0xCB), (20, 0xAE))   # map(11), fixstr 9, float64, fixstr 14
+_ID = 35                                    # the arbitration_id value's first byte
+_WIDTH = ((0xCC, _LDB, 0x80, 0x100), (0xCD, _LDH, 0x100, 0x10000))   # uint8, uint16
+
+
+def bpf_program(own_port: int, ids: Iterable[int] | None) -> list[tuple[int, int, int, int]]:
+    """The filter as ``(code, jt, jf, k)``; jumps are resolved from the labels ``"accept"``,
+    ``"drop"`` and ``"wide"`` (targets) written in place of jt/jf."""
+    prog: list[tuple[int, Any, Any, int]] = [(_LDH, 0, 0, 0), (_JEQ, "drop", 0, own_port)]
+    if ids is not None:
+        ids = sorted(set(ids))
+        for offset, byte in _LAYOUT:
+            prog += [(_LDB, 0, 0, _UDP + offset), (_JEQ, 0, "accept", byte)]
+        prog += [(_LDB, 0, 0, _UDP + _ID), (_JGE, "wide", 0, 0x80)]
+        prog += [(_JEQ, "accept", 0, i) for i in ids if i < 0x80] + [(_RET, 0, 0, 0)]
+        prog.append(("wide", 0, 0, 0))
+        for j, (marker, load, lo, hi) in enumerate(_WIDTH):
+            prog += [(_JEQ, 0, f"next{j}", marker), (_LDB if load == _LDB else _LDH, 0, 0, _UDP + _ID + 1)]
+            prog += [(_JEQ, "accept", 0, i) for i in ids if lo <= i < hi] + [(_RET, 0, 0, 0)]
+            prog.append((f"next{j}", 0, 0, 0))
+    prog += [("accept", 0, 0, 0), (_RET, 0, 0, 0xFFFFFFFF), ("drop", 0, 0, 0), (_RET, 0, 0, 0)]
+    # Labels are the rows whose code is a string; they take no place in the program.
+    where, n = {}, 0
+    for row in prog:
+        if isinstance(row[0], str):
+            where[row[0]] = n
+        else:
+            n += 1
+    out, pc = [], 0
+    for code, jt, jf, k in prog:
+        if isinstance(code, str):
+            continue
+        # At "wide" the accumulator still holds the value's first byte: its msgpack marker.
+        jt = where[jt] - pc - 1 if isinstance(jt, str) else jt
+        jf = where[jf] - pc - 1 if isinstance(jf, str) else jf
+        out.append((code, jt, jf, k))
+        pc += 1
+    return out
+
+
+def attach_filter(sock: socket.socket, program: list[tuple[int, int, int, int]]) -> None:
+    """Attach a classic BPF program to ``sock`` (Linux); the kernel copies it."""
+    rows = b"".join(struct.pack("HBBI", *row) for row in program)
+    buf = ctypes.create_string_buffer(rows)
+    sock.setsockopt(socket.SOL_SOCKET, SO_ATTACH_FILTER,
+                    struct.pack("HL", len(program), ctypes.addressof(buf)))
 
 
 class LoopbackMulticastBus(can.BusABC):
@@ -73,6 +134,14 @@ class LoopbackMulticastBus(can.BusABC):
         kwargs.pop("data_bitrate", None)
         self.channel_info = f"udp multicast {self.group}:{self.port} on loopback"
         self._sock = self._open()
+        # Frames go out of a socket of their own, so that its port tells this member's own
+        # frames apart when they come back to the group's socket.
+        self._tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton(LOOPBACK))
+        self._tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
+        self._tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
+        self._tx.bind((LOOPBACK, 0))
+        self._own = self._tx.getsockname()
         self._buf = bytearray(MAX_DATAGRAM)
         self._view = memoryview(self._buf)
         self._ancillary = socket.CMSG_SPACE(_OVFL.size)
@@ -114,18 +183,23 @@ class LoopbackMulticastBus(can.BusABC):
         return self._sock.fileno()
 
     def _apply_filters(self, filters: CanFilters | None) -> None:
-        """Standard-id filters with the full 11-bit mask become a set looked up before a Message
-        is built; anything else falls back to python-can's filtering of the Message."""
+        """Standard-id filters with the full 11-bit mask become a set, applied in the kernel
+        (:func:`bpf_program`) and again before a Message is built; anything else falls back to
+        python-can's filtering of the Message. The kernel drops this member's own frames too."""
         self._ids = None
         if filters and all(f.get("can_mask") == 0x7FF and not f.get("extended") for f in filters):
             self._ids = frozenset(int(f["can_id"]) for f in filters)
+        try:
+            attach_filter(self._sock, bpf_program(self._own[1], self._ids))
+        except OSError:
+            pass      # no socket filters here: the same checks run in Python
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         if timeout != self._timeout:
             self._sock.settimeout(timeout)
             self._timeout = timeout
         try:
-            nbytes, ancdata, flags, _ = self._sock.recvmsg_into([self._view], self._ancillary)
+            nbytes, ancdata, flags, sender = self._sock.recvmsg_into([self._view], self._ancillary)
         except (TimeoutError, BlockingIOError):
             return None, False
         except OSError as exc:
@@ -133,12 +207,14 @@ class LoopbackMulticastBus(can.BusABC):
         for level, kind, data in ancdata:
             if level == socket.SOL_SOCKET and kind == SO_RXQ_OVFL and len(data) >= _OVFL.size:
                 self.dropped = _OVFL.unpack_from(data)[0]
+        if sender == self._own:
+            return None, True
         # Filtered here when the filters are a set of ids; otherwise python-can filters the Message.
         return self._unpack(nbytes, flags), self._ids is not None
 
     def _unpack(self, nbytes: int, flags: int) -> can.Message | None:
         """The frame in the receive buffer, or None (counted) if it is not one we accept."""
-        if flags & socket.MSG_TRUNC or nbytes >= MAX_DATAGRAM:
+        if flags & _TRUNC or nbytes >= MAX_DATAGRAM:
             self.rejected += 1
             return None
         try:
@@ -161,11 +237,12 @@ class LoopbackMulticastBus(can.BusABC):
         if msg.is_fd and not self._fd:
             raise can.CanOperationError("udp_loopback: CAN FD frame on a bus opened with fd=False")
         try:
-            self._sock.sendto(pack_message(msg), (self.group, self.port))
+            self._tx.sendto(pack_message(msg), (self.group, self.port))
         except OSError as exc:
             raise can.CanOperationError(f"udp_loopback: send failed: {exc}") from exc
 
     def shutdown(self) -> None:
         super().shutdown()
         self._sock.close()
+        self._tx.close()
 
