@@ -1,6 +1,6 @@
-"""``hil bench latency``: the bench's control loop against the floor of the bus it runs on.
+"""``hil bench latency``: each embedded bus option, its floor and the bench on it, side by side.
 
-In one run, on the same kind of bus (``--bus``, default: a fresh embedded hub for each part):
+In one run, for every bus option (:data:`OPTIONS`; ``--bus SPEC`` measures that bus alone):
 
 * the floor: a bare python-can ping-pong with the bench's topology and frame sizes, no codec, no
   model. A "plant" peer sends a PLANT_STATE-sized frame every tick on absolute deadlines with the
@@ -8,40 +8,59 @@ In one run, on the same kind of bus (``--bus``, default: a fresh embedded hub fo
   "controller" peer answers each one with a GAP_CMD frame (the command path, on the bus at the
   same time), and a listener receives everything, as ``hil run``'s logger does. The latency is
   from just before the plant's send to the ECU answer received back at the plant: two hops, as
-  in the bench.
+  in the bench. Every peer records the frames it received: ``lost`` counts the frames some peer
+  should have had and did not, ``order_violations`` the frames a peer saw in another order than
+  the listener (0: one global frame order).
+* the bare loop: a 1 kHz sleep loop alone, just before the bench: its late ticks are what the
+  machine gives any real-time loop now.
 * the bench: a short ``hil run`` in real time; its loop latency is measured the same way
   (PLANT_STATE k handed to the bus -> ECU_STATUS k received by the plant), with the codec, E2E,
-  the scheduler, the ECU's valve loop and the controller's traffic in between.
+  the scheduler, the ECU's valve loop and the controller's traffic in between. CPU per tick of
+  every process of the bench (runner, nodes, a hub if the option has one) comes from the OS
+  (``/proc/PID/stat``, user + system), over the middle of the run.
 
-``ratio_p50`` = bench p50 / floor p50 (target: <= 1.5). The first ``WARMUP`` ticks of the floor are
-not counted (connections, caches).
+``ratio_p50`` = bench p50 / floor p50 (target: <= 1.2). ``fastest`` is the option with the lowest
+bench p50 among those that lost no frame and kept one global order: the embedded bus
+(:func:`hil.transport.connect.embedded_bus`) was chosen from these numbers. The first ``WARMUP``
+ticks of the floor are not counted (connections, caches).
 
 ``--options`` also runs the bench once per real-time variant (default, ``--gc disable``, ``--rt``,
-``--rt --gc disable``; interleaved over ``--repeat`` rounds) and prints what each one changes in
-tick lateness and loop latency, side by side, in the same session.
+``--rt --gc disable``; interleaved over ``--repeat`` rounds) on the first bus option.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
+import socket
 import struct
 import subprocess
 import sys
 import tempfile
+import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 
 from hil.config import Config
 from hil.runtime.timing import percentiles
-from hil.transport.connect import BusUnavailable, add_bus_arguments, bus_from_args
+from hil.transport.connect import BusUnavailable, add_bus_arguments, bus_from_args, embedded_bus
+from hil.transport.multicast import DEFAULT_GROUP, LOOPBACK, free_port
 
 WARMUP = 200
 TICK = struct.Struct("<I")
 STOP_BYTE = 0xFF
+TARGET_RATIO = 1.2
+#: The embedded bus options compared side by side (name -> what it is).
+OPTIONS = {
+    "udp_loopback": "the embedded bus: python-can udp_multicast frames, pinned to the loopback",
+    "hub": "python-can-remote's websocket hub in its own process (the bus before)",
+    "udp_multicast": "python-can's stock udp_multicast interface (its own routing)",
+}
 
 
 def variants() -> dict[str, list[str]]:
@@ -53,9 +72,13 @@ def variants() -> dict[str, list[str]]:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_bus_arguments(p)
+    p.add_argument("--buses", default=",".join(OPTIONS),
+                   help=f"bus options to compare, comma-separated (default: {','.join(OPTIONS)})")
     p.add_argument("--ticks", type=int, default=3000, help="floor: ping-pong ticks (default 3000)")
     p.add_argument("--duration", type=float, default=3.0,
                    help="bench: simulated seconds of the realtime run (default 3)")
+    p.add_argument("--loop", type=float, default=3.0,
+                   help="bare 1 kHz loop before each bench run: seconds (default 3)")
     p.add_argument("--case", default="active2", help="bench case (default active2)")
     p.add_argument("--options", action="store_true",
                    help="also run the bench with each real-time option (--gc disable, --rt, both)")
@@ -65,6 +88,44 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def _say(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
+
+
+# --- the bus options -------------------------------------------------------------------------
+
+def multicast_source(group: str) -> str:
+    """The address this machine sends to ``group`` from, by its routes (no datagram is sent)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        try:
+            s.connect((group, 9))
+        except OSError as exc:
+            raise BusUnavailable(f"no route to {group}: {exc.strerror or exc}") from exc
+        return str(s.getsockname()[0])
+
+
+@contextlib.contextmanager
+def bus_option(name: str) -> Iterator[tuple[str, int | None]]:
+    """``(spec, pid of the bus's own process or None)`` of a fresh bus of option ``name``;
+    :class:`BusUnavailable` (with why) if it cannot run on this machine."""
+    if name == "udp_loopback":
+        with embedded_bus() as bus:
+            yield bus.spec, bus.pid
+    elif name == "hub":
+        try:
+            from hil.transport.hub import EmbeddedHub
+        except ImportError as exc:
+            raise BusUnavailable(f"python-can-remote's hub is not installed ({exc})") from None
+        with EmbeddedHub() as hub:
+            yield f"remote:{hub.url}", hub.pid
+    elif name == "udp_multicast":
+        source = multicast_source(DEFAULT_GROUP)
+        if source != LOOPBACK:
+            raise BusUnavailable(
+                f"python-can's udp_multicast would send from {source}, off this machine (its "
+                "multicast route); measured only where that route is the loopback "
+                "(`ip route add 224.0.0.0/4 dev lo`, e.g. in a network namespace)")
+        yield f"udp_multicast:{DEFAULT_GROUP}:{free_port()}", None
+    else:
+        raise ValueError(f"--buses: unknown bus option {name!r}; known: {', '.join(OPTIONS)}")
 
 
 # --- the floor: bare python-can peers ---------------------------------------------------------
@@ -86,39 +147,63 @@ def _frame(arb_id: int, length: int, tick: int, stop: bool = False):
                        data=data)
 
 
-def peer(role: str, spec: str, ticks: int, period: float, out: str | None) -> int:
-    """One floor peer (``python -m hil.benchmarks.latency ROLE SPEC TICKS PERIOD [OUT]``)."""
+def _receivers() -> dict[str, list[int] | None]:
+    ids = _ids()
+    ps, cmd, st = ids["PLANT_STATE"][0], ids["GAP_CMD"][0], ids["ECU_STATUS"][0]
+    return {"plant": [st, cmd], "ecu": [ps, cmd], "controller": [ps, st], "listener": None}
+
+
+def peer(role: str, spec: str, ticks: int, period: float, out: str) -> int:
+    """One floor peer (``python -m hil.benchmarks.latency ROLE SPEC TICKS PERIOD OUT``); writes
+    the frames it received, in order, to ``OUT.ROLE.json``."""
     from hil.config import load
     from hil.transport.connect import open_bus
 
+    if role == "loop":
+        return _bare_loop(ticks, period, out)
     ids = _ids()
     ps, cmd, st = ids["PLANT_STATE"], ids["GAP_CMD"], ids["ECU_STATUS"]
-    rx = {"plant": [st[0], cmd[0]], "ecu": [ps[0], cmd[0]], "controller": [ps[0], st[0]],
-          "listener": None}[role]
-    bus = open_bus(spec, load()["bus"], receive_ids=rx)
+    bus = open_bus(spec, load()["bus"], receive_ids=_receivers()[role])
     print("ready", flush=True)
+    seen: list[tuple[int, int]] = []
     try:
         if role == "plant":
-            return _ping(bus, ps, st, ticks, period, out)
+            return _ping(bus, ps, st, ticks, period, out, seen)
         answer = {"ecu": st, "controller": cmd}.get(role)
-        frames = 0
         while True:
             msg = bus.recv(30.0)
             if msg is None:
                 return 1
-            frames += 1
+            seen.append((msg.arbitration_id, TICK.unpack_from(msg.data)[0]))
             if msg.arbitration_id == ps[0]:
                 stop = msg.data[-1] == STOP_BYTE
                 if answer is not None:
                     bus.send(_frame(answer[0], answer[1], TICK.unpack_from(msg.data)[0], stop))
                 if stop:
+                    if role == "listener":      # the last answers are still on their way
+                        while (msg := bus.recv(0.5)) is not None:
+                            seen.append((msg.arbitration_id, TICK.unpack_from(msg.data)[0]))
                     return 0
     finally:
+        Path(f"{out}.{role}.json").write_text(json.dumps(seen))
         bus.shutdown()
 
 
+def _bare_loop(ticks: int, period: float, out: str) -> int:
+    """A 1 kHz loop that only sleeps to its absolute deadlines: the machine's own late ticks."""
+    late = 0
+    deadline = time.perf_counter() + period
+    for _ in range(ticks):
+        time.sleep(max(deadline - time.perf_counter(), 0.0))
+        if time.perf_counter() - deadline > 0.5 * period:
+            late += 1
+        deadline += period
+    Path(f"{out}.loop.json").write_text(json.dumps({"ticks": ticks, "late": late}))
+    return 0
+
+
 def _ping(bus, ps: tuple[int, int], st: tuple[int, int], ticks: int, period: float,
-          out: str | None) -> int:
+          out: str, seen: list[tuple[int, int]]) -> int:
     sent = np.full(ticks, np.nan)
     back = np.full(ticks, np.nan)
     lateness = np.zeros(ticks)
@@ -138,34 +223,60 @@ def _ping(bus, ps: tuple[int, int], st: tuple[int, int], ticks: int, period: flo
         t = time.perf_counter()
         if msg is not None:
             last_rx = t
-            if msg.arbitration_id == st[0]:
-                j = TICK.unpack_from(msg.data)[0]
-                if j < ticks and np.isnan(back[j]):
-                    back[j] = t
+            j = TICK.unpack_from(msg.data)[0]
+            seen.append((msg.arbitration_id, j))
+            if msg.arbitration_id == st[0] and j < ticks and np.isnan(back[j]):
+                back[j] = t
         if k >= ticks and (np.all(~np.isnan(back)) or t - last_rx > 1.0):
             break
     bus.send(_frame(ps[0], ps[1], ticks, stop=True))
+    while (msg := bus.recv(0.3)) is not None:      # the last tick's command, still on its way
+        seen.append((msg.arbitration_id, TICK.unpack_from(msg.data)[0]))
     lat = (back - sent)[WARMUP:]
-    doc = {"latency_s": lat[~np.isnan(lat)].tolist(), "lost": int(np.isnan(lat).sum()),
+    doc = {"latency_s": lat[~np.isnan(lat)].tolist(),
            "late_ticks": int(np.count_nonzero(lateness > 0.5 * period))}
-    Path(out).write_text(json.dumps(doc))
+    Path(f"{out}.result.json").write_text(json.dumps(doc))
     return 0
 
 
-def floor(spec: str | None, ticks: int, period: float, work: Path) -> dict:
-    """The ping-pong with the bench's topology on ``spec`` (None: a fresh embedded hub)."""
-    from hil.transport.hub import EmbeddedHub
+def order_check(seen: dict[str, list[tuple[int, int]]], ticks: int) -> tuple[int, int]:
+    """``(lost, order_violations)`` of the floor from what each peer received.
 
-    hub = None
-    if spec is None:
-        hub = EmbeddedHub().start()
-        spec = f"remote:{hub.url}"
+    Lost: frames of ticks ``0..ticks-1`` a peer's filters accept that it did not get (the
+    listener accepts all three kinds). Order: for each peer, the listener's sequence restricted
+    to the frames both have; every position where the peer's own sequence differs counts.
+    """
+    ids = _ids()
+    kinds = [ids[n][0] for n in ("PLANT_STATE", "GAP_CMD", "ECU_STATUS")]
+    rx = _receivers()
+    lost = violations = 0
+    reference = [f for f in seen.get("listener", []) if f[1] < ticks]
+    for role, frames in seen.items():
+        accepted = set(rx[role] or kinds)
+        got = [f for f in frames if f[1] < ticks]
+        lost += len(accepted) * ticks - len(set(got))
+        if role == "listener":
+            continue
+        mine = set(got)
+        ref = [f for f in reference if f in mine]
+        own = [f for f in got if f in set(ref)]
+        violations += sum(a != b for a, b in zip(ref, own, strict=False))
+    return lost, violations
+
+
+def _start(args: list[str]) -> subprocess.Popen:
+    p = subprocess.Popen([sys.executable, "-m", "hil.benchmarks.latency", *args],
+                         stdout=subprocess.PIPE, stdin=subprocess.DEVNULL)
+    return p
+
+
+def floor(spec: str, ticks: int, period: float, work: Path) -> dict:
+    """The ping-pong with the bench's topology on ``spec``."""
     procs: list[subprocess.Popen] = []
-    out = work / "floor.json"
+    out = str(work / "floor")
     try:
         def start(role: str) -> subprocess.Popen:
-            p = subprocess.Popen([sys.executable, "-m", "hil.benchmarks.latency", role, spec, str(ticks),
-                                  repr(period), str(out)], stdout=subprocess.PIPE, stdin=subprocess.DEVNULL)
+            p = _start([role, spec, str(ticks), repr(period), out])
             procs.append(p)
             line = p.stdout.readline().decode().strip()
             if line != "ready":
@@ -182,11 +293,83 @@ def floor(spec: str | None, ticks: int, period: float, work: Path) -> dict:
             if p.poll() is None:
                 p.kill()
                 p.wait()
-        if hub is not None:
-            hub.stop()
-    doc = json.loads(out.read_text())
+    doc = json.loads(Path(f"{out}.result.json").read_text())
+    seen = {r: [tuple(f) for f in json.loads(Path(f"{out}.{r}.json").read_text())]
+            for r in ("plant", "ecu", "controller", "listener")}
+    lost, violations = order_check(seen, ticks)
     lat = np.array(doc["latency_s"])
-    return {**percentiles(lat), "lost": doc["lost"], "late_ticks": doc["late_ticks"], "bus": spec}
+    return {**percentiles(lat), "lost": lost, "order_violations": violations,
+            "late_ticks": doc["late_ticks"], "bus": spec}
+
+
+def bare_loop(seconds: float, period: float, work: Path) -> dict:
+    """Late ticks of a bare 1 kHz sleep loop in a process of its own, now."""
+    ticks = int(round(seconds / period))
+    p = _start(["loop", "-", str(ticks), repr(period), str(work / "bare")])
+    p.wait(timeout=seconds * 5 + 30)
+    doc = json.loads((work / "bare.loop.json").read_text())
+    return {"ticks": doc["ticks"], "late": doc["late"], "late_fraction": doc["late"] / doc["ticks"]}
+
+
+# --- CPU per tick from the OS ------------------------------------------------------------------
+
+def cpu_seconds(pid: int) -> float | None:
+    """User + system CPU time of process ``pid`` so far (``/proc/PID/stat``), None if gone."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+class CpuSampler:
+    """Samples the CPU time of the runner (this process), the pids the run lists in
+    ``nodes.json`` and ``extra`` (a hub) five times a second, in a thread."""
+
+    def __init__(self, out: Path, extra: dict[str, int]) -> None:
+        self.out, self.extra = out, extra
+        self.samples: dict[str, list[tuple[float, float]]] = {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def __enter__(self) -> CpuSampler:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+
+    def _run(self) -> None:
+        pids: dict[str, int] = {}
+        while not self._stop.wait(0.2):
+            if not pids and (self.out / "nodes.json").exists():
+                with contextlib.suppress(OSError, ValueError):
+                    pids = {"runner": os.getpid(), **self.extra,
+                            **json.loads((self.out / "nodes.json").read_text())}
+            now = time.monotonic()
+            for name, pid in pids.items():
+                cpu = cpu_seconds(pid)
+                if cpu is not None:
+                    self.samples.setdefault(name, []).append((now, cpu))
+
+    def per_tick(self, duration: float, period: float) -> dict[str, float]:
+        """µs of CPU per tick for each process over the middle 70 % of the run (which ends when
+        the last node does)."""
+        nodes = [s for n, s in self.samples.items() if n != "runner" and s]
+        if not nodes:
+            return {}
+        end = max(s[-1][0] for s in nodes)
+        lo, hi = end - 0.85 * duration, end - 0.15 * duration
+        out = {}
+        for name, s in self.samples.items():
+            inside = [x for x in s if lo <= x[0] <= hi]
+            if len(inside) >= 2 and inside[-1][0] > inside[0][0]:
+                (t0, c0), (t1, c1) = inside[0], inside[-1]
+                out[name] = (c1 - c0) / (t1 - t0) * period * 1e6
+        out["total"] = sum(out.values())
+        return out
 
 
 # --- the bench -------------------------------------------------------------------------------
@@ -221,6 +404,40 @@ def _fmt(d: dict | None) -> str:
     return f"{d['p50']:7.0f} {d['p99']:8.0f} {d['max']:9.0f}"
 
 
+def measure(name: str, cfg: Config, args: argparse.Namespace, spec: str | None, pid: int | None,
+            work: Path, node_args: list[str]) -> dict:
+    """Floor, bare loop and bench (with CPU per tick) on one bus."""
+    period = cfg["bench"]["tick"]
+    from hil.bench.runner import RunError
+    _say(f"hil bench latency: {name}: floor, bare python-can ping-pong, {args.ticks} ticks on {spec} ...")
+    fl = floor(spec, args.ticks, period, work)
+    _say(f"hil bench latency: {name}: bare 1 kHz loop, {args.loop:g} s ...")
+    loop = bare_loop(args.loop, period, work)
+    _say(f"hil bench latency: {name}: bench, hil run {args.case} realtime {args.duration:g} s "
+         f"{' '.join(node_args) or '(default options)'} ...")
+    with CpuSampler(work / "run", {"hub": pid} if pid else {}) as cpu:
+        m = bench_run(cfg, spec, args.case, args.duration, work / "run", node_args)
+    if m["exit_reason"] != "completed":
+        raise RunError(f"bench run on {name}: {m['exit_reason']}")
+    bench = _summary(m)
+    p50 = (bench["loop_latency_us"] or {}).get("p50")
+    late = bench["late_fraction"]
+    return {"bus": spec, "floor_us": _three(fl), "floor": fl, "bare_loop": loop,
+            "bench_us": _three(bench["loop_latency_us"]), "bench": bench,
+            "ratio_p50": p50 / fl["p50"] if p50 and fl.get("p50") else None,
+            "late_vs_bare": (late / loop["late_fraction"] if late is not None and loop["late_fraction"]
+                             else None),
+            "cpu_us_per_tick": cpu.per_tick(args.duration, period)}
+
+
+def fastest(results: dict[str, dict]) -> str | None:
+    """The option with the lowest bench p50 among those that lost nothing and kept one order."""
+    ok = {n: r["bench_us"]["p50"] for n, r in results.items()
+          if "error" not in r and r["floor"]["lost"] == 0 and r["floor"]["order_violations"] == 0
+          and not r["bench"]["frames_lost"] and r["bench_us"]["p50"] is not None}
+    return min(ok, key=ok.get) if ok else None
+
+
 def run(args: argparse.Namespace, cfg: Config) -> int:
     from hil.bench.runner import RunError
     from hil.cli import UsageError, print_json
@@ -231,70 +448,96 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         raise UsageError(str(exc)) from None
     if args.case not in cfg["cases"]:
         raise UsageError(f"unknown case {args.case!r}; known: {', '.join(cfg['cases'])}")
-    period = cfg["bench"]["tick"]
+    names = [spec] if spec else [n.strip() for n in args.buses.split(",") if n.strip()]
+    unknown = [n for n in names if n not in OPTIONS and n != spec]
+    if unknown:
+        raise UsageError(f"--buses: unknown bus option {unknown[0]!r}; known: {', '.join(OPTIONS)}")
     tmp = tempfile.TemporaryDirectory(prefix="hil-bench-latency-")
-    work = Path(args.out) if args.out else Path(tmp.name)
-    work.mkdir(parents=True, exist_ok=True)
+    root = Path(args.out) if args.out else Path(tmp.name)
+    results: dict[str, dict] = {}
+    options: dict[str, list[dict]] = {}
     try:
-        _say(f"hil bench latency: floor, bare python-can ping-pong, {args.ticks} ticks of "
-             f"{period * 1e3:g} ms on {spec or 'the embedded hub'} ...")
-        fl = floor(spec, args.ticks, period, work)
-        table = variants() if args.options else {"default": []}
-        runs: dict[str, list[dict]] = {v: [] for v in table}
-        for r in range(args.repeat if args.options else 1):
-            for v, node_args in table.items():
-                _say(f"hil bench latency: bench, hil run {args.case} realtime {args.duration:g} s "
-                     f"{' '.join(node_args) or '(default options)'} (round {r + 1}) ...")
-                m = bench_run(cfg, spec, args.case, args.duration, work / f"run-{v}-{r}", node_args)
-                if m["exit_reason"] != "completed":
-                    raise RunError(f"bench run {v}: {m['exit_reason']}")
-                runs[v].append(_summary(m))
-    except (RunError, BusUnavailable, RuntimeError, subprocess.TimeoutExpired) as exc:
+        for name in names:
+            work = root / name.replace(":", "_").replace("/", "_")
+            work.mkdir(parents=True, exist_ok=True)
+            try:
+                ctx = contextlib.nullcontext((spec, None)) if spec else bus_option(name)
+                with ctx as (bus_spec, pid):
+                    results[name] = measure(name, cfg, args, bus_spec, pid, work, [])
+                    if args.options and not options:
+                        options = _options(name, cfg, args, bus_spec, work)
+            except BusUnavailable as exc:
+                _say(f"hil bench latency: {name}: not measured: {exc}")
+                results[name] = {"error": str(exc)}
+    except (RunError, RuntimeError, subprocess.TimeoutExpired, OSError) as exc:
         _say(f"hil bench latency: {exc}")
         return 1
     finally:
         tmp.cleanup()
-    bench = runs["default"][0]
-    doc = {"floor_us": _three(fl), "bench_us": _three(bench["loop_latency_us"]),
-           "ratio_p50": (bench["loop_latency_us"]["p50"] / fl["p50"]
-                         if fl.get("p50") and bench["loop_latency_us"].get("p50") else None),
-           "target_ratio_p50": 1.5,
-           "floor": fl, "bench": bench, "hops": 2, "tick_us": period * 1e6}
-    if args.options:
-        doc["options"] = runs
+    best = fastest(results)
+    doc = {"buses": results, "fastest": best, "default": "udp_loopback",
+           "target_ratio_p50": TARGET_RATIO, "hops": 2, "tick_us": cfg["bench"]["tick"] * 1e6}
+    if options:
+        doc["options"] = options
     if args.json:
         print_json(doc)
         return 0
-    where = fl["bus"] if spec else "the embedded hub"
-    print(f"latency of the control loop (plant -> ECU -> plant, 2 hops), µs, on {where}")
-    print(f"  {'':28}{'p50':>7} {'p99':>8} {'max':>9}")
-    print(f"  {'floor (bare python-can)':28}{_fmt(fl)}   lost {fl['lost']}")
-    print(f"  {'bench (hil run, realtime)':28}{_fmt(bench['loop_latency_us'])}   "
-          f"late ticks {100 * (bench['late_fraction'] or 0):.1f} %")
-    print(f"  {'bench, from the tick':28}{_fmt(bench['loop_latency_from_tick_us'])}   "
-          "(plant physics included)")
-    ratio = doc["ratio_p50"]
-    print(f"  ratio p50 bench / floor     {ratio:.2f}  (target <= 1.5)" if ratio else "  ratio: -")
-    if args.options:
+    _print(doc, args)
+    return 0
+
+
+def _options(name: str, cfg: Config, args: argparse.Namespace, spec: str, work: Path) -> dict:
+    from hil.bench.runner import RunError
+    table = variants()
+    runs: dict[str, list[dict]] = {v: [] for v in table}
+    for r in range(args.repeat):
+        for v, node_args in table.items():
+            _say(f"hil bench latency: {name}: bench with {' '.join(node_args) or 'default options'} "
+                 f"(round {r + 1}) ...")
+            m = bench_run(cfg, spec, args.case, args.duration, work / f"run-{v}-{r}", node_args)
+            if m["exit_reason"] != "completed":
+                raise RunError(f"bench run {v}: {m['exit_reason']}")
+            runs[v].append(_summary(m))
+    return runs
+
+
+def _print(doc: dict, args: argparse.Namespace) -> None:
+    print("control loop latency (plant -> ECU -> plant, 2 hops), µs, per bus option, one session")
+    print(f"  {'bus':14}{'':9}{'p50':>7} {'p99':>8} {'max':>9}  {'ratio':>5}  lost order  late %  "
+          f"bare %  CPU µs/tick (runner, nodes, hub)")
+    for name, r in doc["buses"].items():
+        if "error" in r:
+            print(f"  {name:14}not measured: {r['error']}")
+            continue
+        fl, b, cpu = r["floor"], r["bench"], r["cpu_us_per_tick"]
+        lost = fl["lost"] + (b["frames_lost"] or 0)
+        parts = ", ".join(f"{k} {v:.0f}" for k, v in cpu.items() if k != "total")
+        print(f"  {name:14}{'floor':9}{_fmt(fl)}")
+        ratio = f"{r['ratio_p50']:5.2f}" if r["ratio_p50"] else "    -"
+        order = fl["order_violations"]
+        print(f"  {'':14}{'bench':9}{_fmt(b['loop_latency_us'])}  {ratio}  {lost:4d} {order:5d}"
+              f"  {100 * (b['late_fraction'] or 0):6.1f}  {100 * r['bare_loop']['late_fraction']:6.1f}"
+              f"  total {cpu.get('total', float('nan')):.0f} ({parts})")
+    print(f"  fastest that lost nothing, one order: {doc['fastest'] or '-'}; default: {doc['default']}"
+          f"; target ratio p50 <= {doc['target_ratio_p50']}")
+    if doc.get("options"):
         print("\nwhat the real-time options change (same session; µs; per round)")
         print(f"  {'variant':16}{'late %':>7}   {'lateness p50/p99/max':>26}   "
               f"{'loop latency p50/p99/max':>26}   {'gc':>3}  granted")
-        for r in range(args.repeat):
-            for v in table:
-                s = runs[v][r]
+        for v, rounds in doc["options"].items():
+            for s in rounds:
                 rt = s.get("rt") or {}
                 granted = rt.get("policy", "?") + (f" prio {rt['priority']}" if rt.get("priority") else "") \
                     + (f" cpu {','.join(map(str, rt.get('cpus', [])))}")
                 n_gc = (s.get("gc") or {}).get("collections", "?")
                 print(f"  {v:16}{100 * (s['late_fraction'] or 0):7.1f}   {_fmt(s['lateness_us'])}   "
                       f"{_fmt(s['loop_latency_us'])}   {n_gc:>3}  {granted}")
-    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
     a = sys.argv[1:] if argv is None else argv
     role, spec, ticks, period = a[0], a[1], int(a[2]), float(a[3])
-    return peer(role, spec, ticks, period, a[4] if len(a) > 4 else None)
+    return peer(role, spec, ticks, period, a[4])
 
 
 if __name__ == "__main__":

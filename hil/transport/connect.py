@@ -121,7 +121,10 @@ def open_bus(spec: str | None, cfg_bus: dict[str, Any], receive_ids: list[int] |
         if cfg_bus["fd"]:
             kwargs["data_bitrate"] = int(cfg_bus["data_bitrate"])
     try:
-        return can.Bus(interface=interface, channel=channel, **kwargs)
+        bus = can.Bus(interface=interface, channel=channel, **kwargs)
+        if interface == "remote":
+            bus.socket.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        return bus
     except (can.CanError, OSError, ImportError) as exc:
         cause = exc.__cause__
         if interface == "udp_multicast" and isinstance(cause, OSError) and cause.errno == errno.ENODEV:
