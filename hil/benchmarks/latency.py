@@ -34,7 +34,6 @@ import argparse
 import contextlib
 import json
 import os
-import socket
 import struct
 import subprocess
 import sys
@@ -49,7 +48,7 @@ import numpy as np
 from hil.config import Config
 from hil.runtime.timing import percentiles
 from hil.transport.connect import BusUnavailable, add_bus_arguments, bus_from_args, embedded_bus
-from hil.transport.multicast import DEFAULT_GROUP, LOOPBACK, free_port
+from hil.transport.multicast import DEFAULT_GROUP, free_port
 
 WARMUP = 200
 TICK = struct.Struct("<I")
@@ -92,14 +91,14 @@ def _say(msg: str) -> None:
 
 # --- the bus options -------------------------------------------------------------------------
 
-def multicast_source(group: str) -> str:
-    """The address this machine sends to ``group`` from, by its routes (no datagram is sent)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        try:
-            s.connect((group, 9))
-        except OSError as exc:
-            raise BusUnavailable(f"no route to {group}: {exc.strerror or exc}") from exc
-        return str(s.getsockname()[0])
+def multicast_device(group: str) -> str:
+    """The network device this machine's routes send ``group`` out of (``ip route get``)."""
+    try:
+        done = subprocess.run(["ip", "-j", "route", "get", group], capture_output=True, text=True,
+                              timeout=5, check=True)
+        return str(json.loads(done.stdout)[0]["dev"])
+    except (OSError, subprocess.SubprocessError, ValueError, LookupError) as exc:
+        raise BusUnavailable(f"cannot tell where {group} is routed (ip route get: {exc})") from None
 
 
 @contextlib.contextmanager
@@ -117,10 +116,10 @@ def bus_option(name: str) -> Iterator[tuple[str, int | None]]:
         with EmbeddedHub() as hub:
             yield f"remote:{hub.url}", hub.pid
     elif name == "udp_multicast":
-        source = multicast_source(DEFAULT_GROUP)
-        if source != LOOPBACK:
+        device = multicast_device(DEFAULT_GROUP)
+        if device != "lo":
             raise BusUnavailable(
-                f"python-can's udp_multicast would send from {source}, off this machine (its "
+                f"python-can's udp_multicast would send out of {device}, off this machine (its "
                 "multicast route); measured only where that route is the loopback "
                 "(`ip route add 224.0.0.0/4 dev lo`, e.g. in a network namespace)")
         yield f"udp_multicast:{DEFAULT_GROUP}:{free_port()}", None
