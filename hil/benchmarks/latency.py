@@ -178,10 +178,9 @@ def peer(role: str, spec: str, ticks: int, period: float, out: str) -> int:
                 stop = msg.data[-1] == STOP_BYTE
                 if answer is not None:
                     bus.send(_frame(answer[0], answer[1], TICK.unpack_from(msg.data)[0], stop))
-                if stop:
-                    if role == "listener":      # the last answers are still on their way
-                        while (msg := bus.recv(0.5)) is not None:
-                            seen.append((msg.arbitration_id, TICK.unpack_from(msg.data)[0]))
+                if stop:      # the last answers of the others may still be on their way
+                    while (msg := bus.recv(0.5)) is not None:
+                        seen.append((msg.arbitration_id, TICK.unpack_from(msg.data)[0]))
                     return 0
     finally:
         Path(f"{out}.{role}.json").write_text(json.dumps(seen))

@@ -18,7 +18,9 @@ that route names.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import errno
+import os
 import re
 import socket
 from dataclasses import dataclass
@@ -26,7 +28,7 @@ from typing import Any
 
 import can
 
-from hil.transport.multicast import DEFAULT_GROUP, free_port
+from hil.transport.multicast import DEFAULT_GROUP, free_port, lock_path
 
 SOCKETCAN_NAME = re.compile(r"^v?can\d+$")
 NO_SOCKETCAN = "no SocketCAN: CONFIG_CAN unset (AF_CAN errno 97)"
@@ -76,16 +78,18 @@ def parse_spec(spec: str) -> tuple[str, str]:
 class EmbeddedBus:
     """The bench's own bus: ``spec`` names it for every node (``--bus``); ``stop()`` releases it.
 
-    The loopback multicast bus has no process or socket of its own to stop (members join and
-    leave the group), so ``stop`` has nothing to do today; it is kept so that the runner's code
-    does not depend on which embedded bus this is.
+    The loopback multicast bus has no process of its own (``pid`` is None: members join and
+    leave the group); ``stop`` removes its send-lock file.
     """
 
     spec: str
+    lock: str
     pid: int | None = None
 
     def stop(self) -> None:
-        """Nothing to release for the loopback multicast bus."""
+        """Remove the bus's lock file (members still open keep their lock working)."""
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(self.lock)
 
     def __enter__(self) -> EmbeddedBus:
         return self
@@ -96,7 +100,8 @@ class EmbeddedBus:
 
 def embedded_bus() -> EmbeddedBus:
     """A fresh embedded bus for one run: the loopback multicast group on a free UDP port."""
-    return EmbeddedBus(f"udp_loopback:{DEFAULT_GROUP}:{free_port()}")
+    port = free_port()
+    return EmbeddedBus(f"udp_loopback:{DEFAULT_GROUP}:{port}", lock_path(DEFAULT_GROUP, port))
 
 
 def open_bus(spec: str | None, cfg_bus: dict[str, Any], receive_ids: list[int] | None = None) -> can.BusABC:

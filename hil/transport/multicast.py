@@ -12,6 +12,15 @@ Unlike the stock interface, the socket is pinned to the loopback interface (sent
 and no network route is needed. Registered with python-can as the interface ``udp_loopback``:
 ``python -m can.logger -i udp_loopback -c 239.74.163.2 --port=PORT`` joins a running bench.
 
+One global frame order: the kernel hands a loopback datagram to every member within the
+``sendto`` that sent it, but two members sending at the same instant from two CPUs can reach
+two other members in different orders (a few in 10 000 frames, measured by ``hil bench
+latency``). So every member takes one lock around its ``sendto`` — an ``flock`` on
+:func:`lock_path` of the group and port — and frames are serialized as arbitration serializes
+them on a CAN bus (measured: no frame out of order). A member that holds the lock longer than
+:data:`LOCK_WAIT` (stopped in mid-send) is passed over: the frame goes out unlocked and is
+counted in :attr:`~LoopbackMulticastBus.unordered`. Stock ``udp_multicast`` peers take no lock.
+
 Received datagrams are bounded before anything is allocated (a fixed receive buffer of
 :data:`MAX_DATAGRAM` bytes); a datagram that does not unpack into a valid CAN frame (longer than
 64 bytes, DLC ≠ length, bad flags, bad id) is refused and counted in :attr:`~LoopbackMulticastBus.
@@ -23,9 +32,12 @@ own (a thread per task).
 from __future__ import annotations
 
 import ctypes
+import fcntl
 import ipaddress
+import os
 import socket
 import struct
+import tempfile
 import time
 from collections.abc import Iterable
 from typing import Any
@@ -43,11 +55,18 @@ MAX_DATAGRAM = 1024
 RCVBUF = 1 << 20
 SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40)
 _OVFL = struct.Struct("@I")
+#: Longest wait for the bus's send lock before a frame goes out without it (counted).
+LOCK_WAIT = 1e-3
 _TRUNC = int(socket.MSG_TRUNC)
 SO_ATTACH_FILTER = getattr(socket, "SO_ATTACH_FILTER", 26)
 _MESSAGE_KEYS = frozenset(("timestamp", "arbitration_id", "is_extended_id", "is_remote_frame",
                            "is_error_frame", "channel", "dlc", "data", "is_fd", "bitrate_switch",
                            "error_state_indicator"))
+
+
+def lock_path(group: str, port: int) -> str:
+    """The file whose lock every member takes around a send (see the module's docstring)."""
+    return os.path.join(tempfile.gettempdir(), f"hil-udp_loopback-{group}-{port}.lock")
 
 
 def free_port() -> int:
@@ -142,6 +161,14 @@ class LoopbackMulticastBus(can.BusABC):
         self._tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
         self._tx.bind((LOOPBACK, 0))
         self._own = self._tx.getsockname()
+        try:
+            self._lock_fd = os.open(lock_path(self.group, self.port), os.O_CREAT | os.O_RDWR, 0o600)
+        except OSError as exc:
+            self._sock.close()
+            self._tx.close()
+            raise can.CanInitializationError(f"udp_loopback: cannot open the bus's lock: {exc}") from exc
+        #: Frames sent without the bus's lock because another member held it too long.
+        self.unordered = 0
         self._buf = bytearray(MAX_DATAGRAM)
         self._view = memoryview(self._buf)
         self._ancillary = socket.CMSG_SPACE(_OVFL.size)
@@ -237,12 +264,35 @@ class LoopbackMulticastBus(can.BusABC):
         if msg.is_fd and not self._fd:
             raise can.CanOperationError("udp_loopback: CAN FD frame on a bus opened with fd=False")
         try:
-            self._tx.sendto(pack_message(msg), (self.group, self.port))
+            data = pack_message(msg)
+            locked = self._lock()
+            try:
+                self._tx.sendto(data, (self.group, self.port))
+            finally:
+                if locked:
+                    fcntl.flock(self._lock_fd, fcntl.LOCK_UN)
         except OSError as exc:
             raise can.CanOperationError(f"udp_loopback: send failed: {exc}") from exc
+
+    def _lock(self) -> bool:
+        """Take the bus's send lock, waiting at most :data:`LOCK_WAIT`: a member stopped while
+        it holds the lock must not stall the others (the frame then goes out unordered)."""
+        deadline = None
+        while True:
+            try:
+                fcntl.flock(self._lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                return True
+            except BlockingIOError:
+                now = time.perf_counter()
+                deadline = deadline or now + LOCK_WAIT
+                if now >= deadline:
+                    self.unordered += 1
+                    return False
+                os.sched_yield()
 
     def shutdown(self) -> None:
         super().shutdown()
         self._sock.close()
         self._tx.close()
+        os.close(self._lock_fd)
 
