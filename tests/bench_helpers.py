@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import select
 import subprocess
 import sys
 from contextlib import contextmanager
@@ -36,25 +35,10 @@ def end(proc: subprocess.Popen, grace: float = 5.0) -> None:
 
 @contextmanager
 def hub():
-    """``hil bus serve`` in its own process; yields its URL."""
-    proc = subprocess.Popen([*HIL, "bus", "serve", "--json"], stdout=subprocess.PIPE,
-                            stderr=subprocess.DEVNULL, text=True)
-    try:
-        ready, _, _ = select.select([proc.stdout], [], [], 30)
-        assert ready, "hil bus serve printed no URL within 30 s"
-        text = ""
-        while True:   # the document is flushed whole: blocking reads are safe from here
-            line = proc.stdout.readline()
-            assert line, f"hil bus serve ended its output early: {text!r}"
-            text += line
-            try:
-                doc = json.loads(text)
-                break
-            except ValueError:
-                continue
-        yield doc["url"]
-    finally:
-        end(proc)
+    """A fresh embedded bus for nodes started by hand; yields its ``--bus`` spec."""
+    from hil.transport.connect import embedded_bus
+    with embedded_bus() as bus:
+        yield bus.spec
 
 
 @contextmanager

@@ -1,12 +1,14 @@
-"""Node processes for the multi-process bus tests, and the hub measurement.
+"""Node processes for the multi-process bus tests.
 
-``python tests/bus_helpers.py node ROLE URL TICKS``: one node on the hub at URL. ``plant`` sends
+``python tests/bus_helpers.py node ROLE SPEC TICKS``: one node on the bus SPEC. ``plant`` sends
 PLANT_STATE at 1 kHz (absolute deadlines), ``controller`` answers each PLANT_STATE with GAP_CMD,
 ``ecu`` answers each GAP_CMD with ECU_STATUS (TICK echoed). Prints ``ready`` once connected, then
 one JSON line: receiver stats, out-of-order ticks, frames per message, and for the plant the
-round trip (PLANT_STATE k → GAP_CMD k) and loop (→ ECU_STATUS k) latencies.
+round trip (PLANT_STATE k → GAP_CMD k) and loop (→ ECU_STATUS k) latencies, and the bus's own
+counts (frames the kernel dropped, datagrams refused, sends without the lock).
 
-``python tests/bus_helpers.py measure [TICKS]``: hub + the three nodes, prints the summary.
+``python tests/bus_helpers.py measure [TICKS]``: a fresh embedded bus + the three nodes, prints
+the summary.
 """
 
 from __future__ import annotations
@@ -21,8 +23,7 @@ from collections import Counter
 
 from hil.config import load
 from hil.contract.codec import Codec, Receiver, load_database
-from hil.transport.connect import open_bus
-from hil.transport.hub import EmbeddedHub
+from hil.transport.connect import embedded_bus, open_bus
 
 ANSWERS = {"controller": ("PLANT_STATE", "GAP_CMD"), "ecu": ("GAP_CMD", "ECU_STATUS")}
 WATCHED = ["PLANT_STATE", "GAP_CMD", "ECU_STATUS"]
@@ -43,10 +44,10 @@ def _values(codec: Codec, name: str, tick: int) -> dict[str, float]:
     return values
 
 
-def run_node(role: str, url: str, ticks: int) -> dict:
+def run_node(role: str, spec: str, ticks: int) -> dict:
     codec = Codec(load_database())
     rx = Receiver(codec, WATCHED)
-    bus = open_bus(None, load()["bus"], url)
+    bus = open_bus(spec, load()["bus"])
     print("ready", flush=True)
     last_tick: dict[str, int] = {}
     out_of_order, frames = 0, Counter()
@@ -85,20 +86,21 @@ def run_node(role: str, url: str, ticks: int) -> dict:
     bus.shutdown()
     rx_stats = rx.stats()
     rx_stats.pop("per_message")
-    report = {"role": role, "stats": rx_stats, "out_of_order": out_of_order, "frames": dict(frames)}
+    report = {"role": role, "stats": rx_stats, "out_of_order": out_of_order, "frames": dict(frames),
+              "bus": {k: getattr(bus, k, None) for k in ("dropped", "rejected", "unordered")}}
     if role == "plant":
         report.update(rtt_ms=[percentile(rtt, 0.5) * 1e3, percentile(rtt, 0.99) * 1e3],
                       loop_ms=[percentile(loop, 0.5) * 1e3, percentile(loop, 0.99) * 1e3])
     return report
 
 
-def run_bench(url: str, ticks: int, timeout: float = 60.0) -> dict[str, dict]:
+def run_bench(spec: str, ticks: int, timeout: float = 60.0) -> dict[str, dict]:
     """Start controller, ecu, then plant as separate processes; their reports by role.
     Each process is ended by its pid if it overruns."""
     procs = {}
     try:
         for role in ("controller", "ecu", "plant"):
-            p = subprocess.Popen([sys.executable, __file__, "node", role, url, str(ticks)],
+            p = subprocess.Popen([sys.executable, __file__, "node", role, spec, str(ticks)],
                                  stdout=subprocess.PIPE, text=True)
             procs[role] = p
             if p.stdout.readline().strip() != "ready":
@@ -120,8 +122,8 @@ def main(argv: list[str]) -> int:
         print(json.dumps(run_node(argv[1], argv[2], int(argv[3]))), flush=True)
         return 0
     ticks = int(argv[1]) if len(argv) > 1 else 5000
-    with EmbeddedHub() as hub:
-        print(json.dumps(run_bench(hub.url, ticks), indent=1))
+    with embedded_bus() as bus:
+        print(json.dumps(run_bench(bus.spec, ticks), indent=1))
     return 0
 
 

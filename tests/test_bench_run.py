@@ -47,9 +47,9 @@ def test_external_ecu_gives_the_emulated_result(tmp_path):
     code, ref, err = hil_json("run", "--clock", "lockstep", "--case", "active2", "--duration", "1.0",
                               "--out", str(emulated), "--no-figures")
     assert code == 0, err[-2000:]
-    with hub() as url, node("ecu", "--bus", f"remote:{url}", "--clock", "lockstep",
+    with hub() as spec, node("ecu", "--bus", spec, "--clock", "lockstep",
                             log=tmp_path / "ecu.log") as ecu:
-        code, m, err = hil_json("run", "--bus", f"remote:{url}", "--ecu", "external", "--clock",
+        code, m, err = hil_json("run", "--bus", spec, "--ecu", "external", "--clock",
                                 "lockstep", "--case", "active2", "--duration", "1.0",
                                 "--out", str(tmp_path / "external"), "--no-figures")
         assert code == 0, err[-2000:]

@@ -189,3 +189,53 @@ def test_value_table_signal_out_of_range_is_counted_and_passed_raw(db):
     gap_ref = codec.message("GAP_CMD").get_signal_by_name("GAP_REF")
     assert got["MODE"] == unknown and got["GAP_REF"] == pytest.approx(gap_ref.maximum)
     assert codec.out_of_range == {"GAP_CMD.MODE": 1, "GAP_CMD.GAP_REF": 1}
+
+def _random_values(message, rng) -> dict[str, float]:
+    """A value in [minimum, maximum] for every signal: a whole number for integer signals, any
+    real for scaled ones (the codec rounds, as cantools does)."""
+    out = {}
+    for s in message.signals:
+        lo, hi = s.minimum, s.maximum
+        if s.scale == 1 and s.offset == 0:
+            out[s.name] = int(rng.integers(int(lo), int(hi), endpoint=True))
+        else:
+            out[s.name] = float(rng.uniform(lo, hi))
+    return out
+
+
+@pytest.mark.parametrize("name", [m.name for m in load_database().messages])
+def test_compiled_layout_equals_cantools(db, name):
+    """The compiled codec against cantools, the reference, in both directions: random physical
+    values encode to cantools' bytes; random payloads decode to cantools' values."""
+    import numpy as np
+
+    from hil.contract.codec import Layout
+
+    message = db.get_message_by_name(name)
+    assert Layout.fits(message)
+    layout = Layout(message)
+    rng = np.random.default_rng(sum(map(ord, name)))
+    for _ in range(2000):
+        values = _random_values(message, rng)
+        want = message.encode(values, scaling=True, padding=False, strict=False)
+        assert bytes(layout.encode(values)) == want, values
+        data = rng.integers(0, 256, message.length, dtype=np.uint8).tobytes()
+        ref = message.decode(data, decode_choices=False, scaling=True)
+        got = layout.decode(data)
+        assert got == ref and all(type(got[k]) is type(ref[k]) for k in ref), data.hex()
+
+
+def test_codec_encode_is_cantools_plus_e2e(db):
+    """Codec.encode's frame = cantools' encoding of the clamped values with E2E applied."""
+    from hil.contract import e2e
+
+    codec = Codec(db)
+    for name in codec.names:
+        m = db.get_message_by_name(name)
+        values = payload(codec, name, "max")
+        frame = codec.encode(name, values)
+        want = bytearray(m.encode(values | dict.fromkeys(E2E_SIGNALS, 0), scaling=True, padding=False,
+                                  strict=False))
+        if codec.data_id(name) is not None:
+            e2e.protect(want, codec.data_id(name), 0)
+        assert bytes(frame.data) == bytes(want), name

@@ -16,12 +16,13 @@ In one run, for every bus option (:data:`OPTIONS`; ``--bus SPEC`` measures that 
 * the bench: a short ``hil run`` in real time; its loop latency is measured the same way
   (PLANT_STATE k handed to the bus -> ECU_STATUS k received by the plant), with the codec, E2E,
   the scheduler, the ECU's valve loop and the controller's traffic in between. CPU per tick of
-  every process of the bench (runner, nodes, a hub if the option has one) comes from the OS
+  every process of the bench (runner, nodes, a bus process if the option has one) comes from the OS
   (``/proc/PID/stat``, user + system), over the middle of the run.
 
 ``ratio_p50`` = bench p50 / floor p50 (target: <= 1.2). ``fastest`` is the option with the lowest
-bench p50 among those that lost no frame and kept one global order: the embedded bus
-(:func:`hil.transport.connect.embedded_bus`) was chosen from these numbers. The first ``WARMUP``
+floor p50 among those that lost no frame and kept one global order: the embedded bus
+(:func:`hil.transport.connect.embedded_bus`) was chosen from these numbers, against
+python-can-remote's hub (removed since; its figures are in the README's timing section). The first ``WARMUP``
 ticks of the floor are not counted (connections, caches).
 
 ``--options`` also runs the bench once per real-time variant (default, ``--gc disable``, ``--rt``,
@@ -57,7 +58,6 @@ TARGET_RATIO = 1.2
 #: The embedded bus options compared side by side (name -> what it is).
 OPTIONS = {
     "udp_loopback": "the embedded bus: python-can udp_multicast frames, pinned to the loopback",
-    "hub": "python-can-remote's websocket hub in its own process (the bus before)",
     "udp_multicast": "python-can's stock udp_multicast interface (its own routing)",
 }
 
@@ -108,13 +108,6 @@ def bus_option(name: str) -> Iterator[tuple[str, int | None]]:
     if name == "udp_loopback":
         with embedded_bus() as bus:
             yield bus.spec, bus.pid
-    elif name == "hub":
-        try:
-            from hil.transport.hub import EmbeddedHub
-        except ImportError as exc:
-            raise BusUnavailable(f"python-can-remote's hub is not installed ({exc})") from None
-        with EmbeddedHub() as hub:
-            yield f"remote:{hub.url}", hub.pid
     elif name == "udp_multicast":
         device = multicast_device(DEFAULT_GROUP)
         if device != "lo":
@@ -429,10 +422,11 @@ def measure(name: str, cfg: Config, args: argparse.Namespace, spec: str | None, 
 
 
 def fastest(results: dict[str, dict]) -> str | None:
-    """The option with the lowest bench p50 among those that lost nothing and kept one order."""
-    ok = {n: r["bench_us"]["p50"] for n, r in results.items()
+    """The option with the lowest floor p50 (the bus's own latency: the bench's p50 on top of it
+    is the scheduler's and the machine's) among those that lost nothing and kept one order."""
+    ok = {n: r["floor_us"]["p50"] for n, r in results.items()
           if "error" not in r and r["floor"]["lost"] == 0 and r["floor"]["order_violations"] == 0
-          and not r["bench"]["frames_lost"] and r["bench_us"]["p50"] is not None}
+          and not r["bench"]["frames_lost"] and r["floor_us"]["p50"] is not None}
     return min(ok, key=ok.get) if ok else None
 
 
@@ -502,7 +496,7 @@ def _options(name: str, cfg: Config, args: argparse.Namespace, spec: str, work: 
 def _print(doc: dict, args: argparse.Namespace) -> None:
     print("control loop latency (plant -> ECU -> plant, 2 hops), µs, per bus option, one session")
     print(f"  {'bus':14}{'':9}{'p50':>7} {'p99':>8} {'max':>9}  {'ratio':>5}  lost order  late %  "
-          f"bare %  CPU µs/tick (runner, nodes, hub)")
+          f"bare %  CPU µs/tick per process")
     for name, r in doc["buses"].items():
         if "error" in r:
             print(f"  {name:14}not measured: {r['error']}")

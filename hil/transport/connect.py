@@ -8,11 +8,12 @@ section (``--bitrate``, ``--data-bitrate``, ``--fd/--no-fd`` override it).
 
 The embedded bus is :mod:`hil.transport.multicast` (``udp_loopback``): python-can's
 ``udp_multicast`` frames on one multicast group pinned to the loopback, a fresh UDP port per
-run. It was chosen on ``hil bench latency`` (README, "Timing"): against python-can-remote's hub
-it has no hub process (no second hop, no CPU of its own), keeps every frame and one global frame
-order, and needs no network route; python-can's stock ``udp_multicast`` stays selectable
-(``--bus udp_multicast:239.74.163.2``) but needs a multicast route and sends on the interface
-that route names.
+run. It was chosen on ``hil bench latency`` (README, "The bus"): against python-can-remote's
+websocket hub (the embedded bus before, since removed) it has no hub process — no extra hop, no
+CPU of its own, no server to attack — a lower floor and less CPU per tick, and it kept every
+frame in one global order; it needs no network route. python-can's stock ``udp_multicast``
+stays selectable (``--bus udp_multicast:239.74.163.2``) but needs a multicast route and sends on
+the interface that route names (off the machine, TTL 1, where the default route is a network).
 """
 
 from __future__ import annotations
@@ -126,10 +127,7 @@ def open_bus(spec: str | None, cfg_bus: dict[str, Any], receive_ids: list[int] |
         if cfg_bus["fd"]:
             kwargs["data_bitrate"] = int(cfg_bus["data_bitrate"])
     try:
-        bus = can.Bus(interface=interface, channel=channel, **kwargs)
-        if interface == "remote":
-            bus.socket.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        return bus
+        return can.Bus(interface=interface, channel=channel, **kwargs)
     except (can.CanError, OSError, ImportError) as exc:
         cause = exc.__cause__
         if interface == "udp_multicast" and isinstance(cause, OSError) and cause.errno == errno.ENODEV:

@@ -10,7 +10,7 @@ every other member goes on at full speed.
 Unlike the stock interface, the socket is pinned to the loopback interface (sent with
 ``IP_MULTICAST_IF`` 127.0.0.1, TTL 0, joined on 127.0.0.1), so frames never leave the machine
 and no network route is needed. Registered with python-can as the interface ``udp_loopback``:
-``python -m can.logger -i udp_loopback -c 239.74.163.2 --port=PORT`` joins a running bench.
+``python -m can.logger -i udp_loopback -c 239.74.163.2 --bus-kwargs port=PORT`` joins a running bench.
 
 One global frame order: the kernel hands a loopback datagram to every member within the
 ``sendto`` that sent it, but two members sending at the same instant from two CPUs can reach
@@ -55,8 +55,10 @@ MAX_DATAGRAM = 1024
 RCVBUF = 1 << 20
 SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40)
 _OVFL = struct.Struct("@I")
-#: Longest wait for the bus's send lock before a frame goes out without it (counted).
-LOCK_WAIT = 1e-3
+#: Longest wait for the bus's send lock before a frame goes out without it (counted): longer
+#: than a lock holder is descheduled on a loaded machine, short against a stalled member.
+LOCK_WAIT = 20e-3
+LOCK_POLL = 50e-6
 _TRUNC = int(socket.MSG_TRUNC)
 SO_ATTACH_FILTER = getattr(socket, "SO_ATTACH_FILTER", 26)
 _MESSAGE_KEYS = frozenset(("timestamp", "arbitration_id", "is_extended_id", "is_remote_frame",
@@ -174,8 +176,8 @@ class LoopbackMulticastBus(can.BusABC):
         self._ancillary = socket.CMSG_SPACE(_OVFL.size)
         self._ids: frozenset[int] | None = None
         self._timeout: float | None = None
-        #: Frames the kernel dropped for this member because it did not read them in time.
-        self.dropped = 0
+        self._kernel_drops = 0
+        self._sent = 0
         #: Datagrams refused: too long, not a python-can record, or not a valid CAN frame.
         self.rejected = 0
         super().__init__(channel=self.group, **kwargs)
@@ -201,6 +203,14 @@ class LoopbackMulticastBus(can.BusABC):
             raise can.CanInitializationError(
                 f"udp_loopback: cannot join {self.group}:{self.port} on {LOOPBACK}: {exc}") from exc
         return sock
+
+    @property
+    def dropped(self) -> int | None:
+        """Frames the kernel dropped for this member because it did not read them in time, as
+        of the last frame read. The kernel counts the frames its filter drops with them: this
+        member's own (subtracted here) and, with id filters, the ids it does not read — so with
+        id filters it is None, and the E2E counters count what a node lost of what it reads."""
+        return None if self._ids is not None else max(0, self._kernel_drops - self._sent)
 
     @property
     def protocol(self) -> can.CanProtocol:
@@ -233,7 +243,7 @@ class LoopbackMulticastBus(can.BusABC):
             raise can.CanOperationError(f"udp_loopback: receive failed: {exc}") from exc
         for level, kind, data in ancdata:
             if level == socket.SOL_SOCKET and kind == SO_RXQ_OVFL and len(data) >= _OVFL.size:
-                self.dropped = _OVFL.unpack_from(data)[0]
+                self._kernel_drops = _OVFL.unpack_from(data)[0]
         if sender == self._own:
             return None, True
         # Filtered here when the filters are a set of ids; otherwise python-can filters the Message.
@@ -268,6 +278,7 @@ class LoopbackMulticastBus(can.BusABC):
             locked = self._lock()
             try:
                 self._tx.sendto(data, (self.group, self.port))
+                self._sent += 1
             finally:
                 if locked:
                     fcntl.flock(self._lock_fd, fcntl.LOCK_UN)
@@ -288,7 +299,7 @@ class LoopbackMulticastBus(can.BusABC):
                 if now >= deadline:
                     self.unordered += 1
                     return False
-                os.sched_yield()
+                time.sleep(LOCK_POLL)
 
     def shutdown(self) -> None:
         super().shutdown()
