@@ -71,6 +71,16 @@ def lock_path(group: str, port: int) -> str:
     return os.path.join(tempfile.gettempdir(), f"hil-udp_loopback-{group}-{port}.lock")
 
 
+def _open_lock(path: str) -> int:
+    """The lock file, created 0600; refused if it is a link or another user's (who could then
+    hold the lock and delay every send by :data:`LOCK_WAIT`)."""
+    fd = os.open(path, os.O_CREAT | os.O_RDWR | os.O_NOFOLLOW, 0o600)
+    if os.fstat(fd).st_uid != os.geteuid():
+        os.close(fd)
+        raise PermissionError(f"{path} belongs to another user")
+    return fd
+
+
 def free_port() -> int:
     """A UDP port no socket on this machine is bound to right now (one bus per run)."""
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
@@ -164,11 +174,11 @@ class LoopbackMulticastBus(can.BusABC):
         self._tx.bind((LOOPBACK, 0))
         self._own = self._tx.getsockname()
         try:
-            self._lock_fd = os.open(lock_path(self.group, self.port), os.O_CREAT | os.O_RDWR, 0o600)
+            self._lock_fd = _open_lock(lock_path(self.group, self.port))
         except OSError as exc:
             self._sock.close()
             self._tx.close()
-            raise can.CanInitializationError(f"udp_loopback: cannot open the bus's lock: {exc}") from exc
+            raise can.CanInitializationError(f"udp_loopback: cannot use the bus's lock: {exc}") from exc
         #: Frames sent without the bus's lock because another member held it too long.
         self.unordered = 0
         self._buf = bytearray(MAX_DATAGRAM)
