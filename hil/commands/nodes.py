@@ -230,7 +230,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     try:
         spec, cfg_bus = bus_from_args(args, cfg["bus"])
         if spec is None:
-            raise UsageError("give --bus (e.g. remote:ws://127.0.0.1:PORT/ from `hil bus serve`, or vcan0)")
+            raise UsageError("give --bus (udp_loopback:239.74.163.2:43113 as hil run prints it, or vcan0)")
         if args.cpu:
             parse_cpus(args.cpu)
         codec = build_codec(args)
