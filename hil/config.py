@@ -24,12 +24,16 @@ ENUMS: dict[str, tuple[str, ...]] = {
     "supervisor.c_update": ("accumulate", "offset"),
     "supervisor.open_mode": ("instant", "rate_limited"),
     "supervisor.estimator": ("full_state", "kalman"),
+    "supervisor.gate": ("crossing", "sample"),
+    "supervisor.rate_on": ("command", "actual"),
     "road.profile": ("bumps", "iso8608", "csv"),
     "road.iso8608.road_class": tuple("ABCDEFGH"),
-    "cases.*.mode": ("passive", "active"),
+    "cases.*.mode": ("passive", "active", "soft", "hard", "skyhook_onoff", "skyhook",
+                     "groundhook", "hybrid", "lqr_clipped"),
 }
 # Keys that may be zero or negative; every other number must be > 0.
 SIGNED_OR_ZERO = {"road.bumps.*.position", "road.iso8608.seed", "supervisor.kalman.seed",
+                  "strategies.hybrid.blend",
                   "pid.paper.kp", "pid.paper.ki", "pid.paper.kd",
                   "pid.manual.kp", "pid.manual.ki", "pid.manual.kd"}
 # Mappings whose keys are user-chosen names (new scenarios), each shaped like the first entry.
@@ -92,7 +96,10 @@ def defaults() -> Config:
 
 
 def _pattern(path: str) -> str:
-    return ".".join("*" if part.isdigit() else part for part in path.split("."))
+    parts = ["*" if part.isdigit() else part for part in path.split(".")]
+    if len(parts) > 1 and parts[0] in OPEN_MAPPINGS:
+        parts[1] = "*"                  # a user-named entry: cases.<name>.mode -> cases.*.mode
+    return ".".join(parts)
 
 
 def _merge(base: Any, over: Any, schema: Any, path: str, marks: dict[str, Where]) -> Any:
@@ -107,9 +114,9 @@ def _merge(base: Any, over: Any, schema: Any, path: str, marks: dict[str, Where]
             sub = f"{path}.{key}" if path else str(key)
             if key in schema:
                 out[key] = _merge(out.get(key), value, schema[key], sub, marks)
-            elif open_map:
-                template = next(iter(schema.values()))
-                out[key] = _merge(None, value, {k: v for k, v in template.items()}, sub, marks)
+            elif open_map:   # a new entry may use any key of the default entries
+                template = {k: v for entry in schema.values() for k, v in entry.items()}
+                out[key] = _merge(out.get(key), value, template, sub, marks)
             else:
                 known = ", ".join(sorted(map(str, schema)))
                 raise ConfigError(f"{sub}: unknown key{_where(marks.get(sub))}; known here: {known}")
@@ -185,6 +192,14 @@ def _check_values(cfg: Config, marks: dict[str, Where]) -> None:
     for i, bump in enumerate(cfg["road"]["bumps"]):
         if bump["position"] < 0:
             raise ConfigError(f"road.bumps.{i}.position: must be >= 0, got {bump['position']}")
+    for name, case in cfg["cases"].items():
+        if "mode" not in case:
+            raise ConfigError(f"cases.{name}.mode: required")
+        need = {"passive": "c", "active": "index"}.get(case["mode"])
+        if need is not None and need not in case:
+            raise ConfigError(f"cases.{name}.{need}: required when mode is {case['mode']}")
+    if not 0.0 <= cfg["strategies"]["hybrid"]["blend"] <= 1.0:
+        raise ConfigError("strategies.hybrid.blend: must be in [0, 1]")
     if cfg["road"]["profile"] == "csv" and not cfg["road"]["csv"]["path"]:
         raise ConfigError("road.csv.path: required when road.profile is csv")
 

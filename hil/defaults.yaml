@@ -16,7 +16,8 @@ damper:                      # bellows damper; hydrodynamic sizing is chosen (Pa
   density: 870.0             # oil [kg/m^3] (chosen)
   viscosity: 0.03            # oil dynamic viscosity [Pa s] (chosen)
   bellows_diameter: 0.025    # effective bellows diameter [m] (chosen)
-  seat_diameter: 0.020       # valve seat diameter [m] (chosen)
+  seat_diameter: 0.060       # valve seat diameter [m]: flow periphery pi*D = 188 mm, sized so the
+                             # fully open C is 453-466 Ns/m for |Vx| <= 0.45 m/s (chosen, README)
   land_length: 0.0002        # radial length of the valve land [m] (chosen)
   discharge_coefficient: 0.7 # orifice Cd (chosen)
   stem_diameter: 0.004       # unbalanced stem of the pressure-balanced core [m] (chosen)
@@ -52,6 +53,7 @@ supervisor:                  # STEPS 2-3
   c_update: accumulate       # accumulate: C_opt = C_actual + dC (paper's text) | offset: C_opt = C_min + dC
   open_mode: instant         # instant (paper: "sets the valve totally open") | rate_limited
   rate_on: command           # command: |C_opt(k) - C_opt(k-1)| <= rate*period | actual: |C_opt - C_actual| <= rate*period
+  gate: crossing             # crossing: |Vx| <= index or a sign change of Vx since the last tick opens the valve | sample: |Vx| <= index only
   estimator: full_state      # full_state | kalman (LQG)
   kalman:
     deflection_noise: 1.0e-5 # sensor noise std [m]
@@ -61,7 +63,14 @@ supervisor:                  # STEPS 2-3
     road_correlation_time: 0.5 # the estimator's road returns to its mean with this time [s] (chosen)
     seed: 1
 
-cases:                       # Table 2
+strategies:                  # gains of the other semi-active laws (chosen; `hil compare`)
+  skyhook: {c_sky: 2500.0}   # wanted force c_sky * dyS [Ns/m]
+  groundhook: {c_ground: 1500.0}  # wanted force -c_ground * dyR [Ns/m]
+  hybrid: {c_sky: 2500.0, c_ground: 1500.0, blend: 0.7}  # blend * skyhook + (1 - blend) * groundhook
+
+cases:                       # Table 2; mode: passive (C fixed, no valve) | active (the paper's law,
+                             # gate at `index`) | soft | hard | skyhook_onoff | skyhook | groundhook
+                             # | hybrid | lqr_clipped (hil.supervision.supervisor)
   passive: {mode: passive, c: 2000.0}
   active1: {mode: active, index: 1.0e-2}
   active2: {mode: active, index: 1.0e-4}

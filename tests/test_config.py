@@ -50,11 +50,19 @@ def test_errors_name_the_key(sets: list[str], key: str) -> None:
         load(None, sets)
 
 
-def test_unknown_supervisor_rate_reading_is_refused() -> None:
-    from hil.supervision.supervisor import SupervisorParams
-    cfg = load(None, ["supervisor.rate_on=sometimes"])
-    with pytest.raises(ConfigError, match="supervisor.rate_on"):
-        SupervisorParams.from_config(cfg, 1e-2, 1e-3)
+@pytest.mark.parametrize("item", ["supervisor.rate_on=sometimes", "supervisor.gate=maybe",
+                                  "cases.x.mode=fuzzy", "strategies.hybrid.blend=1.5"])
+def test_unknown_supervisor_readings_and_strategies_are_refused(item: str) -> None:
+    with pytest.raises(ConfigError, match=item.split("=")[0]):
+        load(None, [item])
+
+
+def test_a_new_case_may_name_any_strategy_and_the_paper_law_needs_an_index() -> None:
+    cfg = load(None, ["cases.sky.mode=skyhook", "cases.sys3.mode=active", "cases.sys3.index=1e-3"])
+    assert cfg["cases"]["sky"] == {"mode": "skyhook"}
+    assert cfg["cases"]["sys3"]["index"] == 1e-3
+    with pytest.raises(ConfigError, match="cases.bad.index"):
+        load(None, ["cases.bad.mode=active"])
 
 
 def test_file_errors_give_the_line(tmp_path) -> None:

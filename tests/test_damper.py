@@ -38,9 +38,31 @@ def _coefficient_from_pressure_drops(d: dict, h: float, vx: float) -> float:
     return d["c0"] + area * (dp_land + dp_orifice) / abs(vx)
 
 
-def test_coefficients_match_design_sizing(params: damper.DamperParams) -> None:
-    assert params.a == pytest.approx(2.76e-10, rel=2e-3)
-    assert params.b == pytest.approx(2.66e-5, rel=2e-3)
+def test_coefficients_scale_from_the_first_sizing(params: damper.DamperParams) -> None:
+    # DESIGN.md's first sizing (seat 20 mm): a = 2.76e-10, b = 2.66e-5; the land term goes as
+    # 1/D (flow width pi D), the orifice term as 1/D^2 (orifice area pi D h).
+    ratio = 0.020 / params.seat_diameter
+    assert params.a == pytest.approx(2.76e-10 * ratio, rel=2e-3)
+    assert params.b == pytest.approx(2.66e-5 * ratio**2, rel=2e-3)
+
+
+WORKING_VX = 0.45   # largest |Vx| of the default track's runs is ~0.42 m/s (README)
+
+
+def test_fully_open_is_tables_c_min_over_the_working_vx(params: damper.DamperParams) -> None:
+    """The sizing decision: the open valve gives Table 1's 450 Ns/m within a few % (was +48 %)."""
+    v = np.linspace(-WORKING_VX, WORKING_VX, 91)
+    c_open = damper.coefficient(params, params.gap_max, v)
+    assert np.all(c_open >= params.c_min)
+    assert np.all(c_open <= 1.05 * params.c_min)
+
+
+def test_sizing_still_spans_c_max_and_respects_the_valve_force_limit(
+        cfg: dict, params: damper.DamperParams) -> None:
+    v = np.linspace(-params.vx_max, params.vx_max, 81)
+    assert np.all(damper.coefficient(params, params.gap_min, v) > params.c_max)
+    h = np.geomspace(params.gap_min, params.gap_max, 60)[:, None]
+    assert np.abs(damper.valve_force(params, h, v[None, :])).max() < cfg["valve"]["force_limit"]
 
 
 @pytest.mark.parametrize("h, vx", [(60e-6, 0.02), (300e-6, 0.02), (40e-6, -0.7), (150e-6, 1.0)])
@@ -49,11 +71,6 @@ def test_reference_against_flow_laws(cfg: dict, params: damper.DamperParams, h: 
     expected = _coefficient_from_pressure_drops(cfg["damper"], h, vx)
     assert float(damper.coefficient(params, h, vx)) == pytest.approx(expected, rel=1e-12)
     assert float(damper.bellows_force(params, h, vx)) == pytest.approx(expected * vx, rel=1e-12)
-
-
-def test_design_numbers(params: damper.DamperParams) -> None:
-    assert float(damper.coefficient(params, 60e-6, 0.02)) == pytest.approx(1880, rel=5e-3)
-    assert float(damper.coefficient(params, 300e-6, 0.02)) == pytest.approx(470, rel=1e-2)
 
 
 def test_valve_force_stem_and_flow(params: damper.DamperParams) -> None:

@@ -1,4 +1,5 @@
-"""Supervisor kernel: the index gate, the rate limit, the clip, both readings; the Kalman filter."""
+"""Supervisor kernel: the index gate (band and sign crossing), the rate limit from C_actual on
+re-activation, the clip, both readings, the other strategies; the Kalman filter."""
 
 from __future__ import annotations
 
@@ -6,14 +7,22 @@ import numpy as np
 import pytest
 
 from hil.config import load
-from hil.plant.damper import DamperParams, pack_inverse
+from hil.plant.damper import DamperParams, gap_for_coefficient, pack_inverse
 from hil.plant.direct import load_direct_model
 from hil.plant.road import hanning_bumps
 from hil.plant.vehicle import QuarterCar, car_step
-from hil.supervision.lqr import kalman_from_config
-from hil.supervision.supervisor import MODE_ACTIVE, MODE_OPEN, SupervisorParams, kalman_step, supervisor_step
+from hil.supervision.lqr import kalman_from_config, lqr_from_config
+from hil.supervision.supervisor import (
+    MODE_ACTIVE,
+    MODE_OPEN,
+    Demand,
+    kalman_step,
+    law_from_config,
+    law_step,
+)
 
 PERIOD = 1e-3
+DC = 30400.0 * PERIOD
 
 
 @pytest.fixture(scope="module")
@@ -27,81 +36,134 @@ def model(cfg):
 
 
 @pytest.fixture(scope="module")
-def inv(cfg) -> np.ndarray:
+def inv(cfg):
     return pack_inverse(DamperParams.from_config(cfg))
 
 
-def _params(cfg, index=1e-2, **sets) -> np.ndarray:
-    c = load(None, [f"supervisor.{k}={v}" for k, v in sets.items()])
-    return SupervisorParams.from_config(c, index, PERIOD).packed()
+def _law(index=1e-2, k=(0.0, 0.0, -1e4, 0.0), mode="active", **sets):
+    c = load(None, [f"supervisor.{n}={v}" for n, v in sets.items()]
+             + [f"cases.x.mode={mode}", f"cases.x.index={index}"])
+    return law_from_config(c, "x", PERIOD, np.array(k, dtype=float))
+
+
+def _step(law, model, inv, x, vx, gap, c_prev, active=True, vx_prev=None):
+    last = Demand(MODE_ACTIVE if active else MODE_OPEN, c_prev, 0.0,
+                  vx if vx_prev is None else vx_prev)
+    return law_step(law, np.asarray(x, dtype=float), vx, gap, last, model.packed, inv)
 
 
 def test_gate_opens_the_valve(cfg, model, inv) -> None:
-    p = _params(cfg, 1e-2)
-    k = np.array([0.0, 0.0, -1e4, 0.0])
+    law = _law(1e-2)
     for vx in (0.0, 0.01, -0.0099):
-        mode, c, gap = supervisor_step(p, k, np.array([0, 0, 1.0, 1.0 - vx]), vx, 1e-4, 1500.0,
-                                       model.packed, inv)
-        assert mode == MODE_OPEN and c == cfg["damper"]["c_min"] and gap == cfg["damper"]["gap_max"]
-    p = _params(cfg, 1e-2, open_mode="rate_limited")
-    mode, c, _ = supervisor_step(p, k, np.zeros(4), 0.0, 1e-4, 1500.0, model.packed, inv)
-    assert mode == MODE_OPEN and c == pytest.approx(1500.0 - 30400.0 * PERIOD)
+        d = _step(law, model, inv, [0, 0, 1.0, 1.0 - vx], vx, 1e-4, 1500.0)
+        assert d.mode == MODE_OPEN and d.c_opt == cfg["damper"]["c_min"]
+        assert d.gap_ref == cfg["damper"]["gap_max"]
+    d = _step(_law(1e-2, open_mode="rate_limited"), model, inv, np.zeros(4), 0.0, 1e-4, 1500.0)
+    assert d.mode == MODE_OPEN and d.c_opt == pytest.approx(1500.0 - DC)
+
+
+def test_a_sign_change_of_vx_crosses_the_band(model, inv) -> None:
+    """Between two samples on either side of the band, Vx passed through it: the valve opens,
+    unless the gate is the per-sample test."""
+    x = [0.0, 0.0, 0.1, 0.1 + 0.015]
+    crossing = _step(_law(1e-4), model, inv, x, -0.015, 1e-4, 1500.0, vx_prev=0.02)
+    assert crossing.mode == MODE_OPEN
+    same_side = _step(_law(1e-4), model, inv, x, -0.015, 1e-4, 1500.0, vx_prev=-0.02)
+    assert same_side.mode == MODE_ACTIVE
+    sampled = _step(_law(1e-4, gate="sample"), model, inv, x, -0.015, 1e-4, 1500.0, vx_prev=0.02)
+    assert sampled.mode == MODE_ACTIVE
+    assert crossing.vx == -0.015       # the demand carries the Vx it read, for the next test
+
+
+def test_reactivation_starts_the_rate_limit_from_c_actual(model, inv) -> None:
+    law = _law(1e-4, k=(0.0, 0.0, -1e6, 0.0))
+    gap = 6e-5
+    c_actual = float(model.coefficient(gap, 0.1))
+    assert c_actual > 450.0 + 10 * DC          # the valve has not opened yet
+    d = _step(law, model, inv, [0, 0, 0.1, 0], 0.1, gap, 450.0, active=False)
+    assert d.mode == MODE_ACTIVE and d.c_opt == pytest.approx(c_actual + DC)
+    # while active, the limit is on the last command
+    d = _step(law, model, inv, [0, 0, 0.1, 0], 0.1, gap, 450.0, active=True)
+    assert d.c_opt == pytest.approx(450.0 + DC)
 
 
 @pytest.mark.parametrize("c_update", ["accumulate", "offset"])
 def test_rate_limit_on_the_command(cfg, model, inv, c_update) -> None:
-    p = _params(cfg, 1e-4, c_update=c_update, rate_on="command")
-    dc = 30400.0 * PERIOD
     rng = np.random.default_rng(0)
     c_prev = 1000.0
     for _ in range(300):
-        k = rng.normal(0, 1e4, 4)
+        law = _law(1e-4, k=rng.normal(0, 1e4, 4), c_update=c_update, rate_on="command")
         x = rng.normal(0, 0.05, 4)
         vx = x[2] - x[3]
         gap = rng.uniform(3e-5, 3e-4)
-        mode, c, g = supervisor_step(p, k, x, vx, gap, c_prev, model.packed, inv)
-        if mode == MODE_ACTIVE:
-            assert abs(c - c_prev) <= dc + 1e-9
-            assert cfg["damper"]["c_min"] <= c <= cfg["damper"]["c_max"]
-            assert cfg["damper"]["gap_min"] <= g <= cfg["damper"]["gap_max"]
-        c_prev = c
+        d = _step(law, model, inv, x, vx, gap, c_prev)
+        if d.mode == MODE_ACTIVE:
+            assert abs(d.c_opt - c_prev) <= DC + 1e-9
+            assert cfg["damper"]["c_min"] <= d.c_opt <= cfg["damper"]["c_max"]
+            assert cfg["damper"]["gap_min"] <= d.gap_ref <= cfg["damper"]["gap_max"]
+        c_prev = d.c_opt
 
 
 def test_command_moves_at_the_full_rate_and_clips(cfg, model, inv) -> None:
-    p = _params(cfg, 1e-4)
-    k = np.array([0.0, 0.0, -1e6, 0.0])          # huge force demand: u/Vx > 0
-    x = np.array([0.0, 0.0, 0.1, 0.0])
-    c = cfg["damper"]["c_min"]
-    cs = []
+    up, down = _law(1e-4, k=(0.0, 0.0, -1e6, 0.0)), _law(1e-4, k=(0.0, 0.0, 1e6, 0.0))
+    x = [0.0, 0.0, 0.1, 0.0]
+    c, cs = cfg["damper"]["c_min"], []
     for _ in range(80):
-        _, c, gap = supervisor_step(p, k, x, 0.1, 2e-4, c, model.packed, inv)
+        d = _step(up, model, inv, x, 0.1, 2e-4, c)
+        c = d.c_opt
         cs.append(c)
-    steps = np.diff(cs)
-    assert steps[:40] == pytest.approx(30400.0 * PERIOD)
+    assert np.diff(cs)[:40] == pytest.approx(DC)
     assert cs[-1] == cfg["damper"]["c_max"]
-    assert model.coefficient(gap, 0.1) == pytest.approx(cfg["damper"]["c_max"], rel=0.02)
-    # and a negative demand drives it down to c_min
+    assert model.coefficient(d.gap_ref, 0.1) == pytest.approx(cfg["damper"]["c_max"], rel=0.02)
     for _ in range(80):
-        _, c, gap = supervisor_step(p, -k, x, 0.1, 2e-4, c, model.packed, inv)
+        c = _step(down, model, inv, x, 0.1, 2e-4, c).c_opt
     assert c == cfg["damper"]["c_min"]
 
 
-def test_literal_reading_limits_only_the_increment_over_actual(cfg, model, inv) -> None:
-    p = _params(cfg, 1e-4, rate_on="actual")
-    k = np.array([0.0, 0.0, -1e6, 0.0])
-    x = np.array([0.0, 0.0, 0.1, 0.0])
+def test_literal_reading_limits_only_the_increment_over_actual(model, inv) -> None:
+    law = _law(1e-4, k=(0.0, 0.0, -1e6, 0.0), rate_on="actual")
     gap = 1.2e-4
     c_actual = float(model.coefficient(gap, 0.1))
-    _, c, _ = supervisor_step(p, k, x, 0.1, gap, 450.0, model.packed, inv)
-    assert c == pytest.approx(c_actual + 30400.0 * PERIOD)   # not c_prev + dC
+    d = _step(law, model, inv, [0, 0, 0.1, 0], 0.1, gap, 450.0)
+    assert d.c_opt == pytest.approx(c_actual + DC)   # not c_prev + dC
 
 
-def test_offset_reading_is_cmin_plus_u_over_vx(cfg, model, inv) -> None:
-    p = _params(cfg, 1e-4, c_update="offset")
-    k = np.array([0.0, 0.0, -200.0, 0.0])         # u = 200 * dyS = 20 N, Vx = 0.1: dC = 200
-    x = np.array([0.0, 0.0, 0.1, 0.0])
-    _, c, _ = supervisor_step(p, k, x, 0.1, 3e-4, 640.0, model.packed, inv)
-    assert c == pytest.approx(650.0)
+def test_offset_reading_is_cmin_plus_u_over_vx(model, inv) -> None:
+    law = _law(1e-4, k=(0.0, 0.0, -200.0, 0.0), c_update="offset")  # u = 20 N at Vx 0.1: dC 200
+    d = _step(law, model, inv, [0.0, 0.0, 0.1, 0.0], 0.1, 3e-4, 640.0)
+    assert d.c_opt == pytest.approx(650.0)
+
+
+def test_the_other_strategies(cfg, model, inv) -> None:
+    """Each law's C from its textbook formula, clipped to the damper's range, C_min when the
+    wanted force opposes Vx; GAP_ref is the inverse of the demanded C."""
+    c_min, c_max = cfg["damper"]["c_min"], cfg["damper"]["c_max"]
+    g = cfg["strategies"]
+    k = lqr_from_config(cfg).k
+    rng = np.random.default_rng(3)
+    laws = {m: _law(k=k, mode=m) for m in ("soft", "hard", "skyhook_onoff", "skyhook",
+                                          "groundhook", "hybrid", "lqr_clipped")}
+    blend = g["hybrid"]["blend"]
+    params = DamperParams.from_config(cfg)
+    clip = lambda f, vx: float(np.clip(f / vx, c_min, c_max)) if f * vx > 0 else c_min  # noqa: E731
+    for _ in range(200):
+        x = rng.normal(0, [0.01, 0.01, 0.2, 0.3])
+        vx = x[2] - x[3]
+        want = {"soft": c_min, "hard": c_max,
+                "skyhook_onoff": c_max if x[2] * vx > 0 else c_min,
+                "skyhook": clip(g["skyhook"]["c_sky"] * x[2], vx),
+                "groundhook": clip(-g["groundhook"]["c_ground"] * x[3], vx),
+                "hybrid": clip(blend * g["hybrid"]["c_sky"] * x[2]
+                               - (1 - blend) * g["hybrid"]["c_ground"] * x[3], vx),
+                "lqr_clipped": clip(c_min * vx - k @ x, vx)}
+        for name, law in laws.items():
+            d = _step(law, model, inv, x, vx, 1e-4, 1000.0)
+            assert d.c_opt == pytest.approx(want[name], rel=1e-12), name
+            assert (d.mode == MODE_ACTIVE) == (d.c_opt > c_min), name
+            assert d.gap_ref == pytest.approx(float(gap_for_coefficient(params, d.c_opt, vx)),
+                                              rel=1e-9)
+    hard = _step(laws["hard"], model, inv, np.zeros(4), 0.2, 1e-4, 450.0)
+    assert model.coefficient(hard.gap_ref, 0.2) == pytest.approx(c_max, rel=0.01)
 
 
 def test_kalman_estimator_converges(cfg) -> None:
@@ -127,7 +189,7 @@ def test_kalman_estimator_converges(cfg) -> None:
         a_r = (car.ks * (x[0] - x[1]) + f - car.kp * (x[1] - yw)
                - car.cp * (x[3] - rows[2 * (j + 1) * sub, 1])) / car.mr
         y = np.array([x[0] - x[1], a_s, a_r]) + rng.standard_normal(3) * kf.noise_std
-        kalman_step(xa, kf.ad, kf.bd, kf.c, kf.d, kf.m, y, f_prev, f)
+        kalman_step(xa, kf, y, f_prev, f)
         f_prev = f
         e = xa[:4] - x
         err.append([e[0] - e[1], e[2], e[3], e[1] - (xa[4] - yw)])

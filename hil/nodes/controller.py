@@ -1,9 +1,10 @@
-"""The supervisor node: PLANT_STATE in, GAP_CMD out, the paper's LQR (or LQG) in between.
+"""The supervisor node: PLANT_STATE in, GAP_CMD out, the case's law (the paper's LQR, or any
+strategy of :mod:`hil.supervision.supervisor`) in between.
 
-Every PLANT_STATE k is answered by a GAP_CMD with TICK = k (the frame is cyclic); the supervisor
-law itself runs every ``bench.controller_period`` and the command is repeated in between. The GAP
-it reads is the latest ECU_STATUS; with ``supervisor.estimator: kalman`` the state comes from
-the Kalman filter on the noisy sensor signals instead of the true state.
+Every PLANT_STATE k is answered by a GAP_CMD with TICK = k (the frame is cyclic); the law itself
+runs every ``bench.controller_period`` and the command is repeated in between. The GAP it reads
+is the latest ECU_STATUS; with ``supervisor.estimator: kalman`` the state and Vx come from the
+Kalman filter on the noisy sensor signals instead of the true state.
 """
 
 from __future__ import annotations
@@ -18,7 +19,14 @@ from hil.plant.damper import DamperParams, pack_inverse
 from hil.plant.direct import direct_bellows_force, load_direct_model
 from hil.runtime.node import READY, RUNNING, Node
 from hil.supervision.lqr import kalman_from_config, lqr_from_config
-from hil.supervision.supervisor import MODE_HOLD, SupervisorParams, kalman_step, supervisor_step
+from hil.supervision.supervisor import (
+    MODE_HOLD,
+    Law,
+    initial_demand,
+    kalman_step,
+    law_from_config,
+    law_step,
+)
 
 STATUS_RING = 64
 
@@ -48,24 +56,25 @@ class ControllerNode(Node):
 
     def _warm_up(self) -> None:
         """Load the compiled kernels now, not in the first tick."""
-        params = SupervisorParams.from_config(self.cfg, 1e-3, self.cfg["bench"]["controller_period"])
-        supervisor_step(params.packed(), self.k, np.zeros(4), 0.1, self.gap, self.c_opt,
-                        self.damper, self.inv)
+        laws = [n for n, c in self.cfg["cases"].items() if c["mode"] != "passive"]
+        if laws:
+            law = self._law(laws[0])
+            law_step(law, np.zeros(4), 0.1, self.gap, initial_demand(law, self.gap),
+                     self.damper, self.inv)
         if self.kalman is not None:
-            kf = self.kalman
-            kalman_step(np.zeros(5), kf.ad, kf.bd, kf.c, kf.d, kf.m, np.zeros(3), 0.0,
+            kalman_step(np.zeros(5), self.kalman, np.zeros(3), 0.0,
                         direct_bellows_force(self.damper, self.gap, 0.1))
 
+    def _law(self, case: str) -> Law:
+        return law_from_config(self.cfg, case, self.cfg["bench"]["controller_period"], self.k)
+
     def reset(self, scenario: int) -> None:
-        spec = self.cfg["cases"][scenario_case(self.cfg, scenario)]
-        self.active = spec["mode"] == "active"
-        self.params = (SupervisorParams.from_config(self.cfg, spec["index"],
-                                                     self.cfg["bench"]["controller_period"]).packed()
-                       if self.active else None)
+        case = scenario_case(self.cfg, scenario)
+        self.law = None if self.cfg["cases"][case]["mode"] == "passive" else self._law(case)
         d = self.cfg["damper"]
         self.gap = d["gap_max"]
         self.command = {"MODE": MODE_HOLD, "GAP_REF": self.gap_passive, "C_OPT": d["c_max"]}
-        self.c_opt = d["c_min"]
+        self.demand = None if self.law is None else initial_demand(self.law, self.gap)
         self.xa = np.zeros(5)
         self.f_prev = 0.0
 
@@ -79,7 +88,7 @@ class ControllerNode(Node):
             self.bench_control(values)
         elif name == "PLANT_STATE" and self.state == RUNNING:
             tick = int(values["TICK"])
-            if self.active and tick % self.every == 0:
+            if self.law is not None and tick % self.every == 0:
                 self._supervise(values, self._gap_for(tick))
             self.send("GAP_CMD", {"TICK": tick, **self.command})
 
@@ -92,16 +101,15 @@ class ControllerNode(Node):
         return self.gap
 
     def _supervise(self, v: dict[str, Any], gap: float) -> None:
-        vx = v["VX"]
         if self.kalman is None:
             x = np.array([v["YS"], v["YR"], v["DYS"], v["DYR"]])
         else:
-            kf = self.kalman
-            f_now = direct_bellows_force(self.damper, gap, vx)
+            f_now = direct_bellows_force(self.damper, gap, v["VX"])
             y = np.array([v["DEFLECTION"], v["ACC_BODY"], v["ACC_WHEEL"]])
-            kalman_step(self.xa, kf.ad, kf.bd, kf.c, kf.d, kf.m, y, self.f_prev, f_now)
+            kalman_step(self.xa, self.kalman, y, self.f_prev, f_now)
             self.f_prev = f_now
             x = self.xa[:4].copy()
-        mode, self.c_opt, gap_ref = supervisor_step(self.params, self.k, x, vx, gap,
-                                                    self.c_opt, self.damper, self.inv)
-        self.command = {"MODE": mode, "GAP_REF": gap_ref, "C_OPT": self.c_opt}
+        vx = v["VX"] if self.kalman is None else x[2] - x[3]
+        self.demand = law_step(self.law, x, vx, gap, self.demand, self.damper, self.inv)
+        self.command = {"MODE": self.demand.mode, "GAP_REF": self.demand.gap_ref,
+                        "C_OPT": self.demand.c_opt}

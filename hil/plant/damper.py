@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from numba import njit, vectorize
@@ -137,15 +137,25 @@ def _gap_root(c0: float, a: float, b: float, gap_min: float, gap_max: float,
 _gap_root_ufunc = vectorize(cache=True)(_gap_root.py_func)
 
 
-def pack_inverse(p: DamperParams) -> np.ndarray:
-    """The packed float64 array [c0, a, b, gap_min, gap_max] used by :func:`inverse_gap`."""
-    return np.array([p.c0, p.a, p.b, p.gap_min, p.gap_max], dtype=np.float64)
+class InverseParams(NamedTuple):
+    """What the analytical inverse needs, as a record the per-step kernels take."""
+
+    c0: float
+    a: float
+    b: float
+    gap_min: float
+    gap_max: float
+
+
+def pack_inverse(p: DamperParams) -> InverseParams:
+    """The record used by :func:`inverse_gap`."""
+    return InverseParams(p.c0, p.a, p.b, p.gap_min, p.gap_max)
 
 
 @njit(cache=True)
-def inverse_gap(inv: np.ndarray, c: float, vx: float) -> float:
+def inverse_gap(inv: InverseParams, c: float, vx: float) -> float:
     """GAP [m] that gives coefficient ``c`` at ``vx`` (per-step kernel, ``inv`` from pack_inverse)."""
-    return _gap_root(inv[0], inv[1], inv[2], inv[3], inv[4], c, vx)
+    return _gap_root(inv.c0, inv.a, inv.b, inv.gap_min, inv.gap_max, c, vx)
 
 
 def gap_for_coefficient(p: DamperParams, c: np.ndarray | float,

@@ -27,18 +27,28 @@ import time
 from dataclasses import asdict, dataclass
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from numba import njit
 
 from hil.plant import damper, fuzzy
-from hil.plant.fuzzy import TSModel, ts_eval_arrays, ts_eval_pair
+from hil.plant.fuzzy import TSArrays, TSModel, ts_eval, ts_eval_pair
 
 FIT_FILE = "damper_fit.json"
 _FIT_GRID = 16          # samples per input for fitting
 _REFINE_EVALS = 12      # premise refinement budget (residual evaluations)
 _CHECK_GRID = 101       # samples per axis of the error report
+
+
+class DirectArrays(NamedTuple):
+    """The direct model as the per-step kernels take it: its input domain and both TS models."""
+
+    gap_min: float
+    gap_max: float
+    vx_max: float
+    bellows: TSArrays      # one output: ln C
+    valve: TSArrays        # two outputs: ln(odd part / |Vx|), ln(even part / Vx^2)
 
 
 @dataclass(frozen=True)
@@ -76,11 +86,9 @@ class DirectModel:
         return dict(self.report)
 
     @property
-    def packed(self) -> tuple[np.ndarray, ...]:
-        """(meta = [gap_min, gap_max, vx_max], 6 bellows arrays, 6 valve arrays)."""
+    def packed(self) -> DirectArrays:
         p = self.params
-        meta = np.array([p.gap_min, p.gap_max, p.vx_max], dtype=np.float64)
-        return (meta,) + self.bellows.packed + self.valve.packed
+        return DirectArrays(p.gap_min, p.gap_max, p.vx_max, self.bellows.packed, self.valve.packed)
 
     def to_dict(self) -> dict[str, Any]:
         return {"geometry": _geometry(self.params, self.n_mfs), "bellows": self.bellows.to_dict(),
@@ -191,28 +199,26 @@ def load_direct_model(cfg: dict[str, Any]) -> DirectModel:
 
 
 @njit(cache=True)
-def _clip_inputs(meta: np.ndarray, gap: float, vx: float) -> tuple[float, float]:
-    return math.log(min(max(gap, meta[0]), meta[1])), min(abs(vx), meta[2])
+def _clip_inputs(m: DirectArrays, gap: float, vx: float) -> tuple[float, float]:
+    return math.log(min(max(gap, m.gap_min), m.gap_max)), min(abs(vx), m.vx_max)
 
 
 @njit(cache=True)
-def direct_coefficient(packed: tuple, gap: float, vx: float) -> float:
+def direct_coefficient(m: DirectArrays, gap: float, vx: float) -> float:
     """C(GAP, Vx) [Ns/m] from ``DirectModel.packed`` (per-step kernel)."""
-    x1, x2 = _clip_inputs(packed[0], gap, vx)
-    return math.exp(ts_eval_arrays(packed[1], packed[2], packed[3], packed[4], packed[5],
-                                   packed[6], x1, x2, 0))
+    x1, x2 = _clip_inputs(m, gap, vx)
+    return math.exp(ts_eval(m.bellows, x1, x2, 0))
 
 
 @njit(cache=True)
-def direct_bellows_force(packed: tuple, gap: float, vx: float) -> float:
+def direct_bellows_force(m: DirectArrays, gap: float, vx: float) -> float:
     """Bellows force [N] from ``DirectModel.packed`` (per-step kernel)."""
-    return direct_coefficient(packed, gap, vx) * vx
+    return direct_coefficient(m, gap, vx) * vx
 
 
 @njit(cache=True)
-def direct_valve_force(packed: tuple, gap: float, vx: float) -> float:
+def direct_valve_force(m: DirectArrays, gap: float, vx: float) -> float:
     """Valve-core force F_valve [N], positive closing, from ``DirectModel.packed``."""
-    x1, x2 = _clip_inputs(packed[0], gap, vx)
-    odd, even = ts_eval_pair(packed[7], packed[8], packed[9], packed[10], packed[11], packed[12],
-                             x1, x2, 0, 1)
+    x1, x2 = _clip_inputs(m, gap, vx)
+    odd, even = ts_eval_pair(m.valve, x1, x2, 0, 1)
     return vx * math.exp(odd) + vx * vx * math.exp(even)

@@ -12,22 +12,21 @@ The model may have several outputs sharing the premises (a MIMO TS model = sever
 the same rules). Inputs are normalised to [0, 1] with the ranges given at fit time; consequents
 are linear in the normalised inputs.
 
-Packed form (a tuple of six 1-D float64 arrays):
-``(ranges = [lo1, hi1, lo2, hi2], centres1, sigmas1, centres2, sigmas2, theta)`` with theta the
-consequents flattened as [output][rule = i1 * n2 + i2][p0, p1, p2].
+Packed form (:class:`TSArrays`, a named record numba kernels take as it is): ``ranges`` =
+[lo1, hi1, lo2, hi2], the centres and sigmas of both inputs, and ``theta``, the consequents
+flattened as [output][rule = i1 * n2 + i2][p0, p1, p2].
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from numba import njit
 from scipy.optimize import least_squares
 
-Packed = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 _SIGMA_MIN = 1e-3
 
 
@@ -51,6 +50,17 @@ def _solve(phi: np.ndarray, y: np.ndarray, ridge: float) -> np.ndarray:
     gram = phi.T @ phi
     gram[np.diag_indices_from(gram)] += ridge * max(1.0, float(np.trace(gram)) / len(gram))
     return np.linalg.solve(gram, phi.T @ y).T
+
+
+class TSArrays(NamedTuple):
+    """A fitted TS model as contiguous float64 arrays, for the per-step kernels."""
+
+    ranges: np.ndarray
+    centres1: np.ndarray
+    sigmas1: np.ndarray
+    centres2: np.ndarray
+    sigmas2: np.ndarray
+    theta: np.ndarray       # flat: [output][rule][p0, p1, p2]
 
 
 @dataclass(frozen=True)
@@ -78,13 +88,11 @@ class TSModel:
         return out.reshape(b1.shape + (self.theta.shape[0],))
 
     @property
-    def packed(self) -> Packed:
-        return (np.ascontiguousarray(self.ranges, dtype=np.float64),
-                np.ascontiguousarray(self.centres1, dtype=np.float64),
-                np.ascontiguousarray(self.sigmas1, dtype=np.float64),
-                np.ascontiguousarray(self.centres2, dtype=np.float64),
-                np.ascontiguousarray(self.sigmas2, dtype=np.float64),
-                np.ascontiguousarray(self.theta.ravel(), dtype=np.float64))
+    def packed(self) -> TSArrays:
+        def flat(a: np.ndarray) -> np.ndarray:
+            return np.ascontiguousarray(np.ravel(a), dtype=np.float64)
+        return TSArrays(flat(self.ranges), flat(self.centres1), flat(self.sigmas1),
+                        flat(self.centres2), flat(self.sigmas2), flat(self.theta))
 
     def to_dict(self) -> dict[str, Any]:
         return {"ranges": self.ranges.tolist(),
@@ -137,26 +145,25 @@ def fit(x1: np.ndarray, x2: np.ndarray, y: np.ndarray, n_mfs: tuple[int, int] = 
 
 
 @njit(cache=True, fastmath=True)
-def ts_eval_pair(ranges: np.ndarray, c1: np.ndarray, s1: np.ndarray, c2: np.ndarray,
-                 s2: np.ndarray, theta: np.ndarray, x1: float, x2: float, k0: int,
-                 k1: int) -> tuple[float, float]:
+def ts_eval_pair(m: TSArrays, x1: float, x2: float, k0: int, k1: int) -> tuple[float, float]:
     """Outputs ``k0`` and ``k1`` of a packed TS model at one point, sharing the premises
     (per-step kernel: the memberships are computed once for both)."""
-    u1 = (x1 - ranges[0]) / (ranges[1] - ranges[0])
-    u2 = (x2 - ranges[2]) / (ranges[3] - ranges[2])
-    n1 = c1.shape[0]
-    n2 = c2.shape[0]
+    u1 = (x1 - m.ranges[0]) / (m.ranges[1] - m.ranges[0])
+    u2 = (x2 - m.ranges[2]) / (m.ranges[3] - m.ranges[2])
+    n1 = m.centres1.shape[0]
+    n2 = m.centres2.shape[0]
     m2 = np.empty(n2)
     for j in range(n2):
-        d = (u2 - c2[j]) / s2[j]
+        d = (u2 - m.centres2[j]) / m.sigmas2[j]
         m2[j] = math.exp(-0.5 * d * d)
+    theta = m.theta
     base0 = k0 * n1 * n2 * 3
     base1 = k1 * n1 * n2 * 3
     num0 = 0.0
     num1 = 0.0
     den = 0.0
     for i in range(n1):
-        d = (u1 - c1[i]) / s1[i]
+        d = (u1 - m.centres1[i]) / m.sigmas1[i]
         m1 = math.exp(-0.5 * d * d)
         for j in range(n2):
             w = m1 * m2[j]
@@ -169,14 +176,6 @@ def ts_eval_pair(ranges: np.ndarray, c1: np.ndarray, s1: np.ndarray, c2: np.ndar
 
 
 @njit(cache=True)
-def ts_eval_arrays(ranges: np.ndarray, c1: np.ndarray, s1: np.ndarray, c2: np.ndarray,
-                   s2: np.ndarray, theta: np.ndarray, x1: float, x2: float, k: int) -> float:
-    """Output ``k`` of a packed TS model at one point (per-step kernel)."""
-    return ts_eval_pair(ranges, c1, s1, c2, s2, theta, x1, x2, k, k)[0]
-
-
-@njit(cache=True)
-def ts_eval(packed: Packed, x1: float, x2: float, k: int) -> float:
-    """Output ``k`` of the packed TS model ``packed`` (see module doc) at (x1, x2)."""
-    return ts_eval_arrays(packed[0], packed[1], packed[2], packed[3], packed[4], packed[5],
-                          x1, x2, k)
+def ts_eval(m: TSArrays, x1: float, x2: float, k: int) -> float:
+    """Output ``k`` of the packed TS model ``m`` at (x1, x2) (per-step kernel)."""
+    return ts_eval_pair(m, x1, x2, k, k)[0]

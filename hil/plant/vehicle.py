@@ -14,12 +14,23 @@ dC = u / Vx (paper, STEP 3): xdot = A(C) x + B u + E w with B = [0, 0, -1/MS, 1/
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
 
 from hil.config import Config
-from hil.plant.direct import direct_bellows_force, direct_coefficient
+from hil.plant.direct import DirectArrays, direct_bellows_force, direct_coefficient
+
+
+class CarParams(NamedTuple):
+    """Table 1's quarter car as the per-step kernels take it."""
+
+    ms: float
+    mr: float
+    ks: float
+    kp: float
+    cp: float
 
 
 @dataclass(frozen=True)
@@ -53,12 +64,12 @@ class QuarterCar:
         """Road input matrix for w = [yW, dyW]."""
         return np.array([[0.0, 0.0], [0.0, 0.0], [0.0, 0.0], [self.kp / self.mr, self.cp / self.mr]])
 
-    def packed(self) -> np.ndarray:
-        return np.array([self.ms, self.mr, self.ks, self.kp, self.cp])
+    def packed(self) -> CarParams:
+        return CarParams(self.ms, self.mr, self.ks, self.kp, self.cp)
 
 
 @njit(cache=True)
-def damper_force(damper: tuple, gap: float, c_fixed: float, vx: float) -> float:
+def damper_force(damper: DirectArrays, gap: float, c_fixed: float, vx: float) -> float:
     """Bellows force: the direct model at ``gap``, or C_fixed * Vx when ``c_fixed`` > 0 (the
     passive case, valve not modelled)."""
     if c_fixed > 0.0:
@@ -67,17 +78,17 @@ def damper_force(damper: tuple, gap: float, c_fixed: float, vx: float) -> float:
 
 
 @njit(cache=True, inline="always")
-def _accel(car: np.ndarray, ys: float, yr: float, dys: float, dyr: float, f: float, yw: float,
+def _accel(car: CarParams, ys: float, yr: float, dys: float, dyr: float, f: float, yw: float,
            dyw: float) -> tuple:
     """(ddyS, ddyR) of the equations of motion with damper force ``f``."""
-    spring = car[2] * (ys - yr)
-    return ((-spring - f) / car[0],
-            (spring + f - car[3] * (yr - yw) - car[4] * (dyr - dyw)) / car[1])
+    spring = car.ks * (ys - yr)
+    return ((-spring - f) / car.ms,
+            (spring + f - car.kp * (yr - yw) - car.cp * (dyr - dyw)) / car.mr)
 
 
 
 @njit(cache=True)
-def _rk4_linear(car: np.ndarray, x: np.ndarray, dt: float, c: float, road: np.ndarray, i: int,
+def _rk4_linear(car: CarParams, x: np.ndarray, dt: float, c: float, road: np.ndarray, i: int,
                 acc: np.ndarray) -> float:
     """One RK4 step with a linear damper F = c * Vx (all on scalars, no temporaries)."""
     y0, y1, v0, v1 = x[0], x[1], x[2], x[3]
@@ -101,7 +112,7 @@ def _rk4_linear(car: np.ndarray, x: np.ndarray, dt: float, c: float, road: np.nd
 
 
 @njit(cache=True)
-def car_step(car: np.ndarray, x: np.ndarray, dt: float, damper: tuple, gap: float, c_fixed: float,
+def car_step(car: CarParams, x: np.ndarray, dt: float, damper: DirectArrays, gap: float, c_fixed: float,
              road: np.ndarray, i: int, acc: np.ndarray) -> float:
     """One RK4 step of the car in place.
 
@@ -122,7 +133,7 @@ def car_step(car: np.ndarray, x: np.ndarray, dt: float, damper: tuple, gap: floa
 
 
 @njit(cache=True)
-def car_accel(car: np.ndarray, x: np.ndarray, damper: tuple, gap: float, c_fixed: float, yw: float,
+def car_accel(car: CarParams, x: np.ndarray, damper: DirectArrays, gap: float, c_fixed: float, yw: float,
               dyw: float, acc: np.ndarray) -> float:
     """[ddyS, ddyR] into ``acc`` at state ``x``; returns the damper force there."""
     f = damper_force(damper, gap, c_fixed, x[2] - x[3])
@@ -131,7 +142,7 @@ def car_accel(car: np.ndarray, x: np.ndarray, damper: tuple, gap: float, c_fixed
 
 
 @njit(cache=True)
-def car_tick(car: np.ndarray, x: np.ndarray, h: float, n_sub: int, damper: tuple, gap: float,
+def car_tick(car: CarParams, x: np.ndarray, h: float, n_sub: int, damper: DirectArrays, gap: float,
              c_fixed: float, road: np.ndarray, i0: int, acc: np.ndarray) -> None:
     """``n_sub`` RK4 sub-steps of ``h`` from sub-step index ``i0``: one plant tick in one call."""
     for j in range(n_sub):

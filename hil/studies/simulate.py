@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -19,15 +20,77 @@ from numba import njit
 from firmware_sim.autotune import resolve_gains
 from firmware_sim.valve_loop import GAP, ValveParams, initial_state, pack_valve_loop, valve_pid_step
 from hil.config import Config
-from hil.plant.damper import DamperParams, pack_inverse
-from hil.plant.direct import direct_bellows_force, direct_valve_force, load_direct_model
+from hil.plant.damper import DamperParams, InverseParams, pack_inverse
+from hil.plant.direct import (
+    DirectArrays,
+    direct_bellows_force,
+    direct_valve_force,
+    load_direct_model,
+)
 from hil.plant.road import from_config as road_from_config
-from hil.plant.vehicle import QuarterCar, car_step
-from hil.supervision.lqr import kalman_from_config, lqr_from_config
-from hil.supervision.supervisor import MODE_ACTIVE, SupervisorParams, kalman_step, supervisor_step
+from hil.plant.vehicle import CarParams, QuarterCar, car_step
+from hil.supervision.lqr import KalmanDesign, kalman_from_config, lqr_from_config
+from hil.supervision.supervisor import (
+    MODE_ACTIVE,
+    Law,
+    initial_demand,
+    kalman_step,
+    law_from_config,
+    law_step,
+)
 
-SIGNALS = ("t", "ys", "yr", "dys", "dyr", "yw", "vx", "force", "gap", "gap_ref", "c_opt",
-           "mode", "f_valve", "f_pzt", "acc_body", "acc_wheel")
+
+class Trace(NamedTuple):
+    """The recorded signals, one array each, one sample per step (after the step)."""
+
+    t: np.ndarray
+    ys: np.ndarray
+    yr: np.ndarray
+    dys: np.ndarray
+    dyr: np.ndarray
+    yw: np.ndarray
+    vx: np.ndarray
+    force: np.ndarray
+    gap: np.ndarray
+    gap_ref: np.ndarray
+    c_opt: np.ndarray
+    mode: np.ndarray
+    f_valve: np.ndarray
+    f_pzt: np.ndarray
+    acc_body: np.ndarray
+    acc_wheel: np.ndarray
+
+    @classmethod
+    def zeros(cls, n: int) -> Trace:
+        return cls(*(np.zeros(n) for _ in cls._fields))
+
+
+SIGNALS = Trace._fields
+
+
+class Car(NamedTuple):
+    """What the car step needs: the quarter car, the damper model and the road at half steps."""
+
+    params: CarParams
+    damper: DirectArrays
+    road: np.ndarray
+    dt: float
+
+
+class Valve(NamedTuple):
+    """The ECU's valve loop (firmware_sim's coefficients and state) and the damper's inverse."""
+
+    coeffs: np.ndarray
+    state: np.ndarray
+    inverse: InverseParams
+
+
+class Estimator(NamedTuple):
+    """The LQG's Kalman filter, its seeded sensor noise, and whether the law reads it."""
+
+    enabled: bool
+    kf: KalmanDesign
+    noise: np.ndarray          # (n, 3): deflection, body and wheel acceleration
 
 
 @dataclass
@@ -38,58 +101,61 @@ class CaseResult:
 
 
 @njit(cache=True)
-def _active_loop(car, dt, n, road, damper, inv, valve_coeffs, valve_state, sup, k,
-                 use_kalman, ad, bd, cm, dm, mk, noise, out):
+def _record(tr: Trace, i: int, dt: float, x: np.ndarray, car: Car, f: float,
+            acc: np.ndarray) -> None:
+    tr.t[i] = (i + 1) * dt
+    tr.ys[i] = x[0]
+    tr.yr[i] = x[1]
+    tr.dys[i] = x[2]
+    tr.dyr[i] = x[3]
+    tr.yw[i] = car.road[2 * i + 2, 0]
+    tr.vx[i] = x[2] - x[3]
+    tr.force[i] = f
+    tr.acc_body[i] = acc[0]
+    tr.acc_wheel[i] = acc[1]
+
+
+@njit(cache=True)
+def _active_loop(car: Car, valve: Valve, law: Law, est: Estimator, tr: Trace) -> None:
     x = np.zeros(4)
     acc = np.zeros(2)
     xa = np.zeros(5)
     y = np.zeros(3)
-    c_opt = sup[2]
+    demand = initial_demand(law, valve.state[GAP])
     f_prev = 0.0
-    for i in range(n):
+    for i in range(tr.t.shape[0]):
         vx = x[2] - x[3]
-        gap = valve_state[GAP]
-        if use_kalman:
-            f_now = direct_bellows_force(damper, gap, vx)
-            y[0] = x[0] - x[1] + noise[i, 0]
-            y[1] = acc[0] + noise[i, 1]
-            y[2] = acc[1] + noise[i, 2]
-            kalman_step(xa, ad, bd, cm, dm, mk, y, f_prev, f_now)
+        gap = valve.state[GAP]
+        if est.enabled:
+            f_now = direct_bellows_force(car.damper, gap, vx)
+            y[0] = x[0] - x[1] + est.noise[i, 0]
+            y[1] = acc[0] + est.noise[i, 1]
+            y[2] = acc[1] + est.noise[i, 2]
+            kalman_step(xa, est.kf, y, f_prev, f_now)
             f_prev = f_now
             xs = xa[:4]
         else:
             xs = x
-        mode, c_opt, gap_ref = supervisor_step(sup, k, xs, vx, gap, c_opt, damper, inv)
-        f_valve = direct_valve_force(damper, gap, vx)
-        f_pzt = valve_pid_step(valve_state, valve_coeffs, gap_ref, f_valve)
-        gap = valve_state[GAP]
-        f = car_step(car, x, dt, damper, gap, 0.0, road, i, acc)
-        out[i, 0] = (i + 1) * dt
-        out[i, 1:5] = x
-        out[i, 5] = road[2 * i + 2, 0]
-        out[i, 6] = x[2] - x[3]
-        out[i, 7] = f
-        out[i, 8] = gap
-        out[i, 9] = gap_ref
-        out[i, 10] = c_opt
-        out[i, 11] = mode
-        out[i, 12] = f_valve
-        out[i, 13] = f_pzt
-        out[i, 14:16] = acc
+        demand = law_step(law, xs, xs[2] - xs[3], gap, demand, car.damper, valve.inverse)
+        f_valve = direct_valve_force(car.damper, gap, vx)
+        tr.f_pzt[i] = valve_pid_step(valve.state, valve.coeffs, demand.gap_ref, f_valve)
+        gap = valve.state[GAP]
+        f = car_step(car.params, x, car.dt, car.damper, gap, 0.0, car.road, i, acc)
+        _record(tr, i, car.dt, x, car, f, acc)
+        tr.gap[i] = gap
+        tr.gap_ref[i] = demand.gap_ref
+        tr.c_opt[i] = demand.c_opt
+        tr.mode[i] = demand.mode
+        tr.f_valve[i] = f_valve
 
 
 @njit(cache=True)
-def _passive_loop(car, dt, n, road, damper, c, out):
+def _passive_loop(car: Car, c: float, tr: Trace) -> None:
     x = np.zeros(4)
     acc = np.zeros(2)
-    for i in range(n):
-        f = car_step(car, x, dt, damper, 0.0, c, road, i, acc)
-        out[i, 0] = (i + 1) * dt
-        out[i, 1:5] = x
-        out[i, 5] = road[2 * i + 2, 0]
-        out[i, 6] = x[2] - x[3]
-        out[i, 7] = f
-        out[i, 14:16] = acc
+    for i in range(tr.t.shape[0]):
+        f = car_step(car.params, x, car.dt, car.damper, 0.0, c, car.road, i, acc)
+        _record(tr, i, car.dt, x, car, f, acc)
 
 
 def steps(cfg: Config) -> int:
@@ -107,31 +173,22 @@ def run_case(cfg: Config, name: str) -> CaseResult:
     """One case of ``cfg['cases']`` at the paper's step."""
     case = cfg["cases"][name]
     dt, n = cfg["simulation"]["dt"], steps(cfg)
-    car = QuarterCar.from_config(cfg).packed()
-    road = road_from_config(cfg).half_steps(dt, n)
-    out = np.zeros((n, len(SIGNALS)))
+    model = load_direct_model(cfg)
+    car = Car(QuarterCar.from_config(cfg).packed(), model.packed,
+              road_from_config(cfg).half_steps(dt, n), dt)
+    tr = Trace.zeros(n)
     if case["mode"] == "passive":
-        _passive_loop(car, dt, n, road, load_direct_model(cfg).packed, case["c"], out)
+        _passive_loop(car, case["c"], tr)
     else:
-        model = load_direct_model(cfg)
         d = DamperParams.from_config(cfg)
-        valve = ValveParams.from_config(cfg)
-        coeffs = pack_valve_loop(valve, resolve_gains(cfg))
-        state = initial_state(coeffs, d.gap_max)
-        sup = SupervisorParams.from_config(cfg, case["index"], dt).packed()
-        k = lqr_from_config(cfg).k
+        coeffs = pack_valve_loop(ValveParams.from_config(cfg), resolve_gains(cfg))
+        valve = Valve(coeffs, initial_state(coeffs, d.gap_max), pack_inverse(d))
+        law = law_from_config(cfg, name, dt, lqr_from_config(cfg).k)
         use_kalman = cfg["supervisor"]["estimator"] == "kalman"
-        if use_kalman:
-            kal = kalman_from_config(cfg, dt)
-            ad, bd, cm, dm, mk = kal.ad, kal.bd, kal.c, kal.d, kal.m
-            noise = sensor_noise(cfg, n)
-        else:   # not used by the loop; typed placeholders
-            ad, bd, cm, dm, mk = np.zeros((5, 5)), np.zeros(5), np.zeros((3, 5)), np.zeros(3), \
-                np.zeros((5, 3))
-            noise = np.zeros((1, 3))
-        _active_loop(car, dt, n, road, model.packed, pack_inverse(d), coeffs, state, sup, k,
-                     use_kalman, ad, bd, cm, dm, mk, noise, out)
-    signals = {s: out[:, j] for j, s in enumerate(SIGNALS)}
+        est = Estimator(use_kalman, kalman_from_config(cfg, dt),
+                        sensor_noise(cfg, n) if use_kalman else np.zeros((0, 3)))
+        _active_loop(car, valve, law, est, tr)
+    signals = tr._asdict()
     return CaseResult(name, signals, case_metrics(signals, dt))
 
 

@@ -13,6 +13,7 @@ Two weightings are offered (``lqr.q_set``):
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import control
 import numpy as np
@@ -72,8 +73,7 @@ def lqr_from_config(cfg: Config) -> LqrDesign:
     return design_lqr(car, cfg["damper"]["c_min"], q, lq["r"], lq["q_set"])
 
 
-@dataclass(frozen=True)
-class KalmanDesign:
+class KalmanDesign(NamedTuple):
     """Current-estimate Kalman filter on xa = [yS, yR, dyS, dyR, yW] at period ``period``.
 
     The road height is a first-order Gauss-Markov process, dyW = -yW / tau + w (w white, of
