@@ -81,7 +81,7 @@ road:
   # Hanning obstacles (chosen, see README "Table 2"): two ("both obstacles"), 2.5 m long, 1.5 s
   # apart, reached 0.225 s and 1.725 s into a 3 s run. Length: system 1's valve is then active
   # 0.24 s per obstacle (paper: about 0.25 s). Spacing: the passive response to one obstacle has
-  # decayed below 1 % (e^-(zeta w t), zeta w = 3.3/s) before the next. Height: scaled so that
+  # decayed to 2.1 % of its peak (body mode decay rate 2.85 /s) before the next. Height: scaled so that
   # the passive body RMS is the paper's 1.23 mm (the passive car is linear in the road).
   bumps:
     - {position: 5.0, height: 0.00942, length: 2.5}

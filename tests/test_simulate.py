@@ -55,7 +55,7 @@ def test_table2_ordering_and_the_papers_findings(results) -> None:
     p, a1, a2 = (results[n].metrics for n in ("passive", "active1", "active2"))
     assert p["reduction_pct"] is None
     assert a2["rms_body_m"] < a1["rms_body_m"] < p["rms_body_m"]
-    assert abs(a1["reduction_pct"] - 38.0) <= 10.0
+    assert abs(a1["reduction_pct"] - 38.0) <= 5.0 and abs(a2["reduction_pct"] - 61.0) <= 5.0
     for a in (a1, a2):
         assert a["rms_wheel_m"] > p["rms_wheel_m"]
     per1 = a1["valve_active_per_obstacle_s"]

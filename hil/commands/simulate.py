@@ -19,6 +19,9 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument("--bench", action="store_true",
                    help="simulate the bench instead: supervisor and ECU at their rates, one-tick "
                         "answers, DBC quantization (what `hil run --clock lockstep` must equal)")
+    p.add_argument("--bands", action="store_true",
+                   help="also Table 2 as bands: the reductions over a sub-step shift of the road "
+                        "and over bump length 2-3 m (a bumps road; paper-step simulation)")
     p.set_defaults(func=run)
 
 
@@ -54,8 +57,25 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
         figs = [] if args.bench else paper_figures(out, results, cfg["road"]["profile"])
         print(f"wrote {len(results)} CSV files and {len(figs)} figures to {out}", file=sys.stderr)
+    bands = _bands(args, cfg)
     if args.json:
-        print_json(metrics)
+        print_json(metrics if bands is None else {**metrics, "bands": {b.case: b.as_dict()
+                                                                       for b in bands}})
     else:
         print(table2(metrics, cfg["cases"]))
+        if bands is not None:
+            from hil.report.paper import table2_bands_text
+            print()
+            print(table2_bands_text(bands))
     return 0
+
+
+def _bands(args: argparse.Namespace, cfg: Config) -> list | None:
+    if not args.bands:
+        return None
+    from hil.cli import UsageError
+    from hil.studies.table2 import table2_bands
+    if args.bench or cfg["road"]["profile"] != "bumps":
+        raise UsageError("--bands needs the paper-step simulation on a bumps road")
+    print("Table 2 bands: road phase and bump length ...", file=sys.stderr)
+    return table2_bands(cfg)

@@ -38,6 +38,19 @@ def table2(metrics: dict[str, dict], cases: dict[str, dict]) -> str:
     return "\n".join(lines)
 
 
+def table2_bands_text(bands: list) -> str:
+    """Table 2's reductions as bands (:func:`hil.studies.table2.table2_bands`) beside the paper."""
+    head = (f"{'case':<9} {'reduction':>10} {'paper':>6} {'over road phase':>17} "
+            f"{'over bump length':>17} {'rate limit binds':>17}")
+    lines = [head, "-" * len(head)]
+    for b in bands:
+        paper = PAPER_TABLE2.get(b.case, (None, None, None))[2]
+        lines.append(f"{b.case:<9} {b.point_pct:8.1f} % {_fmt(paper, '4.0f') + ' %':>6} "
+                     f"{b.phase_pct[0]:7.1f}-{b.phase_pct[1]:.1f} % {b.length_pct[0]:7.1f}-"
+                     f"{b.length_pct[1]:.1f} % {b.rate_limit_binds_pct:15.1f} %")
+    return "\n".join(lines)
+
+
 def write_csv(path: Path, signals: dict[str, np.ndarray], every: int = 1) -> None:
     """Signals as columns, one row per sample (``every``-th sample)."""
     names = list(signals)
