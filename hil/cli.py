@@ -30,6 +30,7 @@ COMMAND_MODULES = [
     "hil.commands.tune",
     "hil.commands.bench",
     "hil.commands.sweep",
+    "hil.commands.compare",
 ]
 
 

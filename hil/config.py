@@ -262,6 +262,17 @@ def load(path: str | Path | None = None, sets: list[str] | None = None) -> Confi
     return cfg
 
 
+def override(cfg: Config, values: dict[str, Any]) -> Config:
+    """``cfg`` with dotted keys set to ``values`` (already typed, as a sweep produces them),
+    checked like ``--set``; ``cfg`` itself is not changed."""
+    schema = defaults()
+    out = copy.deepcopy(cfg)
+    for key, value in values.items():
+        out = _merge(out, _nest(key, value, out), schema, "", {})
+    _check_values(out, {})
+    return out
+
+
 def dump(cfg: Config) -> str:
     """The resolved configuration as YAML, loadable again with ``--config``."""
     return yaml.safe_dump(cfg, sort_keys=False, default_flow_style=None, width=100)

@@ -51,6 +51,44 @@ def table2_bands_text(bands: list) -> str:
     return "\n".join(lines)
 
 
+def write_rows(path: Path, rows: list[dict]) -> None:
+    """Records as a CSV table, one column per key (the keys of the first record)."""
+    with open(path, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]) if rows else [])
+        w.writeheader()
+        w.writerows(rows)
+
+
+def compare_figure(path: Path, rows: list) -> Path:
+    """Comfort (W_k acceleration RMS) against road holding (dynamic tyre load / static), one
+    panel per road, every strategy a labelled point, the Pareto front joined."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from hil.studies.compare import pareto_front
+
+    roads = list(dict.fromkeys(r.road for r in rows))
+    fig, axes = plt.subplots(1, len(roads), figsize=(4.2 * len(roads), 4), squeeze=False)
+    for ax, road in zip(axes[0], roads, strict=True):
+        block = [r for r in rows if r.road == road]
+        pts = [(r.metrics["wk_acc_rms_ms2"], 100 * r.metrics["tyre_load_rms_rel"]) for r in block]
+        front = sorted(pareto_front(pts), key=lambda i: pts[i][0])
+        for (x, y), r in zip(pts, block, strict=True):
+            ax.plot(x, y, "o", color="C3" if r.mode == "active" else "C0")
+            ax.annotate(r.case, (x, y), fontsize=7, xytext=(3, 3), textcoords="offset points")
+        ax.plot([pts[i][0] for i in front], [pts[i][1] for i in front], "k--", lw=1,
+                label="Pareto front")
+        ax.set(title=road, xlabel="W_k weighted body acc. RMS [m/s²]",
+               ylabel="dynamic tyre load RMS [% of static]")
+        ax.grid(alpha=0.3)
+        ax.legend(loc="upper right", fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def write_csv(path: Path, signals: dict[str, np.ndarray], every: int = 1) -> None:
     """Signals as columns, one row per sample (``every``-th sample)."""
     names = list(signals)

@@ -49,6 +49,7 @@ class Trace(NamedTuple):
     dys: np.ndarray
     dyr: np.ndarray
     yw: np.ndarray
+    dyw: np.ndarray
     vx: np.ndarray
     force: np.ndarray
     gap: np.ndarray
@@ -109,6 +110,7 @@ def _record(tr: Trace, i: int, dt: float, x: np.ndarray, car: Car, f: float,
     tr.dys[i] = x[2]
     tr.dyr[i] = x[3]
     tr.yw[i] = car.road[2 * i + 2, 0]
+    tr.dyw[i] = car.road[2 * i + 2, 1]
     tr.vx[i] = x[2] - x[3]
     tr.force[i] = f
     tr.acc_body[i] = acc[0]
