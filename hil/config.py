@@ -204,15 +204,19 @@ def _check_values(cfg: Config, marks: dict[str, Where]) -> None:
         raise ConfigError("road.csv.path: required when road.profile is csv")
 
 
+def parse_value(raw: str) -> Any:
+    """A value as ``--set`` reads it (YAML, exponents without a sign are floats)."""
+    try:
+        return yaml.load(raw, Loader=_Loader) if raw.strip() else ""
+    except yaml.YAMLError:
+        return raw
+
+
 def _parse_set(item: str) -> tuple[str, Any]:
     if "=" not in item:
         raise ConfigError(f"--set {item!r}: expected dotted.key=value")
     key, raw = item.split("=", 1)
-    try:
-        value = yaml.load(raw, Loader=_Loader) if raw.strip() else ""
-    except yaml.YAMLError:
-        value = raw
-    return key.strip(), value
+    return key.strip(), parse_value(raw)
 
 
 def _deep_update(base: Any, over: Any) -> Any:

@@ -89,6 +89,47 @@ def compare_figure(path: Path, rows: list) -> Path:
     return path
 
 
+def sweep_figures(stem: Path, rows: list[dict], keys: list[str], metric: str) -> list[Path]:
+    """One figure per pair of numeric swept keys: every cell at (key1, key2), coloured by
+    ``metric`` averaged over the other keys. Written as ``<stem>_<key1>__<key2>.png``."""
+    import itertools
+
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    def num(v) -> float | None:
+        try:
+            return float(v)
+        except (TypeError, ValueError):
+            return None
+
+    ok = [r for r in rows if not r.get("error") and num(r.get(metric)) is not None]
+    numeric = [k for k in keys if ok and all(num(r.get(k)) is not None for r in ok)]
+    written = []
+    for a, b in itertools.combinations(numeric, 2):
+        groups: dict[tuple[float, float], list[float]] = {}
+        for r in ok:
+            groups.setdefault((num(r[a]), num(r[b])), []).append(num(r[metric]))
+        xy = np.array(list(groups))
+        z = np.array([np.mean(v) for v in groups.values()])
+        fig, ax = plt.subplots(figsize=(5.5, 4.2))
+        sc = ax.scatter(xy[:, 0], xy[:, 1], c=z, cmap="viridis", s=40)
+        fig.colorbar(sc, ax=ax, label=f"{metric} (mean over the other keys)")
+        for j, set_scale in ((0, ax.set_xscale), (1, ax.set_yscale)):
+            vals = xy[:, j]
+            if vals.min() > 0 and vals.max() / vals.min() > 50:
+                set_scale("log")
+        ax.set(xlabel=a, ylabel=b, title=f"{metric} over {a} x {b}")
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        p = stem.parent / f"{stem.name}_{a}__{b}.png"
+        fig.savefig(p, dpi=110)
+        plt.close(fig)
+        written.append(p)
+    return written
+
+
 def write_csv(path: Path, signals: dict[str, np.ndarray], every: int = 1) -> None:
     """Signals as columns, one row per sample (``every``-th sample)."""
     names = list(signals)
