@@ -105,3 +105,13 @@ def test_sweep_cli_json_and_bad_input(tmp_path, capsys) -> None:
     assert main(["sweep", "--scheduler", "http://x", "--out", str(tmp_path / "z.csv")]) == 2
     err = capsys.readouterr().err
     assert "Traceback" not in err
+
+
+@pytest.mark.slow
+def test_dask_local_cluster_gives_the_same_numbers(cfg) -> None:
+    pytest.importorskip("dask.distributed", reason="dask[distributed] not installed")
+    from hil.studies.sweep import run_dask
+    jobs = cells([parse_param("cases.active2.index=1e-4,1e-2")], ["active2"], seeds=2)
+    local = dict(run_local(cfg, jobs, 1))
+    dask = dict(run_dask(cfg, jobs, "local", 2))
+    assert dask == local
