@@ -53,7 +53,11 @@ def _solve(phi: np.ndarray, y: np.ndarray, ridge: float) -> np.ndarray:
 
 
 class TSArrays(NamedTuple):
-    """A fitted TS model as contiguous float64 arrays, for the per-step kernels."""
+    """A fitted TS model as contiguous float64 arrays, for the per-step kernels.
+
+    ``work`` is the kernels' scratch for the second input's memberships (as firmware keeps a
+    static buffer: no allocation per evaluation); a record is used by one thread at a time.
+    """
 
     ranges: np.ndarray
     centres1: np.ndarray
@@ -61,6 +65,7 @@ class TSArrays(NamedTuple):
     centres2: np.ndarray
     sigmas2: np.ndarray
     theta: np.ndarray       # flat: [output][rule][p0, p1, p2]
+    work: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -92,7 +97,8 @@ class TSModel:
         def flat(a: np.ndarray) -> np.ndarray:
             return np.ascontiguousarray(np.ravel(a), dtype=np.float64)
         return TSArrays(flat(self.ranges), flat(self.centres1), flat(self.sigmas1),
-                        flat(self.centres2), flat(self.sigmas2), flat(self.theta))
+                        flat(self.centres2), flat(self.sigmas2), flat(self.theta),
+                        np.zeros(len(self.centres2)))
 
     def to_dict(self) -> dict[str, Any]:
         return {"ranges": self.ranges.tolist(),
@@ -145,17 +151,23 @@ def fit(x1: np.ndarray, x2: np.ndarray, y: np.ndarray, n_mfs: tuple[int, int] = 
 
 
 @njit(cache=True, fastmath=True)
+def _normalised_premises(m: TSArrays, x1: float, x2: float) -> tuple[float, float]:
+    """Normalised inputs (u1, u2); the second input's memberships into ``m.work``."""
+    u1 = (x1 - m.ranges[0]) / (m.ranges[1] - m.ranges[0])
+    u2 = (x2 - m.ranges[2]) / (m.ranges[3] - m.ranges[2])
+    for j in range(m.centres2.shape[0]):
+        d = (u2 - m.centres2[j]) / m.sigmas2[j]
+        m.work[j] = math.exp(-0.5 * d * d)
+    return u1, u2
+
+
+@njit(cache=True, fastmath=True)
 def ts_eval_pair(m: TSArrays, x1: float, x2: float, k0: int, k1: int) -> tuple[float, float]:
     """Outputs ``k0`` and ``k1`` of a packed TS model at one point, sharing the premises
     (per-step kernel: the memberships are computed once for both)."""
-    u1 = (x1 - m.ranges[0]) / (m.ranges[1] - m.ranges[0])
-    u2 = (x2 - m.ranges[2]) / (m.ranges[3] - m.ranges[2])
+    u1, u2 = _normalised_premises(m, x1, x2)
     n1 = m.centres1.shape[0]
     n2 = m.centres2.shape[0]
-    m2 = np.empty(n2)
-    for j in range(n2):
-        d = (u2 - m.centres2[j]) / m.sigmas2[j]
-        m2[j] = math.exp(-0.5 * d * d)
     theta = m.theta
     base0 = k0 * n1 * n2 * 3
     base1 = k1 * n1 * n2 * 3
@@ -166,7 +178,7 @@ def ts_eval_pair(m: TSArrays, x1: float, x2: float, k0: int, k1: int) -> tuple[f
         d = (u1 - m.centres1[i]) / m.sigmas1[i]
         m1 = math.exp(-0.5 * d * d)
         for j in range(n2):
-            w = m1 * m2[j]
+            w = m1 * m.work[j]
             r0 = base0 + (i * n2 + j) * 3
             r1 = base1 + (i * n2 + j) * 3
             num0 += w * (theta[r0] + theta[r0 + 1] * u1 + theta[r0 + 2] * u2)
@@ -175,7 +187,22 @@ def ts_eval_pair(m: TSArrays, x1: float, x2: float, k0: int, k1: int) -> tuple[f
     return num0 / den, num1 / den
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=True)
 def ts_eval(m: TSArrays, x1: float, x2: float, k: int) -> float:
     """Output ``k`` of the packed TS model ``m`` at (x1, x2) (per-step kernel)."""
-    return ts_eval_pair(m, x1, x2, k, k)[0]
+    u1, u2 = _normalised_premises(m, x1, x2)
+    n1 = m.centres1.shape[0]
+    n2 = m.centres2.shape[0]
+    theta = m.theta
+    base = k * n1 * n2 * 3
+    num = 0.0
+    den = 0.0
+    for i in range(n1):
+        d = (u1 - m.centres1[i]) / m.sigmas1[i]
+        m1 = math.exp(-0.5 * d * d)
+        for j in range(n2):
+            w = m1 * m.work[j]
+            r = base + (i * n2 + j) * 3
+            num += w * (theta[r] + theta[r + 1] * u1 + theta[r + 2] * u2)
+            den += w
+    return num / den
