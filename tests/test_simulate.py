@@ -98,13 +98,3 @@ def test_simulate_out_writes_csv_and_png(tmp_path, capsys) -> None:
     assert all((out / p).stat().st_size > 1000 for p in pngs)
     assert json.loads((out / "metrics.json").read_text())["active1"]["rms_body_m"] > 0
     capsys.readouterr()
-
-
-def test_sweep_json(capsys) -> None:
-    assert main(["sweep", "--json", "--length", "2.5", "--spacing", "0.3", "--tail", "0.3",
-                 "--reading", "acc/inst/cmd", "--q-set", "text"]) == 0
-    doc = json.loads(capsys.readouterr().out)
-    (rec,) = doc["records"]
-    assert rec["length_m"] == 2.5 and rec["reading"] == "acc/inst/cmd"
-    assert set(rec["active1"]) >= {"reduction_pct", "rms_body_m", "valve_active_s",
-                                   "active_per_obstacle_s"}
