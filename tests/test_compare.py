@@ -75,8 +75,9 @@ def test_compare_cli(tmp_path, capsys) -> None:
 def test_a_strategy_runs_in_the_controller_node_as_in_the_simulation(mode) -> None:
     from hil.studies.mil import run_bench_case
     from hil.studies.simulate import run_case
-    cfg = load(None, [f"cases.law.mode={mode}", "simulation.duration=0.6"])
-    sim = run_case(cfg, "law").metrics
-    bench = run_bench_case(cfg, "law").metrics
+    # the bench runs the DBC's SCENARIO labels: the law goes into one of those cases
+    cfg = load(None, [f"cases.active1.mode={mode}", "simulation.duration=0.6"])
+    sim = run_case(cfg, "active1").metrics
+    bench = run_bench_case(cfg, "active1").metrics
     assert bench["rms_body_m"] == pytest.approx(sim["rms_body_m"], rel=0.03)
     assert bench["valve_active_s"] > 0 and sim["valve_active_s"] > 0
