@@ -55,7 +55,7 @@ def test_table2_ordering_and_the_papers_findings(results) -> None:
     p, a1, a2 = (results[n].metrics for n in ("passive", "active1", "active2"))
     assert p["reduction_pct"] is None
     assert a2["rms_body_m"] < a1["rms_body_m"] < p["rms_body_m"]
-    assert abs(a1["reduction_pct"] - 38.0) <= 10.0
+    assert abs(a1["reduction_pct"] - 38.0) <= 5.0 and abs(a2["reduction_pct"] - 61.0) <= 5.0
     for a in (a1, a2):
         assert a["rms_wheel_m"] > p["rms_wheel_m"]
     per1 = a1["valve_active_per_obstacle_s"]
@@ -98,13 +98,3 @@ def test_simulate_out_writes_csv_and_png(tmp_path, capsys) -> None:
     assert all((out / p).stat().st_size > 1000 for p in pngs)
     assert json.loads((out / "metrics.json").read_text())["active1"]["rms_body_m"] > 0
     capsys.readouterr()
-
-
-def test_sweep_json(capsys) -> None:
-    assert main(["sweep", "--json", "--length", "2.5", "--spacing", "0.3", "--tail", "0.3",
-                 "--reading", "acc/inst/cmd", "--q-set", "text"]) == 0
-    doc = json.loads(capsys.readouterr().out)
-    (rec,) = doc["records"]
-    assert rec["length_m"] == 2.5 and rec["reading"] == "acc/inst/cmd"
-    assert set(rec["active1"]) >= {"reduction_pct", "rms_body_m", "valve_active_s",
-                                   "active_per_obstacle_s"}

@@ -12,22 +12,21 @@ The model may have several outputs sharing the premises (a MIMO TS model = sever
 the same rules). Inputs are normalised to [0, 1] with the ranges given at fit time; consequents
 are linear in the normalised inputs.
 
-Packed form (a tuple of six 1-D float64 arrays):
-``(ranges = [lo1, hi1, lo2, hi2], centres1, sigmas1, centres2, sigmas2, theta)`` with theta the
-consequents flattened as [output][rule = i1 * n2 + i2][p0, p1, p2].
+Packed form (:class:`TSArrays`, a named record numba kernels take as it is): ``ranges`` =
+[lo1, hi1, lo2, hi2], the centres and sigmas of both inputs, and ``theta``, the consequents
+flattened as [output][rule = i1 * n2 + i2][p0, p1, p2].
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from numba import njit
 from scipy.optimize import least_squares
 
-Packed = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 _SIGMA_MIN = 1e-3
 
 
@@ -51,6 +50,22 @@ def _solve(phi: np.ndarray, y: np.ndarray, ridge: float) -> np.ndarray:
     gram = phi.T @ phi
     gram[np.diag_indices_from(gram)] += ridge * max(1.0, float(np.trace(gram)) / len(gram))
     return np.linalg.solve(gram, phi.T @ y).T
+
+
+class TSArrays(NamedTuple):
+    """A fitted TS model as contiguous float64 arrays, for the per-step kernels.
+
+    ``work`` is the kernels' scratch for the second input's memberships (as firmware keeps a
+    static buffer: no allocation per evaluation); a record is used by one thread at a time.
+    """
+
+    ranges: np.ndarray
+    centres1: np.ndarray
+    sigmas1: np.ndarray
+    centres2: np.ndarray
+    sigmas2: np.ndarray
+    theta: np.ndarray       # flat: [output][rule][p0, p1, p2]
+    work: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -78,13 +93,12 @@ class TSModel:
         return out.reshape(b1.shape + (self.theta.shape[0],))
 
     @property
-    def packed(self) -> Packed:
-        return (np.ascontiguousarray(self.ranges, dtype=np.float64),
-                np.ascontiguousarray(self.centres1, dtype=np.float64),
-                np.ascontiguousarray(self.sigmas1, dtype=np.float64),
-                np.ascontiguousarray(self.centres2, dtype=np.float64),
-                np.ascontiguousarray(self.sigmas2, dtype=np.float64),
-                np.ascontiguousarray(self.theta.ravel(), dtype=np.float64))
+    def packed(self) -> TSArrays:
+        def flat(a: np.ndarray) -> np.ndarray:
+            return np.ascontiguousarray(np.ravel(a), dtype=np.float64)
+        return TSArrays(flat(self.ranges), flat(self.centres1), flat(self.sigmas1),
+                        flat(self.centres2), flat(self.sigmas2), flat(self.theta),
+                        np.zeros(len(self.centres2)))
 
     def to_dict(self) -> dict[str, Any]:
         return {"ranges": self.ranges.tolist(),
@@ -137,29 +151,34 @@ def fit(x1: np.ndarray, x2: np.ndarray, y: np.ndarray, n_mfs: tuple[int, int] = 
 
 
 @njit(cache=True, fastmath=True)
-def ts_eval_pair(ranges: np.ndarray, c1: np.ndarray, s1: np.ndarray, c2: np.ndarray,
-                 s2: np.ndarray, theta: np.ndarray, x1: float, x2: float, k0: int,
-                 k1: int) -> tuple[float, float]:
+def _normalised_premises(m: TSArrays, x1: float, x2: float) -> tuple[float, float]:
+    """Normalised inputs (u1, u2); the second input's memberships into ``m.work``."""
+    u1 = (x1 - m.ranges[0]) / (m.ranges[1] - m.ranges[0])
+    u2 = (x2 - m.ranges[2]) / (m.ranges[3] - m.ranges[2])
+    for j in range(m.centres2.shape[0]):
+        d = (u2 - m.centres2[j]) / m.sigmas2[j]
+        m.work[j] = math.exp(-0.5 * d * d)
+    return u1, u2
+
+
+@njit(cache=True, fastmath=True)
+def ts_eval_pair(m: TSArrays, x1: float, x2: float, k0: int, k1: int) -> tuple[float, float]:
     """Outputs ``k0`` and ``k1`` of a packed TS model at one point, sharing the premises
     (per-step kernel: the memberships are computed once for both)."""
-    u1 = (x1 - ranges[0]) / (ranges[1] - ranges[0])
-    u2 = (x2 - ranges[2]) / (ranges[3] - ranges[2])
-    n1 = c1.shape[0]
-    n2 = c2.shape[0]
-    m2 = np.empty(n2)
-    for j in range(n2):
-        d = (u2 - c2[j]) / s2[j]
-        m2[j] = math.exp(-0.5 * d * d)
+    u1, u2 = _normalised_premises(m, x1, x2)
+    n1 = m.centres1.shape[0]
+    n2 = m.centres2.shape[0]
+    theta = m.theta
     base0 = k0 * n1 * n2 * 3
     base1 = k1 * n1 * n2 * 3
     num0 = 0.0
     num1 = 0.0
     den = 0.0
     for i in range(n1):
-        d = (u1 - c1[i]) / s1[i]
+        d = (u1 - m.centres1[i]) / m.sigmas1[i]
         m1 = math.exp(-0.5 * d * d)
         for j in range(n2):
-            w = m1 * m2[j]
+            w = m1 * m.work[j]
             r0 = base0 + (i * n2 + j) * 3
             r1 = base1 + (i * n2 + j) * 3
             num0 += w * (theta[r0] + theta[r0 + 1] * u1 + theta[r0 + 2] * u2)
@@ -168,15 +187,22 @@ def ts_eval_pair(ranges: np.ndarray, c1: np.ndarray, s1: np.ndarray, c2: np.ndar
     return num0 / den, num1 / den
 
 
-@njit(cache=True)
-def ts_eval_arrays(ranges: np.ndarray, c1: np.ndarray, s1: np.ndarray, c2: np.ndarray,
-                   s2: np.ndarray, theta: np.ndarray, x1: float, x2: float, k: int) -> float:
-    """Output ``k`` of a packed TS model at one point (per-step kernel)."""
-    return ts_eval_pair(ranges, c1, s1, c2, s2, theta, x1, x2, k, k)[0]
-
-
-@njit(cache=True)
-def ts_eval(packed: Packed, x1: float, x2: float, k: int) -> float:
-    """Output ``k`` of the packed TS model ``packed`` (see module doc) at (x1, x2)."""
-    return ts_eval_arrays(packed[0], packed[1], packed[2], packed[3], packed[4], packed[5],
-                          x1, x2, k)
+@njit(cache=True, fastmath=True)
+def ts_eval(m: TSArrays, x1: float, x2: float, k: int) -> float:
+    """Output ``k`` of the packed TS model ``m`` at (x1, x2) (per-step kernel)."""
+    u1, u2 = _normalised_premises(m, x1, x2)
+    n1 = m.centres1.shape[0]
+    n2 = m.centres2.shape[0]
+    theta = m.theta
+    base = k * n1 * n2 * 3
+    num = 0.0
+    den = 0.0
+    for i in range(n1):
+        d = (u1 - m.centres1[i]) / m.sigmas1[i]
+        m1 = math.exp(-0.5 * d * d)
+        for j in range(n2):
+            w = m1 * m.work[j]
+            r = base + (i * n2 + j) * 3
+            num += w * (theta[r] + theta[r + 1] * u1 + theta[r + 2] * u2)
+            den += w
+    return num / den

@@ -38,6 +38,98 @@ def table2(metrics: dict[str, dict], cases: dict[str, dict]) -> str:
     return "\n".join(lines)
 
 
+def table2_bands_text(bands: list) -> str:
+    """Table 2's reductions as bands (:func:`hil.studies.table2.table2_bands`) beside the paper."""
+    head = (f"{'case':<9} {'reduction':>10} {'paper':>6} {'over road phase':>17} "
+            f"{'over bump length':>17} {'rate limit binds':>17}")
+    lines = [head, "-" * len(head)]
+    for b in bands:
+        paper = PAPER_TABLE2.get(b.case, (None, None, None))[2]
+        lines.append(f"{b.case:<9} {b.point_pct:8.1f} % {_fmt(paper, '4.0f') + ' %':>6} "
+                     f"{b.phase_pct[0]:7.1f}-{b.phase_pct[1]:.1f} % {b.length_pct[0]:7.1f}-"
+                     f"{b.length_pct[1]:.1f} % {b.rate_limit_binds_pct:15.1f} %")
+    return "\n".join(lines)
+
+
+def write_rows(path: Path, rows: list[dict]) -> None:
+    """Records as a CSV table, one column per key (the keys of the first record)."""
+    with open(path, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]) if rows else [])
+        w.writeheader()
+        w.writerows(rows)
+
+
+def compare_figure(path: Path, rows: list) -> Path:
+    """Comfort (W_k acceleration RMS) against road holding (dynamic tyre load / static), one
+    panel per road, every strategy a labelled point, the Pareto front joined."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from hil.studies.compare import pareto_front
+
+    roads = list(dict.fromkeys(r.road for r in rows))
+    fig, axes = plt.subplots(1, len(roads), figsize=(4.2 * len(roads), 4), squeeze=False)
+    for ax, road in zip(axes[0], roads, strict=True):
+        block = [r for r in rows if r.road == road]
+        pts = [(r.metrics["wk_acc_rms_ms2"], 100 * r.metrics["tyre_load_rms_rel"]) for r in block]
+        front = sorted(pareto_front(pts), key=lambda i: pts[i][0])
+        for (x, y), r in zip(pts, block, strict=True):
+            ax.plot(x, y, "o", color="C3" if r.mode == "active" else "C0")
+            ax.annotate(r.case, (x, y), fontsize=7, xytext=(3, 3), textcoords="offset points")
+        ax.plot([pts[i][0] for i in front], [pts[i][1] for i in front], "k--", lw=1,
+                label="Pareto front")
+        ax.set(title=road, xlabel="W_k weighted body acc. RMS [m/s²]",
+               ylabel="dynamic tyre load RMS [% of static]")
+        ax.grid(alpha=0.3)
+        ax.legend(loc="upper right", fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def sweep_figures(stem: Path, rows: list[dict], keys: list[str], metric: str) -> list[Path]:
+    """One figure per pair of numeric swept keys: every cell at (key1, key2), coloured by
+    ``metric`` averaged over the other keys. Written as ``<stem>_<key1>__<key2>.png``."""
+    import itertools
+
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    def num(v) -> float | None:
+        try:
+            return float(v)
+        except (TypeError, ValueError):
+            return None
+
+    ok = [r for r in rows if not r.get("error") and num(r.get(metric)) is not None]
+    numeric = [k for k in keys if ok and all(num(r.get(k)) is not None for r in ok)]
+    written = []
+    for a, b in itertools.combinations(numeric, 2):
+        groups: dict[tuple[float, float], list[float]] = {}
+        for r in ok:
+            groups.setdefault((num(r[a]), num(r[b])), []).append(num(r[metric]))
+        xy = np.array(list(groups))
+        z = np.array([np.mean(v) for v in groups.values()])
+        fig, ax = plt.subplots(figsize=(5.5, 4.2))
+        sc = ax.scatter(xy[:, 0], xy[:, 1], c=z, cmap="viridis", s=40)
+        fig.colorbar(sc, ax=ax, label=f"{metric} (mean over the other keys)")
+        for j, set_scale in ((0, ax.set_xscale), (1, ax.set_yscale)):
+            vals = xy[:, j]
+            if vals.min() > 0 and vals.max() / vals.min() > 50:
+                set_scale("log")
+        ax.set(xlabel=a, ylabel=b, title=f"{metric} over {a} x {b}")
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        p = stem.parent / f"{stem.name}_{a}__{b}.png"
+        fig.savefig(p, dpi=110)
+        plt.close(fig)
+        written.append(p)
+    return written
+
+
 def write_csv(path: Path, signals: dict[str, np.ndarray], every: int = 1) -> None:
     """Signals as columns, one row per sample (``every``-th sample)."""
     names = list(signals)
