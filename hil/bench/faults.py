@@ -1,0 +1,486 @@
+"""Fault injection on a bench transmitter, modelled on CANoe's interaction-layer disturbances.
+
+:class:`FaultyBus` wraps any :class:`can.BusABC` (python-can style: a bus that holds a bus) and
+applies a timeline of :class:`Fault` to the frames sent through it, by DBC message name. Time is
+an injected ``now()`` (the bench time), so a fault timeline is deterministic in lockstep and
+virtual time and follows the wall clock in real time.
+
+Kinds (``Fault.kind``) and their parameters:
+
+========================  =====================================================================
+``stop``                  the message is not sent while the fault is active (``resume`` = end)
+``cycle_scale``           ``factor`` >= 1: only frames at least ``factor`` cycle times apart go
+``delay``                 each frame leaves ``delay`` s later, plus uniform ``jitter`` s (seeded)
+``drop``                  drop with ``probability`` (seeded), or every ``every``-th frame; a burst
+                          is ``drop`` with a ``count``
+``counter``               E2E counter ``mode``: ``value`` (= ``value``), ``freeze`` (the first
+                          affected frame's), ``random`` (seeded), ``offset`` (+ ``value``); the
+                          CRC is recomputed, so only the sequence is wrong
+``crc``                   byte 0 XOR ``xor`` (default 0xFF): a bad CRC
+``dlc``                   the payload cut or zero-padded to ``length`` bytes
+``signal_freeze``         ``signal`` keeps the value of the first affected frame
+``signal_override``       ``signal`` = ``value`` (physical; may be outside the DBC range)
+``babble``                a frame of ``id`` (``length`` bytes) ``rate`` times a second
+``node_pause``/``kill``   a node (``node``) is paused for the duration / killed (see NodeFaults)
+========================  =====================================================================
+
+A fault is active from ``start`` for ``duration`` seconds, or for ``count`` affected frames, or
+(neither) until the end. Signal faults re-encode through the DBC and re-protect E2E (keeping
+the frame's counter) unless ``reprotect: false``. Every start and end is an :class:`FaultEvent`
+in :attr:`FaultyBus.events`, which the runner writes into the bus log and metrics.json.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+import random
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import can
+
+from hil.contract import e2e
+from hil.contract.codec import Codec
+
+Now = Callable[[], float]
+
+#: kind -> {parameter: (type, default)}; a default of ``None`` means required.
+KINDS: dict[str, dict[str, tuple[type, Any]]] = {
+    "stop": {},
+    "cycle_scale": {"factor": (float, None)},
+    "delay": {"delay": (float, None), "jitter": (float, 0.0), "seed": (int, 0)},
+    "drop": {"probability": (float, 1.0), "every": (int, 1), "seed": (int, 0)},
+    "counter": {"mode": (str, None), "value": (int, 0), "seed": (int, 0)},
+    "crc": {"xor": (int, 0xFF)},
+    "dlc": {"length": (int, None)},
+    "signal_freeze": {"signal": (str, None), "reprotect": (bool, True)},
+    "signal_override": {"signal": (str, None), "value": (float, None), "reprotect": (bool, True)},
+    "babble": {"id": (int, None), "rate": (float, 10000.0), "length": (int, 8)},
+    "node_pause": {"node": (str, None)},
+    "node_kill": {"node": (str, None)},
+}
+COUNTER_MODES = ("value", "freeze", "random", "offset")
+#: Kinds that act on the frames of one DBC message (the others need no ``message``).
+FRAME_KINDS = frozenset(KINDS) - {"babble", "node_pause", "node_kill"}
+NODE_KINDS = frozenset({"node_pause", "node_kill"})
+
+
+class FaultError(ValueError):
+    """A fault that cannot be applied; the message names it (and file:line from a scenario)."""
+
+
+@dataclass(frozen=True)
+class Fault:
+    """One fault on the timeline. ``params`` are the kind's parameters (see :data:`KINDS`)."""
+
+    kind: str
+    start: float = 0.0
+    message: str | None = None
+    duration: float | None = None
+    count: int | None = None
+    params: dict[str, Any] = field(default_factory=dict)
+    name: str = ""
+
+    @property
+    def label(self) -> str:
+        """A short name for logs and figures: ``drop GAP_CMD`` unless a name was given."""
+        if self.name:
+            return self.name
+        target = self.message or self.params.get("node") or f"0x{self.params.get('id', 0):X}"
+        signal = f".{self.params['signal']}" if "signal" in self.params else ""
+        return f"{self.kind} {target}{signal}"
+
+    def param(self, key: str) -> Any:
+        return self.params.get(key, KINDS[self.kind][key][1])
+
+
+def make_fault(kind: str, start: float = 0.0, message: str | None = None,
+               duration: float | None = None, count: int | None = None, name: str = "",
+               codec: Codec | None = None, **params: Any) -> Fault:
+    """A validated :class:`Fault` (``FaultError`` says what is wrong); with ``codec``, the message
+    and signal names are checked against the DBC."""
+    if kind not in KINDS:
+        raise FaultError(f"unknown fault kind {kind!r}; known: {', '.join(KINDS)}")
+    schema = KINDS[kind]
+    unknown = set(params) - set(schema)
+    if unknown:
+        raise FaultError(f"{kind}: unknown parameter(s) {', '.join(sorted(unknown))}; "
+                         f"known: {', '.join(schema) or 'none'}")
+    clean: dict[str, Any] = {}
+    for key, (typ, default) in schema.items():
+        if key not in params:
+            if default is None:
+                raise FaultError(f"{kind}: parameter {key!r} is required")
+            continue
+        clean[key] = _typed(f"{kind}.{key}", params[key], typ)
+    if kind in FRAME_KINDS and not message:
+        raise FaultError(f"{kind}: needs a 'message' (a DBC message name)")
+    if kind not in FRAME_KINDS and message:
+        raise FaultError(f"{kind}: takes no 'message'")
+    if not (isinstance(start, (int, float)) and math.isfinite(start) and start >= 0):
+        raise FaultError(f"{kind}: start must be a time >= 0 s, not {start!r}")
+    if duration is not None and not (isinstance(duration, (int, float)) and duration > 0):
+        raise FaultError(f"{kind}: duration must be > 0 s, not {duration!r}")
+    if count is not None and not (isinstance(count, int) and count > 0):
+        raise FaultError(f"{kind}: count must be a whole number > 0, not {count!r}")
+    if duration is not None and count is not None:
+        raise FaultError(f"{kind}: give duration or count, not both")
+    _check_values(kind, clean)
+    if codec is not None and message is not None:
+        if message not in codec.names:
+            raise FaultError(f"{kind}: unknown message {message!r}; known: {', '.join(codec.names)}")
+        signal = clean.get("signal")
+        signals = [s.name for s in codec.message(message).signals]
+        if signal is not None and signal not in signals:
+            raise FaultError(f"{kind}: {message} has no signal {signal!r}; known: {', '.join(signals)}")
+        if kind == "counter" and codec.data_id(message) is None:
+            raise FaultError(f"counter: {message} carries no E2E counter")
+    return Fault(kind, float(start), message, None if duration is None else float(duration), count,
+                 clean, name)
+
+
+def _typed(key: str, value: Any, typ: type) -> Any:
+    if typ is bool:
+        if not isinstance(value, bool):
+            raise FaultError(f"{key} must be true or false, not {value!r}")
+        return value
+    if typ is float and isinstance(value, (int, float)) and not isinstance(value, bool):
+        if not math.isfinite(value):
+            raise FaultError(f"{key} must be finite, not {value!r}")
+        return float(value)
+    if typ is int and isinstance(value, int) and not isinstance(value, bool):
+        return value
+    if typ is str and isinstance(value, str):
+        return value
+    raise FaultError(f"{key} must be a {typ.__name__}, not {value!r}")
+
+
+def _check_values(kind: str, p: dict[str, Any]) -> None:
+    rules = {
+        "factor": (lambda v: v >= 1.0, "must be >= 1 (the wrapper can remove frames, not add them)"),
+        "delay": (lambda v: v >= 0, "must be >= 0 s"),
+        "jitter": (lambda v: v >= 0, "must be >= 0 s"),
+        "probability": (lambda v: 0 < v <= 1, "must be in (0, 1]"),
+        "every": (lambda v: v >= 1, "must be >= 1"),
+        "mode": (lambda v: v in COUNTER_MODES, f"must be one of {', '.join(COUNTER_MODES)}"),
+        "xor": (lambda v: 1 <= v <= 255, "must be in 1..255"),
+        "length": (lambda v: 0 <= v <= 64, "must be in 0..64 bytes"),
+        "id": (lambda v: 0 <= v <= 0x7FF, "must be an 11-bit id (0..0x7FF)"),
+        "rate": (lambda v: 0 < v <= 1e5, "must be in (0, 100000] frames/s"),
+    }
+    for key, value in p.items():
+        if key in rules and not rules[key][0](value):
+            raise FaultError(f"{kind}.{key} = {value!r} {rules[key][1]}")
+
+
+@dataclass(frozen=True)
+class FaultEvent:
+    """A fault started or ended at bench time ``t``."""
+
+    t: float
+    edge: str        # "start" | "end"
+    label: str
+    kind: str
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"t": self.t, "edge": self.edge, "label": self.label, "kind": self.kind}
+
+
+class _Active:
+    """The run-time state of one fault: its window, affected frames and memory (freeze)."""
+
+    def __init__(self, fault: Fault) -> None:
+        self.fault = fault
+        self.started = self.ended = False
+        self.affected = 0
+        self.seen = 0
+        self.last_sent: float | None = None
+        self.frozen: Any = None
+        self.rng = random.Random(fault.params.get("seed", 0))
+        self.next_babble = fault.start
+
+    def update(self, t: float, events: list[FaultEvent]) -> None:
+        f = self.fault
+        if not self.started and t >= f.start:
+            self.started = True
+            events.append(FaultEvent(f.start, "start", f.label, f.kind))
+        if self.started and not self.ended:
+            over_time = f.duration is not None and t >= f.start + f.duration
+            over_count = f.count is not None and self.affected >= f.count
+            if over_time or over_count:
+                self.ended = True
+                end = f.start + f.duration if over_time else t
+                events.append(FaultEvent(end, "end", f.label, f.kind))
+
+    @property
+    def active(self) -> bool:
+        return self.started and not self.ended
+
+
+class FaultyBus(can.BusABC):
+    """A bus that sends through ``bus`` with the faults of ``faults`` applied (see module doc).
+
+    ``recv`` and the rest are the wrapped bus's; each ``send`` and ``recv`` first releases the
+    delayed frames that are due and the babble frames, so do :meth:`poll` in a loop that sends
+    nothing for a while. Frames of messages without a fault pass untouched.
+    """
+
+    def __init__(self, bus: can.BusABC, codec: Codec, faults: Iterable[Fault], now: Now,
+                 on_event: Callable[[FaultEvent], None] | None = None, **kwargs: Any) -> None:
+        self.bus, self.codec, self.now = bus, codec, now
+        self._faults = [_Active(f) for f in faults if f.kind not in NODE_KINDS]
+        self.events: list[FaultEvent] = []
+        self._on_event = on_event
+        self._delayed: list[tuple[float, int, can.Message]] = []
+        self._seq = 0
+        #: frames the faults removed, and frames they added (babble).
+        self.dropped = 0
+        self.injected = 0
+        super().__init__(channel=getattr(bus, "channel_info", "faulty"), **kwargs)
+        self.channel_info = f"faulty({getattr(bus, 'channel_info', bus)})"
+
+    # --- the python-can interface ------------------------------------------------------------
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        t = self.poll()
+        name = self.codec.name_of(msg)
+        out: can.Message | None = msg
+        release = t
+        for st in self._faults:
+            if out is None:
+                break
+            if not st.active or st.fault.message != name:
+                continue
+            out, release = self._apply(st, out, t, release)
+            self._update(t)
+        if out is None:
+            self.dropped += 1
+            return
+        if release > t:
+            self._seq += 1
+            heapq.heappush(self._delayed, (release, self._seq, out))
+            return
+        self.bus.send(out, timeout)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        self.poll()
+        return self.bus.recv(timeout), False
+
+    def shutdown(self) -> None:
+        super().shutdown()
+        self.bus.shutdown()
+
+    @property
+    def state(self) -> can.BusState:
+        return self.bus.state
+
+    # --- the timeline ------------------------------------------------------------------------
+    def poll(self) -> float:
+        """Advance the timeline to ``now()``: fault edges, due delayed frames, babble; returns now."""
+        t = self.now()
+        self._update(t)
+        while self._delayed and self._delayed[0][0] <= t:
+            self.bus.send(heapq.heappop(self._delayed)[2])
+        for st in self._faults:
+            if st.fault.kind == "babble" and st.active:
+                self._babble(st, t)
+        return t
+
+    def _update(self, t: float) -> None:
+        new: list[FaultEvent] = []
+        for st in self._faults:
+            st.update(t, new)
+        for ev in new:
+            self.events.append(ev)
+            if self._on_event is not None:
+                self._on_event(ev)
+
+    def _babble(self, st: _Active, t: float) -> None:
+        f = st.fault
+        period = 1.0 / f.param("rate")
+        end = t if f.duration is None else min(t, f.start + f.duration)
+        while st.next_babble <= end and not (f.count is not None and st.affected >= f.count):
+            msg = can.Message(arbitration_id=f.param("id"), is_extended_id=False,
+                              is_fd=f.param("length") > 8, data=bytes([0xAA] * f.param("length")),
+                              timestamp=st.next_babble)
+            self.bus.send(msg)
+            st.affected += 1
+            self.injected += 1
+            st.next_babble += period
+
+    def _apply(self, st: _Active, msg: can.Message, t: float,
+               release: float) -> tuple[can.Message | None, float]:
+        """One fault on one frame: the frame (None = dropped) and when it leaves."""
+        f, kind = st.fault, st.fault.kind
+        st.seen += 1
+        if kind == "stop":
+            st.affected += 1
+            return None, release
+        if kind == "cycle_scale":
+            cycle = self.codec.cycle_time(f.message) or 0.0
+            # Half a tick of slack so a frame due exactly at the scaled cycle is kept.
+            if st.last_sent is not None and t - st.last_sent < f.param("factor") * cycle - 0.5 * cycle:
+                st.affected += 1
+                return None, release
+            st.last_sent = t
+            return msg, release
+        if kind == "drop":
+            hit = st.seen % f.param("every") == 0 and st.rng.random() < f.param("probability")
+            if hit:
+                st.affected += 1
+                return None, release
+            return msg, release
+        st.affected += 1
+        if kind == "delay":
+            return msg, release + f.param("delay") + st.rng.uniform(0.0, f.param("jitter"))
+        return self._mutate(st, msg), release
+
+    def _mutate(self, st: _Active, msg: can.Message) -> can.Message:
+        f, kind = st.fault, st.fault.kind
+        data = bytearray(msg.data)
+        data_id = self.codec.data_id(f.message)
+        if kind == "crc":
+            data[e2e.CRC_BYTE] ^= f.param("xor")
+        elif kind == "dlc":
+            n = f.param("length")
+            data = data[:n] + bytearray(max(0, n - len(data)))
+        elif kind == "counter":
+            count = e2e.counter(data)
+            mode = f.param("mode")
+            if mode == "freeze":
+                st.frozen = count if st.frozen is None else st.frozen
+                count = st.frozen
+            elif mode == "value":
+                count = f.param("value")
+            elif mode == "random":
+                count = st.rng.randrange(e2e.COUNTER_MODULO)
+            else:
+                count = count + f.param("value")
+            e2e.protect(data, data_id, count % e2e.COUNTER_MODULO)
+        else:
+            data = self._resignal(st, data, data_id)
+        return can.Message(arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id,
+                           is_fd=msg.is_fd, bitrate_switch=msg.bitrate_switch, data=bytes(data),
+                           timestamp=msg.timestamp)
+
+    def _resignal(self, st: _Active, data: bytearray, data_id: int | None) -> bytearray:
+        f = st.fault
+        message = self.codec.message(f.message)
+        values = message.decode(bytes(data), decode_choices=False, scaling=True)
+        signal = f.param("signal")
+        if f.kind == "signal_freeze":
+            st.frozen = values[signal] if st.frozen is None else st.frozen
+            values[signal] = st.frozen
+        else:
+            values[signal] = f.param("value")
+        out = bytearray(message.encode(values, scaling=True, padding=False, strict=False))
+        if data_id is not None and f.param("reprotect"):
+            e2e.protect(out, data_id, e2e.counter(data))
+        return out
+
+
+# --- nodes -----------------------------------------------------------------------------------
+class NodeHandle:
+    """What :class:`NodeFaults` needs of a node: pause, resume, kill (a process or in-process)."""
+
+    def pause(self) -> None: ...
+
+    def resume(self) -> None: ...
+
+    def kill(self) -> None: ...
+
+
+class ProcessHandle(NodeHandle):
+    """A node process of the runner (``subprocess.Popen``): SIGSTOP / SIGCONT / SIGKILL by pid."""
+
+    def __init__(self, proc: Any) -> None:
+        self.proc = proc
+
+    def _signal(self, sig: int) -> None:
+        import os
+
+        if self.proc.poll() is None:
+            os.kill(self.proc.pid, sig)
+
+    def pause(self) -> None:
+        import signal
+        self._signal(signal.SIGSTOP)
+
+    def resume(self) -> None:
+        import signal
+        self._signal(signal.SIGCONT)
+
+    def kill(self) -> None:
+        import signal
+        self._signal(signal.SIGKILL)
+
+
+class NodeFaults:
+    """The ``node_pause`` / ``node_kill`` faults of a timeline, applied to ``handles`` by name
+    (``plant``, ``controller``, ``ecu``, ...) as bench time passes: call :meth:`poll`."""
+
+    def __init__(self, faults: Iterable[Fault], handles: dict[str, NodeHandle], now: Now,
+                 on_event: Callable[[FaultEvent], None] | None = None) -> None:
+        self._faults = [_Active(f) for f in faults if f.kind in NODE_KINDS]
+        for st in self._faults:
+            if st.fault.param("node") not in handles:
+                raise FaultError(f"{st.fault.kind}: no node {st.fault.param('node')!r}; "
+                                 f"known: {', '.join(handles)}")
+        self.handles, self.now, self._on_event = handles, now, on_event
+        self.events: list[FaultEvent] = []
+
+    def poll(self) -> None:
+        t = self.now()
+        for st in self._faults:
+            new: list[FaultEvent] = []
+            st.update(t, new)
+            handle = self.handles[st.fault.param("node")]
+            for ev in new:
+                if st.fault.kind == "node_kill":
+                    if ev.edge == "start":
+                        handle.kill()
+                elif ev.edge == "start":
+                    handle.pause()
+                else:
+                    handle.resume()
+                self.events.append(ev)
+                if self._on_event is not None:
+                    self._on_event(ev)
+
+
+def log_event_writer(writer: can.ASCWriter) -> Callable[[FaultEvent], None]:
+    """An ``on_event`` that marks each fault edge in an ASC log as an event line
+    (``<t> hil fault start: drop GAP_CMD``). python-can's ASC reader skips such lines; the same
+    events are in metrics.json (``faults.events``)."""
+    def mark(ev: FaultEvent) -> None:
+        writer.log_event(f"hil fault {ev.edge}: {ev.label}", ev.t)
+    return mark
+
+
+def faults_from_dicts(items: list[dict[str, Any]], codec: Codec | None = None,
+                      where: Callable[[int, str | None], str] | None = None) -> list[Fault]:
+    """Faults from plain mappings (scenario YAML): keys kind/start/message/duration/count/name and
+    the kind's parameters. ``where(index, key)`` adds `` (file:line)`` to errors."""
+    faults = []
+    for i, item in enumerate(items):
+        loc = where(i, None) if where else ""
+        if not isinstance(item, dict) or "kind" not in item:
+            raise FaultError(f"faults.{i}: a mapping with a 'kind' is needed{loc}")
+        spec = dict(item)
+        try:
+            faults.append(make_fault(spec.pop("kind"), codec=codec, **spec))
+        except TypeError as exc:
+            raise FaultError(f"faults.{i}: {exc}{loc}") from None
+        except FaultError as exc:
+            key = next((k for k in item if f"{k}" in str(exc).split(" ")[0]), None)
+            raise FaultError(f"faults.{i}: {exc}{where(i, key) if where else ''}") from None
+    return faults
+
+
+def write_events(path: str | Path, events: Iterable[FaultEvent]) -> None:
+    """The sidecar of a bus log: every fault edge as JSON."""
+    import json
+
+    Path(path).write_text(json.dumps([e.as_dict() for e in events], indent=2))

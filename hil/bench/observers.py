@@ -1,0 +1,249 @@
+"""Observers over the frame stream (CANoe Chk-style): what went over the bus, judged per message.
+
+:class:`FrameLog` is the tap: every frame with its bench time, decoded raw by the DBC and its E2E
+checked — the wire's view, not a receiver's (a frame with a bad CRC is in the log, flagged).
+:func:`observe` turns a log into :class:`Observations`:
+
+* ``cycles``: per-message cycle statistics and violations (:mod:`hil.bench.cycle`: absolute
+  periods and relative to GenMsgCycleTime);
+* ``nodes``: per sender, dead (a heartbeat gap longer than ``dead_cycles`` cycles) and babbling
+  (frames of ids outside the DBC, with their peak rate);
+* ``e2e``: per message CRC errors and sequence errors (repeated counter, jumps), with the sender;
+* ``out_of_range``: per ``MESSAGE.SIGNAL`` values beyond the DBC limits by more than half a step;
+* ``latency``: ECU_STATUS k after PLANT_STATE k (seconds), and the PLANT_STATE ticks never
+  answered;
+* ``ecu``: the ECU's STATE/FAULT trace, SAFE entries (time, reason) and time in SAFE;
+* ``reactions``: per injected fault, the time from its start to the ECU's first SAFE frame.
+"""
+
+from __future__ import annotations
+
+from collections import Counter, defaultdict
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from typing import Any
+
+import can
+import numpy as np
+
+from hil.bench.cycle import cycle_stats
+from hil.bench.faults import FaultEvent
+from hil.contract import e2e
+from hil.contract.codec import Codec
+from hil.contract.enums import EcuFault, EcuState, label
+
+
+@dataclass
+class Frame:
+    t: float
+    name: str | None          # DBC message, None for an unknown id
+    arbitration_id: int
+    values: dict[str, float] | None   # None: undecodable (wrong length, unknown id)
+    crc_ok: bool
+    counter: int | None
+
+
+class FrameLog:
+    """Collects the frame stream; call it with each frame (a tap), read :attr:`frames`."""
+
+    def __init__(self, codec: Codec) -> None:
+        self.codec = codec
+        self.frames: list[Frame] = []
+
+    def __call__(self, msg: can.Message) -> None:
+        name = self.codec.name_of(msg)
+        decoded = self.codec.decode(msg) if name is not None else None
+        data_id = self.codec.data_id(name) if name is not None else None
+        crc_ok = data_id is None or e2e.check(msg.data, data_id)
+        counter = e2e.counter(msg.data) if data_id is not None and len(msg.data) >= 2 else None
+        self.frames.append(Frame(msg.timestamp, name, msg.arbitration_id,
+                                 decoded[1] if decoded is not None else None, crc_ok, counter))
+
+    def signal(self, message: str, signal: str, valid_only: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """``(t, values)`` of one DBC signal over the run; ``valid_only``: frames with a good CRC."""
+        rows = [(f.t, f.values[signal]) for f in self.frames
+                if f.name == message and f.values is not None and (f.crc_ok or not valid_only)]
+        arr = np.array(rows, dtype=float).reshape(-1, 2)
+        return arr[:, 0], arr[:, 1]
+
+
+@dataclass
+class Observations:
+    cycles: dict[str, dict] = field(default_factory=dict)
+    nodes: dict[str, dict] = field(default_factory=dict)
+    e2e: dict[str, dict] = field(default_factory=dict)
+    out_of_range: dict[str, int] = field(default_factory=dict)
+    latency: dict[str, Any] = field(default_factory=dict)
+    ecu: dict[str, Any] = field(default_factory=dict)
+    reactions: list[dict] = field(default_factory=list)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"cycles": self.cycles, "nodes": self.nodes, "e2e": self.e2e,
+                "out_of_range": self.out_of_range, "latency": self.latency, "ecu": self.ecu,
+                "reactions": self.reactions}
+
+
+def observe(log: FrameLog, events: Iterable[FaultEvent] = (), dead_cycles: float = 3.0,
+            end: float | None = None) -> Observations:
+    """Everything the observers see in ``log``; ``events`` are the injected faults' edges."""
+    codec, frames = log.codec, log.frames
+    end = end if end is not None else (frames[-1].t if frames else 0.0)
+    obs = Observations()
+    by_name: dict[str, list[Frame]] = defaultdict(list)
+    unknown: dict[int, list[float]] = defaultdict(list)
+    for f in frames:
+        if f.name is None:
+            unknown[f.arbitration_id].append(f.t)
+        else:
+            by_name[f.name].append(f)
+    for name, fs in sorted(by_name.items()):
+        obs.cycles[name] = cycle_stats(np.array([f.t for f in fs]), codec.cycle_time(name))
+        obs.e2e[name] = _e2e(codec, name, fs)
+    obs.nodes = _nodes(codec, by_name, unknown, dead_cycles, end)
+    obs.out_of_range = _out_of_range(codec, by_name)
+    obs.latency = _latency(by_name)
+    obs.ecu = ecu_history(by_name.get("ECU_STATUS", []), end)
+    obs.reactions = _reactions(list(events), obs.ecu["safe_entries"])
+    return obs
+
+
+def _sender(codec: Codec, name: str) -> str:
+    senders = codec.message(name).senders
+    return senders[0] if senders else "?"
+
+
+def _e2e(codec: Codec, name: str, fs: list[Frame]) -> dict:
+    crc = sum(1 for f in fs if not f.crc_ok)
+    repeated = jumps = lost = 0
+    prev = None
+    for f in fs:
+        if not f.crc_ok or f.counter is None:
+            continue
+        if prev is not None:
+            step = e2e.counter_delta(prev, f.counter)
+            if step == 0:
+                repeated += 1
+            elif step > 1:
+                jumps += 1
+                lost += step - 1
+        prev = f.counter
+    malformed = sum(1 for f in fs if f.values is None)
+    return {"sender": _sender(codec, name), "frames": len(fs), "crc_errors": crc,
+            "repeated": repeated, "jumps": jumps, "lost": lost, "malformed": malformed,
+            "sequence_errors": repeated + jumps}
+
+
+def _nodes(codec: Codec, by_name: dict[str, list[Frame]], unknown: dict[int, list[float]],
+           dead_cycles: float, end: float) -> dict[str, dict]:
+    out: dict[str, dict] = {}
+    for m in codec.db.messages:
+        if not m.name.startswith("HEARTBEAT_"):
+            continue
+        node = m.name.removeprefix("HEARTBEAT_")
+        ts = np.array([f.t for f in by_name.get(m.name, [])])
+        cycle = codec.cycle_time(m.name) or 0.1
+        gaps = np.diff(np.concatenate([ts, [end]])) if ts.size else np.array([end])
+        out[node] = {"heartbeats": int(ts.size), "max_gap_s": float(gaps.max()) if gaps.size else 0.0,
+                     "dead": bool(ts.size == 0 or gaps.max() > dead_cycles * cycle),
+                     "states": _runs([f.values["STATE"] for f in by_name.get(m.name, [])
+                                      if f.values is not None])}
+    babble = {}
+    for ident, ts in unknown.items():
+        t = np.array(ts)
+        window = 0.01
+        peak = max(int(np.count_nonzero((t >= x) & (t < x + window))) for x in t) / window
+        babble[f"0x{ident:03X}"] = {"frames": int(t.size), "peak_rate_per_s": float(peak)}
+    out["unknown_ids"] = {"babbling": bool(babble), "ids": babble}
+    return out
+
+
+def _runs(values: Iterable[float]) -> list[int]:
+    """Consecutive distinct values: the STATE sequence."""
+    seq: list[int] = []
+    for v in values:
+        if not seq or seq[-1] != int(v):
+            seq.append(int(v))
+    return seq
+
+
+def _out_of_range(codec: Codec, by_name: dict[str, list[Frame]]) -> dict[str, int]:
+    counts: Counter[str] = Counter()
+    for name, fs in by_name.items():
+        for sig in codec.message(name).signals:
+            if sig.minimum is None or sig.maximum is None:
+                continue
+            tol = abs(sig.scale) / 2
+            for f in fs:
+                if f.values is not None and f.crc_ok:
+                    v = f.values[sig.name]
+                    if v < sig.minimum - tol or v > sig.maximum + tol:
+                        counts[f"{name}.{sig.name}"] += 1
+    return dict(counts)
+
+
+def _latency(by_name: dict[str, list[Frame]]) -> dict[str, Any]:
+    sent = {int(f.values["TICK"]): f.t for f in by_name.get("PLANT_STATE", [])
+            if f.values is not None and f.crc_ok}
+    answered: dict[int, float] = {}
+    for f in by_name.get("ECU_STATUS", []):
+        if f.values is None or not f.crc_ok:
+            continue
+        k = int(f.values["TICK"])
+        if k in sent and k not in answered:
+            answered[k] = f.t - sent[k]
+    lat = np.array(list(answered.values()))
+    return {"answered": len(answered), "plant_ticks": len(sent),
+            "unanswered": len(set(sent) - set(answered)),
+            "max_s": float(lat.max()) if lat.size else None,
+            "p99_s": float(np.percentile(lat, 99)) if lat.size else None,
+            "answers_s": {int(k): float(v) for k, v in answered.items()}}
+
+
+def ecu_history(status: list[Frame], end: float) -> dict[str, Any]:
+    """STATE/FAULT of the ECU over time, its SAFE entries with the reason, time in SAFE."""
+    t, state, fault = [], [], []
+    for f in status:
+        if f.values is not None and f.crc_ok:
+            t.append(f.t)
+            state.append(int(f.values["STATE"]))
+            fault.append(int(f.values["FAULT"]))
+    entries, in_safe = [], 0.0
+    safe_since = None
+    for i, s in enumerate(state):
+        if s == EcuState.SAFE and safe_since is None:
+            safe_since = t[i]
+            entries.append({"t": t[i], "fault": _fault_label(fault[i])})
+        elif s != EcuState.SAFE and safe_since is not None:
+            in_safe += t[i] - safe_since
+            entries[-1]["left_t"] = t[i]
+            safe_since = None
+    if safe_since is not None:
+        in_safe += end - safe_since
+    return {"t": t, "state": state, "fault": fault, "safe_entries": entries,
+            "time_in_safe_s": in_safe, "state_sequence": [_state_label(s) for s in _runs(state)]}
+
+
+def _fault_label(v: int) -> str:
+    try:
+        return label(EcuFault(v))
+    except ValueError:
+        return str(v)
+
+
+def _state_label(v: int) -> str:
+    try:
+        return label(EcuState(v))
+    except ValueError:
+        return str(v)
+
+
+def _reactions(events: list[FaultEvent], entries: list[dict]) -> list[dict]:
+    out = []
+    for ev in events:
+        if ev.edge != "start":
+            continue
+        first = next((e for e in entries if e["t"] >= ev.t), None)
+        out.append({"fault": ev.label, "start_s": ev.t,
+                    "safe_after_s": None if first is None else first["t"] - ev.t,
+                    "reason": None if first is None else first["fault"]})
+    return out

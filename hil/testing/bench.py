@@ -1,0 +1,211 @@
+"""The public test bench: stimulate the ECU, inject faults, run, read signals and observations.
+
+>>> bench = Bench(ecu="emulated", clock="lockstep")
+>>> bench.stimulate(gap_ref=Step(at=0.05, before=200e-6, after=700e-6))
+>>> bench.inject("drop", message="GAP_CMD", start=0.2, duration=0.02)
+>>> result = bench.run(0.3)
+>>> t, gap = result.signal("ECU_STATUS.GAP")
+
+The bench-side nodes are the plant (the car, the time master) and a stimulus node in place of
+the controller (open loop, :mod:`hil.bench.stimuli`); the runner's port sends BENCH_CONTROL and
+any babble. Faults go on the bench's transmitters, each wrapped in a
+:class:`~hil.bench.faults.FaultyBus`; the ECU under test is never touched.
+"""
+
+from __future__ import annotations
+
+import inspect
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hil.bench.faults import (
+    NODE_KINDS,
+    Fault,
+    FaultError,
+    FaultEvent,
+    FaultyBus,
+    NodeFaults,
+    make_fault,
+)
+from hil.bench.observers import FrameLog, Observations, observe
+from hil.bench.stimuli import Constant, Profile, Stimulus, StimulusNode
+from hil.config import Config, load
+from hil.contract.codec import Codec, load_database
+from hil.contract.enums import Clock, Command, Mode
+from hil.nodes.plant import PlantNode, case_names
+from hil.testing import virtual
+
+ECUS = ("emulated", "external")
+CLOCKS = ("lockstep", "virtual", "realtime")
+
+
+class BenchError(RuntimeError):
+    """The bench cannot run as asked; the message says why."""
+
+
+@dataclass
+class Result:
+    """What the bus carried during a run, the injected fault edges and the observers' view."""
+
+    log: FrameLog
+    events: list[FaultEvent]
+    observations: Observations
+    duration: float
+    cfg: Config
+
+    def signal(self, name: str, valid_only: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """``(t, values)`` of ``"MESSAGE.SIGNAL"`` as numpy arrays on the bench time base [s]."""
+        message, _, sig = name.partition(".")
+        if not sig:
+            raise KeyError(f"{name!r}: give MESSAGE.SIGNAL")
+        msg = self.log.codec.message(message)
+        if sig not in [s.name for s in msg.signals]:
+            raise KeyError(f"{message} has no signal {sig!r}")
+        return self.log.signal(message, sig, valid_only)
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self.signal(name)[1]
+
+    def fault_window(self, label: str) -> tuple[float, float]:
+        """Start and end [s] of the injected fault ``label`` (end = run end if it never ended)."""
+        start = next((e.t for e in self.events if e.label == label and e.edge == "start"), None)
+        if start is None:
+            raise KeyError(f"no fault {label!r} started; started: "
+                           f"{sorted({e.label for e in self.events})}")
+        end = next((e.t for e in self.events if e.label == label and e.edge == "end"), self.duration)
+        return start, end
+
+
+class Bench:
+    """An ECU on the bench. ``ecu``: ``emulated`` (firmware_sim, optionally with a seeded
+    ``defect``) or ``external``; ``clock``: ``lockstep``/``virtual`` (deterministic) or
+    ``realtime``."""
+
+    def __init__(self, cfg: Config | None = None, ecu: str = "emulated", bus: str | None = None,
+                 clock: str = "lockstep", case: str | None = None, defect: str | None = None) -> None:
+        if ecu not in ECUS:
+            raise BenchError(f"unknown ecu {ecu!r}; known: {', '.join(ECUS)}")
+        if clock not in CLOCKS:
+            raise BenchError(f"unknown clock {clock!r}; known: {', '.join(CLOCKS)}")
+        if ecu == "external" or clock == "realtime" or bus is not None:
+            raise BenchError(f"--ecu {ecu} --clock {clock}{f' --bus {bus}' if bus else ''}: this "
+                             "build drives the bench in virtual time in one process only (emulated "
+                             "ECU, in-process bus); real time and external ECUs need the runtime's "
+                             "scheduler")
+        self.cfg = cfg if cfg is not None else load()
+        self.ecu, self.bus, self.clock, self.defect = ecu, bus, clock, defect
+        self.case = case or next(c for c, s in self.cfg["cases"].items() if s["mode"] != "passive")
+        self.codec = Codec(load_database())
+        self.stimulus = Stimulus(gap_ref=Constant(self.cfg["damper"]["gap_max"] / 2))
+        self.faults: list[Fault] = []
+
+    @property
+    def tick(self) -> float:
+        return self.cfg["bench"]["tick"]
+
+    def stimulate(self, gap_ref: Profile | float | None = None, mode: Profile | int | None = None,
+                  c_opt: Profile | float | None = None) -> None:
+        """Set the open-loop profiles of GAP_CMD (a number is a constant)."""
+        def prof(p: Any, old: Profile) -> Profile:
+            if p is None:
+                return old
+            return Constant(float(p)) if isinstance(p, (int, float)) else p
+        s = self.stimulus
+        self.stimulus = Stimulus(prof(gap_ref, s.gap_ref), prof(mode, s.mode), prof(c_opt, s.c_opt))
+
+    def inject(self, kind: str, start: float = 0.0, message: str | None = None, **kw: Any) -> Fault:
+        """Add a fault to the timeline (see :mod:`hil.bench.faults`); returns it."""
+        fault = make_fault(kind, start, message, codec=self.codec, **kw)
+        self.add_faults([fault])
+        return fault
+
+    def add_faults(self, faults: list[Fault]) -> None:
+        for f in faults:
+            if f.message is not None and _sender(self.codec, f.message) == "ECU":
+                raise FaultError(f"{f.kind}: {f.message} is sent by the ECU under test; faults go on "
+                                 "the bench's transmitters (PLANT, CONTROLLER, RUNNER)")
+        self.faults.extend(faults)
+
+    def _ecu_node(self) -> Any:
+        from firmware_sim.ecu import EcuNode
+
+        if self.defect is None:
+            return EcuNode(self.cfg, clock="lockstep")
+        if "defect" not in inspect.signature(EcuNode).parameters:
+            raise BenchError("this firmware_sim has no seeded defects (EcuNode(defect=...))")
+        return EcuNode(self.cfg, clock="lockstep", defect=self.defect)
+
+    def run(self, duration: float) -> Result:
+        """Run ``duration`` seconds of bench time with the stimulus and the faults; returns what
+        the bus carried and what the observers saw."""
+        net = virtual.VirtualNetwork()
+        log = FrameLog(self.codec)
+        net.taps.append(log)
+        events: list[FaultEvent] = []
+        plant = PlantNode(self.cfg, duration)
+        nodes = {"plant": plant, "controller": StimulusNode(self.stimulus, self.tick),
+                 "ecu": self._ecu_node()}
+        senders = {"plant": "PLANT", "controller": "CONTROLLER", "runner": "RUNNER"}
+        ports = {}
+        for key in [*nodes, "runner"]:
+            port = net.port(key)
+            mine = [f for f in self.faults if self._owner(f) == senders.get(key)]
+            ports[key] = FaultyBus(port, self.codec, mine, net.clock, events.append) if mine else port
+        stations = {k: virtual.station(n, ports[k], self.codec) for k, n in nodes.items()}
+        node_faults = NodeFaults([f for f in self.faults if f.kind in NODE_KINDS], stations,
+                                 net.clock, events.append)
+        runner = ports["runner"]
+        scenario = case_names(self.cfg).index(self.case)
+        control_every = max(1, round((self.codec.cycle_time("BENCH_CONTROL") or 0.1) / self.tick))
+
+        def control(command: int) -> None:
+            runner.send(self.codec.encode("BENCH_CONTROL", {"COMMAND": command, "SCENARIO": scenario,
+                                                            "CLOCK": Clock.LOCKSTEP}))
+
+        for st in stations.values():      # power-up: the ECU leaves INIT on its first tick
+            st.node.on_tick(0.0)
+        control(Command.START)
+        net.deliver()
+        for st in stations.values():
+            st.receive(0.0)
+
+        def before_tick(k: int) -> None:
+            node_faults.poll()
+            if k % control_every == 0 and k:
+                control(Command.START)     # cyclic, as the runner does; running nodes ignore it
+
+        virtual.drive(net, list(stations.values()), plant, plant.n_ticks, before_tick)
+        net.now = plant.n_ticks * self.tick
+        control(Command.STOP)
+        net.deliver()
+        for port in ports.values():
+            port.shutdown()
+        obs = observe(log, events, end=duration)
+        return Result(log, sorted(events, key=lambda e: e.t), obs, duration, self.cfg)
+
+    def _owner(self, fault: Fault) -> str:
+        if fault.message is None:
+            return "RUNNER"
+        return _sender(self.codec, fault.message)
+
+
+def _sender(codec: Codec, message: str) -> str:
+    senders = codec.message(message).senders
+    return senders[0] if senders else "RUNNER"
+
+
+def scenario_bench(path: str | Path, **kw: Any) -> Bench:
+    """A :class:`Bench` with the stimulus and faults of a scenario file."""
+    from hil.testing.scenario import load_scenario
+
+    sc = load_scenario(path)
+    bench = Bench(**kw)
+    bench.stimulate(**sc.stimulus)
+    bench.add_faults(sc.faults)
+    return bench
+
+
+__all__ = ["Bench", "BenchError", "Result", "Mode", "scenario_bench"]
