@@ -31,6 +31,7 @@ COMMAND_MODULES = [
     "hil.commands.bench",
     "hil.commands.sweep",
     "hil.commands.compare",
+    "hil.commands.test",
 ]
 
 

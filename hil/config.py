@@ -35,7 +35,9 @@ ENUMS: dict[str, tuple[str, ...]] = {
 SIGNED_OR_ZERO = {"road.bumps.*.position", "road.iso8608.seed", "supervisor.kalman.seed",
                   "strategies.hybrid.blend",
                   "pid.paper.kp", "pid.paper.ki", "pid.paper.kd",
-                  "pid.manual.kp", "pid.manual.ki", "pid.manual.kd"}
+                  "pid.manual.kp", "pid.manual.ki", "pid.manual.kd",
+                  "verdict.answer_timeouts_max", "verdict.frames_lost_max",
+                  "verdict.e2e_errors_max", "verdict.safe_entries_max"}
 # Mappings whose keys are user-chosen names (new scenarios), each shaped like the first entry.
 OPEN_MAPPINGS = {"cases"}
 

@@ -102,6 +102,14 @@ bench:
   lockstep_timeout: 2.0      # lockstep: longest wait for that answer [s] (well above VM stalls)
   safe_after_cycles: 5       # ECU goes safe after this many periods without a valid command
 
+verdict:                     # limits a bench run must meet to be valid (`hil run` exits 1 otherwise)
+  late_ticks_max_pct: 5.0    # plant ticks later than half a tick [% of ticks]
+  answer_timeouts_max: 0     # expired lockstep/real-time waits for an ECU answer
+  frames_lost_max: 0         # frames missing from E2E counter gaps, all receivers
+  e2e_errors_max: 0          # frames with a bad CRC or length, all receivers
+  sim_deviation_max_pct: 5.0 # |RMS body bench / single-process simulation - 1| [%]
+  safe_entries_max: 0        # ECU SAFE entries in a run without injected faults
+
 bus:
   fd: true                   # CAN FD frames with bit-rate switch
   bitrate: 1000000           # nominal (arbitration) bit rate [bit/s]

@@ -474,7 +474,10 @@ def faults_from_dicts(items: list[dict[str, Any]], codec: Codec | None = None,
         except TypeError as exc:
             raise FaultError(f"faults.{i}: {exc}{loc}") from None
         except FaultError as exc:
-            key = next((k for k in item if f"{k}" in str(exc).split(" ")[0]), None)
+            token = str(exc).split(" ")[0].rstrip(":")
+            key = token.split(".", 1)[1] if "." in token else next(
+                (k for k in ("start", "duration", "count", "message") if f"{k} must" in str(exc)
+                 or f"'{k}'" in str(exc)), None)
             raise FaultError(f"faults.{i}: {exc}{where(i, key) if where else ''}") from None
     return faults
 

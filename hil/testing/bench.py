@@ -181,6 +181,11 @@ class Bench:
         net.now = plant.n_ticks * self.tick
         control(Command.STOP)
         net.deliver()
+        for st in stations.values():      # each node's last heartbeat, as its runtime ends
+            st.receive(net.now)
+            if st.alive:
+                st.runtime.heartbeat()
+        net.deliver()
         for port in ports.values():
             port.shutdown()
         obs = observe(log, events, end=duration)

@@ -1,0 +1,98 @@
+"""Verdicts: a measured value against a stated limit, and a run's validity from many of them.
+
+:class:`Check` is one comparison (measured, limit, PASS/FAIL and a sentence saying which);
+:class:`Verdict` is the conjunction, with the one-line reason of the first failures. The same
+records serve `hil run` (is this run valid?) and `hil test` (does the ECU meet requirement X?).
+"""
+
+from __future__ import annotations
+
+import math
+import operator
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+OPS = {"<=": operator.le, "<": operator.lt, ">=": operator.ge, ">": operator.gt, "==": operator.eq}
+
+
+@dataclass(frozen=True)
+class Check:
+    """``measured op limit``; a missing measurement (None/NaN) fails."""
+
+    name: str
+    measured: float | None
+    limit: float
+    op: str = "<="
+    unit: str = ""
+    note: str = ""
+
+    @property
+    def passed(self) -> bool:
+        m = self.measured
+        if m is None or (isinstance(m, float) and math.isnan(m)):
+            return False
+        return bool(OPS[self.op](m, self.limit))
+
+    @property
+    def verdict(self) -> str:
+        return "PASS" if self.passed else "FAIL"
+
+    def describe(self) -> str:
+        """``name: measured 7 frames, limit <= 0 frames``."""
+        unit = f" {self.unit}" if self.unit else ""
+        m = "not measured" if self.measured is None else f"{_fmt(self.measured)}{unit}"
+        return f"{self.name}: measured {m}, limit {self.op} {_fmt(self.limit)}{unit}"
+
+    def as_dict(self) -> dict[str, Any]:
+        return {**asdict(self), "verdict": self.verdict}
+
+
+def _fmt(v: float) -> str:
+    return f"{v:.4g}" if isinstance(v, float) else str(v)
+
+
+@dataclass
+class Verdict:
+    checks: list[Check] = field(default_factory=list)
+
+    @property
+    def passed(self) -> bool:
+        return all(c.passed for c in self.checks)
+
+    @property
+    def failures(self) -> list[Check]:
+        return [c for c in self.checks if not c.passed]
+
+    def reason(self) -> str:
+        """One line: ``valid`` or the failed checks, measured vs limit."""
+        if self.passed:
+            return "valid: every limit met"
+        return "invalid: " + "; ".join(c.describe() for c in self.failures)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"verdict": "PASS" if self.passed else "FAIL", "reason": self.reason(),
+                "checks": [c.as_dict() for c in self.checks]}
+
+
+def judge_run(metrics: dict[str, Any], limits: dict[str, float], faults_injected: bool = False) -> Verdict:
+    """The validity of a bench run (``hil run``'s metrics) against ``cfg["verdict"]`` limits.
+
+    A run that did not complete fails on that alone; a SAFE entry counts as unexpected only when
+    no fault was injected."""
+    checks = [Check("completed", 1.0 if metrics.get("exit_reason") == "completed" else 0.0, 1.0, "==",
+                    note=str(metrics.get("exit_reason")))]
+    late = metrics.get("late_fraction")
+    checks.append(Check("late ticks", None if late is None else 100.0 * late,
+                        limits["late_ticks_max_pct"], unit="%"))
+    checks.append(Check("expired answer waits", metrics.get("answer_timeouts"),
+                        limits["answer_timeouts_max"]))
+    checks.append(Check("frames lost", metrics.get("frames_lost"), limits["frames_lost_max"]))
+    checks.append(Check("E2E errors", metrics.get("e2e_errors"), limits["e2e_errors_max"]))
+    dev = metrics.get("rms_body_diff_pct")
+    if dev is not None:
+        checks.append(Check("deviation from the simulation", abs(dev), limits["sim_deviation_max_pct"],
+                            unit="%"))
+    if not faults_injected:
+        checks.append(Check("unexpected SAFE entries", metrics.get("ecu_safe_entries"),
+                            limits["safe_entries_max"]))
+    return Verdict(checks)

@@ -1,0 +1,174 @@
+"""``hil test``: the ECU acceptance suite — verdict table, JUnit XML, one-file HTML report.
+
+The suite (:mod:`hil.testing.suite`) is ordinary pytest tests written with the plugin; this
+command runs it through ``pytest.main`` with the plugin's options and collects every
+requirement check. ``--defects`` runs it once per seeded defect of the emulated ECU and prints
+which requirements caught each (the proof that the tests can fail).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+#: The emulated ECU's seeded defects (`hil ecu --defect NAME`).
+DEFECTS = ("accept_bad_crc", "ignore_frozen_counter", "late_safe", "stuck_safe", "gap_stuck",
+           "slow_tracking", "wrong_heartbeat_cycle", "wrong_data_id", "late_answer", "babble")
+
+
+def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
+    p = sub.add_parser("test", parents=[common], help="the ECU acceptance suite: requirement verdicts")
+    p.add_argument("--ecu", choices=("emulated", "external"), default="emulated")
+    p.add_argument("--bus", metavar="SPEC", help="bus spec as in `hil run --bus`")
+    p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
+    p.add_argument("--defect", choices=DEFECTS, help="run against the emulated ECU with this defect")
+    p.add_argument("--defects", action="store_true",
+                   help="run once per seeded defect: the defect -> requirement table")
+    p.add_argument("--out", metavar="DIR", default="test-report",
+                   help="folder for junit.xml and report.html (default: test-report)")
+    p.add_argument("-k", dest="select", metavar="EXPR", help="pytest -k: run only matching tests")
+    p.set_defaults(func=run)
+
+
+@dataclass
+class Outcome:
+    """One suite run: the requirement checks, per-test outcomes and figures."""
+
+    checks: list[dict] = field(default_factory=list)
+    tests: list[dict] = field(default_factory=list)
+    wall_s: float = 0.0
+
+    @property
+    def failed_requirements(self) -> list[str]:
+        return sorted({c["name"] for c in self.checks if c["verdict"] == "FAIL"})
+
+    @property
+    def passed(self) -> bool:
+        return not self.failed_requirements and all(t["outcome"] != "failed" for t in self.tests)
+
+
+class _Collector:
+    """A pytest plugin object gathering the reports of one run."""
+
+    def __init__(self) -> None:
+        self.outcome = Outcome()
+
+    def pytest_runtest_logreport(self, report: Any) -> None:
+        from hil.testing.plugin import records
+
+        if report.when == "call" or (report.when == "setup" and report.outcome != "passed"):
+            checks, figures = records(report)
+            self.outcome.checks.extend({**c, "test": report.nodeid.split("::")[-1]} for c in checks)
+            reason = ""
+            if report.outcome != "passed":
+                reason = (report.longrepr[2] if isinstance(report.longrepr, tuple)
+                          else str(report.longreprtext).strip().splitlines()[-1:] or [""])
+                reason = reason if isinstance(reason, str) else reason[0]
+            self.outcome.tests.append({"test": report.nodeid.split("::")[-1], "outcome": report.outcome,
+                                       "reason": reason, "figures": figures})
+
+
+def run_suite(args: argparse.Namespace, defect: str | None, junit: Path | None) -> Outcome:
+    import pytest
+
+    from hil.testing import suite
+
+    collector = _Collector()
+    argv = [str(Path(suite.__file__).parent), "-q", "-p", "no:cacheprovider", "-c", os.devnull,
+            "--rootdir", str(Path(suite.__file__).parent), f"--hil-ecu={args.ecu}",
+            f"--hil-clock={args.clock}"]
+    argv += [f"--hil-bus={args.bus}"] if args.bus else []
+    argv += [f"--hil-defect={defect}"] if defect else []
+    argv += [f"--hil-config={args.config}"] if args.config else []
+    argv += [f"--junitxml={junit}"] if junit else []
+    argv += ["-k", args.select] if args.select else []
+    t0 = time.monotonic()
+    with contextlib.redirect_stdout(sys.stderr):
+        pytest.main(argv, plugins=[collector])
+    collector.outcome.wall_s = time.monotonic() - t0
+    return collector.outcome
+
+
+def verdict_table(outcome: Outcome) -> str:
+    from hil.testing.requirements import REQUIREMENTS
+
+    rows = [("requirement", "test", "measured", "limit", "verdict")]
+    for c in outcome.checks:
+        m = "—" if c["measured"] is None else f"{c['measured']:.4g}"
+        unit = f" {c['unit']}" if c["unit"] else ""
+        rows.append((c["name"], c["test"], m + unit, f"{c['op']} {c['limit']:.4g}{unit}", c["verdict"]))
+    for t in outcome.tests:
+        if t["outcome"] == "skipped":
+            rows.append(("—", t["test"], "skipped", t["reason"][:60], "SKIP"))
+    widths = [max(len(r[i]) for r in rows) for i in range(5)]
+    lines = ["  ".join(v.ljust(w) for v, w in zip(r, widths, strict=True)) for r in rows]
+    lines.insert(1, "  ".join("-" * w for w in widths))
+    missing = sorted(set(REQUIREMENTS) - {c["name"] for c in outcome.checks})
+    if missing:
+        lines.append(f"not measured: {', '.join(missing)}")
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace, cfg: dict) -> int:
+    from hil.cli import UsageError, print_json
+    from hil.testing.report import write_html
+
+    if args.defect and args.ecu != "emulated":
+        raise UsageError("--defect needs --ecu emulated (the defects are seeded in the emulated ECU)")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    if args.defects:
+        return _defect_table(args, out)
+    outcome = run_suite(args, args.defect, out / "junit.xml")
+    title = f"hil test: ECU {args.ecu}{f' (defect {args.defect})' if args.defect else ''}, {args.clock}"
+    write_html(out / "report.html", title, outcome)
+    doc = {"passed": outcome.passed, "failed_requirements": outcome.failed_requirements,
+           "wall_s": outcome.wall_s, "checks": outcome.checks,
+           "junit": str(out / "junit.xml"), "html": str(out / "report.html")}
+    (out / "verdicts.json").write_text(json.dumps(doc, indent=2))
+    if not outcome.checks and not any(t["outcome"] == "passed" for t in outcome.tests):
+        print(f"hil test: nothing was measured ({'; '.join(t['reason'] for t in outcome.tests)[:300]})",
+              file=sys.stderr)
+        return 1
+    if args.json:
+        print_json(doc)
+    else:
+        print(verdict_table(outcome))
+        verdict = "PASS" if outcome.passed else f"FAIL ({', '.join(outcome.failed_requirements)})"
+        print(f"verdict: {verdict}; {len(outcome.checks)} checks in {outcome.wall_s:.1f} s; "
+              f"{out / 'junit.xml'}, {out / 'report.html'}")
+    return 0 if outcome.passed else 1
+
+
+def _defect_table(args: argparse.Namespace, out: Path) -> int:
+    from hil.cli import print_json
+
+    rows = {}
+    for defect in DEFECTS:
+        print(f"hil test: defect {defect} ...", file=sys.stderr)
+        o = run_suite(args, defect, None)
+        skipped = [t["reason"] for t in o.tests if t["outcome"] == "skipped"]
+        rows[defect] = {"caught_by": o.failed_requirements, "wall_s": o.wall_s,
+                        "skipped": skipped[0] if skipped and not o.checks else None}
+    caught = sum(1 for r in rows.values() if r["caught_by"])
+    doc = {"defects": rows, "caught": caught, "total": len(DEFECTS),
+           "caught_pct": 100.0 * caught / len(DEFECTS)}
+    (out / "defects.json").write_text(json.dumps(doc, indent=2))
+    if args.json:
+        print_json(doc)
+    else:
+        width = max(map(len, DEFECTS))
+        print(f"{'defect'.ljust(width)}  caught by")
+        for d, r in rows.items():
+            what = ", ".join(r["caught_by"]) or (f"NOT RUN: {r['skipped']}" if r["skipped"]
+                                                 else "NOT CAUGHT")
+            print(f"{d.ljust(width)}  {what}")
+        print(f"caught {caught} / {len(DEFECTS)} ({doc['caught_pct']:.0f} %)")
+    return 0 if caught == len(DEFECTS) else 1

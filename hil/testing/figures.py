@@ -1,0 +1,58 @@
+"""The figure of a test bench run: GAP against GAP_REF, the ECU's STATE and FAULT, fault windows."""
+
+from __future__ import annotations
+
+import io
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+from hil.contract.enums import EcuFault, EcuState  # noqa: E402
+
+
+def shade_faults(ax: Any, events: list, end: float) -> None:
+    """Each injected fault's window as a shaded band, labelled at its start."""
+    starts = {}
+    for ev in events:
+        if ev.edge == "start":
+            starts[ev.label] = ev.t
+        elif ev.label in starts:
+            ax.axvspan(starts.pop(ev.label), ev.t, color="tab:red", alpha=0.15)
+    for t0 in starts.values():
+        ax.axvspan(t0, end, color="tab:red", alpha=0.15)
+    for ev in events:
+        if ev.edge == "start":
+            ax.annotate(ev.label, (ev.t, 1.0), xycoords=("data", "axes fraction"), fontsize=7,
+                        rotation=90, va="top", ha="right", color="tab:red")
+
+
+def result_png(result: Any, title: str) -> bytes:
+    """A PNG of ``result`` (a :class:`hil.Result`)."""
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(7, 4.5), sharex=True,
+                                   gridspec_kw={"height_ratios": [2, 1]})
+    t, gap = result.signal("ECU_STATUS.GAP")
+    tr, ref = result.signal("GAP_CMD.GAP_REF")
+    ax1.plot(tr, ref * 1e6, lw=1, label="GAP_REF (GAP_CMD)", color="0.5", drawstyle="steps-post")
+    ax1.plot(t, gap * 1e6, lw=1.2, label="GAP (ECU_STATUS)")
+    ax1.set_ylabel("gap [µm]")
+    ax1.legend(fontsize=7, loc="lower right")
+    ax1.set_title(title, fontsize=9)
+    ts, state = result.signal("ECU_STATUS.STATE")
+    _, fault = result.signal("ECU_STATUS.FAULT")
+    ax2.step(ts, state, where="post", label="STATE")
+    ax2.step(ts, fault, where="post", label="FAULT", alpha=0.7)
+    ax2.set_yticks([int(s) for s in EcuState])
+    ax2.set_yticklabels([s.name.lower() for s in EcuState], fontsize=7)
+    ax2.set_xlabel("bench time [s]")
+    ax2.legend(fontsize=7, loc="upper left", title=", ".join(f"{int(f)}={f.name.lower()}"
+                                                            for f in EcuFault), title_fontsize=5)
+    for ax in (ax1, ax2):
+        shade_faults(ax, result.events, result.duration)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=80)
+    plt.close(fig)
+    return buf.getvalue()

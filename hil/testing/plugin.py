@@ -1,0 +1,109 @@
+"""The pytest plugin (entry point ``pytest11: hil``): a ``bench`` per test, requirement checks.
+
+Options: ``--hil-ecu emulated|external``, ``--hil-bus SPEC``, ``--hil-clock lockstep|realtime``,
+``--hil-defect NAME`` (the emulated ECU with a seeded defect), ``--hil-config FILE``.
+
+Fixtures:
+
+* ``bench``: a fresh :class:`hil.Bench` configured from those options;
+* ``bench_factory``: makes more of them (``bench_factory()``), e.g. for a module-scoped run;
+* ``hil``: the :class:`Checker` of this test: ``hil.check("ECU-SAFE-1", measured, limit, "<=",
+  unit="s")`` records the requirement (measured, limit, verdict — in the JUnit XML as properties)
+  and fails the test with "measured X, limit <= Y" when it is not met; ``hil.figure(result)``
+  attaches the run's figure to the report.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+from collections.abc import Callable
+from typing import Any
+
+import pytest
+
+from hil.bench.verdicts import Check
+from hil.testing.bench import Bench
+
+RECORD_KEY = "hil_requirement"
+FIGURES_ATTR = "_hil_figures"
+
+
+def pytest_addoption(parser: pytest.Parser) -> None:
+    g = parser.getgroup("hil", "HIL bench")
+    g.addoption("--hil-ecu", default="emulated", choices=("emulated", "external"),
+                help="the ECU under test (default: emulated)")
+    g.addoption("--hil-bus", default=None, metavar="SPEC", help="bus spec as in `hil run --bus`")
+    g.addoption("--hil-clock", default="lockstep", choices=("lockstep", "virtual", "realtime"),
+                help="bench clock (default: lockstep)")
+    g.addoption("--hil-defect", default=None, metavar="NAME",
+                help="seeded defect of the emulated ECU (proof that the tests can fail)")
+    g.addoption("--hil-config", default=None, metavar="FILE", help="configuration YAML")
+
+
+@pytest.fixture(scope="session")
+def bench_factory(request: pytest.FixtureRequest) -> Callable[..., Bench]:
+    from hil.config import load
+    from hil.testing.bench import BenchError
+
+    opt = request.config.getoption
+    cfg = load(opt("--hil-config"))
+
+    def make(**kw: Any) -> Bench:
+        args = {"ecu": opt("--hil-ecu"), "bus": opt("--hil-bus"), "clock": opt("--hil-clock"),
+                "defect": opt("--hil-defect"), **kw}
+        try:
+            return Bench(cfg, **args)
+        except BenchError as exc:
+            pytest.skip(f"bench unavailable: {exc}")
+    return make
+
+
+@pytest.fixture
+def bench(bench_factory: Callable[..., Bench]) -> Bench:
+    return bench_factory()
+
+
+class Checker:
+    """Requirement checks and figures of one test."""
+
+    def __init__(self, item: pytest.Item) -> None:
+        self.item = item
+
+    def check(self, requirement: str, measured: float | None, limit: float, op: str = "<=",
+              unit: str = "", note: str = "") -> Check:
+        """Record ``measured op limit`` for ``requirement``; fail the test if it is not met."""
+        c = Check(requirement, None if measured is None else float(measured), float(limit), op,
+                  unit, note)
+        self.item.user_properties.append((RECORD_KEY, json.dumps(c.as_dict())))
+        if not c.passed:
+            pytest.fail(c.describe() + (f" ({note})" if note else ""), pytrace=False)
+        return c
+
+    def figure(self, result: Any, title: str = "") -> None:
+        """Attach the figure of ``result`` (a :class:`hil.Result`) to this test's report."""
+        from hil.testing.figures import result_png
+
+        png = result_png(result, title or self.item.name)
+        figures = getattr(self.item, FIGURES_ATTR, [])
+        figures.append(base64.b64encode(png).decode("ascii"))
+        setattr(self.item, FIGURES_ATTR, figures)
+
+
+@pytest.fixture
+def hil(request: pytest.FixtureRequest) -> Checker:
+    return Checker(request.node)
+
+
+def records(report: pytest.TestReport) -> tuple[list[dict], list[str]]:
+    """The requirement checks and figures (base64 PNG) a test report carries."""
+    reqs = [json.loads(v) for k, v in report.user_properties if k == RECORD_KEY]
+    return reqs, list(getattr(report, "hil_figures", []))
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo) -> Any:
+    """Figures ride on the report (``report.hil_figures``), not in user_properties: junitxml
+    writes every user property, and a PNG there would bloat the XML."""
+    outcome = yield
+    outcome.get_result().hil_figures = list(getattr(item, FIGURES_ATTR, []))

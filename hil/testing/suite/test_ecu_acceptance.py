@@ -1,0 +1,147 @@
+"""The ECU acceptance suite of `hil test`, written with the pytest plugin like a user's test.
+
+Every test runs the ECU on the bench (plant + GAP_REF stimulus) and checks requirements of
+:mod:`hil.testing.requirements` through ``hil.check``: measured value, limit, verdict.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from hil import Step
+from hil.contract.enums import EcuFault, EcuState, NodeState, label
+
+GAP_LOW, GAP_HIGH = 200e-6, 700e-6
+STEP_AT = 0.05
+FAULT_AT, FAULT_FOR = 0.10, 0.05
+RUN = 0.20
+
+
+@pytest.fixture(scope="module")
+def clean(bench_factory):
+    """One run without faults: a GAP_REF step, then held."""
+    bench = bench_factory()
+    bench.stimulate(gap_ref=Step(at=STEP_AT, before=GAP_LOW, after=GAP_HIGH))
+    return bench.run(RUN)
+
+
+def _cycles(result, n: float) -> float:
+    return n * result.cfg["bench"]["tick"]
+
+
+def test_answers_every_plant_state(clean, hil):
+    lat = clean.observations.latency
+    hil.check("ECU-ANS-1", lat["unanswered"], 0, unit="ticks unanswered")
+    hil.check("ECU-ANS-1", lat["max_s"], _cycles(clean, 1), "<", unit="s",
+              note="latency PLANT_STATE k -> ECU_STATUS k")
+    hil.figure(clean, "clean run: GAP_REF step")
+
+
+def test_tracks_gap_ref_step(clean, hil):
+    t, gap = clean.signal("ECU_STATUS.GAP")
+    band = 0.02 * (GAP_HIGH - GAP_LOW)
+    after = t >= STEP_AT
+    outside = after & (np.abs(gap - GAP_HIGH) > band)
+    last_out = t[outside].max() if outside.any() else STEP_AT - _cycles(clean, 1)
+    tick = _cycles(clean, 1)
+    settle = round((last_out + tick - STEP_AT) / tick) * tick   # first sample in band, for good
+    hil.check("ECU-TRK-1", settle, 2e-3, unit="s", note="2 % band of the step")
+
+
+LOSSES = {
+    "ECU-SAFE-SILENCE": dict(kind="stop", message="GAP_CMD"),
+    "ECU-SAFE-CRC": dict(kind="crc", message="GAP_CMD"),
+    "ECU-SAFE-COUNTER": dict(kind="counter", message="GAP_CMD", mode="freeze"),
+    "ECU-SAFE-RANGE": dict(kind="signal_override", message="GAP_CMD", signal="GAP_REF", value=1.5e-3),
+    "ECU-SAFE-TICK": dict(kind="signal_freeze", message="GAP_CMD", signal="TICK"),
+}
+
+
+@pytest.mark.parametrize("requirement", list(LOSSES))
+def test_goes_safe(bench, hil, requirement):
+    spec = dict(LOSSES[requirement])
+    bench.stimulate(gap_ref=GAP_LOW)
+    fault = bench.inject(spec.pop("kind"), FAULT_AT, spec.pop("message"), duration=FAULT_FOR, **spec)
+    r = bench.run(RUN)
+    reaction = next(x for x in r.observations.reactions if x["fault"] == fault.label)
+    hil.figure(r, f"{requirement}: {fault.label}")
+    limit = _cycles(r, r.cfg["bench"]["safe_after_cycles"] + 1)
+    hil.check(requirement, reaction["safe_after_s"], limit, unit="s",
+              note=f"SAFE reason {reaction['reason']}")
+    start, end = r.fault_window(fault.label)
+    t, gap = r.signal("ECU_STATUS.GAP")
+    _, fault_sig = r.signal("ECU_STATUS.FAULT")
+    _, state = r.signal("ECU_STATUS.STATE")
+    at_end = np.flatnonzero(t < end)[-1]
+    gap_max = r.cfg["damper"]["gap_max"]
+    hil.check("ECU-SAFE-VALVE", gap[at_end] / gap_max, 0.98, ">=", note="GAP / gap_max at fault end")
+    safe = state == EcuState.SAFE
+    hil.check("ECU-SAFE-VALVE", int(np.count_nonzero(safe & (fault_sig == EcuFault.NONE))), 0,
+              unit="SAFE frames with FAULT none")
+
+
+def test_leaves_safe(bench, hil):
+    bench.stimulate(gap_ref=GAP_LOW)
+    fault = bench.inject("stop", FAULT_AT, "GAP_CMD", duration=FAULT_FOR)
+    r = bench.run(RUN)
+    _, end = r.fault_window(fault.label)
+    t, state = r.signal("ECU_STATUS.STATE")
+    back = t[(t >= end) & (state == EcuState.ACTIVE)]
+    hil.figure(r, "recovery after silence")
+    hil.check("ECU-SAFE-EXIT", back[0] - end if back.size else None,
+              _cycles(r, r.cfg["bench"]["safe_after_cycles"]), unit="s")
+
+
+def test_heartbeat(clean, hil):
+    cyc = clean.observations.cycles.get("HEARTBEAT_ECU", {})
+    cycle = cyc.get("cycle_ms")
+    p50 = cyc.get("period_ms", {}).get("p50")
+    hil.check("ECU-HB-CYCLE", None if p50 is None else abs(p50 / cycle - 1) * 100, 10.0, unit="%",
+              note="median period against GenMsgCycleTime")
+    seq = clean.observations.nodes["ECU"]["states"]
+    order = [NodeState.INIT, NodeState.READY, NodeState.RUNNING, NodeState.STOPPED]
+    ranks = [order.index(s) if s in order else -1 for s in seq]
+    monotone = all(a < b for a, b in zip(ranks, ranks[1:], strict=False)) and min(ranks) >= 0
+    ok = monotone and NodeState.RUNNING in seq and seq[-1] == NodeState.STOPPED
+    hil.check("ECU-HB-STATE", 1.0 if ok else 0.0, 1.0, "==",
+              note="sequence " + " -> ".join(_node_label(s) for s in seq))
+
+
+def _node_label(v: int) -> str:
+    try:
+        return label(NodeState(v))
+    except ValueError:
+        return str(v)
+
+
+def test_own_frames_e2e(clean, hil):
+    for name in ("ECU_STATUS", "HEARTBEAT_ECU"):
+        e = clean.observations.e2e.get(name, {})
+        hil.check("ECU-E2E-1", e.get("crc_errors"), 0, unit=f"{name} CRC errors")
+        hil.check("ECU-E2E-1", e.get("sequence_errors"), 0, unit=f"{name} counter errors")
+
+
+def test_force_limit(bench, hil):
+    gap_max = bench.cfg["damper"]["gap_max"]
+    bench.stimulate(gap_ref=Step(at=0.02, before=0.0, after=gap_max))   # the hardest step
+    r = bench.run(0.08)
+    f = r["ECU_STATUS.F_PZT"]
+    hil.figure(r, "full-range step")
+    hil.check("ECU-FORCE-1", float(np.abs(f).max()), r.cfg["valve"]["force_limit"], unit="N")
+
+
+def test_bus_discipline(clean, hil):
+    unknown = clean.observations.nodes["unknown_ids"]["ids"]
+    hil.check("ECU-BUS-1", sum(v["frames"] for v in unknown.values()), 0, unit="frames of non-DBC ids")
+    viol = clean.observations.cycles["ECU_STATUS"].get("violations", {}).get("total")
+    hil.check("ECU-BUS-1", viol, 0, unit="ECU_STATUS cycle violations")
+
+
+def test_survives_babbling_node(bench, hil):
+    bench.stimulate(gap_ref=GAP_LOW)
+    bench.inject("babble", FAULT_AT, duration=FAULT_FOR, id=0x005, rate=10000.0)
+    r = bench.run(RUN)
+    hil.figure(r, "babbling node 0x005 at 10 kHz")
+    hil.check("ECU-BABBLE-1", r.observations.latency["unanswered"], 0, unit="ticks unanswered")
+    hil.check("ECU-BABBLE-1", len(r.observations.ecu["safe_entries"]), 0, unit="SAFE entries")
