@@ -200,7 +200,6 @@ class _Active:
         self.last_sent: float | None = None
         self.frozen: Any = None
         self.rng = random.Random(fault.params.get("seed", 0))
-        self.next_babble = fault.start
 
     def update(self, t: float, events: list[FaultEvent]) -> None:
         f = self.fault
@@ -284,7 +283,7 @@ class FaultyBus(can.BusABC):
         while self._delayed and self._delayed[0][0] <= t:
             self.bus.send(heapq.heappop(self._delayed)[2])
         for st in self._faults:
-            if st.fault.kind == "babble" and st.active:
+            if st.fault.kind == "babble" and st.started:
                 self._babble(st, t)
         return t
 
@@ -298,17 +297,19 @@ class FaultyBus(can.BusABC):
                 self._on_event(ev)
 
     def _babble(self, st: _Active, t: float) -> None:
+        """The babble frames due by ``t``: frame n at start + n / rate, within the window."""
         f = st.fault
-        period = 1.0 / f.param("rate")
-        end = t if f.duration is None else min(t, f.start + f.duration)
-        while st.next_babble <= end and not (f.count is not None and st.affected >= f.count):
-            msg = can.Message(arbitration_id=f.param("id"), is_extended_id=False,
-                              is_fd=f.param("length") > 8, data=bytes([0xAA] * f.param("length")),
-                              timestamp=st.next_babble)
-            self.bus.send(msg)
+        rate = f.param("rate")
+        while True:
+            due = f.start + st.affected / rate
+            if due > t or (f.duration is not None and due >= f.start + f.duration) or (
+                    f.count is not None and st.affected >= f.count):
+                return
+            self.bus.send(can.Message(arbitration_id=f.param("id"), is_extended_id=False,
+                                      is_fd=f.param("length") > 8, timestamp=due,
+                                      data=bytes([0xAA] * f.param("length"))))
             st.affected += 1
             self.injected += 1
-            st.next_babble += period
 
     def _apply(self, st: _Active, msg: can.Message, t: float,
                release: float) -> tuple[can.Message | None, float]:
