@@ -1,0 +1,150 @@
+"""Stimuli, scenario files, observers, verdicts, the Bench API and `hil test` (virtual time)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import xml.etree.ElementTree as ET
+
+import numpy as np
+import pytest
+
+from hil import Bench, Check, Ramp, Sine, Step, Table, Verdict, load_scenario
+from hil.bench.stimuli import profile_from_dict
+from hil.bench.verdicts import judge_run
+from hil.config import ConfigError
+from hil.contract.enums import EcuFault, EcuState
+
+
+def test_profiles():
+    assert Step(0.1, 1.0, 2.0)(0.099) == 1.0 and Step(0.1, 1.0, 2.0)(0.1) == 2.0
+    assert Ramp(0.0, 1.0, 0.0, 10.0)(0.25) == pytest.approx(2.5)
+    assert Sine(1.0, 2.0, 1.0)(0.25) == pytest.approx(3.0)
+    assert Table((0.0, 1.0), (0.0, 4.0))(0.5) == pytest.approx(2.0)
+    assert profile_from_dict(3)(9.0) == 3.0
+
+
+def test_csv_profile(tmp_path):
+    (tmp_path / "ref.csv").write_text("t,gap\n0,1e-4\n0.1,5e-4\n")
+    prof = profile_from_dict({"kind": "csv", "file": "ref.csv"}, tmp_path)
+    assert prof(0.05) == pytest.approx(3e-4)
+
+
+def test_scenario_file(tmp_path):
+    p = tmp_path / "s.yaml"
+    p.write_text("duration: 0.3\nstimulus:\n  gap_ref: {kind: step, at: 0.05, before: 2.0e-4, "
+                 "after: 7.0e-4}\nfaults:\n  - {kind: stop, message: GAP_CMD, start: 0.1, "
+                 "duration: 0.02}\n")
+    sc = load_scenario(p)
+    assert sc.duration == 0.3 and sc.faults[0].kind == "stop" and sc.stimulus["gap_ref"](0.06) == 7e-4
+
+
+@pytest.mark.parametrize("text, where, what", [
+    ("durashun: 1\n", ":1", "unknown key"),
+    ("faults:\n  - kind: stop\n    message: GAP_CMD\n  - kind: drop\n    message: GAP_CMD\n"
+     "    probability: 3\n", ":6", "must be in"),
+    ("faults:\n  - {kind: stop, message: NOPE}\n", ":2", "unknown message"),
+    ("stimulus:\n  gap_ref: {kind: steep}\n", ":2", "unknown profile kind"),
+    ("faults:\n  - {kind: counter, message: GAP_CMD, mode: freeze, coun: 3}\n", ":2", "unknown param"),
+])
+def test_scenario_errors_name_file_and_line(tmp_path, text, where, what):
+    p = tmp_path / "bad.yaml"
+    p.write_text(text)
+    with pytest.raises(ConfigError) as exc:
+        load_scenario(p)
+    assert f"{p}{where}" in str(exc.value) and what in str(exc.value)
+
+
+def test_check_and_verdict():
+    ok, bad = Check("a", 1.0, 2.0), Check("b", 3.0, 2.0, unit="ms")
+    assert ok.passed and not bad.passed and not Check("c", None, 1.0).passed
+    v = Verdict([ok, bad])
+    assert not v.passed and v.reason() == "invalid: b: measured 3 ms, limit <= 2 ms"
+
+
+def test_judge_run_names_each_limit(cfg):
+    metrics = {"exit_reason": "completed", "late_fraction": 0.465, "answer_timeouts": 190,
+               "frames_lost": 0, "e2e_errors": 0, "rms_body_diff_pct": 1.0, "ecu_safe_entries": 2}
+    v = judge_run(metrics, cfg["verdict"])
+    assert [c.name for c in v.failures] == ["late ticks", "expired answer waits",
+                                            "unexpected SAFE entries"]
+    clean = {**metrics, "late_fraction": 0.0, "answer_timeouts": 0, "ecu_safe_entries": 0}
+    assert judge_run(clean, cfg["verdict"]).passed
+
+
+@pytest.fixture(scope="module")
+def stop_run(cfg):
+    bench = Bench(cfg)
+    bench.stimulate(gap_ref=Step(at=0.02, before=2e-4, after=6e-4))
+    bench.inject("stop", 0.06, "GAP_CMD", duration=0.02)
+    return bench.run(0.12)
+
+
+def test_bench_signals_on_the_bench_time_base(stop_run):
+    t, gap = stop_run.signal("ECU_STATUS.GAP")
+    assert len(t) == 120 and np.allclose(np.diff(t), 1e-3)
+    assert gap[(t > 0.015) & (t < 0.02)] == pytest.approx(2e-4, rel=1e-3)
+    assert stop_run["GAP_CMD.GAP_REF"].size == 120 - 20      # 20 ticks stopped
+
+
+def test_observers_see_the_injected_fault(stop_run, cfg):
+    obs = stop_run.observations
+    entry = obs.ecu["safe_entries"][0]
+    assert entry["fault"] == "command_timeout" and 0.06 < entry["t"] <= 0.06 + 6e-3
+    assert obs.reactions[0]["safe_after_s"] == pytest.approx(entry["t"] - 0.06)
+    assert obs.cycles["GAP_CMD"]["violations"]["slow"] == 1
+    # the wrapper sits after the sender, whose counter ran on: one jump when frames return
+    assert obs.e2e["GAP_CMD"]["jumps"] == 1 and obs.e2e["GAP_CMD"]["crc_errors"] == 0
+    assert obs.latency["unanswered"] == 0
+    assert obs.ecu["time_in_safe_s"] > 0.01
+    _, state = stop_run.signal("ECU_STATUS.STATE")
+    _, fault = stop_run.signal("ECU_STATUS.FAULT")
+    assert set(fault[state == EcuState.SAFE]) == {EcuFault.COMMAND_TIMEOUT}
+
+
+def test_bench_refuses_faults_on_the_ecu(cfg):
+    from hil.bench.faults import FaultError
+
+    with pytest.raises(FaultError, match="ECU under test"):
+        Bench(cfg).inject("drop", 0.0, "ECU_STATUS")
+
+
+USER_TEST = '''
+from hil import Step
+
+def test_gap_step(bench, hil):
+    bench.stimulate(gap_ref=Step(at=0.02, before=200e-6, after=700e-6))
+    r = bench.run(0.05)
+    t, gap = r.signal("ECU_STATUS.GAP")
+    hil.check("MY-1", gap[-1], {limit}, ">=", unit="m")
+'''
+
+
+@pytest.mark.parametrize("limit, outcome", [(600e-6, "passed"), (800e-6, "failed")])
+def test_plugin_user_test(pytester, limit, outcome):
+    pytester.makepyfile(USER_TEST.format(limit=limit))
+    result = pytester.runpytest_inprocess(f"--junitxml={pytester.path}/j.xml")
+    result.assert_outcomes(**{outcome: 1})
+    if outcome == "failed":
+        result.stdout.fnmatch_lines(["*MY-1: measured 0.0007 m, limit >= 0.0008 m*"])
+    props = ET.parse(pytester.path / "j.xml").getroot().iter("property")
+    assert any(json.loads(p.get("value"))["name"] == "MY-1" for p in props)
+
+
+pytest_plugins = ["pytester"]
+
+
+@pytest.mark.slow
+def test_hil_test_clean_ecu_cli(tmp_path):
+    """`hil test`: the verdict table, JUnit XML and one HTML file; exit 0 only if all PASS."""
+    proc = subprocess.run([sys.executable, "-m", "hil", "test", "--out", str(tmp_path), "--json"],
+                          capture_output=True, text=True, timeout=300)
+    doc = json.loads(proc.stdout)
+    assert proc.returncode == (0 if doc["passed"] else 1)
+    assert {c["name"] for c in doc["checks"]} >= {"ECU-ANS-1", "ECU-TRK-1", "ECU-SAFE-SILENCE",
+                                                  "ECU-E2E-1", "ECU-BABBLE-1"}
+    suites = ET.parse(tmp_path / "junit.xml").getroot()
+    assert int(next(suites.iter("testsuite")).get("tests")) >= 10
+    html = (tmp_path / "report.html").read_text()
+    assert html.count("data:image/png;base64,") >= 5 and "src=\"http" not in html
