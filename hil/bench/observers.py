@@ -200,13 +200,15 @@ def _latency(by_name: dict[str, list[Frame]]) -> dict[str, Any]:
 
 
 def ecu_history(status: list[Frame], end: float) -> dict[str, Any]:
-    """STATE/FAULT of the ECU over time, its SAFE entries with the reason, time in SAFE."""
-    t, state, fault = [], [], []
-    for f in status:
-        if f.values is not None and f.crc_ok:
-            t.append(f.t)
-            state.append(int(f.values["STATE"]))
-            fault.append(int(f.values["FAULT"]))
+    """STATE/FAULT of the ECU over time from its ECU_STATUS frames: see :func:`state_history`."""
+    rows = [(f.t, int(f.values["STATE"]), int(f.values["FAULT"])) for f in status
+            if f.values is not None and f.crc_ok]
+    t, state, fault = (list(c) for c in zip(*rows, strict=True)) if rows else ([], [], [])
+    return state_history(t, state, fault, end)
+
+
+def state_history(t: list[float], state: list[int], fault: list[int], end: float) -> dict[str, Any]:
+    """The ECU's SAFE entries (time, reason, when it left), time in SAFE and STATE sequence."""
     entries, in_safe = [], 0.0
     safe_since = None
     for i, s in enumerate(state):
@@ -219,7 +221,7 @@ def ecu_history(status: list[Frame], end: float) -> dict[str, Any]:
             safe_since = None
     if safe_since is not None:
         in_safe += end - safe_since
-    return {"t": t, "state": state, "fault": fault, "safe_entries": entries,
+    return {"t": list(t), "state": list(state), "fault": list(fault), "safe_entries": entries,
             "time_in_safe_s": in_safe, "state_sequence": [_state_label(s) for s in _runs(state)]}
 
 

@@ -7,11 +7,15 @@ import json
 import signal
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from hil.commands.nodes import add_timing_arguments, timing_node_args
 from hil.config import Config
 from hil.contract.enums import scenario_of
 from hil.transport.connect import BusUnavailable, add_bus_arguments, bus_from_args, parse_spec
+
+if TYPE_CHECKING:
+    from hil.bench.verdicts import Verdict
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
@@ -79,12 +83,40 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         if metrics["rms_body_m"] and mil["rms_body_m"]:
             metrics["rms_body_diff_pct"] = 100.0 * (metrics["rms_body_m"] / mil["rms_body_m"] - 1.0)
     out = bench.out
-    write_csv(out / "signals.csv", bench.recorder.signals())
+    signals = bench.recorder.signals()
+    verdict = _judge(metrics, signals, cfg)
+    write_csv(out / "signals.csv", signals)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     if not args.no_figures and ok:
-        bench_figures(out, bench.recorder.signals(), metrics)
+        from hil.testing.figures import ecu_state_png
+
+        bench_figures(out, signals, metrics)
+        ecu_state_png(signals["t"], signals["ecu_state"], signals["ecu_fault"], out / "ecu_state.png")
     if args.json:
         print_json(metrics)
     else:
         print(bench_summary(metrics))
-    return 0 if ok else 1
+        ecu = metrics["ecu"]
+        print(f"  ECU state       {' -> '.join(ecu['state_sequence']) or '-'}; SAFE entries "
+              f"{len(ecu['safe_entries'])}, {ecu['time_in_safe_s']:.3f} s in SAFE")
+        print(f"verdict: {metrics['verdict']['verdict']}: {metrics['verdict']['reason']}")
+    if not verdict.passed:
+        print(f"hil run: {verdict.reason()}", file=sys.stderr)
+    return 0 if verdict.passed else 1
+
+
+def _judge(metrics: dict, signals: dict, cfg: Config) -> Verdict:
+    """The ECU's state history and the run's verdict, into ``metrics``."""
+    import numpy as np
+
+    from hil.bench.observers import state_history
+    from hil.bench.verdicts import judge_run
+
+    got = ~np.isnan(signals["ecu_state"])
+    ecu = state_history(list(signals["t"][got]), [int(v) for v in signals["ecu_state"][got]],
+                        [int(v) for v in signals["ecu_fault"][got]], float(signals["t"][-1]))
+    metrics["ecu"] = {k: ecu[k] for k in ("safe_entries", "time_in_safe_s", "state_sequence")}
+    metrics["ecu_safe_entries"] = len(ecu["safe_entries"])
+    verdict = judge_run(metrics, cfg["verdict"])
+    metrics["verdict"] = verdict.as_dict()
+    return verdict

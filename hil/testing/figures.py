@@ -56,3 +56,21 @@ def result_png(result: Any, title: str) -> bytes:
     fig.savefig(buf, format="png", dpi=80)
     plt.close(fig)
     return buf.getvalue()
+
+
+def ecu_state_png(t: Any, state: Any, fault: Any, path: Any, events: list | None = None) -> None:
+    """The ECU's STATE and FAULT over a run (``hil run``'s ``ecu_state.png``)."""
+    fig, ax = plt.subplots(figsize=(8, 2.6))
+    ax.step(t, state, where="post", label="STATE")
+    ax.step(t, fault, where="post", label="FAULT", alpha=0.7)
+    ax.set_yticks([int(s) for s in EcuState])
+    ax.set_yticklabels([s.name.lower() for s in EcuState], fontsize=7)
+    ax.set_xlabel("t [s]")
+    ax.set_title("ECU state (ECU_STATUS.STATE) and fault (" + ", ".join(
+        f"{int(f)}={f.name.lower()}" for f in EcuFault) + ")", fontsize=8)
+    ax.legend(fontsize=7, loc="upper right")
+    if events:
+        shade_faults(ax, events, float(t[-1]) if len(t) else 0.0)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
