@@ -32,6 +32,8 @@ from hil.contract import e2e
 from hil.contract.codec import Codec
 from hil.contract.enums import EcuFault, EcuState, label
 
+NS = 9   # times are rounded to the nanosecond: bench times are sums of float ticks
+
 
 @dataclass
 class Frame:
@@ -190,7 +192,7 @@ def _latency(by_name: dict[str, list[Frame]]) -> dict[str, Any]:
             continue
         k = int(f.values["TICK"])
         if k in sent and k not in answered:
-            answered[k] = f.t - sent[k]
+            answered[k] = round(f.t - sent[k], NS)
     lat = np.array(list(answered.values()))
     return {"answered": len(answered), "plant_ticks": len(sent),
             "unanswered": len(set(sent) - set(answered)),
@@ -246,6 +248,6 @@ def _reactions(events: list[FaultEvent], entries: list[dict]) -> list[dict]:
             continue
         first = next((e for e in entries if e["t"] >= ev.t), None)
         out.append({"fault": ev.label, "start_s": ev.t,
-                    "safe_after_s": None if first is None else first["t"] - ev.t,
+                    "safe_after_s": None if first is None else round(first["t"] - ev.t, NS),
                     "reason": None if first is None else first["fault"]})
     return out

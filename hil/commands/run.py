@@ -97,7 +97,9 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     else:
         print(bench_summary(metrics))
         ecu = metrics["ecu"]
-        print(f"  ECU state       {' -> '.join(ecu['state_sequence']) or '-'}; SAFE entries "
+        seq = ecu["state_sequence"]
+        trace = " -> ".join(seq[:6]) + (f" ... ({len(seq) - 1} changes)" if len(seq) > 6 else "")
+        print(f"  ECU state       {trace or '-'}; SAFE entries "
               f"{len(ecu['safe_entries'])}, {ecu['time_in_safe_s']:.3f} s in SAFE")
         print(f"verdict: {metrics['verdict']['verdict']}: {metrics['verdict']['reason']}")
     if not verdict.passed:

@@ -14,7 +14,6 @@ any babble. Faults go on the bench's transmitters, each wrapped in a
 
 from __future__ import annotations
 
-import inspect
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -101,6 +100,8 @@ class Bench:
         self.codec = Codec(load_database())
         self.stimulus = Stimulus(gap_ref=Constant(self.cfg["damper"]["gap_max"] / 2))
         self.faults: list[Fault] = []
+        if defect is not None:
+            self._ecu_node()    # an unknown defect, or none to seed, is an error now, not mid-run
 
     @property
     def tick(self) -> float:
@@ -130,13 +131,22 @@ class Bench:
         self.faults.extend(faults)
 
     def _ecu_node(self) -> Any:
-        from firmware_sim.ecu import EcuNode
+        """The emulated ECU in this process (with the seeded ``defect``, if any)."""
+        try:   # the firmware with its defects, as `hil ecu --defect` builds it
+            from firmware_sim.defects import Defects
 
-        if self.defect is None:
+            from hil.nodes.ecu import emulated_ecu
+        except ImportError:   # a firmware_sim without seeded defects
+            from firmware_sim.ecu import EcuNode
+
+            if self.defect is not None:
+                raise BenchError("this firmware_sim has no seeded defects") from None
             return EcuNode(self.cfg, clock="lockstep")
-        if "defect" not in inspect.signature(EcuNode).parameters:
-            raise BenchError("this firmware_sim has no seeded defects (EcuNode(defect=...))")
-        return EcuNode(self.cfg, clock="lockstep", defect=self.defect)
+        try:
+            defects = Defects.from_names([self.defect] if self.defect else [])
+        except ValueError as exc:
+            raise BenchError(str(exc)) from None
+        return emulated_ecu(self.cfg, clock="lockstep", defects=defects)
 
     def run(self, duration: float) -> Result:
         """Run ``duration`` seconds of bench time with the stimulus and the faults; returns what
