@@ -37,7 +37,8 @@ NS = 9   # times are rounded to the nanosecond: bench times are sums of float ti
 
 @dataclass
 class Frame:
-    t: float
+    t: float                  # bench time at which the frame was on the bus
+    wall: float               # the sender's timestamp (wall clock of the node that sent it)
     name: str | None          # DBC message, None for an unknown id
     arbitration_id: int
     values: dict[str, float] | None   # None: undecodable (wrong length, unknown id)
@@ -52,13 +53,14 @@ class FrameLog:
         self.codec = codec
         self.frames: list[Frame] = []
 
-    def __call__(self, msg: can.Message) -> None:
+    def __call__(self, msg: can.Message, wall: float | None = None) -> None:
         name = self.codec.name_of(msg)
         decoded = self.codec.decode(msg) if name is not None else None
         data_id = self.codec.data_id(name) if name is not None else None
         crc_ok = data_id is None or e2e.check(msg.data, data_id)
         counter = e2e.counter(msg.data) if data_id is not None and len(msg.data) >= 2 else None
-        self.frames.append(Frame(msg.timestamp, name, msg.arbitration_id,
+        self.frames.append(Frame(msg.timestamp, msg.timestamp if wall is None else wall, name,
+                                 msg.arbitration_id,
                                  decoded[1] if decoded is not None else None, crc_ok, counter))
 
     def signal(self, message: str, signal: str, valid_only: bool = True) -> tuple[np.ndarray, np.ndarray]:
@@ -78,16 +80,20 @@ class Observations:
     latency: dict[str, Any] = field(default_factory=dict)
     ecu: dict[str, Any] = field(default_factory=dict)
     reactions: list[dict] = field(default_factory=list)
+    pace: dict[str, int] = field(default_factory=dict)   # real bus: expired waits, late ticks
 
     def as_dict(self) -> dict[str, Any]:
         return {"cycles": self.cycles, "nodes": self.nodes, "e2e": self.e2e,
                 "out_of_range": self.out_of_range, "latency": self.latency, "ecu": self.ecu,
-                "reactions": self.reactions}
+                "reactions": self.reactions, "pace": self.pace}
 
 
 def observe(log: FrameLog, events: Iterable[FaultEvent] = (), dead_cycles: float = 3.0,
-            end: float | None = None) -> Observations:
-    """Everything the observers see in ``log``; ``events`` are the injected faults' edges."""
+            end: float | None = None, timer_wall: bool = False) -> Observations:
+    """Everything the observers see in ``log``; ``events`` are the injected faults' edges.
+
+    ``timer_wall``: the cycle times of the ECU's heartbeat (its own timer, not an answer) on
+    the sender's wall clock — for a lockstep bench, whose bench time is not the ECU's time."""
     codec, frames = log.codec, log.frames
     end = end if end is not None else (frames[-1].t if frames else 0.0)
     obs = Observations()
@@ -99,7 +105,9 @@ def observe(log: FrameLog, events: Iterable[FaultEvent] = (), dead_cycles: float
         else:
             by_name[f.name].append(f)
     for name, fs in sorted(by_name.items()):
-        obs.cycles[name] = cycle_stats(np.array([f.t for f in fs]), codec.cycle_time(name))
+        wall = timer_wall and name == "HEARTBEAT_ECU"
+        obs.cycles[name] = cycle_stats(np.array([f.wall if wall else f.t for f in fs]),
+                                       codec.cycle_time(name))
         obs.e2e[name] = _e2e(codec, name, fs)
     obs.nodes = _nodes(codec, by_name, unknown, dead_cycles, end)
     obs.out_of_range = _out_of_range(codec, by_name)
@@ -210,10 +218,17 @@ def ecu_history(status: list[Frame], end: float) -> dict[str, Any]:
 
 
 def state_history(t: list[float], state: list[int], fault: list[int], end: float) -> dict[str, Any]:
-    """The ECU's SAFE entries (time, reason, when it left), time in SAFE and STATE sequence."""
+    """The ECU's SAFE entries (time, reason, when it left), time in SAFE and STATE sequence.
+
+    SAFE counts from the ECU's first ACTIVE frame on: an ECU found in SAFE at the start (on a
+    bus, still safe from the pause between two runs) has not entered it during this run."""
     entries, in_safe = [], 0.0
     safe_since = None
+    was_active = False
     for i, s in enumerate(state):
+        was_active = was_active or s == EcuState.ACTIVE
+        if not was_active:
+            continue
         if s == EcuState.SAFE and safe_since is None:
             safe_since = t[i]
             entries.append({"t": t[i], "fault": _fault_label(fault[i])})

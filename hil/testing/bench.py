@@ -14,6 +14,8 @@ any babble. Faults go on the bench's transmitters, each wrapped in a
 
 from __future__ import annotations
 
+import contextlib
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -32,7 +34,7 @@ from hil.bench.faults import (
 from hil.bench.observers import FrameLog, Observations, observe
 from hil.bench.stimuli import Constant, Profile, Stimulus, StimulusNode
 from hil.config import Config, load
-from hil.contract.codec import Codec, load_database
+from hil.contract.codec import Codec, Receiver, load_database
 from hil.contract.enums import Clock, Command, Mode
 from hil.nodes.plant import PlantNode, case_names
 from hil.testing import virtual
@@ -54,6 +56,7 @@ class Result:
     observations: Observations
     duration: float
     cfg: Config
+    stopped: bool = True     #: the run ended with BENCH_CONTROL stop (on a bus the ECU runs on)
 
     def signal(self, name: str, valid_only: bool = True) -> tuple[np.ndarray, np.ndarray]:
         """``(t, values)`` of ``"MESSAGE.SIGNAL"`` as numpy arrays on the bench time base [s]."""
@@ -89,11 +92,6 @@ class Bench:
             raise BenchError(f"unknown ecu {ecu!r}; known: {', '.join(ECUS)}")
         if clock not in CLOCKS:
             raise BenchError(f"unknown clock {clock!r}; known: {', '.join(CLOCKS)}")
-        if ecu == "external" or clock == "realtime" or bus is not None:
-            raise BenchError(f"--ecu {ecu} --clock {clock}{f' --bus {bus}' if bus else ''}: this "
-                             "build drives the bench in virtual time in one process only (emulated "
-                             "ECU, in-process bus); real time and external ECUs need the runtime's "
-                             "scheduler")
         self.cfg = cfg if cfg is not None else load()
         self.ecu, self.bus, self.clock, self.defect = ecu, bus, clock, defect
         self.case = case or next(c for c, s in self.cfg["cases"].items() if s["mode"] != "passive")
@@ -148,58 +146,119 @@ class Bench:
             raise BenchError(str(exc)) from None
         return emulated_ecu(self.cfg, clock="lockstep", defects=defects)
 
+    @property
+    def in_process(self) -> bool:
+        """True: the whole bench, ECU included, in this process in virtual time."""
+        return self.ecu == "emulated" and self.bus is None and self.clock != "realtime"
+
     def run(self, duration: float) -> Result:
         """Run ``duration`` seconds of bench time with the stimulus and the faults; returns what
         the bus carried and what the observers saw."""
-        net = virtual.VirtualNetwork()
+        with contextlib.ExitStack() as stack:
+            return self._run(duration, stack)
+
+    def _run(self, duration: float, stack: contextlib.ExitStack) -> Result:
+        lk = None if self.in_process else self._link()
+        uplink = None if lk is None else lk.uplink
+        t0 = [time.perf_counter()]
+        clock_fn = (lambda: time.perf_counter() - t0[0]) if self.clock == "realtime" else None
+        net = virtual.VirtualNetwork(clock_fn, uplink)
         log = FrameLog(self.codec)
         net.taps.append(log)
         events: list[FaultEvent] = []
         plant = PlantNode(self.cfg, duration)
-        nodes = {"plant": plant, "controller": StimulusNode(self.stimulus, self.tick),
-                 "ecu": self._ecu_node()}
+        nodes = {"plant": plant, "controller": StimulusNode(self.stimulus, self.tick)}
+        if self.in_process:
+            nodes["ecu"] = self._ecu_node()
         senders = {"plant": "PLANT", "controller": "CONTROLLER", "runner": "RUNNER"}
         ports = {}
         for key in [*nodes, "runner"]:
             port = net.port(key)
             mine = [f for f in self.faults if self._owner(f) == senders.get(key)]
             ports[key] = FaultyBus(port, self.codec, mine, net.clock, events.append) if mine else port
+            stack.callback(ports[key].shutdown)
         stations = {k: virtual.station(n, ports[k], self.codec) for k, n in nodes.items()}
         node_faults = NodeFaults([f for f in self.faults if f.kind in NODE_KINDS], stations,
                                  net.clock, events.append)
         runner = ports["runner"]
         scenario = case_names(self.cfg).index(self.case)
         control_every = max(1, round((self.codec.cycle_time("BENCH_CONTROL") or 0.1) / self.tick))
+        bench_clock = Clock.REALTIME if self.clock == "realtime" else Clock.LOCKSTEP
 
         def control(command: int) -> None:
             runner.send(self.codec.encode("BENCH_CONTROL", {"COMMAND": command, "SCENARIO": scenario,
-                                                            "CLOCK": Clock.LOCKSTEP}))
+                                                            "CLOCK": bench_clock}))
 
         for st in stations.values():      # power-up: the ECU leaves INIT on its first tick
             st.node.on_tick(0.0)
+        if lk is not None:
+            lk.drain()
+            if not lk.ready:
+                self._wait_ready(net, list(stations.values()), lk.proc)
+                lk.ready = True
+        t0[0] = time.perf_counter()       # real time: bench time 0 is the start
         control(Command.START)
-        net.deliver()
-        for st in stations.values():
-            st.receive(0.0)
+        virtual.settle(net, list(stations.values()))
 
         def before_tick(k: int) -> None:
             node_faults.poll()
             if k % control_every == 0 and k:
                 control(Command.START)     # cyclic, as the runner does; running nodes ignore it
 
-        virtual.drive(net, list(stations.values()), plant, plant.n_ticks, before_tick)
+        pace = None
+        if uplink is None:
+            virtual.drive(net, list(stations.values()), plant, plant.n_ticks, before_tick)
+        else:
+            from hil.testing.realbus import drive_bus
+
+            wait = self.cfg["bench"]["lockstep_timeout" if self.clock != "realtime" else "realtime_wait"]
+            pace = drive_bus(net, list(stations.values()), plant, plant.n_ticks, before_tick,
+                             self.clock, wait)
         net.now = plant.n_ticks * self.tick
-        control(Command.STOP)
-        net.deliver()
+        if lk is None:        # on a bus the ECU keeps running for the next run (see Link)
+            control(Command.STOP)
+        virtual.settle(net, list(stations.values()))
         for st in stations.values():      # each node's last heartbeat, as its runtime ends
-            st.receive(net.now)
             if st.alive:
                 st.runtime.heartbeat()
         net.deliver()
-        for port in ports.values():
-            port.shutdown()
-        obs = observe(log, events, end=duration)
-        return Result(log, sorted(events, key=lambda e: e.t), obs, duration, self.cfg)
+        obs = observe(log, events, end=duration, timer_wall=uplink is not None and self.clock != "realtime")
+        if pace is not None:
+            obs.pace = {"answer_timeouts": pace.answer_timeouts, "late_ticks": pace.late_ticks,
+                        "ticks": pace.ticks}
+        return Result(log, sorted(events, key=lambda e: e.t), obs, duration, self.cfg,
+                      stopped=lk is None)
+
+    def _link(self) -> Any:
+        """The session's bus to the ECU (see :class:`hil.testing.realbus.Link`)."""
+        from hil.testing import realbus
+        from hil.transport.connect import BusUnavailable
+
+        def make() -> realbus.Link:
+            try:
+                return realbus.Link(self.bus, self.cfg["bus"], self.ecu, self.clock, self.defect)
+            except (BusUnavailable, ValueError) as exc:
+                raise BenchError(f"--bus {self.bus}: {exc}") from None
+
+        return realbus.link((self.bus, self.ecu, self.clock, self.defect), make)
+
+    def _wait_ready(self, net: Any, stations: list, proc: Any) -> None:
+        from hil.testing.realbus import wait_ecu_ready
+
+        rx = Receiver(self.codec, ["HEARTBEAT_ECU"])
+        seen: dict[str, Any] = {}
+
+        def tap(msg: Any, wall: float) -> None:
+            if rx.update(msg, 0.0) == "HEARTBEAT_ECU":
+                seen["hb"] = rx.values("HEARTBEAT_ECU")
+
+        net.taps.append(tap)
+        try:
+            wait_ecu_ready(net, stations, lambda: seen.get("hb"), 60.0, proc)
+        except RuntimeError as exc:
+            raise BenchError(str(exc)) from None
+        finally:
+            net.taps.remove(tap)
 
     def _owner(self, fault: Fault) -> str:
         if fault.message is None:

@@ -107,3 +107,10 @@ def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo) -> Any:
     writes every user property, and a PNG there would bloat the XML."""
     outcome = yield
     outcome.get_result().hil_figures = list(getattr(item, FIGURES_ATTR, []))
+
+
+def pytest_sessionfinish(session: pytest.Session) -> None:
+    """The ECU processes and buses a bus-mode bench kept for the session end here."""
+    from hil.testing.realbus import close_all
+
+    close_all()
