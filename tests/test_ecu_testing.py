@@ -142,8 +142,8 @@ def test_hil_test_clean_ecu_cli(tmp_path):
                           capture_output=True, text=True, timeout=300)
     doc = json.loads(proc.stdout)
     assert proc.returncode == (0 if doc["passed"] else 1)
-    assert {c["name"] for c in doc["checks"]} >= {"ECU-ANS-1", "ECU-TRK-1", "ECU-SAFE-SILENCE",
-                                                  "ECU-E2E-1", "ECU-BABBLE-1"}
+    assert {c["name"] for c in doc["checks"]} >= {"ECU-T01", "ECU-T02", "ECU-M02", "ECU-S05",
+                                                  "ECU-E01", "ECU-B01"}
     suites = ET.parse(tmp_path / "junit.xml").getroot()
     assert int(next(suites.iter("testsuite")).get("tests")) >= 10
     html = (tmp_path / "report.html").read_text()

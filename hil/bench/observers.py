@@ -195,15 +195,18 @@ def _latency(by_name: dict[str, list[Frame]]) -> dict[str, Any]:
     sent = {int(f.values["TICK"]): f.t for f in by_name.get("PLANT_STATE", [])
             if f.values is not None and f.crc_ok}
     answered: dict[int, float] = {}
+    extra = 0
     for f in by_name.get("ECU_STATUS", []):
         if f.values is None or not f.crc_ok:
             continue
         k = int(f.values["TICK"])
-        if k in sent and k not in answered:
+        if k in answered:
+            extra += 1
+        elif k in sent:
             answered[k] = round(f.t - sent[k], NS)
     lat = np.array(list(answered.values()))
     return {"answered": len(answered), "plant_ticks": len(sent),
-            "unanswered": len(set(sent) - set(answered)),
+            "unanswered": len(set(sent) - set(answered)), "extra": extra,
             "max_s": float(lat.max()) if lat.size else None,
             "p99_s": float(np.percentile(lat, 99)) if lat.size else None,
             "answers_s": {int(k): float(v) for k, v in answered.items()}}

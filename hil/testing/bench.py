@@ -164,7 +164,6 @@ class Bench:
         clock_fn = (lambda: time.perf_counter() - t0[0]) if self.clock == "realtime" else None
         net = virtual.VirtualNetwork(clock_fn, uplink)
         log = FrameLog(self.codec)
-        net.taps.append(log)
         events: list[FaultEvent] = []
         plant = PlantNode(self.cfg, duration)
         nodes = {"plant": plant, "controller": StimulusNode(self.stimulus, self.tick)}
@@ -197,6 +196,7 @@ class Bench:
                 self._wait_ready(net, list(stations.values()), lk.proc)
                 lk.ready = True
         t0[0] = time.perf_counter()       # real time: bench time 0 is the start
+        net.taps.append(log)              # the log starts with the run
         control(Command.START)
         virtual.settle(net, list(stations.values()))
 

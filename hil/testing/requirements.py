@@ -1,22 +1,23 @@
-"""The ECU's requirements that `hil test` checks, by id (the ids of docs/ecu_interface.md once
-it defines them; until then these are the definitions)."""
+"""The ECU requirements `hil test` checks, by the ids of docs/ecu_interface.md (ECU-xxx); the one
+id that document has no statement for (a babbling node elsewhere on the bus) is defined here."""
 
 from __future__ import annotations
 
 REQUIREMENTS: dict[str, str] = {
-    "ECU-ANS-1": "answers every PLANT_STATE with the ECU_STATUS of that TICK before the next tick",
-    "ECU-TRK-1": "GAP settles within 2 % of a GAP_REF step within 2 ms of the command",
-    "ECU-SAFE-SILENCE": "no GAP_CMD: SAFE within safe_after_cycles (+1 pipeline tick)",
-    "ECU-SAFE-CRC": "GAP_CMD with bad CRC: SAFE within safe_after_cycles (+1)",
-    "ECU-SAFE-COUNTER": "GAP_CMD with a frozen E2E counter: SAFE within safe_after_cycles (+1)",
-    "ECU-SAFE-RANGE": "GAP_CMD.GAP_REF out of its DBC range: SAFE within safe_after_cycles (+1)",
-    "ECU-SAFE-TICK": "GAP_CMD whose TICK stops advancing (stale): SAFE within safe_after_cycles (+1)",
-    "ECU-SAFE-VALVE": "in SAFE the valve is fully open (GAP >= 98 % of gap_max) and FAULT is set",
-    "ECU-SAFE-EXIT": "leaves SAFE within safe_after_cycles once valid commands return",
-    "ECU-HB-CYCLE": "HEARTBEAT_ECU at its GenMsgCycleTime (median period within 10 %)",
-    "ECU-HB-STATE": "HEARTBEAT_ECU STATE runs init/ready -> running -> stopped, nothing else",
-    "ECU-E2E-1": "ECU_STATUS and HEARTBEAT_ECU carry a correct CRC (DBC DataID) and counter sequence",
-    "ECU-FORCE-1": "|F_PZT| stays within valve.force_limit",
-    "ECU-BUS-1": "sends only DBC frames, ECU_STATUS at its cycle time (no babbling)",
-    "ECU-BABBLE-1": "a babbling node on another id: every PLANT_STATE still answered, no SAFE",
+    "ECU-T01": "answers every PLANT_STATE with exactly one ECU_STATUS echoing its TICK",
+    "ECU-T02": "ECU_STATUS k is on the bus within one tick of PLANT_STATE k",
+    "ECU-T03": "HEARTBEAT_ECU every 100 ms (GenMsgCycleTime), STATE init/ready -> running -> stopped",
+    "ECU-T04": "sends nothing but its DBC frames, ECU_STATUS once per tick",
+    "ECU-M02": "active: a GAP_REF step settles within the 2 % band in pid.settling_time (2 ms)",
+    "ECU-S05": "no valid GAP_CMD for N = bench.safe_after_cycles PLANT_STATEs: SAFE (+1 pipeline tick)",
+    "ECU-E03": "GAP_CMD with a bad CRC is dropped: the ECU goes SAFE as on silence",
+    "ECU-E05": "GAP_CMD with a frozen counter is not new: the ECU goes SAFE as on silence",
+    "ECU-C04": "GAP_REF outside the valve's range is invalid: SAFE at once (command_invalid)",
+    "ECU-C03": "GAP_CMD with a stale TICK is ignored: the watchdog takes the ECU SAFE",
+    "ECU-S06": "in SAFE the valve is fully open (GAP >= 98 % of gap_max) and FAULT is the reason",
+    "ECU-S07": "SAFE -> ACTIVE at the next valid GAP_CMD",
+    "ECU-E01": "its frames carry the E2E profile 11 CRC under the DBC's DataID",
+    "ECU-E02": "its counter advances by one per frame of each message",
+    "ECU-F05": "|F_PZT| never exceeds valve.force_limit",
+    "ECU-B01": "a babbling node on another id: every PLANT_STATE still answered, no SAFE",
 }

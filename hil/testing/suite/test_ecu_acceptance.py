@@ -12,7 +12,7 @@ import pytest
 from hil import Step
 from hil.contract.enums import EcuFault, EcuState, NodeState, label
 
-GAP_LOW, GAP_HIGH = 200e-6, 700e-6
+GAP_LOW, GAP_HIGH = 150e-6, 200e-6    # a 50 µm step inside the valve's range (ECU-M02)
 STEP_AT = 0.05
 FAULT_AT, FAULT_FOR = 0.10, 0.05
 RUN = 0.20
@@ -32,8 +32,9 @@ def _cycles(result, n: float) -> float:
 
 def test_answers_every_plant_state(clean, hil):
     lat = clean.observations.latency
-    hil.check("ECU-ANS-1", lat["unanswered"], 0, unit="ticks unanswered")
-    hil.check("ECU-ANS-1", lat["max_s"], _cycles(clean, 1), "<", unit="s",
+    hil.check("ECU-T01", lat["unanswered"], 0, unit="ticks unanswered")
+    hil.check("ECU-T01", lat["extra"], 0, unit="extra answers")
+    hil.check("ECU-T02", lat["max_s"], _cycles(clean, 1), "<", unit="s",
               note="latency PLANT_STATE k -> ECU_STATUS k")
     hil.figure(clean, "clean run: GAP_REF step")
 
@@ -46,21 +47,27 @@ def test_tracks_gap_ref_step(clean, hil):
     last_out = t[outside].max() if outside.any() else STEP_AT - _cycles(clean, 1)
     tick = _cycles(clean, 1)
     settle = round((last_out + tick - STEP_AT) / tick) * tick   # first sample in band, for good
-    hil.check("ECU-TRK-1", settle, 2e-3, unit="s", note="2 % band of the step")
+    hil.check("ECU-M02", settle, clean.cfg["pid"]["settling_time"], unit="s",
+              note="2 % band of the step")
 
 
+# Each way of losing valid commands: (fault, SAFE reason the ECU must give).
 LOSSES = {
-    "ECU-SAFE-SILENCE": dict(kind="stop", message="GAP_CMD"),
-    "ECU-SAFE-CRC": dict(kind="crc", message="GAP_CMD"),
-    "ECU-SAFE-COUNTER": dict(kind="counter", message="GAP_CMD", mode="freeze"),
-    "ECU-SAFE-RANGE": dict(kind="signal_override", message="GAP_CMD", signal="GAP_REF", value=1.5e-3),
-    "ECU-SAFE-TICK": dict(kind="signal_freeze", message="GAP_CMD", signal="TICK"),
+    "ECU-S05": (dict(kind="stop", message="GAP_CMD"), "command_timeout"),
+    "ECU-E03": (dict(kind="crc", message="GAP_CMD"), "command_timeout"),
+    "ECU-E05": (dict(kind="counter", message="GAP_CMD", mode="freeze"), "command_timeout"),
+    "ECU-C04": (dict(kind="signal_override", message="GAP_CMD", signal="GAP_REF", value=1.5e-3),
+                "command_invalid"),
+    # TICK 0 is far more than N ticks from the plant's at the fault start: stale at once
+    "ECU-C03": (dict(kind="signal_override", message="GAP_CMD", signal="TICK", value=0.0),
+                "command_timeout"),
 }
 
 
 @pytest.mark.parametrize("requirement", list(LOSSES))
 def test_goes_safe(bench, hil, requirement):
-    spec = dict(LOSSES[requirement])
+    spec, reason = LOSSES[requirement]
+    spec = dict(spec)
     bench.stimulate(gap_ref=GAP_LOW)
     fault = bench.inject(spec.pop("kind"), FAULT_AT, spec.pop("message"), duration=FAULT_FOR, **spec)
     r = bench.run(RUN)
@@ -69,15 +76,17 @@ def test_goes_safe(bench, hil, requirement):
     limit = _cycles(r, r.cfg["bench"]["safe_after_cycles"] + 1)
     hil.check(requirement, reaction["safe_after_s"], limit, unit="s",
               note=f"SAFE reason {reaction['reason']}")
+    hil.check("ECU-S06", 1.0 if reaction["reason"] == reason else 0.0, 1.0, "==",
+              note=f"FAULT {reaction['reason']}, expected {reason}")
     start, end = r.fault_window(fault.label)
     t, gap = r.signal("ECU_STATUS.GAP")
     _, fault_sig = r.signal("ECU_STATUS.FAULT")
     _, state = r.signal("ECU_STATUS.STATE")
     at_end = np.flatnonzero(t < end)[-1]
     gap_max = r.cfg["damper"]["gap_max"]
-    hil.check("ECU-SAFE-VALVE", gap[at_end] / gap_max, 0.98, ">=", note="GAP / gap_max at fault end")
+    hil.check("ECU-S06", gap[at_end] / gap_max, 0.98, ">=", note="GAP / gap_max at fault end")
     safe = state == EcuState.SAFE
-    hil.check("ECU-SAFE-VALVE", int(np.count_nonzero(safe & (fault_sig == EcuFault.NONE))), 0,
+    hil.check("ECU-S06", int(np.count_nonzero(safe & (fault_sig == EcuFault.NONE))), 0,
               unit="SAFE frames with FAULT none")
 
 
@@ -89,15 +98,15 @@ def test_leaves_safe(bench, hil):
     t, state = r.signal("ECU_STATUS.STATE")
     back = t[(t >= end) & (state == EcuState.ACTIVE)]
     hil.figure(r, "recovery after silence")
-    hil.check("ECU-SAFE-EXIT", back[0] - end if back.size else None,
-              _cycles(r, r.cfg["bench"]["safe_after_cycles"]), unit="s")
+    hil.check("ECU-S07", back[0] - end if back.size else None, _cycles(r, 2), unit="s",
+              note="the first valid GAP_CMD after the fault, one pipeline tick")
 
 
 def test_heartbeat(clean, hil):
     cyc = clean.observations.cycles.get("HEARTBEAT_ECU", {})
     cycle = cyc.get("cycle_ms")
     p50 = cyc.get("period_ms", {}).get("p50")
-    hil.check("ECU-HB-CYCLE", None if p50 is None else abs(p50 / cycle - 1) * 100, 10.0, unit="%",
+    hil.check("ECU-T03", None if p50 is None else abs(p50 / cycle - 1) * 100, 10.0, unit="%",
               note="median period against GenMsgCycleTime")
     seq = clean.observations.nodes["ECU"]["states"]
     order = [NodeState.INIT, NodeState.READY, NodeState.RUNNING, NodeState.STOPPED]
@@ -106,7 +115,7 @@ def test_heartbeat(clean, hil):
     # on a bus the ECU runs on between the session's runs: STOPPED comes at the session end
     ended = seq[-1] == NodeState.STOPPED or not clean.stopped
     ok = monotone and NodeState.RUNNING in seq and ended
-    hil.check("ECU-HB-STATE", 1.0 if ok else 0.0, 1.0, "==",
+    hil.check("ECU-T03", 1.0 if ok else 0.0, 1.0, "==",
               note="sequence " + " -> ".join(_node_label(s) for s in seq))
 
 
@@ -120,24 +129,25 @@ def _node_label(v: int) -> str:
 def test_own_frames_e2e(clean, hil):
     for name in ("ECU_STATUS", "HEARTBEAT_ECU"):
         e = clean.observations.e2e.get(name, {})
-        hil.check("ECU-E2E-1", e.get("crc_errors"), 0, unit=f"{name} CRC errors")
-        hil.check("ECU-E2E-1", e.get("sequence_errors"), 0, unit=f"{name} counter errors")
+        hil.check("ECU-E01", e.get("crc_errors"), 0, unit=f"{name} CRC errors")
+        hil.check("ECU-E02", e.get("sequence_errors"), 0, unit=f"{name} counter errors")
 
 
 def test_force_limit(bench, hil):
     gap_max = bench.cfg["damper"]["gap_max"]
-    bench.stimulate(gap_ref=Step(at=0.02, before=0.0, after=gap_max))   # the hardest step
+    gap_min = bench.cfg["damper"]["gap_min"]
+    bench.stimulate(gap_ref=Step(at=0.02, before=gap_min, after=gap_max))   # the hardest step
     r = bench.run(0.08)
     f = r["ECU_STATUS.F_PZT"]
     hil.figure(r, "full-range step")
-    hil.check("ECU-FORCE-1", float(np.abs(f).max()), r.cfg["valve"]["force_limit"], unit="N")
+    hil.check("ECU-F05", float(np.abs(f).max()), r.cfg["valve"]["force_limit"], unit="N")
 
 
 def test_bus_discipline(clean, hil):
     unknown = clean.observations.nodes["unknown_ids"]["ids"]
-    hil.check("ECU-BUS-1", sum(v["frames"] for v in unknown.values()), 0, unit="frames of non-DBC ids")
+    hil.check("ECU-T04", sum(v["frames"] for v in unknown.values()), 0, unit="frames of non-DBC ids")
     viol = clean.observations.cycles["ECU_STATUS"].get("violations", {}).get("total")
-    hil.check("ECU-BUS-1", viol, 0, unit="ECU_STATUS cycle violations")
+    hil.check("ECU-T04", viol, 0, unit="ECU_STATUS cycle violations")
 
 
 def test_survives_babbling_node(bench, hil):
@@ -145,5 +155,5 @@ def test_survives_babbling_node(bench, hil):
     bench.inject("babble", FAULT_AT, duration=FAULT_FOR, id=0x005, rate=10000.0)
     r = bench.run(RUN)
     hil.figure(r, "babbling node 0x005 at 10 kHz")
-    hil.check("ECU-BABBLE-1", r.observations.latency["unanswered"], 0, unit="ticks unanswered")
-    hil.check("ECU-BABBLE-1", len(r.observations.ecu["safe_entries"]), 0, unit="SAFE entries")
+    hil.check("ECU-B01", r.observations.latency["unanswered"], 0, unit="ticks unanswered")
+    hil.check("ECU-B01", len(r.observations.ecu["safe_entries"]), 0, unit="SAFE entries")
