@@ -148,27 +148,33 @@ def run(args: argparse.Namespace, cfg: dict) -> int:
 
 
 def _defect_table(args: argparse.Namespace, out: Path) -> int:
+    """Each defect's failures beyond the clean ECU's: a requirement the clean ECU already fails
+    catches nothing. Exit 0 only if the clean ECU passes and every defect is caught."""
     from hil.cli import print_json
 
+    print("hil test: the clean ECU ...", file=sys.stderr)
+    clean = run_suite(args, None, None)
     rows = {}
     for defect in DEFECTS:
         print(f"hil test: defect {defect} ...", file=sys.stderr)
         o = run_suite(args, defect, None)
         skipped = [t["reason"] for t in o.tests if t["outcome"] == "skipped"]
-        rows[defect] = {"caught_by": o.failed_requirements, "wall_s": o.wall_s,
-                        "skipped": skipped[0] if skipped and not o.checks else None}
+        rows[defect] = {"caught_by": sorted(set(o.failed_requirements) - set(clean.failed_requirements)),
+                        "wall_s": o.wall_s, "skipped": skipped[0] if skipped and not o.checks else None}
     caught = sum(1 for r in rows.values() if r["caught_by"])
-    doc = {"defects": rows, "caught": caught, "total": len(DEFECTS),
-           "caught_pct": 100.0 * caught / len(DEFECTS)}
+    doc = {"clean_failed": clean.failed_requirements, "clean_wall_s": clean.wall_s, "defects": rows,
+           "caught": caught, "total": len(DEFECTS), "caught_pct": 100.0 * caught / len(DEFECTS)}
     (out / "defects.json").write_text(json.dumps(doc, indent=2))
     if args.json:
         print_json(doc)
     else:
         width = max(map(len, DEFECTS))
-        print(f"{'defect'.ljust(width)}  caught by")
+        print(f"{'defect'.ljust(width)}  requirements that FAIL (and PASS on the clean ECU)")
+        print(f"{'(clean)'.ljust(width)}  " + (f"FAILS {', '.join(clean.failed_requirements)}"
+                                               if clean.failed_requirements else "all PASS"))
         for d, r in rows.items():
             what = ", ".join(r["caught_by"]) or (f"NOT RUN: {r['skipped']}" if r["skipped"]
                                                  else "NOT CAUGHT")
             print(f"{d.ljust(width)}  {what}")
         print(f"caught {caught} / {len(DEFECTS)} ({doc['caught_pct']:.0f} %)")
-    return 0 if caught == len(DEFECTS) else 1
+    return 0 if caught == len(DEFECTS) and not clean.failed_requirements else 1
