@@ -148,3 +148,16 @@ def test_hil_test_clean_ecu_cli(tmp_path):
     assert int(next(suites.iter("testsuite")).get("tests")) >= 10
     html = (tmp_path / "report.html").read_text()
     assert html.count("data:image/png;base64,") >= 5 and "src=\"http" not in html
+
+
+def test_bus_log_marks_fault_edges(stop_run, tmp_path):
+    """The ASC log keeps every frame (python-can reads it back) and each fault edge as an event
+    line at its bench time; the sidecar has the same edges."""
+    import can
+
+    path = stop_run.save(tmp_path / "run")
+    lines = [ln for ln in path.read_text().splitlines() if "hil fault" in ln]
+    assert [ln.split()[0] for ln in lines] == ["0.060000", "0.080000"]
+    assert sum(1 for _ in can.LogReader(str(path))) == len(stop_run.log.messages)
+    edges = json.loads((tmp_path / "run.faults.json").read_text())
+    assert [e["edge"] for e in edges] == ["start", "end"]

@@ -52,8 +52,11 @@ class FrameLog:
     def __init__(self, codec: Codec) -> None:
         self.codec = codec
         self.frames: list[Frame] = []
+        #: the frames as they were on the bus (timestamp = bench time), for a bus log
+        self.messages: list[can.Message] = []
 
     def __call__(self, msg: can.Message, wall: float | None = None) -> None:
+        self.messages.append(msg)
         name = self.codec.name_of(msg)
         decoded = self.codec.decode(msg) if name is not None else None
         data_id = self.codec.data_id(name) if name is not None else None

@@ -87,7 +87,7 @@ def run_suite(args: argparse.Namespace, defect: str | None, junit: Path | None) 
     argv += [f"--hil-bus={args.bus}"] if args.bus else []
     argv += [f"--hil-defect={defect}"] if defect else []
     argv += [f"--hil-config={args.config}"] if args.config else []
-    argv += [f"--junitxml={junit}"] if junit else []
+    argv += [f"--junitxml={junit}", f"--hil-log-dir={junit.parent / 'logs'}"] if junit else []
     argv += ["-k", args.select] if args.select else []
     t0 = time.monotonic()
     with contextlib.redirect_stdout(sys.stderr):

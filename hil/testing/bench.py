@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import can
 import numpy as np
 
 from hil.bench.faults import (
@@ -70,6 +71,30 @@ class Result:
 
     def __getitem__(self, name: str) -> np.ndarray:
         return self.signal(name)[1]
+
+    def save(self, stem: str | Path) -> Path:
+        """The bus log of the run as ``STEM.asc`` (Vector ASC, bench time; every fault's start
+        and end as an event line, see :func:`hil.bench.faults.log_event_writer`) and its sidecar
+        ``STEM.faults.json``; returns the ASC path."""
+        from hil.bench.faults import log_event_writer, write_events
+
+        path = Path(f"{stem}.asc")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        writer = can.ASCWriter(str(path))
+        mark = log_event_writer(writer)
+        events = iter(self.events)
+        pending = next(events, None)
+        for msg in self.log.messages:
+            while pending is not None and pending.t <= msg.timestamp:
+                mark(pending)
+                pending = next(events, None)
+            writer.on_message_received(msg)
+        while pending is not None:
+            mark(pending)
+            pending = next(events, None)
+        writer.stop()
+        write_events(f"{stem}.faults.json", self.events)
+        return path
 
     def fault_window(self, label: str) -> tuple[float, float]:
         """Start and end [s] of the injected fault ``label`` (end = run end if it never ended)."""

@@ -10,7 +10,7 @@ Fixtures:
 * ``hil``: the :class:`Checker` of this test: ``hil.check("ECU-SAFE-1", measured, limit, "<=",
   unit="s")`` records the requirement (measured, limit, verdict — in the JUnit XML as properties)
   and fails the test with "measured X, limit <= Y" when it is not met; ``hil.figure(result)``
-  attaches the run's figure to the report.
+  attaches the run's figure to the report (and, with ``--hil-log-dir``, writes its bus log).
 """
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ from __future__ import annotations
 import base64
 import json
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -39,6 +40,8 @@ def pytest_addoption(parser: pytest.Parser) -> None:
     g.addoption("--hil-defect", default=None, metavar="NAME",
                 help="seeded defect of the emulated ECU (proof that the tests can fail)")
     g.addoption("--hil-config", default=None, metavar="FILE", help="configuration YAML")
+    g.addoption("--hil-log-dir", default=None, metavar="DIR",
+                help="write each figured run's bus log (ASC with fault events) here")
 
 
 @pytest.fixture(scope="session")
@@ -85,6 +88,11 @@ class Checker:
         from hil.testing.figures import result_png
 
         png = result_png(result, title or self.item.name)
+        log_dir = self.item.config.getoption("--hil-log-dir")
+        if log_dir:
+            n = len(getattr(self.item, FIGURES_ATTR, []))
+            safe = "".join(c if c.isalnum() or c in "-_" else "_" for c in self.item.name)
+            result.save(Path(log_dir) / f"{safe}{f'-{n}' if n else ''}")
         figures = getattr(self.item, FIGURES_ATTR, [])
         figures.append(base64.b64encode(png).decode("ascii"))
         setattr(self.item, FIGURES_ATTR, figures)
