@@ -68,9 +68,9 @@ class _Collector:
             self.outcome.checks.extend({**c, "test": report.nodeid.split("::")[-1]} for c in checks)
             reason = ""
             if report.outcome != "passed":
-                reason = (report.longrepr[2] if isinstance(report.longrepr, tuple)
-                          else str(report.longreprtext).strip().splitlines()[-1:] or [""])
-                reason = reason if isinstance(reason, str) else reason[0]
+                lines = str(report.longreprtext).strip().splitlines()
+                reason = report.longrepr[2] if isinstance(report.longrepr, tuple) else (
+                    lines[-1] if lines else "")
             self.outcome.tests.append({"test": report.nodeid.split("::")[-1], "outcome": report.outcome,
                                        "reason": reason, "figures": figures})
 

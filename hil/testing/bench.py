@@ -239,6 +239,7 @@ class Bench:
             wait = self.cfg["bench"]["lockstep_timeout" if self.clock != "realtime" else "realtime_wait"]
             pace = drive_bus(net, list(stations.values()), plant, plant.n_ticks, before_tick,
                              self.clock, wait)
+            self._check_pace(pace)
         net.now = plant.n_ticks * self.tick
         if lk is None:        # on a bus the ECU keeps running for the next run (see Link)
             control(Command.STOP)
@@ -253,6 +254,19 @@ class Bench:
                         "ticks": pace.ticks}
         return Result(log, sorted(events, key=lambda e: e.t), obs, duration, self.cfg,
                       stopped=lk is None)
+
+    def _check_pace(self, pace: Any) -> None:
+        """A run whose bench side missed its own deadlines judges nothing about the ECU:
+        ``BenchError`` with the limit of ``verdict.late_ticks_max_pct`` it broke."""
+        from hil.bench.verdicts import Check
+
+        late = Check("late bench ticks", 100.0 * pace.late_ticks / max(pace.ticks, 1),
+                     self.cfg["verdict"]["late_ticks_max_pct"], unit="%")
+        waits = Check("expired answer waits", pace.answer_timeouts,
+                      self.cfg["verdict"]["answer_timeouts_max"])
+        bad = [c for c in (late, waits) if not c.passed]
+        if bad:
+            raise BenchError("invalid run, the ECU is not judged: " + "; ".join(c.describe() for c in bad))
 
     def _link(self) -> Any:
         """The session's bus to the ECU (see :class:`hil.testing.realbus.Link`)."""

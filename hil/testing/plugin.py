@@ -24,7 +24,7 @@ from typing import Any
 import pytest
 
 from hil.bench.verdicts import Check
-from hil.testing.bench import Bench
+from hil.testing.bench import Bench, BenchError
 
 RECORD_KEY = "hil_requirement"
 FIGURES_ATTR = "_hil_figures"
@@ -47,7 +47,6 @@ def pytest_addoption(parser: pytest.Parser) -> None:
 @pytest.fixture(scope="session")
 def bench_factory(request: pytest.FixtureRequest) -> Callable[..., Bench]:
     from hil.config import load
-    from hil.testing.bench import BenchError
 
     opt = request.config.getoption
     cfg = load(opt("--hil-config"))
@@ -114,7 +113,10 @@ def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo) -> Any:
     """Figures ride on the report (``report.hil_figures``), not in user_properties: junitxml
     writes every user property, and a PNG there would bloat the XML."""
     outcome = yield
-    outcome.get_result().hil_figures = list(getattr(item, FIGURES_ATTR, []))
+    report = outcome.get_result()
+    report.hil_figures = list(getattr(item, FIGURES_ATTR, []))
+    if call.excinfo is not None and call.excinfo.errisinstance(BenchError):
+        report.longrepr = f"hil bench: {call.excinfo.value}"   # one line, no traceback
 
 
 def pytest_sessionfinish(session: pytest.Session) -> None:

@@ -16,6 +16,7 @@ GAP_LOW, GAP_HIGH = 150e-6, 200e-6    # a 50 µm step inside the valve's range (
 STEP_AT = 0.05
 FAULT_AT, FAULT_FOR = 0.10, 0.05
 RUN = 0.20
+CLEAN_RUN = 0.35      # at least three HEARTBEAT_ECU periods, in real time too
 
 
 @pytest.fixture(scope="module")
@@ -23,7 +24,7 @@ def clean(bench_factory):
     """One run without faults: a GAP_REF step, then held."""
     bench = bench_factory()
     bench.stimulate(gap_ref=Step(at=STEP_AT, before=GAP_LOW, after=GAP_HIGH))
-    return bench.run(RUN)
+    return bench.run(CLEAN_RUN)
 
 
 def _cycles(result, n: float) -> float:
