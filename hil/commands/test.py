@@ -104,9 +104,12 @@ def verdict_table(outcome: Outcome) -> str:
         m = "—" if c["measured"] is None else f"{c['measured']:.4g}"
         unit = f" {c['unit']}" if c["unit"] else ""
         rows.append((c["name"], c["test"], m + unit, f"{c['op']} {c['limit']:.4g}{unit}", c["verdict"]))
+    checked = {c["test"] for c in outcome.checks}
     for t in outcome.tests:
         if t["outcome"] == "skipped":
-            rows.append(("—", t["test"], "skipped", t["reason"][:60], "SKIP"))
+            rows.append(("—", t["test"], "skipped", t["reason"][:70], "SKIP"))
+        elif t["outcome"] == "failed" and t["test"] not in checked:
+            rows.append(("—", t["test"], "not judged", t["reason"][:70], "ERROR"))
     widths = [max(len(r[i]) for r in rows) for i in range(5)]
     lines = ["  ".join(v.ljust(w) for v, w in zip(r, widths, strict=True)) for r in rows]
     lines.insert(1, "  ".join("-" * w for w in widths))
