@@ -136,10 +136,6 @@ def run(args: argparse.Namespace, cfg: dict) -> int:
            "wall_s": outcome.wall_s, "checks": outcome.checks,
            "junit": str(out / "junit.xml"), "html": str(out / "report.html")}
     (out / "verdicts.json").write_text(json.dumps(doc, indent=2))
-    if not outcome.checks and not any(t["outcome"] == "passed" for t in outcome.tests):
-        print(f"hil test: nothing was measured ({'; '.join(t['reason'] for t in outcome.tests)[:300]})",
-              file=sys.stderr)
-        return 1
     if args.json:
         print_json(doc)
     else:
@@ -147,6 +143,10 @@ def run(args: argparse.Namespace, cfg: dict) -> int:
         verdict = "PASS" if outcome.passed else f"FAIL ({', '.join(outcome.failed_requirements)})"
         print(f"verdict: {verdict}; {len(outcome.checks)} checks in {outcome.wall_s:.1f} s; "
               f"{out / 'junit.xml'}, {out / 'report.html'}")
+    if not outcome.checks:
+        why = next((t["reason"] for t in outcome.tests if t["reason"]), "no test ran")
+        print(f"hil test: nothing was measured: {why}", file=sys.stderr)
+        return 1
     return 0 if outcome.passed else 1
 
 
