@@ -96,7 +96,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         print_json(metrics)
     else:
         print(bench_summary(metrics))
-        ecu = metrics["ecu"]
+        ecu = metrics["ecu_state"]
         seq = ecu["state_sequence"]
         trace = " -> ".join(seq[:6]) + (f" ... ({len(seq) - 1} changes)" if len(seq) > 6 else "")
         print(f"  ECU state       {trace or '-'}; SAFE entries "
@@ -117,7 +117,7 @@ def _judge(metrics: dict, signals: dict, cfg: Config) -> Verdict:
     got = ~np.isnan(signals["ecu_state"])
     ecu = state_history(list(signals["t"][got]), [int(v) for v in signals["ecu_state"][got]],
                         [int(v) for v in signals["ecu_fault"][got]], float(signals["t"][-1]))
-    metrics["ecu"] = {k: ecu[k] for k in ("safe_entries", "time_in_safe_s", "state_sequence")}
+    metrics["ecu_state"] = {k: ecu[k] for k in ("safe_entries", "time_in_safe_s", "state_sequence")}
     metrics["ecu_safe_entries"] = len(ecu["safe_entries"])
     verdict = judge_run(metrics, cfg["verdict"])
     metrics["verdict"] = verdict.as_dict()
