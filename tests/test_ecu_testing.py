@@ -182,3 +182,16 @@ def test_bus_lockstep_equals_in_process(cfg, stop_run):
     assert r.observations.pace["answer_timeouts"] == 0
     assert r.observations.reactions[0]["safe_after_s"] == stop_run.observations.reactions[0]["safe_after_s"]
     np.testing.assert_allclose(r["ECU_STATUS.GAP"], stop_run["ECU_STATUS.GAP"], rtol=0, atol=1e-9)
+
+
+def test_paused_controller_takes_the_ecu_safe_and_resumes(cfg):
+    bench = Bench(cfg)
+    bench.stimulate(gap_ref=2e-4)
+    fault = bench.inject("node_pause", 0.03, duration=0.02, node="controller")
+    r = bench.run(0.08)
+    start, end = r.fault_window(fault.label)
+    assert (start, end) == (0.03, 0.05)
+    assert r.observations.reactions[0]["safe_after_s"] <= 6e-3
+    t, _ = r.signal("GAP_CMD.GAP_REF")
+    assert not np.any((t >= start + 1e-3) & (t < end))       # the paused node sent nothing
+    assert r.observations.ecu["safe_entries"][0]["left_t"] <= end + 2e-3

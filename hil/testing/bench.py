@@ -30,6 +30,7 @@ from hil.bench.faults import (
     FaultEvent,
     FaultyBus,
     NodeFaults,
+    ProcessHandle,
     make_fault,
 )
 from hil.bench.observers import FrameLog, Observations, observe
@@ -202,7 +203,10 @@ class Bench:
             ports[key] = FaultyBus(port, self.codec, mine, net.clock, events.append) if mine else port
             stack.callback(ports[key].shutdown)
         stations = {k: virtual.station(n, ports[k], self.codec) for k, n in nodes.items()}
-        node_faults = NodeFaults([f for f in self.faults if f.kind in NODE_KINDS], stations,
+        handles: dict[str, Any] = dict(stations)
+        if lk is not None and lk.proc is not None:
+            handles["ecu"] = ProcessHandle(lk.proc)     # SIGSTOP / SIGCONT / SIGKILL by pid
+        node_faults = NodeFaults([f for f in self.faults if f.kind in NODE_KINDS], handles,
                                  net.clock, events.append)
         runner = ports["runner"]
         scenario = case_names(self.cfg).index(self.case)
@@ -239,7 +243,8 @@ class Bench:
             wait = self.cfg["bench"]["lockstep_timeout" if self.clock != "realtime" else "realtime_wait"]
             pace = drive_bus(net, list(stations.values()), plant, plant.n_ticks, before_tick,
                              self.clock, wait)
-            self._check_pace(pace)
+            if not any(f.kind in NODE_KINDS and f.param("node") == "ecu" for f in self.faults):
+                self._check_pace(pace)     # (a paused or killed ECU makes the waits expire)
         net.now = plant.n_ticks * self.tick
         if lk is None:        # on a bus the ECU keeps running for the next run (see Link)
             control(Command.STOP)
