@@ -29,6 +29,17 @@ def shade_faults(ax: Any, events: list, end: float) -> None:
                         rotation=90, va="top", ha="right", color="tab:red")
 
 
+def _state_axes(ax: Any, t: Any, state: Any, fault: Any) -> None:
+    """STATE on ``ax`` with its labels, FAULT on a twin axis with its own."""
+    ax.step(t, state, where="post", color="tab:blue")
+    ax.set_yticks([int(s) for s in EcuState])
+    ax.set_yticklabels([s.name.lower() for s in EcuState], fontsize=7, color="tab:blue")
+    tw = ax.twinx()
+    tw.step(t, fault, where="post", color="tab:orange", alpha=0.8)
+    tw.set_yticks([int(f) for f in EcuFault])
+    tw.set_yticklabels([f.name.lower() for f in EcuFault], fontsize=6, color="tab:orange")
+
+
 def result_png(result: Any, title: str) -> bytes:
     """A PNG of ``result`` (a :class:`hil.Result`)."""
     fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(7, 4.5), sharex=True,
@@ -42,13 +53,8 @@ def result_png(result: Any, title: str) -> bytes:
     ax1.set_title(title, fontsize=9)
     ts, state = result.signal("ECU_STATUS.STATE")
     _, fault = result.signal("ECU_STATUS.FAULT")
-    ax2.step(ts, state, where="post", label="STATE")
-    ax2.step(ts, fault, where="post", label="FAULT", alpha=0.7)
-    ax2.set_yticks([int(s) for s in EcuState])
-    ax2.set_yticklabels([s.name.lower() for s in EcuState], fontsize=7)
+    _state_axes(ax2, ts, state, fault)
     ax2.set_xlabel("bench time [s]")
-    ax2.legend(fontsize=7, loc="upper left", title=", ".join(f"{int(f)}={f.name.lower()}"
-                                                            for f in EcuFault), title_fontsize=5)
     for ax in (ax1, ax2):
         shade_faults(ax, result.events, result.duration)
     fig.tight_layout()
@@ -61,14 +67,9 @@ def result_png(result: Any, title: str) -> bytes:
 def ecu_state_png(t: Any, state: Any, fault: Any, path: Any, events: list | None = None) -> None:
     """The ECU's STATE and FAULT over a run (``hil run``'s ``ecu_state.png``)."""
     fig, ax = plt.subplots(figsize=(8, 2.6))
-    ax.step(t, state, where="post", label="STATE")
-    ax.step(t, fault, where="post", label="FAULT", alpha=0.7)
-    ax.set_yticks([int(s) for s in EcuState])
-    ax.set_yticklabels([s.name.lower() for s in EcuState], fontsize=7)
+    _state_axes(ax, t, state, fault)
     ax.set_xlabel("t [s]")
-    ax.set_title("ECU state (ECU_STATUS.STATE) and fault (" + ", ".join(
-        f"{int(f)}={f.name.lower()}" for f in EcuFault) + ")", fontsize=8)
-    ax.legend(fontsize=7, loc="upper right")
+    ax.set_title("ECU_STATUS.STATE (left) and .FAULT (right)", fontsize=8)
     if events:
         shade_faults(ax, events, float(t[-1]) if len(t) else 0.0)
     fig.tight_layout()
