@@ -195,3 +195,14 @@ def test_paused_controller_takes_the_ecu_safe_and_resumes(cfg):
     t, _ = r.signal("GAP_CMD.GAP_REF")
     assert not np.any((t >= start + 1e-3) & (t < end))       # the paused node sent nothing
     assert r.observations.ecu["safe_entries"][0]["left_t"] <= end + 2e-3
+
+
+@pytest.mark.parametrize("args, why", [
+    (["--bus", "nonsense::"], "unknown python-can interface"),
+    (["--ecu", "external"], "needs --bus"),
+    (["--ecu", "external", "--bus", "vcan0", "--defect", "late_safe"], "needs --ecu emulated"),
+])
+def test_hil_test_bad_input_exits_2(args, why):
+    proc = subprocess.run([sys.executable, "-m", "hil", "test", *args], capture_output=True,
+                          text=True, timeout=60)
+    assert proc.returncode == 2 and why in proc.stderr and "Traceback" not in proc.stderr

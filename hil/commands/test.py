@@ -125,6 +125,15 @@ def run(args: argparse.Namespace, cfg: dict) -> int:
 
     if args.defect and args.ecu != "emulated":
         raise UsageError("--defect needs --ecu emulated (the defects are seeded in the emulated ECU)")
+    if args.ecu == "external" and args.bus is None:
+        raise UsageError("--ecu external needs --bus SPEC: the bus the ECU is on")
+    if args.bus is not None:
+        from hil.transport.connect import parse_spec
+
+        try:
+            parse_spec(args.bus)
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     if args.defects:
