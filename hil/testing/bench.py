@@ -38,7 +38,7 @@ from hil.bench.stimuli import Constant, Profile, Stimulus, StimulusNode
 from hil.config import Config, load
 from hil.contract.codec import Codec, Receiver, load_database
 from hil.contract.enums import Clock, Command, Mode
-from hil.nodes.plant import PlantNode, case_names
+from hil.nodes.plant import PlantNode
 from hil.testing import virtual
 
 ECUS = ("emulated", "external")
@@ -202,14 +202,14 @@ class Bench:
             mine = [f for f in self.faults if self._owner(f) == senders.get(key)]
             ports[key] = FaultyBus(port, self.codec, mine, net.clock, events.append) if mine else port
             stack.callback(ports[key].shutdown)
-        stations = {k: virtual.station(n, ports[k], self.codec) for k, n in nodes.items()}
+        stations = {k: virtual.station(n, ports[k], self._node_codec(k)) for k, n in nodes.items()}
         handles: dict[str, Any] = dict(stations)
         if lk is not None and lk.proc is not None:
             handles["ecu"] = ProcessHandle(lk.proc)     # SIGSTOP / SIGCONT / SIGKILL by pid
         node_faults = NodeFaults([f for f in self.faults if f.kind in NODE_KINDS], handles,
                                  net.clock, events.append)
         runner = ports["runner"]
-        scenario = case_names(self.cfg).index(self.case)
+        scenario = _scenario(self.cfg, self.case)
         control_every = max(1, round((self.codec.cycle_time("BENCH_CONTROL") or 0.1) / self.tick))
         bench_clock = Clock.REALTIME if self.clock == "realtime" else Clock.LOCKSTEP
 
@@ -260,6 +260,15 @@ class Bench:
         return Result(log, sorted(events, key=lambda e: e.t), obs, duration, self.cfg,
                       stopped=lk is None)
 
+    def _node_codec(self, key: str) -> Codec:
+        """Each node its own codec (its own E2E counters, as on a bus); the ECU's with the wrong
+        DataID of the ``wrong_data_id`` defect, as `hil ecu --defect` builds it."""
+        if key == "ecu" and self.defect == "wrong_data_id":
+            from firmware_sim.defects import WRONG_DATA_ID_XOR
+
+            return Codec(self.codec.db, {"ECU_STATUS": self.codec.data_id("ECU_STATUS") ^ WRONG_DATA_ID_XOR})
+        return Codec(self.codec.db)
+
     def _check_pace(self, pace: Any) -> None:
         """A run whose bench side missed its own deadlines judges nothing about the ECU:
         ``BenchError`` with the limit of ``verdict.late_ticks_max_pct`` it broke."""
@@ -308,6 +317,18 @@ class Bench:
         if fault.message is None:
             return "RUNNER"
         return _sender(self.codec, fault.message)
+
+
+def _scenario(cfg: Config, case: str) -> int:
+    """BENCH_CONTROL.SCENARIO of ``case``: by its DBC label where the contract has that rule,
+    else its index in the configuration."""
+    try:
+        from hil.contract.enums import scenario_of
+    except ImportError:
+        from hil.nodes.plant import case_names
+
+        return case_names(cfg).index(case)
+    return int(scenario_of(case))
 
 
 def _sender(codec: Codec, message: str) -> str:
