@@ -206,3 +206,22 @@ def test_hil_test_bad_input_exits_2(args, why):
     proc = subprocess.run([sys.executable, "-m", "hil", "test", *args], capture_output=True,
                           text=True, timeout=60)
     assert proc.returncode == 2 and why in proc.stderr and "Traceback" not in proc.stderr
+
+
+@pytest.mark.slow
+def test_every_seeded_defect_is_caught(tmp_path):
+    """Proof that the suite can fail: each seeded defect fails a requirement the clean ECU
+    passes, and the clean ECU passes every one (`hil test --defects`)."""
+    try:
+        from firmware_sim.defects import DEFECT_NAMES
+    except ImportError:
+        pytest.skip("this firmware_sim has no seeded defects")
+    from hil.commands.test import DEFECTS
+
+    assert set(DEFECTS) == set(DEFECT_NAMES)
+    proc = subprocess.run([sys.executable, "-m", "hil", "test", "--defects", "--json", "--out",
+                           str(tmp_path)], capture_output=True, text=True, timeout=900)
+    doc = json.loads(proc.stdout)
+    assert doc["clean_failed"] == []
+    assert {d: r["caught_by"] for d, r in doc["defects"].items() if not r["caught_by"]} == {}
+    assert proc.returncode == 0
