@@ -40,6 +40,17 @@ def test_scenario_file(tmp_path):
     assert sc.duration == 0.3 and sc.faults[0].kind == "stop" and sc.stimulus["gap_ref"](0.06) == 7e-4
 
 
+def test_scenario_bench_runs_the_file(tmp_path, cfg):
+    from hil import scenario_bench
+
+    p = tmp_path / "s.yaml"
+    p.write_text("duration: 0.06\nstimulus:\n  gap_ref: 1.5e-4\nfaults:\n"
+                 "  - {kind: crc, message: GAP_CMD, start: 0.02, duration: 0.02}\n")
+    r = scenario_bench(p, cfg=cfg).run()
+    assert r.duration == 0.06 and r.observations.reactions[0]["safe_after_s"] == pytest.approx(5e-3)
+    assert r.observations.e2e["GAP_CMD"]["crc_errors"] == 20
+
+
 @pytest.mark.parametrize("text, where, what", [
     ("durashun: 1\n", ":1", "unknown key"),
     ("faults:\n  - kind: stop\n    message: GAP_CMD\n  - kind: drop\n    message: GAP_CMD\n"

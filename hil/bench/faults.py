@@ -38,7 +38,7 @@ import random
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import can
 
@@ -383,7 +383,7 @@ class FaultyBus(can.BusABC):
 
 
 # --- nodes -----------------------------------------------------------------------------------
-class NodeHandle:
+class NodeHandle(Protocol):
     """What :class:`NodeFaults` needs of a node: pause, resume, kill (a process or in-process)."""
 
     def pause(self) -> None: ...
@@ -393,7 +393,7 @@ class NodeHandle:
     def kill(self) -> None: ...
 
 
-class ProcessHandle(NodeHandle):
+class ProcessHandle:
     """A node process of the runner (``subprocess.Popen``): SIGSTOP / SIGCONT / SIGKILL by pid."""
 
     def __init__(self, proc: Any) -> None:
@@ -472,8 +472,6 @@ def faults_from_dicts(items: list[dict[str, Any]], codec: Codec | None = None,
         spec = dict(item)
         try:
             faults.append(make_fault(spec.pop("kind"), codec=codec, **spec))
-        except TypeError as exc:
-            raise FaultError(f"faults.{i}: {exc}{loc}") from None
         except FaultError as exc:
             token = str(exc).split(" ")[0].rstrip(":")
             key = token.split(".", 1)[1] if "." in token else next(

@@ -37,7 +37,7 @@ from hil.bench.observers import FrameLog, Observations, observe
 from hil.bench.stimuli import Constant, Profile, Stimulus, StimulusNode
 from hil.config import Config, load
 from hil.contract.codec import Codec, Receiver, load_database
-from hil.contract.enums import Clock, Command, Mode
+from hil.contract.enums import Clock, Command
 from hil.nodes.plant import PlantNode
 from hil.testing import virtual
 
@@ -124,6 +124,7 @@ class Bench:
         self.codec = Codec(load_database())
         self.stimulus = Stimulus(gap_ref=Constant(self.cfg["damper"]["gap_max"] / 2))
         self.faults: list[Fault] = []
+        self.duration: float | None = None     #: a scenario's duration, run()'s default
         if defect is not None:
             self._ecu_node()    # an unknown defect, or none to seed, is an error now, not mid-run
 
@@ -177,9 +178,12 @@ class Bench:
         """True: the whole bench, ECU included, in this process in virtual time."""
         return self.ecu == "emulated" and self.bus is None and self.clock != "realtime"
 
-    def run(self, duration: float) -> Result:
-        """Run ``duration`` seconds of bench time with the stimulus and the faults; returns what
-        the bus carried and what the observers saw."""
+    def run(self, duration: float | None = None) -> Result:
+        """Run ``duration`` seconds of bench time (default: the scenario's) with the stimulus and
+        the faults; returns what the bus carried and what the observers saw."""
+        duration = duration if duration is not None else self.duration
+        if duration is None:
+            raise BenchError("give run() a duration (or load a scenario that has one)")
         with contextlib.ExitStack() as stack:
             return self._run(duration, stack)
 
@@ -344,7 +348,8 @@ def scenario_bench(path: str | Path, **kw: Any) -> Bench:
     bench = Bench(**kw)
     bench.stimulate(**sc.stimulus)
     bench.add_faults(sc.faults)
+    bench.duration = sc.duration
     return bench
 
 
-__all__ = ["Bench", "BenchError", "Result", "Mode", "scenario_bench"]
+__all__ = ["Bench", "BenchError", "Result", "scenario_bench"]
