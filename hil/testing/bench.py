@@ -23,6 +23,7 @@ from typing import Any
 import can
 import numpy as np
 
+from firmware_sim.defects import WRONG_DATA_ID_XOR, Defects
 from hil.bench.faults import (
     NODE_KINDS,
     Fault,
@@ -37,7 +38,8 @@ from hil.bench.observers import FrameLog, Observations, observe
 from hil.bench.stimuli import Constant, Profile, Stimulus, StimulusNode
 from hil.config import Config, load
 from hil.contract.codec import Codec, Receiver, load_database
-from hil.contract.enums import Clock, Command
+from hil.contract.enums import Clock, Command, scenario_of
+from hil.nodes.ecu import emulated_ecu
 from hil.nodes.plant import PlantNode
 from hil.testing import virtual
 
@@ -156,17 +158,8 @@ class Bench:
         self.faults.extend(faults)
 
     def _ecu_node(self) -> Any:
-        """The emulated ECU in this process (with the seeded ``defect``, if any)."""
-        try:   # the firmware with its defects, as `hil ecu --defect` builds it
-            from firmware_sim.defects import Defects
-
-            from hil.nodes.ecu import emulated_ecu
-        except ImportError:   # a firmware_sim without seeded defects
-            from firmware_sim.ecu import EcuNode
-
-            if self.defect is not None:
-                raise BenchError("this firmware_sim has no seeded defects") from None
-            return EcuNode(self.cfg, clock="lockstep")
+        """The emulated ECU in this process, with the seeded ``defect`` if any, as `hil ecu
+        --defect` builds it."""
         try:
             defects = Defects.from_names([self.defect] if self.defect else [])
         except ValueError as exc:
@@ -213,7 +206,7 @@ class Bench:
         node_faults = NodeFaults([f for f in self.faults if f.kind in NODE_KINDS], handles,
                                  net.clock, events.append)
         runner = ports["runner"]
-        scenario = _scenario(self.cfg, self.case)
+        scenario = int(scenario_of(self.case))
         control_every = max(1, round((self.codec.cycle_time("BENCH_CONTROL") or 0.1) / self.tick))
         bench_clock = Clock.REALTIME if self.clock == "realtime" else Clock.LOCKSTEP
 
@@ -268,8 +261,6 @@ class Bench:
         """Each node its own codec (its own E2E counters, as on a bus); the ECU's with the wrong
         DataID of the ``wrong_data_id`` defect, as `hil ecu --defect` builds it."""
         if key == "ecu" and self.defect == "wrong_data_id":
-            from firmware_sim.defects import WRONG_DATA_ID_XOR
-
             return Codec(self.codec.db, {"ECU_STATUS": self.codec.data_id("ECU_STATUS") ^ WRONG_DATA_ID_XOR})
         return Codec(self.codec.db)
 
@@ -321,18 +312,6 @@ class Bench:
         if fault.message is None:
             return "RUNNER"
         return _sender(self.codec, fault.message)
-
-
-def _scenario(cfg: Config, case: str) -> int:
-    """BENCH_CONTROL.SCENARIO of ``case``: by its DBC label where the contract has that rule,
-    else its index in the configuration."""
-    try:
-        from hil.contract.enums import scenario_of
-    except ImportError:
-        from hil.nodes.plant import case_names
-
-        return case_names(cfg).index(case)
-    return int(scenario_of(case))
 
 
 def _sender(codec: Codec, message: str) -> str:
