@@ -87,7 +87,7 @@ def test_judge_run_names_each_limit(cfg):
 @pytest.fixture(scope="module")
 def stop_run(cfg):
     bench = Bench(cfg)
-    bench.stimulate(gap_ref=Step(at=0.02, before=2e-4, after=6e-4))
+    bench.stimulate(gap_ref=Step(at=0.02, before=2e-4, after=2.5e-4))
     bench.inject("stop", 0.06, "GAP_CMD", duration=0.02)
     return bench.run(0.12)
 
@@ -125,20 +125,20 @@ USER_TEST = '''
 from hil import Step
 
 def test_gap_step(bench, hil):
-    bench.stimulate(gap_ref=Step(at=0.02, before=200e-6, after=700e-6))
+    bench.stimulate(gap_ref=Step(at=0.02, before=200e-6, after=250e-6))
     r = bench.run(0.05)
     t, gap = r.signal("ECU_STATUS.GAP")
     hil.check("MY-1", gap[-1], {limit}, ">=", unit="m")
 '''
 
 
-@pytest.mark.parametrize("limit, outcome", [(600e-6, "passed"), (800e-6, "failed")])
+@pytest.mark.parametrize("limit, outcome", [(240e-6, "passed"), (260e-6, "failed")])
 def test_plugin_user_test(pytester, limit, outcome):
     pytester.makepyfile(USER_TEST.format(limit=limit))
     result = pytester.runpytest_inprocess(f"--junitxml={pytester.path}/j.xml")
     result.assert_outcomes(**{outcome: 1})
     if outcome == "failed":
-        result.stdout.fnmatch_lines(["*MY-1: measured 0.0007 m, limit >= 0.0008 m*"])
+        result.stdout.fnmatch_lines(["*MY-1: measured 0.00025 m, limit >= 0.00026 m*"])
     props = ET.parse(pytester.path / "j.xml").getroot().iter("property")
     assert any(json.loads(p.get("value"))["name"] == "MY-1" for p in props)
 
@@ -184,7 +184,7 @@ def test_bus_lockstep_equals_in_process(cfg, stop_run):
     hub = EmbeddedHub().start()
     try:
         bench = Bench(cfg, bus=f"remote:{hub.url}")
-        bench.stimulate(gap_ref=Step(at=0.02, before=2e-4, after=6e-4))
+        bench.stimulate(gap_ref=Step(at=0.02, before=2e-4, after=2.5e-4))
         bench.inject("stop", 0.06, "GAP_CMD", duration=0.02)
         r = bench.run(0.12)
     finally:

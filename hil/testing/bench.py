@@ -1,7 +1,7 @@
 """The public test bench: stimulate the ECU, inject faults, run, read signals and observations.
 
 >>> bench = Bench(ecu="emulated", clock="lockstep")
->>> bench.stimulate(gap_ref=Step(at=0.05, before=200e-6, after=700e-6))
+>>> bench.stimulate(gap_ref=Step(at=0.05, before=200e-6, after=250e-6))
 >>> bench.inject("drop", message="GAP_CMD", start=0.2, duration=0.02)
 >>> result = bench.run(0.3)
 >>> t, gap = result.signal("ECU_STATUS.GAP")
