@@ -7,6 +7,7 @@ import pytest
 from hil.bench.faults import FaultError, FaultyBus, make_fault
 from hil.bench.observers import FrameLog
 from hil.contract.codec import Codec, load_database
+from hil.contract.enums import Mode
 from hil.testing.virtual import VirtualNetwork
 
 TICK = 1e-3
@@ -26,7 +27,7 @@ def _run(codec, faults, n=50, message="GAP_CMD"):
     bus = FaultyBus(net.port("sender"), codec, faults, net.clock)
     for k in range(n):
         net.now = k * TICK
-        bus.send(codec.encode(message, {"MODE": 1, "TICK": k, "GAP_REF": 5e-4, "C_OPT": 0.0}))
+        bus.send(codec.encode(message, {"MODE": Mode.ACTIVE, "TICK": k, "GAP_REF": 5e-4, "C_OPT": 0.0}))
         net.deliver()
     net.now = n * TICK
     bus.poll()

@@ -284,7 +284,8 @@ class Bench:
 
         def make() -> realbus.Link:
             try:
-                return realbus.Link(self.bus, self.cfg["bus"], self.ecu, self.clock, self.defect)
+                return realbus.Link(self.bus, self.cfg["bus"], self.ecu, self.clock, self.defect,
+                                    int(scenario_of(self.case)))
             except (BusUnavailable, ValueError) as exc:
                 raise BenchError(f"--bus {self.bus}: {exc}") from None
 

@@ -100,7 +100,8 @@ class Link:
     process takes seconds to start; the ECU keeps running between runs (each run's START finds
     it RUNNING) and gets BENCH_CONTROL stop only from :meth:`close`."""
 
-    def __init__(self, spec: str | None, cfg_bus: dict, ecu: str, clock: str, defect: str | None) -> None:
+    def __init__(self, spec: str | None, cfg_bus: dict, ecu: str, clock: str, defect: str | None,
+                 scenario: int) -> None:
         from hil.transport.connect import open_bus
         from hil.transport.hub import EmbeddedHub
 
@@ -118,6 +119,7 @@ class Link:
             self.proc = spawn_ecu(self.spec, "realtime" if clock == "realtime" else "lockstep",
                                   defect, self.log)
         self.ready = False
+        self.scenario = scenario     # BENCH_CONTROL.SCENARIO of the session's stop
 
     def drain(self) -> None:
         """Drop what the bus carried between runs."""
@@ -130,7 +132,8 @@ class Link:
         from hil.contract.enums import Clock, Command
 
         self.uplink.send(Codec(load_database()).encode(
-            "BENCH_CONTROL", {"COMMAND": Command.STOP, "SCENARIO": 0, "CLOCK": Clock.LOCKSTEP}))
+            "BENCH_CONTROL", {"COMMAND": Command.STOP, "SCENARIO": self.scenario,
+                              "CLOCK": Clock.LOCKSTEP}))
         if self.proc is not None:
             try:
                 self.proc.wait(3.0)
