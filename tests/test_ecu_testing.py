@@ -179,17 +179,16 @@ def test_bus_lockstep_equals_in_process(cfg, stop_run):
     """The ECU as a process of its own on the embedded bus, in lockstep: the same frames' values
     and the same SAFE reaction as the whole bench in one process."""
     from hil.testing import realbus
-    from hil.transport.hub import EmbeddedHub
+    from hil.transport.connect import embedded_bus
 
-    hub = EmbeddedHub().start()
-    try:
-        bench = Bench(cfg, bus=f"remote:{hub.url}")
-        bench.stimulate(gap_ref=Step(at=0.02, before=2e-4, after=2.5e-4))
-        bench.inject("stop", 0.06, "GAP_CMD", duration=0.02)
-        r = bench.run(0.12)
-    finally:
-        realbus.close_all()
-        hub.stop()
+    with embedded_bus() as bus:
+        try:
+            bench = Bench(cfg, bus=bus.spec)
+            bench.stimulate(gap_ref=Step(at=0.02, before=2e-4, after=2.5e-4))
+            bench.inject("stop", 0.06, "GAP_CMD", duration=0.02)
+            r = bench.run(0.12)
+        finally:
+            realbus.close_all()
     assert r.observations.pace["answer_timeouts"] == 0
     assert r.observations.reactions[0]["safe_after_s"] == stop_run.observations.reactions[0]["safe_after_s"]
     np.testing.assert_allclose(r["ECU_STATUS.GAP"], stop_run["ECU_STATUS.GAP"], rtol=0, atol=1e-9)

@@ -1,7 +1,7 @@
 """The test bench on a real bus: the bench-side nodes in this process, the ECU elsewhere.
 
 The plant, the stimulus and the runner's port stay on the in-process
-:class:`~hil.testing.virtual.VirtualNetwork`, joined to the bus (``--bus``, or an embedded hub)
+:class:`~hil.testing.virtual.VirtualNetwork`, joined to the bus (``--bus``, or the embedded bus)
 by its uplink; the ECU is a separate process — `hil ecu` started here for ``--ecu emulated``, or
 whatever answers on the bus for ``--ecu external``. Two ways to pace the plant:
 
@@ -95,23 +95,22 @@ def drive_bus(network: VirtualNetwork, stations: list[Station], plant: PlantNode
 
 
 class Link:
-    """The bus to the ECU, kept for every run of a session: the embedded hub (without ``spec``),
+    """The bus to the ECU, kept for every run of a session: a fresh embedded bus (without ``spec``),
     the uplink and, for the emulated ECU, its `hil ecu` process — started once, since an ECU
     process takes seconds to start; the ECU keeps running between runs (each run's START finds
     it RUNNING) and gets BENCH_CONTROL stop only from :meth:`close`."""
 
     def __init__(self, spec: str | None, cfg_bus: dict, ecu: str, clock: str, defect: str | None,
                  scenario: int) -> None:
-        from hil.transport.connect import open_bus
-        from hil.transport.hub import EmbeddedHub
+        from hil.transport.connect import embedded_bus, open_bus
 
-        self.hub = EmbeddedHub().start() if spec is None else None
-        self.spec = spec or f"remote:{self.hub.url}"
+        self.embedded = embedded_bus() if spec is None else None
+        self.spec = spec or self.embedded.spec
         try:
             self.uplink = open_bus(self.spec, cfg_bus)
         except BaseException:
-            if self.hub is not None:
-                self.hub.stop()
+            if self.embedded is not None:
+                self.embedded.stop()
             raise
         self.proc = None
         if ecu == "emulated":
@@ -140,8 +139,8 @@ class Link:
             except subprocess.TimeoutExpired:
                 terminate(self.proc, 2.0)
         self.uplink.shutdown()
-        if self.hub is not None:
-            self.hub.stop()
+        if self.embedded is not None:
+            self.embedded.stop()
 
 
 _LINKS: dict[tuple, Link] = {}
