@@ -149,7 +149,10 @@ def run(args: argparse.Namespace, cfg: dict) -> int:
         print_json(doc)
     else:
         print(verdict_table(outcome))
-        verdict = "PASS" if outcome.passed else f"FAIL ({', '.join(outcome.failed_requirements)})"
+        unjudged = sum(1 for t in outcome.tests if t["outcome"] == "failed"
+                       and t["test"] not in {c["test"] for c in outcome.checks})
+        why = [*outcome.failed_requirements, *([f"{unjudged} tests not judged"] if unjudged else [])]
+        verdict = "PASS" if outcome.passed else f"FAIL ({', '.join(why)})"
         print(f"verdict: {verdict}; {len(outcome.checks)} checks in {outcome.wall_s:.1f} s; "
               f"{out / 'junit.xml'}, {out / 'report.html'}")
     if not outcome.checks:
