@@ -1,29 +1,31 @@
-"""A bench node and the one scheduler that runs it on a bus.
+"""A bench node and the one scheduler that runs it on a bus, on any clock.
 
 A node is a plain class with two handlers, :meth:`Node.on_frame` and :meth:`Node.on_tick`, and a
 :attr:`Node.send` given to it; nothing else knows its internals. :class:`Runtime` owns the bus,
 the codec and the receiver, and schedules everything cyclic of one node — its tick and its
-heartbeat — against absolute deadlines in one loop (no thread per message).
+heartbeat — against absolute deadlines (no thread per message). It advances by
+:meth:`Runtime.step` ``(now) -> next deadline`` and takes the time from the clock it is given
+(:mod:`hil.runtime.clock`), never from the wall: :meth:`Runtime.run` drives it in real time (one
+process, one node), :class:`hil.runtime.virtual.VirtualBench` drives several in virtual time.
 
-Clocks:
-
-* ``realtime``: tick k is due at t0 + k * period. A late tick runs as soon as possible and the
-  following ones run back-to-back until the node has caught up, so the node's time advances by
+* Real-time deadlines: tick k is due at t0 + k * period. A late tick runs as soon as possible and
+  the following ones run back-to-back until the node has caught up (the frames received meanwhile
+  are taken between two catch-up ticks, as an RX interrupt would), so the node's time advances by
   exactly one period per tick; a tick that starts more than half a period after its deadline is
   counted as late.
-* ``lockstep``: a gated node's tick runs as soon as :meth:`Node.ready` says the answers it needs
-  have arrived.
+* Lockstep (:class:`hil.runtime.clock.LockstepClock`): a gated node's tick is due as soon as
+  :meth:`Node.ready` says the answers it needs have arrived.
 
-In both clocks a gated node (the plant) waits at most ``answer_wait`` past the tick's due time
-for those answers, then ticks without them (``answer_timeouts``): in real time the bench thus
-equals the lockstep run whenever no wait expired, and after a stall of the machine it catches
+In both, a gated node (the plant) waits at most ``answer_wait`` past the moment its tick could
+first run for those answers, then ticks without them (``answer_timeouts``): in real time the bench
+thus equals the lockstep run whenever no wait expired, and after a stall of the machine it catches
 up as fast as the answers come.
 """
 
 from __future__ import annotations
 
+import math
 import os
-import time
 from collections.abc import Callable
 from typing import Any, ClassVar
 
@@ -33,6 +35,7 @@ import numpy as np
 from hil import __version__
 from hil.contract.codec import STRICT, Codec, Receiver, RxPolicy
 from hil.contract.enums import Command, NodeState
+from hil.runtime.clock import Clock, RealTimeClock
 from hil.runtime.timing import LATE_FRACTION, Series, TimingStats
 
 # Heartbeat STATE values, by their DBC labels.
@@ -95,29 +98,39 @@ def version_parts() -> tuple[int, int]:
 
 
 class Runtime:
-    """Runs one node on one bus until it has finished, or ``stop()`` is called."""
+    """Runs one node on one bus, on ``clock`` (real time by default)."""
 
-    def __init__(self, node: Node, bus: can.BusABC, codec: Codec, clock: str = "realtime",
+    def __init__(self, node: Node, bus: can.BusABC, codec: Codec, clock: Clock | None = None,
                  answer_wait: float = 0.5, log: Callable[[can.Message], None] | None = None,
                  tick_gated: bool = False) -> None:
-        self.node, self.bus, self.codec, self.clock = node, bus, codec, clock
+        self.node, self.bus, self.codec = node, bus, codec
+        #: The time of this node; a bus wrapper that needs it calls ``runtime.clock.now()``.
+        self.clock: Clock = clock if clock is not None else RealTimeClock()
         self.answer_wait = answer_wait
         self.tick_gated = tick_gated
         self.receiver = Receiver(codec, list(node.rx), policy=node.rx_policy)
         self.timing = TimingStats(node.period)
         self.answer_timeouts = 0
         self.tx_frames = 0
+        self.rx_frames = 0
         self._log = log
         self._running = True
-        self._hb_name = f"HEARTBEAT_{node.name}"
+        hb_name = f"HEARTBEAT_{node.name}"
+        # A node without a heartbeat in the DBC (the runner) sends none.
+        self._hb_name = hb_name if hb_name in codec.names else None
+        self.hb_period = codec.cycle_time(hb_name) if self._hb_name else math.inf
         node.send = self._send
-        #: Fault injection (``--slow-tick-us``): each tick busy-waits until it has taken this long.
+        #: Fault injection (``--slow-tick-us``): each tick takes at least this long (on the wall
+        #: clock a busy wait; on the virtual clock the time it takes).
         self.slow_tick = 0.0
         self._sent: dict[str, tuple[Series, Series]] = {}
+        self._next_tick: float | None = None    # None: not started (the first step starts it)
+        self._next_hb = 0.0
+        self._wait_until: float | None = None   # a gated tick waiting for its answers, until then
 
     def trace_sends(self, name: str) -> None:
-        """Record ``(TICK, perf_counter())`` of every ``name`` frame, taken just before it goes
-        to the bus (:meth:`sent`): the send side of a latency measured at the frame."""
+        """Record ``(TICK, clock.now())`` of every ``name`` frame, taken just before it goes to
+        the bus (:meth:`sent`): the send side of a latency measured at the frame."""
         self._sent[name] = (Series(), Series())
 
     def sent(self, name: str) -> tuple[np.ndarray, np.ndarray]:
@@ -128,19 +141,25 @@ class Runtime:
     def stop(self) -> None:
         self._running = False
 
+    def done(self) -> bool:
+        """True once the node has finished or :meth:`stop` was called."""
+        return not self._running or self.node.finished()
+
     def _send(self, name: str, values: dict[str, Any]) -> None:
         msg = self.codec.encode(name, values)
         trace = self._sent.get(name)
         if trace is not None:
             trace[0].add(values["TICK"])
-            trace[1].add(time.perf_counter())
-        msg.timestamp = time.time()
+            trace[1].add(self.clock.now())
+        msg.timestamp = self.clock.timestamp()
         self.bus.send(msg)
         self.tx_frames += 1
         if self._log is not None:
             self._log(msg)
 
     def heartbeat(self) -> None:
+        if self._hb_name is None:
+            return
         stats = self.receiver.stats()
         major, minor = version_parts()
         self._send(self._hb_name, {
@@ -149,61 +168,72 @@ class Runtime:
             "LOST_FRAMES": min(stats["lost"], 65535),
             "LATE_TICKS": min(self.node.late_ticks, 65535)})
 
-    def _receive(self, timeout: float) -> None:
-        msg = self.bus.recv(timeout=max(timeout, 0.0))
+    def frame(self, msg: can.Message | None) -> None:
+        """One frame from the bus (None: nothing came), handed to the node if it is accepted."""
+        if msg is None:
+            return
+        now = self.clock.now()
+        self.rx_frames += 1
+        if self._log is not None:
+            self._log(msg)
+        name = self.receiver.update(msg, now)
+        if name is not None:
+            self.node.on_frame(name, self.receiver.values(name), now)
+
+    def _drain(self) -> None:
+        msg = self.bus.recv(timeout=0.0)
         while msg is not None:
-            now = time.perf_counter()
-            if self._log is not None:
-                self._log(msg)
-            name = self.receiver.update(msg, now)
-            if name is not None:
-                self.node.on_frame(name, self.receiver.values(name), now)
+            self.frame(msg)
             msg = self.bus.recv(timeout=0.0)
 
-    def run(self, max_seconds: float | None = None, parent: int | None = None) -> None:
-        """The scheduler loop: frames as they come, the tick and the heartbeat at their deadlines.
+    def step(self, now: float) -> float:
+        """Everything due at ``now``: the frames received so far, the heartbeat, at most one tick.
 
-        A gated node's tick is due at its deadline (real time) or at once (lockstep), and runs
-        when :meth:`Node.ready` or after the bounded wait (``answer_wait``), counted. With
-        ``parent`` (a pid), the loop ends once that process is gone (checked every heartbeat).
+        Returns the time the runtime wants to be stepped again (frames arriving earlier: step it
+        then too); a value <= ``now`` means at once (behind: a catch-up tick is due).
         """
         node, period = self.node, self.node.period
-        t0 = time.perf_counter()
-        next_tick, next_hb = t0 + period, t0
-        hb_period = self.codec.cycle_time(self._hb_name)
-        waiting_since: float | None = None
-        while self._running and not node.finished():
-            now = time.perf_counter()
+        if self._next_tick is None:      # started now: tick 1 one period from here
+            self._next_tick, self._next_hb = now + period, now
+        self._drain()
+        if now >= self._next_hb:
+            self.heartbeat()
+            missed = (now - self._next_hb) / self.hb_period if self._hb_name else 0.0
+            self._next_hb += self.hb_period * (1 + int(missed))
+        gated = self.tick_gated and node.state == RUNNING
+        lockstep = gated and self.clock.lockstep
+        if not (lockstep or now >= self._next_tick):
+            return min(self._next_tick, self._next_hb)
+        if gated and not node.ready():
+            # The wait is bounded from when the tick could first run, so that ticks caught up
+            # after a stall still wait for their answers.
+            if self._wait_until is None:
+                self._wait_until = now + self.answer_wait
+            if now < self._wait_until:
+                return min(self._wait_until, self._next_hb)
+            self.answer_timeouts += 1
+        self._wait_until = None
+        self._tick(now, now if lockstep else self._next_tick)
+        self._next_tick = max(self._next_tick + period, now) if lockstep else self._next_tick + period
+        return now if lockstep else min(self._next_tick, self._next_hb)
+
+    def run(self, max_seconds: float | None = None, parent: int | None = None) -> None:
+        """Drive :meth:`step` on this runtime's (wall) clock until the node has finished, ``stop()``
+        is called or ``max_seconds`` have passed; frames wake it between deadlines. With
+        ``parent`` (a pid), it ends once that process is gone (checked every heartbeat period)."""
+        clock = self.clock
+        t0 = next_check = clock.now()
+        while not self.done():
+            now = clock.now()
             if max_seconds is not None and now - t0 > max_seconds:
                 break
-            if now >= next_hb:
+            if now >= next_check:
                 if parent is not None and os.getppid() != parent:
                     break
-                self.heartbeat()
-                next_hb += hb_period * (1 + int((now - next_hb) / hb_period))
-            lockstep = self.tick_gated and self.clock == "lockstep" and node.state == RUNNING
-            if lockstep or now >= next_tick:
-                deadline = now if lockstep else next_tick
-                if self.tick_gated and node.state == RUNNING and not node.ready():
-                    # The wait is bounded from when the tick could first run, so that ticks
-                    # caught up after a stall still wait for their answers.
-                    waiting_since = now if waiting_since is None else waiting_since
-                    if now - waiting_since <= self.answer_wait:
-                        self._receive(min(self.answer_wait - (now - waiting_since), 2e-4))
-                        continue
-                    self.answer_timeouts += 1
-                waiting_since = None
-                self._tick(now, deadline)
-                next_tick = max(next_tick + period, now) if lockstep else next_tick + period
-                if time.perf_counter() >= next_tick:
-                    # Behind (catching up, or a tick longer than the period): take the frames
-                    # that came meanwhile before the next tick, as an RX interrupt would, so a
-                    # late node still hears BENCH_CONTROL and answers — late, and measured as
-                    # such — instead of never. (Lockstep is unchanged: the plant's gate decides
-                    # which answers a tick uses, not when other frames were read.)
-                    self._receive(0.0)
-                continue
-            self._receive(min(next_tick, next_hb) - now)
+                next_check = now + self.hb_period
+            wait = self.step(now) - clock.now()
+            if wait > 0:
+                self.frame(self.bus.recv(timeout=wait))
         self.heartbeat()
 
     def _tick(self, now: float, deadline: float) -> None:
@@ -212,11 +242,11 @@ class Runtime:
         lateness = now - deadline
         if running and lateness > LATE_FRACTION * self.node.period:
             self.node.late_ticks += 1
-        start = time.perf_counter()
+        start = self.clock.now()
         self.node.on_tick(now)
         if self.slow_tick:
-            while time.perf_counter() - start < self.slow_tick:
-                pass
+            self.clock.spend(self.slow_tick, start)
+        end = self.clock.now()
         if running:
-            self.timing.record_tick(lateness, time.perf_counter() - start)
-        self.receiver.check_timeouts(time.perf_counter())
+            self.timing.record_tick(lateness, end - start)
+        self.receiver.check_timeouts(end)

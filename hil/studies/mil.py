@@ -1,94 +1,126 @@
-"""The bench in one process (model-in-the-loop): the three nodes, one in-process bus.
+"""The bench in one process (model-in-the-loop): the bench's nodes and scheduler, virtual time.
 
-Every frame goes through the codec (DBC quantization, E2E) and each node's receiver exactly as on
-a real bus, in the order it was sent; the plant ticks in lockstep. Hence a lockstep bench run
+The plant, the controller and the emulated ECU run exactly as in ``hil run`` — each its own
+:class:`~hil.runtime.node.Runtime` and codec, every frame through the DBC (quantization, E2E) and
+each node's receiver — on an in-process python-can bus (:mod:`hil.transport.inprocess`), driven
+on a virtual clock (:class:`~hil.runtime.virtual.VirtualBench`). A small runner node sends
+BENCH_CONTROL as the bench runner does (START once every heartbeat says READY, then cyclically;
+STOP when the plant has stopped) and records what the bus carries. Hence a lockstep bench run
 must equal this, to float round-off, and a real-time run should come close.
+
+``bench.quantize: false`` gives the bench as if the bus carried exact floats, to measure what the
+DBC's resolution costs: frames are still encoded and checked (E2E), but each carries the exact
+values it was made from (:class:`ExactFrame`) and the receivers take those.
 """
 
 from __future__ import annotations
 
-from collections import deque
+from typing import Any
 
 import can
 
 from hil.bench.recorder import Recorder
 from hil.config import Config
-from hil.contract.codec import Codec, Receiver, load_database
+from hil.contract.codec import Codec, load_database
 from hil.contract.enums import Clock, Command, scenario_of
 from hil.nodes.controller import ControllerNode
 from hil.nodes.ecu import emulated_ecu
 from hil.nodes.plant import PlantNode
-from hil.runtime.node import Node
+from hil.runtime.clock import VirtualClock
+from hil.runtime.node import READY, RUNNING, STOPPED, Node, Runtime
+from hil.runtime.virtual import VirtualBench
 from hil.studies.simulate import CaseResult
+from hil.transport.inprocess import InProcessBus
+
+HEARTBEATS = ("HEARTBEAT_PLANT", "HEARTBEAT_CONTROLLER", "HEARTBEAT_ECU")
 
 
-class LoopbackBus:
-    """Delivers every frame to every other attached node, first sent first delivered.
+class ExactFrame(can.Message):
+    """A frame that also carries the exact values it was encoded from (a copy keeps them)."""
 
-    With ``quantize`` False the values skip the DBC (no scaling, no E2E): the bench as if the
-    bus carried exact floats, to measure what the DBC's resolution costs.
-    """
+    __slots__ = ("exact",)
 
-    def __init__(self, codec: Codec, on_frame=None, quantize: bool = True) -> None:
-        self.codec = codec
-        self.quantize = quantize
-        self.nodes: list[tuple[Node, Receiver]] = []
-        self.queue: deque[tuple[Node | None, can.Message]] = deque()
-        self.monitor = Receiver(codec, ["PLANT_STATE", "GAP_CMD", "ECU_STATUS"])
-        self.on_frame = on_frame
-        self.now = 0.0
-
-    def attach(self, node: Node) -> None:
-        self.nodes.append((node, Receiver(self.codec, list(node.rx), policy=node.rx_policy)))
-        node.send = lambda name, values, sender=node: self.post(sender, name, values)
-
-    def post(self, sender: Node | None, name: str, values: dict) -> None:
-        self.queue.append((sender, self.codec.encode(name, values) if self.quantize
-                           else (name, dict(values))))
-
-    def pump(self) -> None:
-        while self.queue:
-            sender, msg = self.queue.popleft()
-            if not self.quantize:
-                self._deliver_exact(sender, *msg)
-                continue
-            name = self.monitor.update(msg, self.now)
-            if name is not None and self.on_frame is not None:
-                self.on_frame(name, self.monitor.values(name))
-            for node, rx in self.nodes:
-                if node is sender:
-                    continue
-                accepted = rx.update(msg, self.now)
-                if accepted is not None:
-                    node.on_frame(accepted, rx.values(accepted), self.now)
+    def __copy__(self) -> ExactFrame:
+        out = ExactFrame(timestamp=self.timestamp, arbitration_id=self.arbitration_id,
+                         is_extended_id=self.is_extended_id, is_fd=self.is_fd,
+                         bitrate_switch=self.bitrate_switch, channel=self.channel, data=self.data)
+        out.exact = self.exact
+        return out
 
 
-    def _deliver_exact(self, sender: Node | None, name: str, values: dict) -> None:
-        if self.on_frame is not None:
-            self.on_frame(name, values)
-        for node, _ in self.nodes:
-            if node is not sender and name in node.rx:
-                node.on_frame(name, values, self.now)
+class ExactCodec(Codec):
+    """The DBC codec, except that a frame's values are the exact ones it was encoded from."""
+
+    def encode(self, name: str, values: dict[str, float]) -> can.Message:
+        msg = super().encode(name, values)
+        out = ExactFrame(arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id,
+                         is_fd=msg.is_fd, bitrate_switch=msg.bitrate_switch, data=msg.data)
+        out.exact = dict(values)
+        return out
+
+    def decode(self, msg: can.Message) -> tuple[str, dict[str, Any]] | None:
+        decoded = super().decode(msg)
+        if decoded is None or not isinstance(msg, ExactFrame):
+            return decoded
+        return decoded[0], {**decoded[1], **msg.exact}
+
+
+class RunnerNode(Node):
+    """The RUNNER of the DBC in one process: BENCH_CONTROL out, everything recorded."""
+
+    name = "RUNNER"
+    rx = ("PLANT_STATE", "GAP_CMD", "ECU_STATUS", *HEARTBEATS)
+
+    def __init__(self, codec: Codec, recorder: Recorder, scenario: int) -> None:
+        super().__init__(codec.cycle_time("BENCH_CONTROL"))
+        self.recorder, self.scenario = recorder, scenario
+        self.node_states: dict[str, int] = {}
+        self.state = READY
+
+    def _control(self, command: int) -> None:
+        self.send("BENCH_CONTROL", {"COMMAND": command, "SCENARIO": self.scenario,
+                                    "CLOCK": Clock.LOCKSTEP})
+
+    def on_frame(self, name: str, values: dict[str, Any], now: float) -> None:
+        if name not in HEARTBEATS:
+            self.recorder.add(name, values)
+            return
+        self.node_states[name] = int(values["STATE"])
+        if self.state == READY and all(self.node_states.get(n) == READY for n in HEARTBEATS):
+            self._control(Command.START)
+            self.state = RUNNING
+        elif self.state == RUNNING and self.node_states["HEARTBEAT_PLANT"] == STOPPED:
+            self._control(Command.STOP)
+            self.state = STOPPED
+
+    def on_tick(self, now: float) -> None:
+        if self.state == RUNNING:       # cyclic, as the bench runner; ignored by running nodes
+            self._control(Command.START)
+
+    def finished(self) -> bool:
+        return False    # it listens until the bench has settled
 
 
 def run_bench_sim(cfg: Config, case: str, duration: float | None = None) -> Recorder:
     """The bench of ``cfg`` for one case, in one process; returns what a bus recorder would see."""
+    codec_type = Codec if cfg["bench"]["quantize"] else ExactCodec
+    db = load_database()
+    clock = VirtualClock()
     plant = PlantNode(cfg, duration)
-    nodes = [plant, ControllerNode(cfg), emulated_ecu(cfg, clock="lockstep")]
     recorder = Recorder(plant.n_ticks, plant.period)
-    bus = LoopbackBus(Codec(load_database()), recorder.add, cfg["bench"]["quantize"])
-    for node in nodes:
-        bus.attach(node)
-    for node in nodes:
-        node.on_tick(0.0)          # power-up tick (the ECU leaves INIT)
-    scenario = scenario_of(case)
-    bus.post(None, "BENCH_CONTROL", {"COMMAND": Command.START, "SCENARIO": scenario,
-                                      "CLOCK": Clock.LOCKSTEP})
-    bus.pump()
-    while not plant.finished():
-        bus.now = plant.tick * plant.period
-        plant.on_tick(bus.now)
-        bus.pump()
+    runner = RunnerNode(codec_type(db), recorder, scenario_of(case))
+    nodes = [plant, ControllerNode(cfg), emulated_ecu(cfg, clock="lockstep"), runner]
+    channel = f"mil-{id(recorder)}"
+    wait = cfg["bench"]["lockstep_timeout"]
+    runtimes = [Runtime(node, InProcessBus(channel), codec_type(db), clock, answer_wait=wait,
+                        tick_gated=node is plant) for node in nodes]
+    bench = VirtualBench(clock, runtimes)
+    try:
+        bench.run(until=lambda: all(rt.done() for rt in runtimes[:3]),
+                  max_time=10.0 + plant.n_ticks * (plant.period + wait))
+    finally:
+        for rt in runtimes:
+            rt.bus.shutdown()
     return recorder
 
 
