@@ -1,4 +1,5 @@
-"""The single-process bench: deterministic, and the DBC's resolution does not matter."""
+"""The single-process bench (the bench's nodes and scheduler in virtual time): deterministic,
+and the DBC's resolution does not matter."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ def test_dbc_quantization_changes_body_rms_by_less_than_half_a_percent(case):
     quantized = run_bench_sim(load(), case, 1.5).metrics()["rms_body_m"]
     exact = run_bench_sim(load(sets=["bench.quantize=false"]), case, 1.5).metrics()["rms_body_m"]
     assert quantized > 0 and exact > 0
+    assert quantized != exact            # the exact path really bypasses the DBC's resolution
     assert abs(quantized / exact - 1.0) < 0.005
 
 

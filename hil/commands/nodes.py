@@ -217,6 +217,7 @@ def node_report(node, runtime, extra: dict | None = None) -> dict:
         lat = frame_loop_latency(node, runtime)
         from_tick = node.loop_latency()
         doc.update(ticks=node.tick, stale_status=node.stale_status,
+                   foreign_answers=node.foreign_answers, duplicate_answers=node.duplicate_answers,
                    loop_latency_us=percentiles(lat),
                    loop_latency_ticks=percentiles(lat / node.period, scale=1.0),
                    loop_latency_from_tick_us=percentiles(from_tick))
@@ -225,6 +226,7 @@ def node_report(node, runtime, extra: dict | None = None) -> dict:
 
 def run(args: argparse.Namespace, cfg: Config) -> int:
     from hil.cli import UsageError, print_json
+    from hil.runtime.clock import wall_clock
     from hil.runtime.node import Runtime
 
     try:
@@ -241,7 +243,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     except BusUnavailable as exc:
         print(f"hil {args.node}: {exc}", file=sys.stderr)
         return 1
-    runtime = Runtime(node, bus, codec, clock=args.clock,
+    runtime = Runtime(node, bus, codec, clock=wall_clock(args.clock),
                       answer_wait=cfg["bench"]["lockstep_timeout" if args.clock == "lockstep"
                                               else "realtime_wait"],
                       tick_gated=args.node == "plant")

@@ -11,6 +11,12 @@ ECU_STATUS and the GAP_CMD answering tick k - 1 (bounded wait); in real time the
 latest GAP it has and counts the ticks where the answer to the previous tick had not arrived
 (``stale_status``).
 
+Answers are matched to the tick they answer, never to a maximum: the gate opens for tick k only
+when the answers for exactly tick k - ``answer_ticks`` are in. An answer whose TICK this plant has
+not sent (a future or absurd tick: a foreign sender) is counted in ``foreign_answers`` and not
+used; a second answer for a tick already answered is counted in ``duplicate_answers`` and the
+first one kept.
+
 The passive case is the car with C fixed: the reported GAP is then ignored.
 """
 
@@ -64,6 +70,8 @@ class PlantNode(Node):
                       if cfg["supervisor"]["estimator"] == "kalman" else np.zeros((self.n_ticks, 3)))
         self.state = READY
         self.stale_status = 0
+        self.foreign_answers = 0
+        self.duplicate_answers = 0
         self.reset(0)
         self._warm_up()
 
@@ -81,26 +89,40 @@ class PlantNode(Node):
         self.acc = np.zeros(2)
         self.tick = 0
         self.gap = self.gap0
-        self.status_tick = -1
-        self.command_tick = -1
+        self.command_seen = np.zeros(self.n_ticks, dtype=bool)
         self.gaps = np.full(self.n_ticks, np.nan)
         self.send_times = np.full(self.n_ticks, np.nan)
         self.status_times = np.full(self.n_ticks, np.nan)
 
     def on_frame(self, name: str, values: dict[str, Any], now: float) -> None:
         if name == "ECU_STATUS":
-            k = int(values["TICK"])
-            self.status_tick = max(self.status_tick, k)
-            if 0 <= k < self.n_ticks and math.isnan(self.status_times[k]):
+            k = self._answered(values)
+            if k is not None and not math.isnan(self.status_times[k]):
+                self.duplicate_answers += 1
+            elif k is not None:
                 self.status_times[k] = now
                 self.gaps[k] = values["GAP"]
         elif name == "GAP_CMD":
-            self.command_tick = max(self.command_tick, int(values["TICK"]))
+            k = self._answered(values)
+            if k is not None and self.command_seen[k]:
+                self.duplicate_answers += 1
+            elif k is not None:
+                self.command_seen[k] = True
         elif name == "BENCH_CONTROL":
             self.bench_control(values)
 
+    def _answered(self, values: dict[str, Any]) -> int | None:
+        """The tick an answer is for, or None (counted) if this plant never sent that tick."""
+        k = int(values["TICK"])
+        if 0 <= k < self.tick:
+            return k
+        self.foreign_answers += 1
+        return None
+
     def ready(self) -> bool:
-        return min(self.status_tick, self.command_tick) >= self.tick - self.answer_ticks
+        """The ECU_STATUS and the GAP_CMD answering exactly tick k - answer_ticks are in."""
+        j = self.tick - self.answer_ticks
+        return j < 0 or (self.command_seen[j] and not math.isnan(self.status_times[j]))
 
     def _gap_for(self, k: int) -> float:
         """GAP over [t_k-1, t_k]: the ECU's answer to tick k - answer_ticks, else the latest."""

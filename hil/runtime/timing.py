@@ -2,6 +2,8 @@
 
 A tick is *late* when it starts more than half a period after its absolute deadline (the rule of
 :class:`hil.runtime.node.Runtime`); lateness is reported in µs, clipped at 0 (a tick never starts early).
+A *catch-up* tick starts a whole period or more after its deadline: the next one was due already,
+so the scheduler ran it back-to-back.
 """
 
 from __future__ import annotations
@@ -88,6 +90,7 @@ class TimingStats:
         n_late = int(np.count_nonzero(late > LATE_FRACTION * self.period))
         return {"ticks": int(late.size),
                 "late_ticks": n_late,
+                "catch_up_ticks": int(np.count_nonzero(late >= self.period)),
                 "late_fraction": n_late / late.size if late.size else None,
                 **stall_accounting(late, self.period),
                 "lateness_us": percentiles(np.maximum(late, 0.0)),

@@ -101,27 +101,43 @@ class RunnerNode(Node):
         return False    # it listens until the bench has settled
 
 
+class SingleProcessBench:
+    """The bench of ``cfg`` for one case on one virtual clock, built and ready to :meth:`run`.
+
+    ``runtimes`` by DBC node name (PLANT, CONTROLLER, ECU, RUNNER); ``bench`` is the driver (a
+    test injects stalls through :attr:`VirtualBench.before_instant`)."""
+
+    def __init__(self, cfg: Config, case: str, duration: float | None = None) -> None:
+        codec_type = Codec if cfg["bench"]["quantize"] else ExactCodec
+        db = load_database()
+        self.clock = VirtualClock()
+        self.plant = PlantNode(cfg, duration)
+        self.recorder = Recorder(self.plant.n_ticks, self.plant.period)
+        runner = RunnerNode(codec_type(db), self.recorder, scenario_of(case))
+        nodes = [self.plant, ControllerNode(cfg), emulated_ecu(cfg, clock="lockstep"), runner]
+        channel = f"mil-{id(self)}"
+        self.answer_wait = cfg["bench"]["lockstep_timeout"]
+        self.runtimes = {node.name: Runtime(node, InProcessBus(channel), codec_type(db), self.clock,
+                                            answer_wait=self.answer_wait,
+                                            tick_gated=node is self.plant)
+                         for node in nodes}
+        self.bench = VirtualBench(self.clock, list(self.runtimes.values()))
+
+    def run(self) -> Recorder:
+        """Until the plant, the controller and the ECU have stopped; what the runner recorded."""
+        nodes = [rt for name, rt in self.runtimes.items() if name != RunnerNode.name]
+        limit = 10.0 + self.plant.n_ticks * (self.plant.period + self.answer_wait)
+        try:
+            self.bench.run(until=lambda: all(rt.done() for rt in nodes), max_time=limit)
+        finally:
+            for rt in self.runtimes.values():
+                rt.bus.shutdown()
+        return self.recorder
+
+
 def run_bench_sim(cfg: Config, case: str, duration: float | None = None) -> Recorder:
     """The bench of ``cfg`` for one case, in one process; returns what a bus recorder would see."""
-    codec_type = Codec if cfg["bench"]["quantize"] else ExactCodec
-    db = load_database()
-    clock = VirtualClock()
-    plant = PlantNode(cfg, duration)
-    recorder = Recorder(plant.n_ticks, plant.period)
-    runner = RunnerNode(codec_type(db), recorder, scenario_of(case))
-    nodes = [plant, ControllerNode(cfg), emulated_ecu(cfg, clock="lockstep"), runner]
-    channel = f"mil-{id(recorder)}"
-    wait = cfg["bench"]["lockstep_timeout"]
-    runtimes = [Runtime(node, InProcessBus(channel), codec_type(db), clock, answer_wait=wait,
-                        tick_gated=node is plant) for node in nodes]
-    bench = VirtualBench(clock, runtimes)
-    try:
-        bench.run(until=lambda: all(rt.done() for rt in runtimes[:3]),
-                  max_time=10.0 + plant.n_ticks * (plant.period + wait))
-    finally:
-        for rt in runtimes:
-            rt.bus.shutdown()
-    return recorder
+    return SingleProcessBench(cfg, case, duration).run()
 
 
 def run_bench_case(cfg: Config, case: str) -> CaseResult:

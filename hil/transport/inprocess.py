@@ -57,14 +57,18 @@ class InProcessBus(can.BusABC):
             self._arrived.notify()
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
-        if self._queue:
-            return self._queue.popleft(), False
-        if timeout is not None and timeout <= 0:
-            return None, False
+        # Filtered here, so that a frame nobody wants never ends a zero-timeout read early.
+        deadline = None if timeout is None else time.monotonic() + timeout
         with self._arrived:
-            if self._arrived.wait_for(lambda: self._queue, timeout):
-                return self._queue.popleft(), False
-        return None, False
+            while True:
+                while self._queue:
+                    msg = self._queue.popleft()
+                    if self._matches_filters(msg):
+                        return msg, True
+                left = None if deadline is None else deadline - time.monotonic()
+                if left is not None and left <= 0:
+                    return None, True
+                self._arrived.wait(left)
 
     def shutdown(self) -> None:
         with self._lock:
