@@ -60,13 +60,15 @@ def test_uncontrollable_pair_is_refused() -> None:
         design_lqr(bad, 450.0, np.eye(4), 1e-2, "text")
 
 
-def test_closed_loop_is_faster_than_open_loop_body_mode() -> None:
+def test_closed_loop_body_mode_is_slower_but_better_damped_than_open_loop() -> None:
     cfg = load()
     car = QuarterCar.from_config(cfg)
     d = lqr_from_config(cfg)
     open_poles = np.linalg.eigvals(car.a(cfg["damper"]["c_min"]))
     body_open = min(open_poles, key=abs)
+    body_closed = min(d.poles, key=abs)
     # the slowest closed-loop pole is slower (overdamped body) but better damped than open loop
     zeta = lambda p: -p.real / abs(p)  # noqa: E731
+    assert abs(body_closed) < abs(body_open)
     assert zeta(body_open) < 0.2
-    assert max(zeta(p) for p in d.poles if abs(p) < 10) > 0.9
+    assert zeta(body_closed) > 0.9

@@ -97,6 +97,24 @@ class TimingStats:
                 "processing_us": percentiles(self.processing.values)}
 
 
+def bare_tick_loop(ticks: int, period: float) -> TimingStats:
+    """The machine's own periodic loop, as a reference for the bench: ``ticks`` absolute deadlines
+    ``period`` apart, each busy-waited for, nothing done; its lateness under the runtime's rule.
+
+    Late ticks here are what the machine gave (preemption, VM pauses, the catch-up after them);
+    timing tests bound the bench relative to this, measured in the same run.
+    """
+    stats = TimingStats(period)
+    deadline = time.perf_counter() + period
+    for _ in range(ticks):
+        now = time.perf_counter()
+        while now < deadline:
+            now = time.perf_counter()
+        stats.record_tick(now - deadline, 0.0)
+        deadline += period
+    return stats
+
+
 class GcWatch:
     """Counts and times the collections of the cyclic garbage collector while installed
     (``gc.callbacks``): what the GC handling of a node (freeze, disable) actually bought."""
