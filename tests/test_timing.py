@@ -131,3 +131,23 @@ def test_stall_accounting_separates_catch_up_from_slowness():
         t.record_tick(x, 0.0)
     summary = t.summary()
     assert summary["late_ticks"] == 22 and summary["late_after_stall"] == 19
+
+
+def test_catch_up_ticks_are_a_period_or_more_late():
+    t = TimingStats(1e-3)
+    for late in (0.0, 0.6e-3, 0.999e-3, 1e-3, 2.5e-3):
+        t.record_tick(late, 0.0)
+    s = t.summary()
+    assert (s["late_ticks"], s["catch_up_ticks"]) == (4, 2)
+
+
+def test_bare_tick_loop_never_early_and_counts_by_the_runtime_rule():
+    """The machine's reference loop (real time, a few ms): busy-waited deadlines are never early,
+    and its summary applies the same late rule as the runtime's."""
+    from hil.runtime.timing import LATE_FRACTION, bare_tick_loop
+
+    stats = bare_tick_loop(20, 1e-3)
+    late = stats.lateness.values
+    assert late.size == 20 and (late >= 0).all()
+    s = stats.summary()
+    assert s["late_ticks"] == int(np.count_nonzero(late > LATE_FRACTION * 1e-3))
