@@ -17,8 +17,9 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
                    help="case from the configuration (repeatable; default: all)")
     p.add_argument("--out", metavar="DIR", help="write signals (CSV), figures (PNG) and metrics")
     p.add_argument("--bench", action="store_true",
-                   help="simulate the bench instead: supervisor and ECU at their rates, one-tick "
-                        "answers, DBC quantization (what `hil run --clock lockstep` must equal)")
+                   help="simulate the bench instead: its three nodes and scheduler in one process, "
+                        "in virtual time, on the in-process bus (supervisor and ECU at their rates, "
+                        "one-tick answers, DBC quantization): what `hil run --clock lockstep` must equal")
     p.add_argument("--bands", action="store_true",
                    help="also Table 2 as bands: the reductions over a sub-step shift of the road "
                         "and over bump length 2-3 m (a bumps road; paper-step simulation)")

@@ -16,12 +16,28 @@ runtime's clock object, ``runtime.clock``, and calls ``now()`` on it.
 from __future__ import annotations
 
 import time
+from typing import Protocol
+
+
+class Clock(Protocol):
+    """What a runtime needs of its time."""
+
+    #: True: a gated node's tick is due when its answers are in, not at its deadline.
+    lockstep: bool
+
+    def now(self) -> float:
+        """Seconds, monotonic, any origin."""
+
+    def spend(self, seconds: float, since: float) -> None:
+        """Return once ``seconds`` have passed since ``since`` (a deliberately slow node)."""
+
+    def timestamp(self) -> float:
+        """A frame's send timestamp (``can.Message.timestamp``)."""
 
 
 class RealTimeClock:
     """Wall time (``perf_counter``); a tick runs at its deadline."""
 
-    #: True: a gated node's tick is due when its answers are in, not at its deadline.
     lockstep = False
 
     def now(self) -> float:
@@ -67,9 +83,6 @@ class VirtualClock:
 
     def timestamp(self) -> float:
         return self._t
-
-
-Clock = RealTimeClock | LockstepClock | VirtualClock
 
 
 def wall_clock(name: str) -> RealTimeClock:

@@ -112,7 +112,6 @@ class Runtime:
         self.timing = TimingStats(node.period)
         self.answer_timeouts = 0
         self.tx_frames = 0
-        self.rx_frames = 0
         self._log = log
         self._running = True
         hb_name = f"HEARTBEAT_{node.name}"
@@ -173,7 +172,6 @@ class Runtime:
         if msg is None:
             return
         now = self.clock.now()
-        self.rx_frames += 1
         if self._log is not None:
             self._log(msg)
         name = self.receiver.update(msg, now)
