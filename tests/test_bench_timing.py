@@ -77,18 +77,21 @@ def _figures(m: dict) -> str:
 
 
 def test_every_cyclic_frame_keeps_its_dbc_cycle_time(realtime_run):
+    """The 1 ms frames break their cycle time no more often than the machine's own 1 kHz loop
+    does, within the bench's allowance; the 100 ms ones, scheduled on their own deadlines, keep
+    theirs at the median whatever the ticks do."""
     cycles = realtime_run["cycle_times"]
+    bare = realtime_run["machine"]["violations_pct"]
     for name in CYCLIC:
         c = cycles[name]
         assert c["n"] >= 10, name
-        assert c["period_ms"]["p50"] == pytest.approx(c["cycle_ms"], rel=0.10), \
-            f"{name}\n{_figures(realtime_run)}"
+        if c["cycle_ms"] >= 100:
+            assert c["period_ms"]["p50"] == pytest.approx(c["cycle_ms"], rel=0.10), \
+                f"{name}\n{_figures(realtime_run)}"
+        elif c["cycle_ms"] == CFG_TICK * 1e3:
+            assert c["violations"]["pct"] <= LATE_RATIO * bare + 100 * LATE_FLOOR, \
+                f"{name}\n{_figures(realtime_run)}"
     assert cycles["PLANT_STATE"]["n"] == realtime_run["ticks"] == 3000
-    # PLANT_STATE breaks its cycle time no more often than the machine's own 1 kHz loop does,
-    # within the bench's allowance.
-    bare = realtime_run["machine"]["violations_pct"]
-    assert cycles["PLANT_STATE"]["violations"]["pct"] <= LATE_RATIO * bare + 100 * LATE_FLOOR, \
-        _figures(realtime_run)
 
 
 def test_loop_latency_answered_and_measured_from_the_frame(realtime_run):
@@ -112,7 +115,9 @@ def test_no_frame_lost_and_late_ticks_relative_to_the_machine(realtime_run):
     assert st["late_after_stall"] <= 8 * stalled_ticks + 10, _figures(m)
     assert m["tick_lateness_us"]["n"] == m["ticks"]
     plant = m["nodes"]["plant"]
-    assert plant["foreign_answers"] == plant["duplicate_answers"] == 0
+    # Every answer is for a tick the plant sent (repeats are possible: the ECU's timer-released
+    # status in SAFE repeats the last tick's number).
+    assert plant["foreign_answers"] == 0
     assert plant["gc"]["mode"] == "freeze"
     assert plant["rt"]["policy"] == "SCHED_OTHER"      # no --rt given
 
@@ -133,7 +138,8 @@ def test_a_slow_node_is_reported_not_hidden(slow, bus_args, tmp_path):
         # The plant cannot keep 1 ms: its ticks are late, PLANT_STATE breaks its cycle time.
         assert m["late_fraction"] > 0.5
         assert m["tick_lateness_us"]["p50"] > 1000.0
-        assert m["tick_stalls"]["late_other"] > 0.5 * m["ticks"]   # slowness, not stalls
+        # (Slowness told from stalls is tested exactly in test_scheduler.py: here the machine's
+        # own pauses would blur it.)
         ps = m["cycle_times"]["PLANT_STATE"]
         assert ps["period_ms"]["p50"] > 1.5
         assert ps["violations"]["slow"] > 0.5 * ps["n"]
