@@ -395,3 +395,13 @@ def test_runtimes_of_a_virtual_bench_share_its_clock():
             VirtualBench(VirtualClock(), [Runtime(Pinger(1), bus, Codec(DB), VirtualClock())])
     finally:
         bus.shutdown()
+
+
+def test_inprocess_bus_is_a_bus_spec():
+    from hil.transport.connect import open_bus
+
+    cfg_bus = load()["bus"]
+    with open_bus("inprocess:spec-test", cfg_bus) as a, open_bus("inprocess:spec-test", cfg_bus) as b:
+        codec = Codec(DB)
+        a.send(codec.encode("GAP_CMD", codec.initial_values("GAP_CMD")))
+        assert codec.decode(b.recv(0))[0] == "GAP_CMD"
