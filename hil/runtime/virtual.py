@@ -32,24 +32,24 @@ class VirtualBench:
         #: Called with the time before each instant is settled (tests: inject a stall here).
         self.before_instant: Callable[[float], None] | None = None
 
+    def _sent(self) -> int:
+        return sum(rt.tx_frames for rt in self.runtimes)
+
     def _settle(self) -> float:
         """Step the runtimes at the current time until nothing more happens; the next deadline."""
         while True:
-            now = self.clock.now()
-            sent = sum(rt.tx_frames for rt in self.runtimes)
+            sent = self._sent()
             deadlines = []
             for i, rt in enumerate(self.runtimes):
-                if rt.done():
-                    if i not in self._ended:       # its last heartbeat, as Runtime.run ends
-                        self._ended.add(i)
-                        rt.heartbeat()
-                    continue
-                deadlines.append(rt.step(self.clock.now()))
+                if not rt.done():
+                    deadlines.append(rt.step(self.clock.now()))
+                elif i not in self._ended:       # its last heartbeat, as Runtime.run ends
+                    self._ended.add(i)
+                    rt.heartbeat()
+            now = self.clock.now()
             later = min(deadlines, default=now)
-            if sum(rt.tx_frames for rt in self.runtimes) == sent and later > self.clock.now():
+            if self._sent() == sent and (later > now or not deadlines):
                 return later
-            if not deadlines and sum(rt.tx_frames for rt in self.runtimes) == sent:
-                return now
 
     def run(self, until: Callable[[], bool], max_time: float) -> None:
         """Run until ``until()`` holds at a settled instant; :class:`VirtualTimeout` past

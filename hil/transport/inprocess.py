@@ -40,18 +40,17 @@ class InProcessBus(can.BusABC):
             self._channels.setdefault(self._channel, []).append(self)
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        if not msg.timestamp:
-            msg.timestamp = time.time()
+        stamp = msg.timestamp or time.time()
         with self._lock:
             peers = self._channels.get(self._channel)
             if peers is None or self not in peers:
                 raise can.CanOperationError(f"{self.channel_info}: bus is shut down")
             for peer in peers:
                 if peer is not self or self._own:
-                    peer._put(copy.copy(msg))
+                    peer._put(copy.copy(msg), stamp)
 
-    def _put(self, msg: can.Message) -> None:
-        msg.channel = self._channel
+    def _put(self, msg: can.Message, stamp: float) -> None:
+        msg.timestamp, msg.channel = stamp, self._channel
         with self._arrived:
             self._queue.append(msg)
             self._arrived.notify()
