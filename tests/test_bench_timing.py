@@ -46,7 +46,7 @@ def bare_reference() -> dict:
     cycle violations of its tick start times."""
     stats = bare_tick_loop(BARE_TICKS, CFG_TICK)
     starts = (np.arange(BARE_TICKS) + 1) * CFG_TICK + stats.lateness.values
-    return {"late_fraction": stats.summary()["late_fraction"],
+    return {"late_fraction": stats.summary().late_fraction,
             "violations_pct": cycle_stats(starts, CFG_TICK)["violations"]["pct"]}
 
 

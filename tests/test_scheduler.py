@@ -17,7 +17,7 @@ from hil.config import load
 from hil.contract.codec import Codec, load_database
 from hil.runtime.clock import VirtualClock
 from hil.runtime.node import RUNNING, Node, Runtime
-from hil.runtime.timing import LATE_FRACTION, percentiles, stall_accounting
+from hil.runtime.timing import LATE_FRACTION, TimingSummary, percentiles, stall_accounting
 from hil.runtime.virtual import VirtualBench
 from hil.studies.mil import SingleProcessBench
 from hil.transport.inprocess import InProcessBus
@@ -125,22 +125,22 @@ def expected_timing(lateness: list[float], period: float = P) -> dict:
             "lateness_us": percentiles(late)}
 
 
-def assert_timing(runtime: Runtime, lateness: list[float]) -> dict:
+def assert_timing(runtime: Runtime, lateness: list[float]) -> TimingSummary:
     s = runtime.timing.summary()
     want = expected_timing(lateness)
-    assert s["ticks"] == len(lateness)
-    assert (s["late_ticks"], s["catch_up_ticks"]) == (want["late_ticks"], want["catch_up_ticks"])
+    assert s.ticks == len(lateness)
+    assert (s.late_ticks, s.catch_up_ticks) == (want["late_ticks"], want["catch_up_ticks"])
     for key in ("p50", "p99", "max"):
-        assert s["lateness_us"][key] == pytest.approx(want["lateness_us"][key], abs=1e-6)
+        assert s.lateness_us[key] == pytest.approx(want["lateness_us"][key], abs=1e-6)
     np.testing.assert_allclose(runtime.timing.lateness.values, lateness, atol=1e-12)
-    assert runtime.node.late_ticks == s["late_ticks"]
+    assert runtime.node.late_ticks == s.late_ticks
     return s
 
 
 def test_undisturbed_every_tick_on_its_deadline():
     rt = run_pair(50)
     s = assert_timing(rt, [0.0] * 50)
-    assert s["late_ticks"] == 0 and rt.answer_timeouts == 0
+    assert s.late_ticks == 0 and rt.answer_timeouts == 0
     assert rt.node.answered == set(range(49))      # the last answer comes after it has ended
 
 
@@ -153,10 +153,11 @@ def test_a_stall_is_caught_up_back_to_back():
     rt = run_pair(n, stall=(t_stall, s_stall))
     s = assert_timing(rt, lateness)
     # By hand: 21 ticks late (20.75 ... 0.75 ms), the last of them less than a period: 20 caught up.
-    assert (s["late_ticks"], s["catch_up_ticks"]) == (21, 20)
-    assert s["lateness_us"]["max"] == pytest.approx(20750.0)
-    assert (s["stalls"], s["late_after_stall"], s["late_other"]) == (1, 21, 0)
-    assert s["stall_ms_max"] == pytest.approx(20.75)
+    assert (s.late_ticks, s.catch_up_ticks) == (21, 20)
+    assert s.lateness_us["max"] == pytest.approx(20750.0)
+    acc = s.stall_accounting
+    assert (acc.stalls, acc.late_after_stall, acc.late_other) == (1, 21, 0)
+    assert acc.stall_ms_max == pytest.approx(20.75)
     assert rt.answer_timeouts == 0        # every catch-up tick waited for its answer, instantly
 
 
@@ -166,9 +167,10 @@ def test_a_slow_node_falls_behind_steadily():
     lateness = [0.6 * i * P for i in range(n)]
     rt = run_pair(n, slow=1.6 * P)
     s = assert_timing(rt, lateness)
-    assert (s["late_ticks"], s["catch_up_ticks"]) == (n - 1, n - 2)    # i >= 1 late, i >= 2 behind
-    assert (s["stalls"], s["late_other"]) == (0, n - 1)                  # slowness, not a stall
-    assert s["processing_us"]["p50"] == pytest.approx(1600.0)
+    assert (s.late_ticks, s.catch_up_ticks) == (n - 1, n - 2)    # i >= 1 late, i >= 2 behind
+    acc = s.stall_accounting
+    assert (acc.stalls, acc.late_other) == (0, n - 1)                  # slowness, not a stall
+    assert s.processing_us["p50"] == pytest.approx(1600.0)
     assert rt.answer_timeouts == 0
 
 
@@ -180,7 +182,7 @@ def test_a_missing_answer_expires_the_wait_once():
     rt = run_pair(n, drop={40})
     s = assert_timing(rt, lateness)
     assert rt.answer_timeouts == 1
-    assert (s["late_ticks"], s["catch_up_ticks"]) == (3, 3)          # 3.25, 2.25, 1.25 ms
+    assert (s.late_ticks, s.catch_up_ticks) == (3, 3)          # 3.25, 2.25, 1.25 ms
     assert rt.node.answered == set(range(n - 1)) - {40}
 
 
@@ -192,7 +194,7 @@ def test_a_late_answer_within_the_wait_releases_the_tick_when_it_comes():
     rt = run_pair(n, delay={60: 2.1e-3})
     s = assert_timing(rt, lateness)
     assert rt.answer_timeouts == 0
-    assert (s["late_ticks"], s["catch_up_ticks"]) == (1, 1)          # 1.25 ms; 0.25 ms is on time
+    assert (s.late_ticks, s.catch_up_ticks) == (1, 1)          # 1.25 ms; 0.25 ms is on time
 
 
 def test_a_late_answer_after_the_wait_counts_as_expired():
@@ -203,7 +205,7 @@ def test_a_late_answer_after_the_wait_counts_as_expired():
     rt = run_pair(n, delay={60: 5.1e-3})
     s = assert_timing(rt, lateness)
     assert rt.answer_timeouts == 1
-    assert (s["late_ticks"], s["catch_up_ticks"]) == (3, 3)
+    assert (s.late_ticks, s.catch_up_ticks) == (3, 3)
     assert 60 in rt.node.answered          # it did come, and was taken, late
 
 
@@ -250,7 +252,7 @@ def test_bench_baseline_on_time_and_complete(baseline):
     rec = baseline.recorder.metrics()
     assert rec["ticks_recorded"] == 300 and rec["status_missing"] == rec["commands_missing"] == 0
     s = baseline.runtimes["PLANT"].timing.summary()
-    assert s["ticks"] == 300 and s["late_ticks"] == 0
+    assert s.ticks == 300 and s.late_ticks == 0
     assert baseline.plant.stale_status == baseline.plant.foreign_answers == 0
 
 
@@ -258,7 +260,7 @@ def test_bench_stall_changes_timing_not_physics(baseline):
     """A 20.75 ms stall at plant tick 100: ticks 100..120 late, the physics bit for bit the same."""
     b = bench_run(stall=(100, 20.75e-3))
     s = b.runtimes["PLANT"].timing.summary()
-    assert (s["late_ticks"], s["catch_up_ticks"], s["stalls"]) == (21, 20, 1)
+    assert (s.late_ticks, s.catch_up_ticks, s.stall_accounting.stalls) == (21, 20, 1)
     assert b.runtimes["PLANT"].answer_timeouts == 0
     np.testing.assert_array_equal(b.recorder.data["ys"], baseline.recorder.data["ys"])
     np.testing.assert_array_equal(b.recorder.data["gap"], baseline.recorder.data["gap"])
@@ -294,7 +296,7 @@ def test_bench_missing_answer_uses_the_previous_gap(baseline):
     plant = lost.runtimes["PLANT"]
     s = plant.timing.summary()
     assert plant.answer_timeouts == 1 and lost.plant.stale_status == 1
-    assert (s["late_ticks"], s["catch_up_ticks"]) == (3, 3)      # 3.25, 2.25, 1.25 ms
+    assert (s.late_ticks, s.catch_up_ticks) == (3, 3)      # 3.25, 2.25, 1.25 ms
     assert lost.recorder.metrics()["status_missing"] == 1
     for col in ("ys", "dys", "gap_ref"):
         np.testing.assert_array_equal(lost.recorder.data[col], again.recorder.data[col])
@@ -308,7 +310,7 @@ def test_stall_accounting_of_the_bench_stall_matches_the_scenario():
     lat = np.zeros(300)
     lat[100:121] = 20.75e-3 - np.arange(21) * P
     acc = stall_accounting(lat, P)
-    assert (acc["stalls"], acc["late_after_stall"], acc["late_other"]) == (1, 21, 0)
+    assert (acc.stalls, acc.late_after_stall, acc.late_other) == (1, 21, 0)
 
 
 # --- answers matched to the awaited tick (issue 12, item 4) -------------------------------------

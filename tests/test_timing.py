@@ -33,11 +33,13 @@ def test_late_ticks_are_those_over_half_a_period():
     for late in (0.0, 0.4e-3, 0.5e-3, 0.51e-3, 5e-3, -1e-5):
         t.record_tick(late, 1e-4)
     s = t.summary()
-    assert s["ticks"] == 6
-    assert s["late_ticks"] == 2          # 0.51 ms and 5 ms; exactly half a period is on time
-    assert s["late_fraction"] == pytest.approx(2 / 6)
-    assert s["lateness_us"]["max"] == pytest.approx(5000.0)
-    assert s["processing_us"]["p50"] == pytest.approx(100.0)
+    assert s.ticks == 6
+    assert s.late_ticks == 2          # 0.51 ms and 5 ms; exactly half a period is on time
+    assert s.late_fraction == pytest.approx(2 / 6)
+    assert s.lateness_us["max"] == pytest.approx(5000.0)
+    assert s.processing_us["p50"] == pytest.approx(100.0)
+    doc = s.as_dict()                  # the node report's keys, the stall accounting inlined
+    assert doc["late_ticks"] == 2 and doc["late_other"] == 2 and doc["stalls"] == 0
 
 
 def test_cycle_stats_exact_periods_jitter_and_violations():
@@ -122,15 +124,15 @@ def test_stall_accounting_separates_catch_up_from_slowness():
     lateness = np.concatenate([np.full(10, 1e-4), catch_up, np.full(5, 1e-4), [0.6e-3, 0.8e-3, 0.8e-3],
                                np.full(5, 1e-4)])
     s = stall_accounting(lateness, p)
-    assert s["stalls"] == 1
-    assert s["stall_ms_max"] == pytest.approx(9.9)
-    assert s["late_after_stall"] == 19
-    assert s["late_other"] == 3
+    assert s.stalls == 1
+    assert s.stall_ms_max == pytest.approx(9.9)
+    assert s.late_after_stall == 19
+    assert s.late_other == 3
     t = TimingStats(p)
     for x in lateness:
         t.record_tick(x, 0.0)
     summary = t.summary()
-    assert summary["late_ticks"] == 22 and summary["late_after_stall"] == 19
+    assert summary.late_ticks == 22 and summary.stall_accounting.late_after_stall == 19
 
 
 def test_catch_up_ticks_are_a_period_or_more_late():
@@ -138,7 +140,7 @@ def test_catch_up_ticks_are_a_period_or_more_late():
     for late in (0.0, 0.6e-3, 0.999e-3, 1e-3, 2.5e-3):
         t.record_tick(late, 0.0)
     s = t.summary()
-    assert (s["late_ticks"], s["catch_up_ticks"]) == (4, 2)
+    assert (s.late_ticks, s.catch_up_ticks) == (4, 2)
 
 
 def test_bare_tick_loop_never_early_and_counts_by_the_runtime_rule():
@@ -149,5 +151,4 @@ def test_bare_tick_loop_never_early_and_counts_by_the_runtime_rule():
     stats = bare_tick_loop(20, 1e-3)
     late = stats.lateness.values
     assert late.size == 20 and (late >= 0).all()
-    s = stats.summary()
-    assert s["late_ticks"] == int(np.count_nonzero(late > LATE_FRACTION * 1e-3))
+    assert stats.summary().late_ticks == int(np.count_nonzero(late > LATE_FRACTION * 1e-3))

@@ -208,7 +208,7 @@ def node_report(node, runtime, extra: dict | None = None) -> dict:
 
     doc = {"node": node.name, "state": node.state, "tx_frames": runtime.tx_frames,
            "rx": {k: v for k, v in runtime.receiver.stats().items() if k != "per_message"},
-           "timing": runtime.timing.summary(), "answer_timeouts": runtime.answer_timeouts,
+           "timing": runtime.timing.summary().as_dict(), "answer_timeouts": runtime.answer_timeouts,
            **(extra or {})}
     if node.name == "ECU":
         doc.update(stale_commands=node.stale_commands, invalid_commands=node.invalid_commands,

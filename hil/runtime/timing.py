@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import gc
 import time
+from dataclasses import dataclass
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -18,7 +20,17 @@ CATCH_UP = 4.0      # a stall's catch-up lasts at most this many times the stall
 STALL = 5e-3         # a tick starting this much later than the previous one's lateness: a stall
 
 
-def stall_accounting(lateness: np.ndarray, period: float, stall: float = STALL) -> dict:
+class StallAccounting(NamedTuple):
+    """The late ticks of a run split into the catch-up after the machine's stalls and the rest."""
+
+    stalls: int               # ticks whose lateness jumped by more than STALL
+    stall_ms_total: float     # the jumps, summed [ms]
+    stall_ms_max: float       # the largest jump [ms]
+    late_after_stall: int     # late ticks while catching up after a stall
+    late_other: int           # late ticks outside every recovery: the node's own slowness
+
+
+def stall_accounting(lateness: np.ndarray, period: float, stall: float = STALL) -> StallAccounting:
     """Which late ticks are the catch-up after a stall of the machine, which are not.
 
     A stall is a tick whose lateness exceeds the previous tick's by more than ``stall`` (the
@@ -41,9 +53,9 @@ def stall_accounting(lateness: np.ndarray, period: float, stall: float = STALL) 
         back = np.flatnonzero((window - before <= LATE_FRACTION * period) | ~late[i: i + cap])
         in_recovery[i: i + (back[0] if back.size else window.size)] = True
     after = int(np.count_nonzero(late & in_recovery))
-    return {"stalls": int(starts.size), "stall_ms_total": float(jumps[starts].sum() * 1e3),
-            "stall_ms_max": float(jumps[starts].max() * 1e3) if starts.size else 0.0,
-            "late_after_stall": after, "late_other": int(np.count_nonzero(late)) - after}
+    return StallAccounting(int(starts.size), float(jumps[starts].sum() * 1e3),
+                           float(jumps[starts].max() * 1e3) if starts.size else 0.0,
+                           after, int(np.count_nonzero(late)) - after)
 
 
 def percentiles(samples: np.ndarray, scale: float = 1e6) -> dict[str, float | int]:
@@ -85,16 +97,37 @@ class TimingStats:
         self.lateness.add(lateness)
         self.processing.add(processing)
 
-    def summary(self) -> dict:
+    def summary(self) -> TimingSummary:
         late = self.lateness.values
         n_late = int(np.count_nonzero(late > LATE_FRACTION * self.period))
-        return {"ticks": int(late.size),
-                "late_ticks": n_late,
-                "catch_up_ticks": int(np.count_nonzero(late >= self.period)),
-                "late_fraction": n_late / late.size if late.size else None,
-                **stall_accounting(late, self.period),
-                "lateness_us": percentiles(np.maximum(late, 0.0)),
-                "processing_us": percentiles(self.processing.values)}
+        return TimingSummary(
+            ticks=int(late.size), late_ticks=n_late,
+            catch_up_ticks=int(np.count_nonzero(late >= self.period)),
+            late_fraction=n_late / late.size if late.size else None,
+            stall_accounting=stall_accounting(late, self.period),
+            lateness_us=percentiles(np.maximum(late, 0.0)),
+            processing_us=percentiles(self.processing.values))
+
+
+@dataclass(frozen=True)
+class TimingSummary:
+    """A node's ticks of a run: how many were late, caught up, after a stall; the percentiles
+    (:func:`percentiles`, µs) of their lateness and of their processing time."""
+
+    ticks: int
+    late_ticks: int
+    catch_up_ticks: int
+    late_fraction: float | None
+    stall_accounting: StallAccounting
+    lateness_us: dict[str, Any]
+    processing_us: dict[str, Any]
+
+    def as_dict(self) -> dict[str, Any]:
+        """The JSON document of a node report's ``timing`` (the stall accounting inlined)."""
+        return {"ticks": self.ticks, "late_ticks": self.late_ticks,
+                "catch_up_ticks": self.catch_up_ticks, "late_fraction": self.late_fraction,
+                **self.stall_accounting._asdict(), "lateness_us": self.lateness_us,
+                "processing_us": self.processing_us}
 
 
 def bare_tick_loop(ticks: int, period: float) -> TimingStats:
