@@ -196,8 +196,7 @@ class Runtime:
         self._drain()
         if now >= self._next_hb:
             self.heartbeat()
-            missed = (now - self._next_hb) / self.hb_period if self._hb_name else 0.0
-            self._next_hb += self.hb_period * (1 + int(missed))
+            self._next_hb += self.hb_period * (1 + int((now - self._next_hb) / self.hb_period))
         gated = self.tick_gated and node.state == RUNNING
         lockstep = gated and self.clock.lockstep
         if not (lockstep or now >= self._next_tick):
