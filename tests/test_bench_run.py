@@ -28,18 +28,36 @@ def test_lockstep_equals_single_process_simulation(case, tmp_path):
     assert m["rms_body_m"] == pytest.approx(m["mil_rms_body_m"], rel=1e-6)
 
 
+STALE_BUDGET = 0.05   # a run whose answers were stale for more ticks measured the machine
+
+
 def test_realtime_run_close_to_simulation(tmp_path):
-    code, m, err = hil_json("run", "--clock", "realtime", "--case", "active2", "--duration", "3",
-                            "--out", str(tmp_path))
-    # a loaded machine may make the run invalid (late ticks): then exit 1, saying so
-    assert code == (0 if m["verdict"]["verdict"] == "PASS" else 1), err[-2000:]
+    """A 3 s real-time run within 5 % of the simulation. The run says itself whether the machine
+    let it keep real time (ticks run on a stale answer because the wait for it expired); one that
+    did not is run once more and the one with fewer stale ticks is judged, saying so."""
+    best = None
+    for attempt in range(2):
+        out = tmp_path / f"run{attempt}"
+        code, m, err = hil_json("run", "--clock", "realtime", "--case", "active2", "--duration", "3",
+                                "--out", str(out))
+        # a loaded machine may make the run invalid (late ticks): then exit 1, saying so
+        assert code == (0 if m["verdict"]["verdict"] == "PASS" else 1), err[-2000:]
+        if best is None or m["stale_status"] < best[0]["stale_status"]:
+            best = m, out
+        if m["stale_status"] <= STALE_BUDGET * m["ticks"]:
+            break
+        print(f"run {attempt + 1}: {m['stale_status']} of {m['ticks']} ticks on a stale answer "
+              f"(late {m['late_fraction']:.0%}): the machine did not give real time, measuring again")
+    m, out = best
     assert m["ticks"] == 3000
     assert m["frames_lost"] == 0 and m["e2e_errors"] == 0
-    assert abs(m["rms_body_diff_pct"]) < 5.0
+    assert abs(m["rms_body_diff_pct"]) < 5.0, (
+        f"{m['rms_body_diff_pct']:.2f} %: stale answers {m['stale_status']}, answer timeouts "
+        f"{m['answer_timeouts']}, late {m['late_fraction']:.0%}, stalls {m['tick_stalls']}")
     assert m["loop_latency_us"]["p50"] is not None
     for name in ("bus.asc", "signals.csv", "metrics.json", "config.yaml", "signals.png"):
-        assert (tmp_path / name).exists(), name
-    on_disk = json.loads((tmp_path / "metrics.json").read_text())
+        assert (out / name).exists(), name
+    on_disk = json.loads((out / "metrics.json").read_text())
     assert on_disk["rms_body_m"] == m["rms_body_m"]
 
 
