@@ -35,7 +35,7 @@ import numpy as np
 from hil import __version__
 from hil.contract.codec import STRICT, Codec, Receiver, RxPolicy
 from hil.contract.enums import Command, NodeState
-from hil.runtime.clock import Clock, RealTimeClock
+from hil.runtime.clock import Clock, wall_clock
 from hil.runtime.timing import LATE_FRACTION, Series, TimingStats
 
 # Heartbeat STATE values, by their DBC labels.
@@ -98,14 +98,16 @@ def version_parts() -> tuple[int, int]:
 
 
 class Runtime:
-    """Runs one node on one bus, on ``clock`` (real time by default)."""
+    """Runs one node on one bus, on ``clock`` (a :mod:`hil.runtime.clock` clock or its name; real
+    time by default)."""
 
-    def __init__(self, node: Node, bus: can.BusABC, codec: Codec, clock: Clock | None = None,
+    def __init__(self, node: Node, bus: can.BusABC, codec: Codec, clock: Clock | str = "realtime",
                  answer_wait: float = 0.5, log: Callable[[can.Message], None] | None = None,
                  tick_gated: bool = False) -> None:
         self.node, self.bus, self.codec = node, bus, codec
         #: The time of this node; a bus wrapper that needs it calls ``runtime.clock.now()``.
-        self.clock: Clock = clock if clock is not None else RealTimeClock()
+        #: Given by name (``"realtime"``, ``"lockstep"``: ``--clock``) it is the wall clock.
+        self.clock: Clock = wall_clock(clock) if isinstance(clock, str) else clock
         self.answer_wait = answer_wait
         self.tick_gated = tick_gated
         self.receiver = Receiver(codec, list(node.rx), policy=node.rx_policy)
