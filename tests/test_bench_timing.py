@@ -151,15 +151,17 @@ def test_a_slow_node_is_reported_not_hidden(slow, bus_args, tmp_path):
 
 
 def test_bench_latency_benchmark_json(bus_args):
-    code, doc, err = hil_json("bench", "latency", *bus_args, "--ticks", "1000", "--duration", "1")
+    code, doc, err = hil_json("bench", "latency", *(bus_args or ["--buses", "udp_loopback"]),
+                              "--ticks", "1000", "--duration", "1")
     assert code == 0, err[-3000:]
+    assert "floor" in err   # progress goes to stderr
+    (name, r), = doc["buses"].items()
     for key in ("floor_us", "bench_us"):
-        d = doc[key]
+        d = r[key]
         assert set(d) >= {"p50", "p99", "max"}
         assert 0 < d["p50"] <= d["p99"] <= d["max"]
-    assert doc["ratio_p50"] == pytest.approx(doc["bench_us"]["p50"] / doc["floor_us"]["p50"])
-    assert doc["floor"]["lost"] == 0
-    assert "floor" in err   # progress goes to stderr
+    assert r["ratio_p50"] == pytest.approx(r["bench_us"]["p50"] / r["floor_us"]["p50"])
+    assert r["floor"]["lost"] == 0
     # The bench's loop against the bare ping-pong of the same bus, in the same run: its two hops
     # plus the ECU's valve loop and the codec, within three floors and half a tick.
-    assert doc["bench_us"]["p50"] <= 3.0 * doc["floor_us"]["p50"] + 0.5 * CFG_TICK * 1e6, doc
+    assert r["bench_us"]["p50"] <= 3.0 * r["floor_us"]["p50"] + 0.5 * CFG_TICK * 1e6, (name, r)
