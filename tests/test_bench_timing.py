@@ -58,8 +58,9 @@ def realtime_run(bus_args, tmp_path_factory) -> dict:
     code, m, err = hil_json("run", *bus_args, "--clock", "realtime", "--case", "active2",
                             "--duration", "3", "--out", str(out), "--no-figures")
     after = bare_reference()
-    assert code == 0, err[-3000:]
-    assert m["exit_reason"] == "completed"
+    assert m["exit_reason"] == "completed", err[-3000:]
+    # a loaded machine may make the run invalid (late ticks): then exit 1, saying so
+    assert code == (0 if m["verdict"]["verdict"] == "PASS" else 1), err[-3000:]
     m["machine"] = {k: max(before[k], after[k]) for k in before}
     return m
 
@@ -128,7 +129,8 @@ def test_a_slow_node_is_reported_not_hidden(slow, bus_args, tmp_path):
     code, m, err = hil_json("run", *bus_args, "--clock", "realtime", "--case", "active2",
                             "--duration", "1", "--out", str(tmp_path), "--no-figures",
                             "--slow-tick-us", "2000", "--slow-node", slow)
-    assert code == 0, err[-3000:]
+    assert code == 1 and m["exit_reason"] == "completed", err[-3000:]   # completed, not valid
+    assert "invalid:" in err and m["verdict"]["verdict"] == "FAIL"
     nodes = m["nodes"]
     assert nodes[slow]["slow_tick_us"] == pytest.approx(2000.0)
     assert all(nodes[n]["slow_tick_us"] == 0 for n in nodes if n != slow)
