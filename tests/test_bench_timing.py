@@ -62,12 +62,17 @@ def realtime_run(bus_args, tmp_path_factory) -> dict:
     # a loaded machine may make the run invalid (late ticks): then exit 1, saying so
     assert code == (0 if m["verdict"]["verdict"] == "PASS" else 1), err[-3000:]
     m["machine"] = {k: max(before[k], after[k]) for k in before}
+    # The plant's own round trips (PLANT_STATE k from its tick to ECU_STATUS k back): a tick
+    # whose answer takes more than half a period holds the next one back, whatever the machine.
+    from_tick = np.load(out / "plant.npz")["loop_latency_from_tick_us"]
+    m["slow_answers"] = float(np.mean(from_tick > 0.5 * CFG_TICK * 1e6)) if from_tick.size else 0.0
     return m
 
 
 def _figures(m: dict) -> str:
     """What the run measured, for a failing assertion's message."""
-    lines = [f"machine (bare 1 kHz loop) {m['machine']}",
+    lines = [f"machine (bare 1 kHz loop) {m['machine']}, answers slower than half a tick "
+             f"{m['slow_answers']:.1%}",
              f"late {m['late_ticks']} of {m['ticks']} ticks ({m['tick_stalls']}), "
              f"lateness {m['tick_lateness_us']}, "
              f"loop latency {m['loop_latency_us']}, answer timeouts {m['answer_timeouts']}"]
@@ -79,8 +84,8 @@ def _figures(m: dict) -> str:
 
 def test_every_cyclic_frame_keeps_its_dbc_cycle_time(realtime_run):
     """The 1 ms frames break their cycle time no more often than the machine's own 1 kHz loop
-    does, within the bench's allowance; the 100 ms ones, scheduled on their own deadlines, keep
-    theirs at the median whatever the ticks do."""
+    does, within the bench's allowance, plus the ticks its own slow answers held back; the 100 ms
+    ones, scheduled on their own deadlines, keep theirs at the median whatever the ticks do."""
     cycles = realtime_run["cycle_times"]
     bare = realtime_run["machine"]["violations_pct"]
     for name in CYCLIC:
@@ -90,7 +95,8 @@ def test_every_cyclic_frame_keeps_its_dbc_cycle_time(realtime_run):
             assert c["period_ms"]["p50"] == pytest.approx(c["cycle_ms"], rel=0.10), \
                 f"{name}\n{_figures(realtime_run)}"
         elif c["cycle_ms"] == CFG_TICK * 1e3:
-            assert c["violations"]["pct"] <= LATE_RATIO * bare + 100 * LATE_FLOOR, \
+            allowed = LATE_RATIO * bare + 100 * (LATE_FLOOR + realtime_run["slow_answers"])
+            assert c["violations"]["pct"] <= allowed, \
                 f"{name}\n{_figures(realtime_run)}"
     assert cycles["PLANT_STATE"]["n"] == realtime_run["ticks"] == 3000
 
@@ -109,7 +115,10 @@ def test_no_frame_lost_and_late_ticks_relative_to_the_machine(realtime_run):
     assert m["late_fraction"] == pytest.approx(m["late_ticks"] / m["ticks"])
     st = m["tick_stalls"]
     assert st["late_after_stall"] + st["late_other"] == m["late_ticks"]
-    assert m["late_fraction"] <= LATE_RATIO * m["machine"]["late_fraction"] + LATE_FLOOR, _figures(m)
+    # Late ticks are what the machine gave (the bare loop's, within the allowance) plus what the
+    # bench's own loop forces (answers slower than half a period): the scheduler adds none.
+    allowed = LATE_RATIO * m["machine"]["late_fraction"] + LATE_FLOOR + m["slow_answers"]
+    assert m["late_fraction"] <= allowed, _figures(m)
     # The catch-up after the machine's stalls, measured in the run itself: a few times the ticks
     # the machine stood still.
     stalled_ticks = st["stall_ms_total"] * 1e-3 / CFG_TICK
