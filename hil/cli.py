@@ -1,4 +1,4 @@
-"""The ``hil`` command: one sub-command per module in :mod:`hil.commands`.
+"""hil: the hardware-in-the-loop bench of the active damper, and its offline studies.
 
 Conventions: ``--json`` prints one JSON document on stdout and nothing else there; progress, logs
 and warnings go to stderr. Exit 0 on success, 2 for bad input (usage, configuration), 1 for a
@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import logging
 import sys
 from typing import Any
 
@@ -18,44 +19,61 @@ from hil.config import Config, ConfigError, load
 
 EXIT_USAGE = 2
 
-# Each module defines ``register(subparsers, common)`` and sets ``func(args, cfg) -> int``.
-COMMAND_MODULES = [
-    "hil.commands.config",
-    "hil.commands.fit",
-    "hil.commands.simulate",
-    "hil.commands.dbc",
-    "hil.commands.bus",
-    "hil.commands.nodes",
-    "hil.commands.run",
-    "hil.commands.tune",
-    "hil.commands.bench",
-    "hil.commands.sweep",
-    "hil.commands.compare",
-    "hil.commands.test",
-]
+# Each module defines ``register(subparsers, common)`` and sets ``func(args, cfg) -> int``;
+# keyed by the sub-commands it registers, so that only the module of the command given is imported.
+COMMAND_MODULES = {
+    "config": "hil.commands.config",
+    "fit": "hil.commands.fit",
+    "simulate": "hil.commands.simulate",
+    "dbc": "hil.commands.dbc",
+    "bus": "hil.commands.bus",
+    "plant controller ecu": "hil.commands.nodes",
+    "run": "hil.commands.run",
+    "tune": "hil.commands.tune",
+    "bench": "hil.commands.bench",
+    "sweep": "hil.commands.sweep",
+    "compare": "hil.commands.compare",
+    "test": "hil.commands.test",
+}
 
 
 class UsageError(Exception):
     """Bad input detected by a command after parsing (exit code 2)."""
 
 
+class Parser(argparse.ArgumentParser):
+    """argparse with its errors on one line: ``hil run: error: ...`` (exit code 2)."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def common_parser() -> argparse.ArgumentParser:
-    common = argparse.ArgumentParser(add_help=False)
+    common = Parser(add_help=False)
     common.add_argument("--config", metavar="FILE", help="YAML file overriding any subset of keys")
     common.add_argument("--set", metavar="KEY=VALUE", action="append", default=[], dest="sets",
                         help="override one key, e.g. --set road.bumps.0.height=0.02 (repeatable)")
     common.add_argument("--json", action="store_true",
                         help="print one JSON document on stdout, nothing else there")
+    g = common.add_mutually_exclusive_group()
+    g.add_argument("-v", "--verbose", action="store_true", help="more messages on stderr")
+    g.add_argument("-q", "--quiet", action="store_true",
+                   help="only warnings and errors on stderr (no progress)")
     return common
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="hil", description=__doc__.splitlines()[0])
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The whole command line, or only ``command``'s part of it (imports its module alone)."""
+    parser = Parser(
+        prog="hil", description=__doc__.splitlines()[0],
+        epilog="`hil COMMAND --help` for a command's options. Exit codes: 0 success, 1 failed run, "
+               "2 bad input.")
     parser.add_argument("--version", action="version", version=f"hil {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     common = common_parser()
-    for name in COMMAND_MODULES:
-        importlib.import_module(name).register(sub, common)
+    chosen = [m for names, m in COMMAND_MODULES.items() if command in names.split()]
+    for module in chosen or COMMAND_MODULES.values():
+        importlib.import_module(module).register(sub, common)
     return parser
 
 
@@ -65,18 +83,42 @@ def print_json(doc: Any) -> None:
     sys.stdout.flush()
 
 
+def command_name(args: argparse.Namespace) -> str:
+    """``hil run``, ``hil dbc check``, ...: the prefix of the command's messages."""
+    parts = [args.command, *(v for k, v in vars(args).items() if k.endswith("_command") and v)]
+    return " ".join(["hil", *parts])
+
+
+def setup_logging(args: argparse.Namespace) -> None:
+    """Messages on stderr through stdlib logging: INFO by default, DEBUG with -v, WARNING with -q."""
+    level = (logging.DEBUG if getattr(args, "verbose", False)
+             else logging.WARNING if getattr(args, "quiet", False) else logging.INFO)
+    logger = logging.getLogger("hil")   # the libraries' loggers keep their own (WARNING) level
+    logger.handlers = [logging.StreamHandler(sys.stderr)]
+    logger.handlers[0].setFormatter(logging.Formatter("%(message)s"))
+    logger.setLevel(level)
+    logger.propagate = False
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else argv
+    parser = build_parser(argv[0] if argv else None)
     args = parser.parse_args(argv)
+    setup_logging(args)
+    name = command_name(args)
     try:
         cfg: Config = load(args.config, args.sets)
         return int(args.func(args, cfg))
     except (ConfigError, UsageError) as exc:
-        print(f"hil {args.command}: error: {exc}", file=sys.stderr)
+        print(f"{name}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
-        print(f"hil {args.command}: interrupted", file=sys.stderr)
+        print(f"{name}: interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:  # noqa: BLE001 - no traceback reaches a user; -v shows it
+        logging.getLogger("hil").debug("traceback", exc_info=True)
+        print(f"{name}: error: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

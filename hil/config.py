@@ -38,8 +38,12 @@ SIGNED_OR_ZERO = {"road.bumps.*.position", "road.iso8608.seed", "supervisor.kalm
                   "pid.manual.kp", "pid.manual.ki", "pid.manual.kd",
                   "verdict.answer_timeouts_max", "verdict.frames_lost_max",
                   "verdict.e2e_errors_max", "verdict.safe_entries_max"}
-# Mappings whose keys are user-chosen names (new scenarios), each shaped like the first entry.
+# Mappings whose keys are user-chosen names (new scenarios): a new entry may use any key of the
+# default entries and must give every key that all default entries of its kind (same first key's
+# value, e.g. the same ``mode``) have.
 OPEN_MAPPINGS = {"cases"}
+MAX_FILE_BYTES = 1_000_000   # a configuration is a few kB; refuse anything this large unread
+MAX_NODES = 20_000           # YAML nodes after alias expansion (a "billion laughs" file is refused)
 
 
 class _Loader(yaml.SafeLoader):
@@ -65,30 +69,50 @@ def _where(mark: Where | None) -> str:
     return f" ({mark[0]}:{mark[1]})" if mark is not None else ""
 
 
+def _yaml_error(name: str, exc: yaml.YAMLError) -> ConfigError:
+    text = " ".join(str(exc).split())
+    return ConfigError(f"{name}: not valid YAML: {text}")
+
+
 def _compose(text: str, name: str) -> tuple[Any, dict[str, Where]]:
-    """Parse YAML keeping the line of every dotted key, for error messages."""
+    """Parse YAML keeping the line of every dotted key, for error messages.
+
+    Safe YAML only (no ``!!python`` tags); a recursive alias, or aliases that expand to more
+    than ``MAX_NODES`` nodes, are refused before anything walks the data.
+    """
     try:
         node = yaml.compose(text, Loader=_Loader)
     except yaml.YAMLError as exc:
-        raise ConfigError(f"{name}: not valid YAML: {exc}") from None
+        raise _yaml_error(name, exc) from None
     marks: dict[str, Where] = {}
+    visits = 0
 
-    def walk(n: yaml.Node, path: str) -> None:
+    def walk(n: yaml.Node, path: str, above: frozenset[int]) -> None:
+        nonlocal visits
+        visits += 1
+        if visits > MAX_NODES:
+            raise ConfigError(f"{name}: more than {MAX_NODES} values once its aliases are expanded")
+        if id(n) in above:
+            raise ConfigError(f"{path}: a recursive alias ({name}:{n.start_mark.line + 1})")
+        inner = above | {id(n)}
         if isinstance(n, yaml.MappingNode):
             for k, v in n.value:
                 p = f"{path}.{k.value}" if path else str(k.value)
                 marks[p] = (name, k.start_mark.line + 1)
-                walk(v, p)
+                walk(v, p, inner)
         elif isinstance(n, yaml.SequenceNode):
             for i, v in enumerate(n.value):
                 p = f"{path}.{i}"
                 marks[p] = (name, v.start_mark.line + 1)
-                walk(v, p)
+                walk(v, p, inner)
 
     if node is not None:
-        walk(node, "")
-    data = yaml.load(text, Loader=_Loader)
-    return ({} if data is None else data), marks
+        walk(node, "", frozenset())
+    try:
+        data = yaml.load(text, Loader=_Loader)
+    except yaml.YAMLError as exc:
+        raise _yaml_error(name, exc) from None
+    return data, marks
 
 
 def defaults() -> Config:
@@ -116,9 +140,8 @@ def _merge(base: Any, over: Any, schema: Any, path: str, marks: dict[str, Where]
             sub = f"{path}.{key}" if path else str(key)
             if key in schema:
                 out[key] = _merge(out.get(key), value, schema[key], sub, marks)
-            elif open_map:   # a new entry may use any key of the default entries
-                template = {k: v for entry in schema.values() for k, v in entry.items()}
-                out[key] = _merge(out.get(key), value, template, sub, marks)
+            elif open_map:   # a new entry: any key of the default entries, the required ones given
+                out[key] = _new_entry(out.get(key), value, schema, sub, marks)
             else:
                 known = ", ".join(sorted(map(str, schema)))
                 raise ConfigError(f"{sub}: unknown key{_where(marks.get(sub))}; known here: {known}")
@@ -135,6 +158,22 @@ def _merge(base: Any, over: Any, schema: Any, path: str, marks: dict[str, Where]
     return _scalar(over, schema, path, where)
 
 
+def _new_entry(base: Any, value: Any, schema: dict, path: str, marks: dict[str, Where]) -> dict:
+    """A new entry of an open mapping (merged into ``base``, its earlier value if any), checked
+    against the default entries of its kind."""
+    template: dict[str, Any] = {}
+    for entry in schema.values():
+        template.update({k: v for k, v in entry.items() if k not in template})
+    entry = _merge(base, value, template, path, marks)
+    first = next(iter(next(iter(schema.values()))))
+    peers = [e for e in schema.values() if e.get(first) == entry.get(first)] or list(schema.values())
+    required = set.intersection(*(set(e) for e in peers))
+    missing = sorted(required - set(entry))
+    if missing:
+        raise ConfigError(f"{path}: missing {', '.join(missing)}{_where(marks.get(path))}")
+    return entry
+
+
 def _scalar(value: Any, schema: Any, path: str, where: str) -> Any:
     if isinstance(schema, bool):
         if not isinstance(value, bool):
@@ -145,6 +184,8 @@ def _scalar(value: Any, schema: Any, path: str, where: str) -> Any:
             raise ConfigError(f"{path}: expected a number, got {value!r}{where}")
         if isinstance(schema, int) and not isinstance(value, int):
             raise ConfigError(f"{path}: expected a whole number, got {value!r}{where}")
+        if not math.isfinite(value):
+            raise ConfigError(f"{path}: expected a finite number, got {value!r}{where}")
         return float(value) if isinstance(schema, float) else value
     if isinstance(schema, str):
         if not isinstance(value, str):
@@ -208,9 +249,9 @@ def _check_values(cfg: Config, marks: dict[str, Where]) -> None:
 
 def parse_value(raw: str) -> Any:
     """A value as ``--set`` reads it (YAML, exponents without a sign are floats)."""
-    try:
-        return yaml.load(raw, Loader=_Loader) if raw.strip() else ""
-    except yaml.YAMLError:
+    try:   # through _compose: no tags, no recursive or exploding aliases
+        return _compose(raw, "--set")[0] if raw.strip() else ""
+    except ConfigError:
         return raw
 
 
@@ -256,10 +297,16 @@ def load(path: str | Path | None = None, sets: list[str] | None = None) -> Confi
     if path is not None:
         p = Path(path)
         try:
-            text = p.read_text()
+            if p.stat().st_size > MAX_FILE_BYTES:
+                raise ConfigError(f"--config {p}: {p.stat().st_size} bytes; a configuration is "
+                                  f"at most {MAX_FILE_BYTES} bytes")
+            text = p.read_bytes().decode("utf-8")
         except OSError as exc:
             raise ConfigError(f"--config {p}: cannot read: {exc.strerror}") from None
+        except UnicodeDecodeError as exc:
+            raise ConfigError(f"--config {p}: not UTF-8 text (byte {exc.start})") from None
         over, marks = _compose(text, str(p))
+        over = {} if over is None else over   # an empty file changes nothing
         cfg = _merge(cfg, over, schema, "", marks)
     for item in sets or []:
         key, value = _parse_set(item)

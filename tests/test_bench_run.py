@@ -121,6 +121,7 @@ def test_missing_socketcan_is_a_clear_error(tmp_path):
         pytest.skip("SocketCAN is present here: the error path cannot be shown")
     assert code == 1 and m is None
     assert "no SocketCAN" in err and "ip link add dev vcan0 type vcan" in err
+    assert not any(tmp_path.iterdir())   # nothing written before the bus opens
 
 
 def _start_run(tmp_path):
@@ -178,3 +179,205 @@ def test_bad_bus_spec_is_a_usage_error(tmp_path):
     code, m, err = hil_json("run", "--bus", "foo:bar", "--out", str(tmp_path))
     assert code == 2 and m is None
     assert "unknown python-can interface 'foo'" in err
+
+
+# --- artefacts (issue 11) ----------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def lockstep_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("lockstep")
+    code, m, err = hil_json("run", "--clock", "lockstep", "--duration", "1.0", "--out", str(out),
+                            "--no-figures")
+    assert code == 0, err[-2000:]
+    return out, m
+
+
+def test_bus_log_is_in_order_with_tx_and_rx_from_the_runner(lockstep_run):
+    from hil.contract.codec import Codec, load_database
+
+    out, m = lockstep_run
+    frames = list(can.LogReader(str(out / "bus.asc")))
+    assert len(frames) == m["frames_logged"]
+    t = [f.timestamp for f in frames]
+    assert all(b >= a for a, b in zip(t, t[1:], strict=False))
+    codec = Codec(load_database())
+    control = codec.message("BENCH_CONTROL").frame_id
+    sent = [f for f in frames if f.arbitration_id == control]
+    assert sent and all(not f.is_rx for f in sent)
+    assert all(f.is_rx for f in frames if f.arbitration_id != control)
+
+
+def test_mf4_bus_log_decodes_by_dbc_name_on_the_bench_time_base(lockstep_run):
+    from importlib import resources
+
+    from asammdf import MDF
+
+    out, m = lockstep_run
+    frames = [f for f in can.LogReader(str(out / "bus.asc")) if f.arbitration_id == 0x100]
+    with resources.as_file(resources.files("hil.contract").joinpath("active_damper.dbc")) as dbc:
+        decoded = MDF(str(out / "bus.mf4")).extract_bus_logging({"CAN": [(str(dbc), 0)]})
+    ys = decoded.get("PLANT_STATE.YS")
+    assert ys.unit == "m" and len(ys.samples) == len(frames) == m["ticks"]
+    # The log and the MF4 share the time axis up to one offset: the first frame's bench time.
+    offset = ys.timestamps[0]
+    span_log = frames[-1].timestamp - frames[0].timestamp
+    assert ys.timestamps[-1] - ys.timestamps[0] == pytest.approx(span_log, abs=1e-5)
+    assert 0.0 < offset < ys.timestamps[-1] < m["wall_s"]
+    signals = MDF(str(out / "signals.mf4"))
+    body = signals.get("ys")
+    assert body.unit == "m" and body.timestamps[0] == 0.0
+    assert body.timestamps[-1] == pytest.approx((m["ticks"] - 1) * 1e-3)
+    assert signals.get("ecu_state").samples.dtype.kind == "i"
+    # Both files start at the bench's time zero (the wall clock when the run began).
+    bus_start = MDF(str(out / "bus.mf4")).header.start_time
+    assert abs((bus_start - signals.header.start_time).total_seconds()) < 1e-3
+
+
+def test_blf_log_is_offered(tmp_path):
+    code, m, err = hil_json("run", "--clock", "lockstep", "--duration", "0.3", "--out", str(tmp_path),
+                            "--no-figures", "--log-format", "blf", "--no-mf4")
+    assert code == 0, err[-2000:]
+    assert len(list(can.LogReader(str(tmp_path / "bus.blf")))) == m["frames_logged"]
+    assert not (tmp_path / "bus.mf4").exists()
+
+
+def test_plant_and_controller_left_to_the_bus(tmp_path):
+    with hub() as spec, \
+            node("plant", "--bus", spec, "--clock", "lockstep", "--duration", "1.0",
+                 log=tmp_path / "plant.log") as plant, \
+            node("controller", "--bus", spec, "--clock", "lockstep",
+                 log=tmp_path / "controller.log"):
+        code, m, err = hil_json("run", "--bus", spec, "--plant", "external",
+                                "--controller", "external", "--clock", "lockstep",
+                                "--duration", "1.0", "--out", str(tmp_path / "run"), "--no-figures")
+        assert code == 0, err[-2000:]
+        plant.wait(10)
+    assert (m["plant"], m["controller"]) == ("external", "external")
+    assert m["ticks_recorded"] == 1000 and set(m["nodes"]) == {"ecu"}
+
+
+# --- hostile peers and faults (issue 12) -------------------------------------------------------
+
+def _running(cmd_out, *extra, duration="30"):
+    proc = subprocess.Popen([*HIL, "run", "--duration", duration, "--out",
+                             str(cmd_out), "--no-figures", "--no-mf4", *extra],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None:
+        log = cmd_out / "bus.asc"
+        if (cmd_out / "nodes.json").exists() and log.exists() and log.stat().st_size > 100_000:
+            return proc, json.loads((cmd_out / "nodes.json").read_text())
+        time.sleep(0.1)
+    end(proc)
+    raise AssertionError("the run did not get going")
+
+
+def test_a_foreign_bench_control_ends_the_run(tmp_path):
+    from hil.config import load
+    from hil.contract.codec import Codec, load_database
+    from hil.contract.enums import Clock, Command
+    from hil.transport.connect import open_bus
+
+    with hub() as spec:
+        proc, _ = _running(tmp_path, "--bus", spec, "--clock", "lockstep")
+        try:
+            codec = Codec(load_database())
+            with open_bus(spec, load()["bus"]) as bus:
+                bus.send(codec.encode("BENCH_CONTROL", {"COMMAND": Command.STOP, "SCENARIO": 0,
+                                                        "CLOCK": Clock.LOCKSTEP}))
+                out, err = proc.communicate(timeout=30)
+        finally:
+            end(proc)
+    assert proc.returncode == 1 and "Traceback" not in err
+    assert "did not send" in out, err[-2000:]
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    assert m["verdict"] == "FAIL" and "did not send" in m["exit_reason"]
+
+
+def test_a_second_plant_ends_the_run(tmp_path):
+    with hub() as spec, node("plant", "--bus", spec, "--clock", "realtime", "--duration",
+                             "30", log=tmp_path / "second.log"):
+        code, _, err = hil_json("run", "--bus", spec, "--duration", "5", "--out",
+                                str(tmp_path / "run"), "--no-figures", "--no-mf4")
+    assert code == 1 and "Traceback" not in err
+    # Found from the heartbeats already, before the start, or from PLANT_STATE after it.
+    m = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert m["verdict"] == "FAIL" and "two senders of" in m["exit_reason"]
+
+
+def test_sigterm_is_reported_with_the_time_simulated(tmp_path):
+    proc, _ = _running(tmp_path)
+    try:
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        end(proc)
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    assert proc.returncode == 1 and "Traceback" not in err
+    assert m["exit_reason"] == "terminated by SIGTERM"
+    assert 0 < m["simulated_s"] < 30 and f"{m['simulated_s']:g} of 30 s simulated" in out
+
+
+def test_deleted_run_folder_ends_the_run_with_its_results(tmp_path):
+    import shutil
+
+    out = tmp_path / "run"
+    proc, _ = _running(out)
+    try:
+        shutil.rmtree(out)
+        t = time.monotonic()
+        _, err = proc.communicate(timeout=30)
+        took = time.monotonic() - t
+    finally:
+        end(proc)
+    assert proc.returncode == 1 and "Traceback" not in err
+    # Ended within 2 s; then the nodes get 3 s to stop; the rest is margin for a loaded machine.
+    assert took < 2.0 + 3.0 + 3.0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["verdict"] == "FAIL"
+    assert "folder was deleted" in m["exit_reason"]
+    assert (out / "bus.asc").stat().st_size > 100_000
+
+
+def test_full_disk_ends_the_run_in_one_line(tmp_path):
+    import resource
+
+    def small_files():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)   # write() then fails with EFBIG
+        resource.setrlimit(resource.RLIMIT_FSIZE, (400_000, 400_000))
+
+    proc = subprocess.Popen([*HIL, "run", "--clock", "lockstep", "--duration", "20", "--out",
+                             str(tmp_path), "--no-figures"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, preexec_fn=small_files)
+    try:
+        out, err = proc.communicate(timeout=240)
+    finally:
+        end(proc)
+    assert proc.returncode == 1 and "Traceback" not in err
+    assert "File too large" in out + err
+
+
+def test_reused_out_keeps_no_old_result(tmp_path):
+    (tmp_path / "metrics.json").write_text(json.dumps({"exit_reason": "completed", "verdict": "PASS"}))
+    code, m, err = hil_json("run", "--ecu", "external", "--duration", "1", "--out", str(tmp_path),
+                            "--startup-timeout", "5", "--no-figures")
+    assert code == 1
+    doc = json.loads((tmp_path / "metrics.json").read_text())
+    assert doc["verdict"] == "FAIL" and "no READY heartbeat" in doc["exit_reason"]
+
+
+def test_ctrl_c_during_start_up(tmp_path):
+    proc = subprocess.Popen([*HIL, "run", "--duration", "5", "--out", str(tmp_path)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while not (tmp_path / "nodes.json").exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        pids = json.loads((tmp_path / "nodes.json").read_text())
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        end(proc)
+    assert proc.returncode == 1 and "Traceback" not in err
+    assert "interrupted (Ctrl-C) during start-up" in out + err
+    assert all(_gone(pid) for pid in pids.values()), pids

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import time
 
 import pytest
 import yaml
@@ -122,3 +123,42 @@ def test_hil_config_prints_loadable_yaml() -> None:
     assert yaml.safe_load(r.stdout)["simulation"]["duration"] == 2.0
     r = _hil("config", "--set", "vehicle.kp=soft")
     assert r.returncode == 2 and "vehicle.kp" in r.stderr
+
+
+LAUGHS = "a: &a [x, x, x, x, x, x, x, x, x]\n" + "".join(
+    f"{n}: &{n} [{', '.join([f'*{p}'] * 9)}]\n" for p, n in zip("abcdef", "bcdefg", strict=True))
+
+
+@pytest.mark.parametrize("content, says", [
+    ("vehicle: &v {ms: *v}\n", "recursive alias"),
+    ("vehicle: !!python/object/apply:os.system [echo hi]\n", "not valid YAML"),
+    (b"vehicle:\n  ms: \xff\n", "not UTF-8"),
+    ("vehicle: {ms: .inf}\n", "finite number"),
+    ("cases: {mine: {mode: active}}\n", "cases.mine: missing index"),
+    (LAUGHS, "aliases are expanded"),
+])
+def test_hostile_configuration_is_one_line_exit_2_at_once(tmp_path, capsys, content, says) -> None:
+    f = tmp_path / "c.yaml"
+    f.write_bytes(content if isinstance(content, bytes) else content.encode())
+    start = time.perf_counter()
+    code = main(["config", "--config", str(f)])
+    took = time.perf_counter() - start
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and took < 1.0
+    assert says in err and len(err.splitlines()) == 1 and "Traceback" not in err
+
+
+def test_a_huge_file_is_refused_unread(tmp_path, capsys) -> None:
+    f = tmp_path / "big.yaml"
+    with open(f, "wb") as fh:
+        fh.truncate(50_000_000)
+    start = time.perf_counter()
+    assert main(["config", "--config", str(f)]) == 2
+    assert time.perf_counter() - start < 1.0
+    assert "at most" in capsys.readouterr().err
+
+
+def test_a_new_active_case_is_accepted(tmp_path) -> None:
+    f = tmp_path / "c.yaml"
+    f.write_text("cases: {mine: {mode: active, index: 1.0e-3}}\n")
+    assert load(f)["cases"]["mine"] == {"mode": "active", "index": 1e-3}

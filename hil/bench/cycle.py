@@ -18,6 +18,7 @@ Non-cyclic messages (no cycle time in the DBC) get ``n`` only.
 
 from __future__ import annotations
 
+import math
 from collections import defaultdict
 from collections.abc import Iterable
 from pathlib import Path
@@ -75,3 +76,85 @@ def cycle_times(frames: Iterable[can.Message], codec: Codec) -> dict[str, dict]:
 def cycle_times_from_log(path: str | Path, codec: Codec) -> dict[str, dict]:
     """:func:`cycle_times` of a bus log (``.asc``, ``.blf``, ... — anything ``can.LogReader`` reads)."""
     return cycle_times(can.LogReader(str(path)), codec)
+
+
+class CycleMeter:
+    """:func:`cycle_stats` of one message, taken frame by frame in constant memory.
+
+    Periods go into a histogram of ``BINS`` bins per cycle time, up to ``SPAN`` cycle times (the
+    last bin holds every longer one; min and max are exact): percentiles are exact to 1/BINS of
+    the cycle (1 µs at 1 ms), whatever the length of the run.
+    """
+
+    BINS, SPAN = 1000, 4
+
+    def __init__(self, cycle: float | None) -> None:
+        self.cycle = cycle
+        self.n = 0
+        self.first = self.last = 0.0
+        self.hist = np.zeros(self.BINS * self.SPAN + 1, dtype=np.int64)
+        self.sum = self.sumsq = 0.0
+        self.lo, self.hi = math.inf, 0.0
+        self.slow = self.fast = 0
+        self.dev_max = 0.0
+
+    def add(self, t: float) -> None:
+        self.n += 1
+        if self.n == 1:
+            self.first = self.last = t
+            return
+        period, self.last = t - self.last, t
+        if not self.cycle:
+            return
+        # clipped: a period out of order (another clock) lands in the first bin, not elsewhere
+        self.hist[min(max(int(period / self.cycle * self.BINS), 0), self.hist.size - 1)] += 1
+        self.sum += period
+        self.sumsq += period * period
+        self.lo, self.hi = min(self.lo, period), max(self.hi, period)
+        self.slow += period > SLOW * self.cycle
+        self.fast += period < FAST * self.cycle
+        self.dev_max = max(self.dev_max, abs(period - self.cycle))
+
+    def _quantile(self, values: np.ndarray, counts: np.ndarray, q: float) -> float:
+        order = np.argsort(values, kind="stable")
+        cum = np.cumsum(counts[order])
+        return float(values[order][np.searchsorted(cum, q * cum[-1])])
+
+    def stats(self) -> dict:
+        doc: dict = {"n": self.n, "cycle_ms": self.cycle * 1e3 if self.cycle else None}
+        m = self.n - 1
+        if not self.cycle or m < 1:
+            return doc
+        centres = (np.arange(self.hist.size) + 0.5) * self.cycle / self.BINS
+        centres[-1] = self.hi   # the overflow bin: longer than SPAN cycles
+        mean = self.sum / m
+        total = self.slow + self.fast
+        dev = np.abs(centres - self.cycle)
+        doc.update(
+            period_ms={"p50": self._quantile(centres, self.hist, 0.5) * 1e3,
+                       "p99": self._quantile(centres, self.hist, 0.99) * 1e3,
+                       "min": self.lo * 1e3, "max": self.hi * 1e3},
+            jitter_ms={"std": math.sqrt(max(self.sumsq / m - mean * mean, 0.0)) * 1e3,
+                       "p99": self._quantile(dev, self.hist, 0.99) * 1e3,
+                       "max": self.dev_max * 1e3},
+            rate_error_pct=100.0 * ((self.last - self.first) / m / self.cycle - 1.0),
+            violations={"slow": int(self.slow), "fast": int(self.fast), "total": int(total),
+                        "pct": 100.0 * total / m})
+        return doc
+
+
+class CycleTimes:
+    """:class:`CycleMeter` of every DBC message, fed with each frame's (name, time)."""
+
+    def __init__(self, codec: Codec) -> None:
+        self.codec = codec
+        self.meters: dict[str, CycleMeter] = {}
+
+    def add(self, name: str, t: float) -> None:
+        meter = self.meters.get(name)
+        if meter is None:
+            meter = self.meters[name] = CycleMeter(self.codec.cycle_time(name))
+        meter.add(t)
+
+    def stats(self) -> dict[str, dict]:
+        return {name: self.meters[name].stats() for name in sorted(self.meters)}

@@ -1,8 +1,8 @@
 """Signals per plant tick, assembled from decoded frames, and the metrics of a bench run.
 
-The same recorder serves the bench runner (frames from the bus) and the single-process bench
-simulation (frames from the in-process loopback), so both report from identical quantities: the
-values as the DBC carries them.
+The single-process bench simulation records with it (frames from the in-process loopback); the
+bench runner streams the same ``COLUMNS`` to disk (:class:`hil.bench.busrecorder.SignalStream`),
+so both report from identical quantities: the values as the DBC carries them.
 """
 
 from __future__ import annotations

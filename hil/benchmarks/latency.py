@@ -371,7 +371,7 @@ def bench_run(cfg: Config, spec: str | None, case: str, duration: float, out: Pa
 
     opts = RunOptions(case=case, clock="realtime", duration=duration, bus=spec, out=out,
                       progress=False, extra_node_args=node_args)
-    return BenchRun(cfg, opts).execute()
+    return BenchRun(cfg, opts).execute().to_dict()
 
 
 def _summary(m: dict) -> dict:

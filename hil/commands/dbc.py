@@ -91,6 +91,11 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         db = load_database(args.dbc)
     except (OSError, cantools.database.Error) as exc:
         raise UsageError(f"cannot load DBC: {exc}") from None
+    for m in db.messages:   # the range rule of the codec needs both limits of every signal
+        for sig in m.signals:
+            if sig.minimum is None or sig.maximum is None:
+                raise UsageError(f"{m.name}.{sig.name}: no [minimum|maximum] in the DBC "
+                                 "(every signal needs its limits)")
     doc = check(db, cfg)
     if args.json:
         print_json(doc)

@@ -3,17 +3,21 @@
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
+import time
 
 from hil.config import Config
-from hil.plant import damper, direct
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     p = sub.add_parser("fit", parents=[common],
                        help="refit the direct damper model to the hydrodynamic reference")
-    p.add_argument("--out", metavar="FILE", default=None,
-                   help="where to write the fit (default: the packaged damper_fit.json)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--out", metavar="FILE", default="damper_fit.json",
+                   help="where to write the fit (default: damper_fit.json in this folder)")
+    g.add_argument("--update-packaged", action="store_true",
+                   help="overwrite the packaged model hil/plant/damper_fit.json instead")
     p.set_defaults(func=run)
 
 
@@ -31,10 +35,19 @@ def _print_report(report: dict) -> None:
 
 
 def run(args: argparse.Namespace, cfg: Config) -> int:
+    log = logging.getLogger("hil.fit")
+    log.info("hil fit: fitting the direct model to the hydrodynamic reference (takes ~10 s) ...")
+    from hil.plant import damper, direct
+
+    start = time.monotonic()
     p = damper.DamperParams.from_config(cfg)
     model = direct.fit_direct_model(p, int(cfg["damper"]["fuzzy_mfs"]))
-    path = direct.save(model, args.out)
-    print(f"hil fit: wrote {path}", file=sys.stderr)
+    try:
+        path = direct.save(model, None if args.update_packaged else args.out)
+    except OSError as exc:
+        print(f"hil fit: cannot write {args.out}: {exc.strerror}", file=sys.stderr)
+        return 1
+    log.info("hil fit: wrote %s (%.1f s)", path, time.monotonic() - start)
     if args.json:
         from hil.cli import print_json
         print_json({"path": str(path), **model.fit_report()})

@@ -77,7 +77,7 @@ def add_timing_arguments(p: argparse.ArgumentParser) -> None:
                         "P+1, the controller P (the loop path plant -> ECU -> plant first)")
     g.add_argument("--cpu", metavar="LIST",
                    help="CPU affinity, e.g. 1 or 0,1 (default: any; on 2 cores pinning the three nodes "
-                        "to one CPU serializes them: see the module help)")
+                        "to one CPU serializes them and the loop latency p99 triples)")
     g.add_argument("--gc", choices=("freeze", "disable"), default="freeze",
                    help="freeze: gc.freeze() after start-up (default); disable: also no collection "
                         "during the run, one at the end")

@@ -4,47 +4,91 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
+import math
 import signal
 import sys
+import tempfile
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 from hil.commands.nodes import add_timing_arguments, timing_node_args
-from hil.config import Config
+from hil.config import Config, defaults
 from hil.contract.enums import scenario_of
 from hil.transport.connect import BusUnavailable, add_bus_arguments, bus_from_args, parse_spec
 
-if TYPE_CHECKING:
-    from hil.bench.verdicts import Verdict
+log = logging.getLogger("hil.run")
+MAX_DURATION = 86400.0    # one day of simulated time: the longest run the bench accepts
+FIGURE_TICKS = 600_000    # figures are drawn for runs up to this many ticks (10 min at 1 ms)
+
+
+def seconds(limit: float) -> type:
+    """An argparse type: a finite number of seconds in (0, ``limit``]."""
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
+        if not math.isfinite(value) or not 0 < value <= limit:
+            raise argparse.ArgumentTypeError(f"{text} s: expected more than 0 and at most {limit:g}")
+        return value
+    parse.__name__ = "seconds"
+    return parse
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
+    cases = ", ".join(defaults()["cases"])
     p = sub.add_parser("run", parents=[common],
                        help="run the bench: plant, controller and ECU processes on one bus")
     add_bus_arguments(p)
-    p.add_argument("--case", default="active2", help="case from the configuration (default: active2)")
-    p.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime")
-    p.add_argument("--duration", type=float, help="simulated seconds (default: simulation.duration)")
+    p.add_argument("--case", default="active2",
+                   help=f"case of the configuration: {cases} or one added with --config "
+                        "(default: active2)")
+    p.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime",
+                   help="realtime: ticks on the wall clock; lockstep: each plant tick waits for "
+                        "its answers (deterministic, as fast as the machine goes)")
+    p.add_argument("--duration", type=seconds(MAX_DURATION), metavar="S",
+                   help=f"simulated seconds, at most {MAX_DURATION:g} (default: simulation.duration)")
     p.add_argument("--ecu", choices=("emulated", "external"), default="emulated",
                    help="external: do not start the emulated ECU, wait for the real one's heartbeat")
+    for name in ("plant", "controller"):
+        p.add_argument(f"--{name}", choices=("process", "external"), default="process",
+                       help=f"external: do not start the {name}, wait for one started by hand "
+                            f"(`hil {name} --bus ...`) on the same bus")
     p.add_argument("--out", metavar="DIR", help="run folder (default: runs/<time>-<case>-<clock>)")
+    p.add_argument("--log-format", choices=("asc", "blf"), default="asc",
+                   help="format of the bus log written during the run (default: asc)")
+    p.add_argument("--no-mf4", dest="mf4", action="store_false",
+                   help="skip bus.mf4 (the bus log as MF4 with the DBC, converted after the run)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument("--no-compare", dest="compare", action="store_false",
+                   help="skip the single-process simulation of the same bench after the run")
     add_timing_arguments(p)   # --rt, --cpu, --gc, --slow-tick-us: passed on to the nodes
-    p.add_argument("--startup-timeout", type=float, default=60.0, metavar="S",
+    p.add_argument("--startup-timeout", type=seconds(3600.0), default=60.0, metavar="S",
                    help="longest wait for every node's READY heartbeat (default 60 s: the first "
                         "start on a machine compiles the kernels)")
     p.set_defaults(func=run)
 
 
-def _interrupted(signum: int, frame: object) -> None:
-    raise KeyboardInterrupt
+def check_out(path: Path) -> None:
+    """A usable --out: a folder (or none yet) in a place this user can write."""
+    from hil.cli import UsageError
+
+    if path.exists() and not path.is_dir():
+        raise UsageError(f"--out {path}: exists and is not a folder")
+    probe = path
+    while not probe.exists():
+        probe = probe.parent
+    try:
+        tempfile.TemporaryFile(dir=probe).close()
+    except OSError as exc:
+        raise UsageError(f"--out {path}: cannot write in {probe} ({exc.strerror})") from None
 
 
 def run(args: argparse.Namespace, cfg: Config) -> int:
-    from hil.bench.runner import BenchRun, RunError, RunOptions
+    from hil.bench.busrecorder import read_signals
+    from hil.bench.session import BenchRun, RunError, RunOptions, raise_interrupted
     from hil.cli import UsageError, print_json
     from hil.report.bench import bench_figures, bench_summary
-    from hil.report.paper import write_csv
 
     if args.case not in cfg["cases"]:
         raise UsageError(f"unknown case {args.case!r}; known: {', '.join(cfg['cases'])}")
@@ -60,65 +104,40 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
             parse_spec(spec)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
+    out = Path(args.out) if args.out else None
+    check_out(out if out is not None else Path("runs"))
     opts = RunOptions(case=args.case, clock=args.clock, duration=args.duration, bus=spec,
-                      ecu=args.ecu, out=Path(args.out) if args.out else None,
+                      ecu=args.ecu, plant=args.plant, controller=args.controller, out=out,
+                      log_format=args.log_format, mf4=args.mf4,
                       startup_timeout=args.startup_timeout,
-                      extra_node_args=timing_node_args(args))
+                      progress=log.isEnabledFor(logging.INFO), extra_node_args=timing_node_args(args))
     bench = BenchRun(cfg, opts)
-    signal.signal(signal.SIGTERM, _interrupted)   # `kill PID` stops the bench as Ctrl-C does
+    for sig in (signal.SIGINT, signal.SIGTERM):   # `kill PID` ends the run as Ctrl-C does
+        signal.signal(sig, raise_interrupted)
     try:
         metrics = bench.execute()
     except (RunError, BusUnavailable) as exc:
         print(f"hil run: {exc}", file=sys.stderr)
         return 1
-    ok = metrics["exit_reason"] == "completed"
-    metrics["mil_rms_body_m"] = metrics["rms_body_diff_pct"] = None
-    if ok:
+    if metrics.passed and args.compare:
         from hil.studies.mil import run_bench_sim
 
-        print("hil run: single-process simulation of the same bench for comparison ...",
-              file=sys.stderr)
+        log.info("hil run: single-process simulation of the same bench for comparison ...")
         mil = run_bench_sim(cfg, args.case, bench.duration).metrics()
-        metrics["mil_rms_body_m"] = mil["rms_body_m"]
-        if metrics["rms_body_m"] and mil["rms_body_m"]:
-            metrics["rms_body_diff_pct"] = 100.0 * (metrics["rms_body_m"] / mil["rms_body_m"] - 1.0)
-    out = bench.out
-    signals = bench.recorder.signals()
-    verdict = _judge(metrics, signals, cfg)
-    write_csv(out / "signals.csv", signals)
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
-    if not args.no_figures and ok:
-        from hil.testing.figures import ecu_state_png
-
-        bench_figures(out, signals, metrics)
-        ecu_state_png(signals["t"], signals["ecu_state"], signals["ecu_fault"], out / "ecu_state.png")
+        metrics.mil_rms_body_m = mil["rms_body_m"]
+        if metrics.rms_body_m and mil["rms_body_m"]:
+            metrics.rms_body_diff_pct = 100.0 * (metrics.rms_body_m / mil["rms_body_m"] - 1.0)
+    doc = metrics.to_dict()
+    try:
+        (bench.out / "metrics.json").write_text(json.dumps(doc, indent=2))
+        if not args.no_figures and metrics.passed and bench.n_ticks <= FIGURE_TICKS:
+            bench_figures(bench.out, read_signals(bench.stream.csv_path), doc, bench.buslog.path)
+    except OSError as exc:
+        print(f"hil run: cannot write the run folder {bench.out}: {exc.strerror or exc}",
+              file=sys.stderr)
+        return 1
     if args.json:
-        print_json(metrics)
+        print_json(doc)
     else:
-        print(bench_summary(metrics))
-        ecu = metrics["ecu_state"]
-        seq = ecu["state_sequence"]
-        trace = " -> ".join(seq[:6]) + (f" ... ({len(seq) - 1} changes)" if len(seq) > 6 else "")
-        print(f"  ECU state       {trace or '-'}; SAFE entries "
-              f"{len(ecu['safe_entries'])}, {ecu['time_in_safe_s']:.3f} s in SAFE")
-        print(f"verdict: {metrics['verdict']['verdict']}: {metrics['verdict']['reason']}")
-    if not verdict.passed:
-        print(f"hil run: {verdict.reason()}", file=sys.stderr)
-    return 0 if verdict.passed else 1
-
-
-def _judge(metrics: dict, signals: dict, cfg: Config) -> Verdict:
-    """The ECU's state history and the run's verdict, into ``metrics``."""
-    import numpy as np
-
-    from hil.bench.observers import state_history
-    from hil.bench.verdicts import judge_run
-
-    got = ~np.isnan(signals["ecu_state"])
-    ecu = state_history(list(signals["t"][got]), [int(v) for v in signals["ecu_state"][got]],
-                        [int(v) for v in signals["ecu_fault"][got]], float(signals["t"][-1]))
-    metrics["ecu_state"] = {k: ecu[k] for k in ("safe_entries", "time_in_safe_s", "state_sequence")}
-    metrics["ecu_safe_entries"] = len(ecu["safe_entries"])
-    verdict = judge_run(metrics, cfg["verdict"])
-    metrics["verdict"] = verdict.as_dict()
-    return verdict
+        print(bench_summary(doc))
+    return 0 if metrics.passed else 1

@@ -6,90 +6,74 @@ from pathlib import Path
 
 import numpy as np
 
+WIDTH = 100
+
 
 def _pct(d: dict | None, unit: str = "µs", digits: int = 0) -> str:
     if not d or d.get("p50") is None:
         return "-"
-    return f"p50 {d['p50']:.{digits}f} / p99 {d['p99']:.{digits}f} / max {d['max']:.{digits}f} {unit}"
+    return (f"p50 {d['p50']:.{digits}f}  p99 {d['p99']:.{digits}f}  max {d['max']:.{digits}f} "
+            f"{unit}")
 
 
-def _late_pct(m: dict) -> str:
-    frac = m.get("late_fraction")
-    if frac is None:
-        return ""
-    st = m.get("tick_stalls") or {}
-    if st.get("stalls") is None:
-        return f"  ({100 * frac:.1f} % of ticks late)"
-    return (f"  ({100 * frac:.1f} % of ticks late: {st['late_after_stall']} catching up after "
-            f"{st['stalls']} stalls, max {st['stall_ms_max']:.0f} ms / total {st['stall_ms_total']:.0f} ms; "
-            f"{st['late_other']} other)")
+def _mm(v: float | None) -> str:
+    return "-" if v is None else f"{v * 1e3:.4f} mm"
 
 
 def _cycle_lines(m: dict) -> list[str]:
-    """One line per message: period and jitter against the DBC cycle time, violations."""
+    """Messages whose cycle times broke the rule (one line each), or one line saying none did."""
     cycles = m.get("cycle_times") or {}
+    bad = {n: c for n, c in cycles.items() if c.get("violations", {}).get("total")}
     if not cycles:
         return []
-    lines = [f"  cycle times     ({m.get('cycle_rule', '')})"]
-    for name, c in cycles.items():
-        if "period_ms" not in c:
-            lines.append(f"    {name:<21} n {c['n']:6d}  (not cyclic)")
-            continue
-        p, j, v = c["period_ms"], c["jitter_ms"], c["violations"]
-        lines.append(
-            f"    {name:<21} {c['cycle_ms']:5g} ms  n {c['n']:6d}  period p50 {p['p50']:7.3f} / "
-            f"p99 {p['p99']:7.3f} / max {p['max']:8.3f} ms  jitter p99 {j['p99']:7.3f} ms  "
-            f"violations {v['total']} ({v['slow']} slow, {v['fast']} fast, {v['pct']:.1f} %)")
+    if not bad:
+        return [f"  cycle times    all {len(cycles)} messages within 0.5-1.5 x their DBC cycle"]
+    lines = ["  cycle times    (period outside 0.5-1.5 x the DBC cycle)"]
+    for name, c in bad.items():
+        v, p = c["violations"], c["period_ms"]
+        lines.append(f"    {name:<20} {c['cycle_ms']:4g} ms: {v['total']} of {c['n'] - 1} periods "
+                     f"({v['slow']} long, {v['fast']} short), longest {p['max']:.1f} ms")
     return lines
 
 
-def _node_option_lines(m: dict) -> list[str]:
-    """What each node was granted (scheduling, CPU) and what its garbage collector did."""
-    nodes = m.get("nodes") or {}
-    parts = []
-    for name, r in nodes.items():
-        if not r or "rt" not in r:
-            continue
-        rt, g = r["rt"], r.get("gc", {})
-        cpus = ",".join(map(str, rt.get("cpus", []))) or "?"
-        refused = " (--rt refused)" if rt.get("refused") else ""
-        slow = f", slowed to {r['slow_tick_us']:g} µs/tick" if r.get("slow_tick_us") else ""
-        parts.append(f"{name} {rt['policy']}{refused} cpu {cpus}, gc {g.get('mode')} "
-                     f"{g.get('collections', 0)} collections{slow}")
-    if not parts:
-        return []
-    opts = " ".join(m.get("node_options") or []) or "(none)"
-    return [f"  node options    {opts}: " + "; ".join(parts)]
+def _check_lines(m: dict) -> list[str]:
+    return [f"  {'ok  ' if c['ok'] else 'FAIL'}  {c['name']}" + (f": {c['detail']}" if c["detail"]
+                                                                else "")
+            for c in m.get("checks") or []]
 
 
 def bench_summary(m: dict) -> str:
-    """The end-of-run summary of ``hil run`` as readable text."""
-    rms, mil = m.get("rms_body_m"), m.get("mil_rms_body_m")
+    """The end-of-run summary of ``hil run``: the verdict first, every line within 100 columns."""
+    simulated = m.get("simulated_s", m["duration_s"])
+    st = m.get("tick_stalls") or {}
+    late = "-" if m.get("late_ticks") is None else (
+        f"{m['late_ticks']} ({100 * (m.get('late_fraction') or 0):.1f} %)")
+    stalls = "" if st.get("stalls") is None else (
+        f", {st['late_after_stall']} of them after {st['stalls']} stalls")
     diff = m.get("rms_body_diff_pct")
     lines = [
-        f"bench run: {m['case']} ({m['clock']} clock, ECU {m['ecu']}) on {m['bus']}",
-        f"  result          {m['exit_reason']}  ({m['duration_s']:g} s simulated in {m['wall_s']:.1f} s)",
-        f"  ticks           {m['ticks']}  late {m['late_ticks']}  stale ECU answers {m['stale_status']}"
-        f"  answer timeouts {m['answer_timeouts']}",
-        f"  frames          logged {m['frames_logged']}  lost {m['frames_lost']}  "
-        f"E2E errors {m['e2e_errors']}",
-        f"  tick lateness   {_pct(m.get('tick_lateness_us'))}{_late_pct(m)}",
-        f"  tick processing {_pct(m.get('tick_processing_us'))}",
-        f"  loop latency    {_pct(m.get('loop_latency_us'))}  "
-        f"({_pct(m.get('loop_latency_ticks'), 'ticks', 1)}; frame sent -> answer received)",
-        f"   from the tick  {_pct(m.get('loop_latency_from_tick_us'))}  (plant physics included)",
+        f"{m['verdict']}  {m['case']}, {m['clock']} clock, {simulated:g} of {m['duration_s']:g} s "
+        f"simulated in {m['wall_s']:.1f} s",
+        f"  result         {m['exit_reason']}",
+        *_check_lines(m),
+        f"  ticks          {m['ticks']} run, {m['ticks_recorded']} recorded, late {late}{stalls}",
+        f"  missed answers {m['answer_timeouts']} ticks without, {m['stale_status']} with an older one",
+        f"  frames         {m['frames_logged']} logged, {m['frames_lost']} lost, "
+        f"{m['e2e_errors']} E2E errors",
+        f"  tick lateness  {_pct(m.get('tick_lateness_us'))}",
+        f"  loop latency   {_pct(m.get('loop_latency_us'))} (PLANT_STATE sent -> ECU_STATUS back)",
         *_cycle_lines(m),
-        *_node_option_lines(m),
-        f"  body RMS        bench {rms * 1e3 if rms else float('nan'):.4f} mm   "
-        f"simulation of the same bench {mil * 1e3 if mil else float('nan'):.4f} mm   "
-        f"difference {diff if diff is not None else float('nan'):+.4f} %",
-        f"  valve active    {m['valve_active_s']:.3f} s",
-        f"  run folder      {m['out']}",
+        f"  body RMS       {_mm(m.get('rms_body_m'))} (single-process simulation "
+        f"{_mm(m.get('mil_rms_body_m'))}" + ("" if diff is None else f", {diff:+.4f} %") + ")",
+        f"  valve active   {m['valve_active_s']:.3f} s",
+        f"  bus            {m['bus']} (ECU {m['ecu']}, plant {m.get('plant', 'process')}, "
+        f"controller {m.get('controller', 'process')})",
+        f"  run folder     {m['out']}",
     ]
-    return "\n".join(lines)
+    return "\n".join(line if len(line) <= WIDTH else line[:WIDTH - 1] + "…" for line in lines)
 
 
-def bench_figures(out: Path, sig: dict[str, np.ndarray], metrics: dict) -> list[Path]:
+def bench_figures(out: Path, sig: dict[str, np.ndarray], metrics: dict, log: Path) -> list[Path]:
     """Signals of a bench run, and the histogram of its timing."""
     import matplotlib
     matplotlib.use("Agg")
@@ -126,7 +110,6 @@ def bench_figures(out: Path, sig: dict[str, np.ndarray], metrics: dict) -> list[
         paths.append(out / "timing_histogram.png")
         fig.savefig(paths[-1], dpi=110)
         plt.close(fig)
-    log = out / "bus.asc"
     if log.exists() and metrics.get("cycle_times"):
         paths.append(cycle_figure(log, out / "cycle_times.png"))
     return paths

@@ -1,0 +1,234 @@
+"""The bus log and the recording of a bench run, streamed to disk as the run goes.
+
+* :class:`BusLog`: every frame the runner sends (Tx) or receives (Rx), stamped on one monotonic
+  bench time base (``perf_counter`` from the run's start; the log's absolute time is the wall
+  clock at that start plus it), so the log is in timestamp order whatever the senders' clocks.
+  ASC or BLF by the file's suffix (python-can's ``can.Logger``), flushed every cyclic control
+  period. Observers (``observe(fn)``) see each frame with its bench time.
+* :class:`SignalStream`: the decoded signals per plant tick, held in a short window only (frames
+  of a tick arrive within a few ticks of each other) and written to ``signals.csv`` and
+  ``signals.mf4`` as the window moves on; the metrics are summed on the way, so memory does not
+  grow with the duration.
+* :func:`write_bus_mf4`: the bus log as ASAM MDF4 (python-can's MF4Writer on asammdf) with the DBC
+  attached, so asammdf / CANape decode it by name, on the same time base.
+"""
+
+from __future__ import annotations
+
+import csv
+import time
+from collections.abc import Callable
+from datetime import datetime
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import can
+import numpy as np
+
+from hil.bench.recorder import COLUMNS, MESSAGES
+from hil.contract.codec import DBC_FILE, Codec
+from hil.supervision.supervisor import MODE_ACTIVE
+
+Observer = Callable[[can.Message, float], None]
+#: Recorded columns that are whole numbers (written as integers, missing = empty cell).
+INTEGER_COLUMNS = ("tick", "mode", "ecu_state", "ecu_fault")
+
+
+class BusLog:
+    """The bus log on the bench time base; every frame logged from the runner's point of view."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.writer = can.Logger(str(path))
+        self.t0 = time.perf_counter()
+        self.epoch = time.time()          # wall clock at bench time 0
+        self.frames = 0
+        self.first: float | None = None   # bench time of the first frame logged
+        self.last = 0.0
+        self.observers: list[Observer] = []
+
+    def now(self) -> float:
+        """Bench time [s]: monotonic, from the start of the run."""
+        return time.perf_counter() - self.t0
+
+    def observe(self, fn: Observer) -> None:
+        """Call ``fn(msg, bench_time)`` for every frame logged (fault injection, verdicts)."""
+        self.observers.append(fn)
+
+    def log(self, msg: can.Message, is_rx: bool) -> float:
+        t = max(self.now(), self.last)
+        self.last = t
+        if self.first is None:
+            self.first = t
+        msg.timestamp, msg.is_rx = self.epoch + t, is_rx
+        self.writer.on_message_received(msg)
+        self.frames += 1
+        for fn in self.observers:
+            fn(msg, t)
+        return t
+
+    def flush(self) -> None:
+        self.writer.file.flush()
+
+    def close(self) -> None:
+        self.writer.stop()
+
+
+def _units(codec: Codec) -> dict[str, str]:
+    units = {"t": "s", "tick": ""}
+    for (msg, sig), col in COLUMNS.items():
+        units[col] = codec.message(msg).get_signal_by_name(sig).unit or ""
+    return units
+
+
+class SignalStream:
+    """Signals per plant tick: a window of ``3 * chunk`` ticks in memory, the rest on disk."""
+
+    def __init__(self, folder: Path, n_ticks: int, tick: float, codec: Codec, epoch: float,
+                 chunk: int = 1000) -> None:
+        self.n_ticks, self.tick, self.chunk = n_ticks, tick, chunk
+        self.columns = list(COLUMNS.values())
+        self.units = _units(codec)
+        self.by_message: dict[str, list[tuple[str, int]]] = {m: [] for m in MESSAGES}
+        for (msg, sig), col in COLUMNS.items():
+            self.by_message[msg].append((sig, self.columns.index(col)))
+        self.window = np.full((3 * chunk, len(self.columns)), np.nan)
+        self.base = 0                # tick of the window's first row
+        self.written = 0             # ticks written to disk
+        self.too_late = 0            # frames of a tick already written (dropped)
+        self.last_plant_tick = -1
+        self.ticks_recorded = 0
+        self._sum_ys2 = self._sum_yr2 = 0.0
+        self._active = 0
+        self._col = {c: i for i, c in enumerate(self.columns)}
+        self.csv_path, self.mf4_path = folder / "signals.csv", folder / "signals.mf4"
+        self.csv_file = open(self.csv_path, "w", newline="")  # noqa: SIM115  (closed in close())
+        self._rows = csv.writer(self.csv_file)
+        self._rows.writerow([self._head(c) for c in ("t", "tick", *self.columns)])
+        from asammdf import MDF
+
+        self._mdf = MDF(version="4.10")
+        self._mdf.header.start_time = datetime.fromtimestamp(epoch)
+        self._mdf_group: int | None = None
+
+    def _head(self, col: str) -> str:
+        unit = self.units[col]
+        return f"{col} [{unit}]" if unit else col
+
+    def add(self, name: str, values: dict[str, Any]) -> None:
+        cols = self.by_message.get(name)
+        if cols is None:
+            return
+        k = int(values["TICK"])
+        if not 0 <= k < self.n_ticks:
+            return
+        if k < self.base:
+            self.too_late += 1
+            return
+        while k >= self.base + self.window.shape[0]:
+            self._write(self.chunk)
+        row = self.window[k - self.base]
+        for sig, i in cols:
+            row[i] = float(values[sig])
+        if name == "PLANT_STATE":
+            self.last_plant_tick = max(self.last_plant_tick, k)
+
+    def _write(self, n: int) -> None:
+        """Write the window's first ``n`` rows and slide it on by ``n`` ticks."""
+        n = min(n, self.n_ticks - self.base)
+        if n <= 0:
+            return
+        rows = self.window[:n]
+        ticks = np.arange(self.base, self.base + n)
+        c = self._col
+        got = ~np.isnan(rows[:, c["ys"]])
+        self.ticks_recorded += int(np.count_nonzero(got))
+        self._sum_ys2 += float(np.sum(rows[got, c["ys"]] ** 2))
+        self._sum_yr2 += float(np.sum(rows[got, c["yr"]] ** 2))
+        self._active += int(np.count_nonzero(rows[:, c["mode"]] == MODE_ACTIVE))
+        integer = [col in INTEGER_COLUMNS for col in self.columns]
+        for k, row in zip(ticks.tolist(), rows.tolist(), strict=True):
+            self._rows.writerow([repr(k * self.tick), k, *(
+                "" if v != v else (int(v) if is_int else repr(v))
+                for v, is_int in zip(row, integer, strict=True))])
+        self._append_mf4(ticks * self.tick, rows)
+        self.window = np.roll(self.window, -n, axis=0)
+        self.window[-n:] = np.nan
+        self.base += n
+        self.written += n
+
+    def _append_mf4(self, t: np.ndarray, rows: np.ndarray) -> None:
+        from asammdf import Signal
+
+        missing = np.isnan(rows)
+        cols = []
+        for i, col in enumerate(self.columns):
+            v = rows[:, i]
+            if col in INTEGER_COLUMNS:
+                v = np.where(missing[:, i], 0, v).astype(np.int64)
+            cols.append((col, v, missing[:, i]))
+        if self._mdf_group is None:
+            self._mdf.append([Signal(v, t, name=col, unit=self.units[col], invalidation_bits=bad)
+                              for col, v, bad in cols], comment="hil run: signals per plant tick")
+            self._mdf_group = len(self._mdf.groups) - 1
+        else:
+            self._mdf.extend(self._mdf_group, [(t, None), *((v, bad) for _, v, bad in cols)])
+
+    def close(self) -> None:
+        """Write what is left and close both files."""
+        while self.base < self.n_ticks and (self.base <= self.last_plant_tick
+                                            or np.any(~np.isnan(self.window))):
+            self._write(self.chunk)
+        self.csv_file.close()
+        if self._mdf_group is not None:
+            self._mdf.save(self.mf4_path, overwrite=True)
+        self._mdf.close()
+
+    def metrics(self) -> dict[str, Any]:
+        n = self.ticks_recorded
+        return {"rms_body_m": float(np.sqrt(self._sum_ys2 / n)) if n else None,
+                "rms_wheel_m": float(np.sqrt(self._sum_yr2 / n)) if n else None,
+                "ticks_recorded": n, "valve_active_s": self._active * self.tick}
+
+
+def read_signals(path: Path) -> dict[str, np.ndarray]:
+    """``signals.csv`` back as columns (names without their units), missing values as NaN."""
+    with open(path, newline="") as fh:
+        names = [h.split(" [")[0] for h in next(csv.reader(fh))]
+    data = np.genfromtxt(path, delimiter=",", skip_header=1, ndmin=2)
+    return {name: data[:, i] for i, name in enumerate(names)}
+
+
+def write_bus_mf4(log: Path, out: Path, first: float, epoch: float,
+                  progress: Callable[[int], None] | None = None) -> int:
+    """Convert the bus log to MF4 with the DBC attached; returns the frames written.
+
+    python-can's MF4Writer puts its own start (the wall clock when it opens) at time zero and
+    stores ``msg.timestamp`` minus it. The frames are given to it as that start plus their bench
+    time (the log's first frame is at bench time ``first``), so the file's time axis is the
+    bench's: taken just before the writer opens, the offset is the writer's opening, microseconds.
+    The file's start time is then set to the bench's time zero (``epoch``, wall clock) with
+    asammdf, so absolute times are right too.
+    """
+    from asammdf import MDF
+    from can.io.mf4 import MF4Writer
+
+    with resources.as_file(resources.files("hil.contract").joinpath(DBC_FILE)) as dbc:
+        start = time.time()
+        writer = MF4Writer(str(out), database=str(dbc))
+        n, t_first = 0, None
+        try:
+            for msg in can.LogReader(str(log)):
+                t_first = msg.timestamp if t_first is None else t_first
+                msg.timestamp = start + first + (msg.timestamp - t_first)
+                writer.on_message_received(msg)
+                n += 1
+                if progress is not None and n % 10000 == 0:
+                    progress(n)
+        finally:
+            writer.stop()
+    with MDF(str(out)) as mdf:
+        mdf.header.start_time = datetime.fromtimestamp(epoch)
+        mdf.save(str(out), overwrite=True)
+    return n

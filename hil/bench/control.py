@@ -1,0 +1,112 @@
+"""The scenario and its control: BENCH_CONTROL sent by the runner, the nodes' heartbeats, and
+what the runner must never accept from the bus — a BENCH_CONTROL it did not send, or a second
+sender of a message.
+
+A second sender is told by the E2E counter: each sender's counter steps by one per frame, so one
+sender is one chain of counters (a lost frame breaks it once, and the chain goes on from the new
+value). Two senders give two chains advancing side by side: when a frame continues neither of the
+two chains followed and both have grown by ``CHAINED`` frames since the second began, there are
+two senders.
+"""
+
+from __future__ import annotations
+
+import can
+
+from hil.contract import e2e
+from hil.contract.codec import Codec, Receiver
+from hil.contract.enums import Clock, Command, scenario_of
+
+HEARTBEATS = {"plant": "HEARTBEAT_PLANT", "controller": "HEARTBEAT_CONTROLLER", "ecu": "HEARTBEAT_ECU"}
+#: Consecutive frames each of two interleaved counter chains must reach to count as two senders.
+CHAINED = 4
+
+
+class _Chains:
+    """Up to two counter chains of one message: each chain's last counter and its growth (frames
+    added since the newer chain began)."""
+
+    def __init__(self) -> None:
+        self.last: list[int] = []
+        self.growth: list[int] = []
+
+    def offer(self, counter: int) -> bool:
+        """Take one counter; True when two senders are evident."""
+        for i, last in enumerate(self.last):
+            if e2e.counter_delta(last, counter) == 1:
+                self.last[i] = counter
+                self.growth[i] += 1
+                return len(self.last) == 2 and min(self.growth) >= CHAINED
+        if len(self.last) == 2:   # a third start: keep the chain that grew (the other broke)
+            keep = 0 if self.growth[0] >= self.growth[1] else 1
+            self.last = [self.last[keep]]
+        self.growth = [0] * len(self.last)
+        self.last.append(counter)
+        self.growth.append(1)
+        return False
+
+
+class SenderWatch:
+    """Detects a second sender of any E2E-protected message the runner receives."""
+
+    def __init__(self, codec: Codec) -> None:
+        self.codec = codec
+        self._chains: dict[str, _Chains] = {}
+
+    def offer(self, name: str, msg: can.Message) -> str | None:
+        """The reason to end the run, if ``msg`` shows a second sender of ``name``."""
+        if self.codec.data_id(name) is None or len(msg.data) < 2:
+            return None
+        chains = self._chains.setdefault(name, _Chains())
+        if chains.offer(e2e.counter(msg.data)):
+            return f"two senders of {name} on the bus (interleaved E2E counters)"
+        return None
+
+
+class Control:
+    """BENCH_CONTROL of the run (the scenario, the clock) and the heartbeats of its nodes."""
+
+    def __init__(self, codec: Codec, case: str, clock: str) -> None:
+        self.codec = codec
+        self.scenario = scenario_of(case)
+        self.clock = Clock[clock.upper()]
+        self.receiver = Receiver(codec, ["PLANT_STATE", "GAP_CMD", "ECU_STATUS", "PLANT_ROAD",
+                                         *HEARTBEATS.values()])
+        self.heartbeat_ids = {codec.message(n).frame_id for n in HEARTBEATS.values()}
+        self.control_id = codec.message("BENCH_CONTROL").frame_id
+        self.heartbeat: dict[str, dict] = {}
+        self.senders = SenderWatch(codec)
+        self._sent: list[bytes] = []    # the runner's own recent frames, should the bus echo them
+        self.started = False
+
+    def frame(self, command: int) -> can.Message:
+        msg = self.codec.encode("BENCH_CONTROL", {"COMMAND": command, "SCENARIO": self.scenario,
+                                                  "CLOCK": self.clock})
+        self._sent = [*self._sent[-15:], bytes(msg.data)]
+        if command == Command.START:
+            self.started = True
+        return msg
+
+    def check(self, msg: can.Message) -> str | None:
+        """The reason to end the run if ``msg`` is not acceptable on the bench's bus."""
+        if msg.arbitration_id == self.control_id and not msg.is_extended_id:
+            if bytes(msg.data) not in self._sent:
+                return "a BENCH_CONTROL the runner did not send was seen on the bus"
+            return None
+        name = self.codec.name_of(msg)
+        return None if name is None else self.senders.offer(name, msg)
+
+    def accept(self, msg: can.Message, now: float) -> tuple[str, dict] | None:
+        """Decode a frame through the receiver (E2E, counters); heartbeats are kept here."""
+        name = self.receiver.update(msg, now)
+        if name is None:
+            return None
+        values = self.receiver.values(name)
+        if msg.arbitration_id in self.heartbeat_ids:
+            self.heartbeat[name] = values
+        return name, values
+
+    def state(self, node: str) -> int | None:
+        hb = self.heartbeat.get(HEARTBEATS[node])
+        return None if hb is None else int(hb["STATE"])
+

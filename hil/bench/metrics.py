@@ -1,0 +1,84 @@
+"""The metrics of a bench run: one typed record, written as ``metrics.json`` and by ``--json``.
+
+Every figure is named here with its unit; :meth:`BenchMetrics.to_dict` gives the JSON document
+(its keys are the ones ``hil run --json`` has always printed, plus ``verdict`` and ``checks``).
+The exit code of ``hil run`` comes from :attr:`BenchMetrics.verdict` alone.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+PASS, FAIL = "PASS", "FAIL"
+COMPLETED = "completed"
+
+
+@dataclass
+class Check:
+    """One line of the verdict: a named check, whether it held, and what was measured."""
+
+    name: str
+    ok: bool
+    detail: str = ""
+
+
+@dataclass
+class BenchMetrics:
+    """What a bench run measured. Times in seconds unless the name says ``_us`` / ``_ms``."""
+
+    case: str                      #: case of the configuration that was run
+    clock: str                     #: realtime | lockstep
+    bus: str                       #: the --bus spec (or the embedded hub's)
+    ecu: str                       #: emulated | external
+    plant: str                     #: process | external
+    controller: str                #: process | external
+    duration_s: float              #: simulated time asked for
+    wall_s: float                  #: wall time from the first node's start to the last one's end
+    exit_reason: str               #: "completed", or why the run ended early
+    ticks_expected: int            #: plant ticks the duration asks for
+    simulated_s: float             #: plant ticks that ran x the tick: the time actually simulated
+    rms_body_m: float | None       #: RMS of the body displacement over the recorded ticks [m]
+    rms_wheel_m: float | None      #: RMS of the wheel displacement [m]
+    valve_active_s: float          #: time with GAP_CMD.MODE active
+    ticks: int | None              #: ticks the plant ran (its report; else the runner's count)
+    ticks_recorded: int            #: ticks with a PLANT_STATE frame in the recording
+    late_ticks: int | None         #: plant ticks late by more than the lateness threshold
+    late_fraction: float | None    #: late_ticks / ticks
+    tick_stalls: dict[str, Any]    #: stalls of the plant's tick loop and the lateness they caused
+    tick_lateness_us: dict | None  #: percentiles of the plant tick lateness [µs]
+    tick_processing_us: dict | None  #: percentiles of the plant tick's own work [µs]
+    stale_status: int | None       #: plant ticks that used an ECU answer to an older tick
+    answer_timeouts: int | None    #: plant ticks that ran without their answer (bounded wait over)
+    frames_lost: int               #: counter gaps seen by the runner and every node
+    e2e_errors: int                #: CRC failures, repeated counters, malformed frames: all nodes
+    frames_logged: int             #: frames in the bus log (sent and received by the runner)
+    loop_latency_us: dict | None   #: PLANT_STATE sent -> its ECU_STATUS received [µs]
+    loop_latency_ticks: dict | None  #: the same in ticks
+    loop_latency_from_tick_us: dict | None  #: from the plant tick (physics included) [µs]
+    cycle_times: dict[str, dict]   #: per message: period and jitter against the DBC cycle time
+    cycle_rule: str                #: the violation rule of ``cycle_times``
+    node_options: list[str]        #: real-time / fault options passed on to the nodes
+    nodes: dict[str, dict | None]  #: each node's own report (None: it wrote none)
+    out: str                       #: the run folder
+    mil_rms_body_m: float | None = None    #: body RMS of the single-process bench simulation [m]
+    rms_body_diff_pct: float | None = None  #: bench against that simulation [%]
+    verdict: str = FAIL            #: PASS or FAIL: the exit code of ``hil run`` follows it alone
+    checks: list[Check] = field(default_factory=list)  #: the lines the verdict was reached from
+
+    def decide(self) -> None:
+        """The default verdict: PASS when the run completed (every tick ran, nothing wrong seen).
+
+        hil.bench.verdicts may add checks and decide otherwise; the run's exit code only reads
+        :attr:`verdict`.
+        """
+        self.checks.insert(0, Check("run completed", self.exit_reason == COMPLETED,
+                                    self.exit_reason))
+        self.verdict = PASS if all(c.ok for c in self.checks) else FAIL
+
+    @property
+    def passed(self) -> bool:
+        return self.verdict == PASS
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)

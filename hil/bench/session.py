@@ -1,0 +1,467 @@
+"""``hil run``: one bench run — the bus, the run folder, the nodes, the scenario, the metrics.
+
+:class:`BenchRun` puts the parts together, each with one job: :mod:`hil.bench.children` (the node
+processes and their supervision), :mod:`hil.bench.busrecorder` (the bus log and the recording,
+streamed to disk), :mod:`hil.bench.control` (BENCH_CONTROL, heartbeats, foreign senders) and
+:mod:`hil.bench.metrics` (the typed result).
+
+Seams for fault injection and verdicts: ``RunOptions.wrap_bus`` wraps the runner's bus,
+``RunOptions.extra_node_args`` reaches every node's command line (and so its bus), and
+:meth:`BenchRun.observe` sees every frame with its bench time. The run's exit code comes from
+``BenchMetrics.verdict`` alone.
+
+Nothing is created on disk before the bus opens; a run that fails after that leaves a
+``metrics.json`` with verdict FAIL and the reason, never a folder that looks like a run.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+import signal
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import FrameType
+
+import can
+
+from hil.bench.busrecorder import BusLog, Observer, SignalStream, write_bus_mf4
+from hil.bench.children import Children
+from hil.bench.control import HEARTBEATS, Control
+from hil.bench.cycle import RULE, CycleTimes
+from hil.bench.metrics import COMPLETED, BenchMetrics
+from hil.config import Config, dump
+from hil.contract.codec import Codec, load_database
+from hil.contract.enums import Command, NodeState
+from hil.transport.connect import BusUnavailable, EmbeddedBus, embedded_bus, open_bus
+
+log = logging.getLogger("hil.run")
+
+#: Frames up to which a failed run still gets its MF4 bus log (bounded so
+#: that a run ends within 2 s of a fault whatever its length).
+FAILED_RUN_POSTPROCESS_FRAMES = 20_000
+#: Longest time one pass of the runner's loop spends on frames before its checks [s].
+PUMP_BUDGET = 0.05
+#: Files a run writes: removed from a reused --out first, so nothing of an older run survives.
+ARTEFACTS = ("metrics.json", "config.yaml", "nodes.json", "bus.asc", "bus.blf", "bus.mf4",
+             "signals.csv", "signals.mf4", "signals.png", "timing_histogram.png", "cycle_times.png",
+             *(f"{n}.{ext}" for n in HEARTBEATS for ext in ("log", "json", "npz")))
+
+
+class RunError(RuntimeError):
+    """The run could not be carried out (exit code 1); the message says why."""
+
+
+class Interrupted(KeyboardInterrupt):
+    """SIGINT or SIGTERM reached the runner; ``signame`` says which."""
+
+    def __init__(self, signame: str) -> None:
+        super().__init__(signame)
+        self.signame = signame
+
+
+class _BusFailed(Exception):
+    pass
+
+
+class _WriteFailed(Exception):
+    pass
+
+
+@dataclass
+class RunOptions:
+    case: str
+    clock: str = "realtime"
+    duration: float | None = None
+    bus: str | None = None
+    ecu: str = "emulated"            # emulated | external
+    plant: str = "process"           # process | external (started by someone else)
+    controller: str = "process"      # process | external
+    out: Path | None = None
+    log_format: str = "asc"          # asc | blf: the live bus log
+    mf4: bool = True                 # also bus.mf4 (converted after the run)
+    startup_timeout: float = 60.0    # first start compiles the numba kernels
+    progress: bool = True
+    extra_node_args: list[str] = field(default_factory=list)
+    wrap_bus: Callable[[can.BusABC], can.BusABC] | None = None
+
+
+def raise_interrupted(signum: int, frame: FrameType | None) -> None:
+    """Signal handler: SIGINT / SIGTERM end the run as :class:`Interrupted`."""
+    raise Interrupted(signal.Signals(signum).name)
+
+
+def new_run_folder(base: Path, name: str) -> Path:
+    """``base/name``, or ``name-2``, ``-3``... : created here, never shared with another run."""
+    base.mkdir(parents=True, exist_ok=True)
+    for i in range(1, 1000):
+        path = base / (name if i == 1 else f"{name}-{i}")
+        try:
+            path.mkdir()
+            return path
+        except FileExistsError:
+            continue
+    raise RunError(f"no free run folder name under {base}")
+
+
+class BenchRun:
+    def __init__(self, cfg: Config, opts: RunOptions) -> None:
+        self.cfg, self.opts = cfg, opts
+        self.duration = opts.duration or cfg["simulation"]["duration"]
+        self.tick = cfg["bench"]["tick"]
+        self.n_ticks = int(round(self.duration / self.tick))
+        self.codec = Codec(load_database())
+        self.control = Control(self.codec, opts.case, opts.clock)
+        self.out: Path | None = opts.out          # the run folder, once the bus is open
+        self.spec = opts.bus or ""
+        self.hub: EmbeddedBus | None = None     # the embedded bus, when no --bus was given
+        self.bus: can.BusABC | None = None
+        self.buslog: BusLog | None = None
+        self.stream: SignalStream | None = None
+        self.children: Children | None = None
+        self.observers: list[Observer] = []
+        self.cycles = CycleTimes(self.codec)
+        self.exit_reason = "not started"
+        self.wall = 0.0
+        self.folder_lost = False
+
+    def observe(self, fn: Observer) -> None:
+        """Call ``fn(msg, bench_time)`` for every frame the runner sends or receives."""
+        self.observers.append(fn)
+
+    # --- set-up ------------------------------------------------------------------------------
+    def _open_bus(self) -> None:
+        spec = self.opts.bus
+        if spec is None:
+            self.hub = embedded_bus()
+            spec = self.hub.spec
+        self.spec = spec
+        try:
+            bus = open_bus(spec, self.cfg["bus"])
+        except (BusUnavailable, ValueError):
+            raise
+        except Exception as exc:  # noqa: BLE001 - a driver missing in python-can's own way
+            raise BusUnavailable(f"cannot open the bus {spec}: {type(exc).__name__}: {exc}") from None
+        self.bus = self.opts.wrap_bus(bus) if self.opts.wrap_bus else bus
+
+    def _make_folder(self) -> None:
+        if self.out is None:
+            stamp = time.strftime("%Y%m%d-%H%M%S")
+            self.out = new_run_folder(Path("runs"), f"{stamp}-{self.opts.case}-{self.opts.clock}")
+        else:
+            self.out.mkdir(parents=True, exist_ok=True)
+            for name in ARTEFACTS:
+                (self.out / name).unlink(missing_ok=True)
+        (self.out / "config.yaml").write_text(dump(self.cfg))
+        self.buslog = BusLog(self.out / f"bus.{self.opts.log_format}")
+        for fn in self.observers:
+            self.buslog.observe(fn)
+        self.stream = SignalStream(self.out, self.n_ticks, self.tick, self.codec, self.buslog.epoch)
+        self.children = Children(self.out, list(self.opts.extra_node_args))
+
+    def _nodes(self) -> list[str]:
+        o = self.opts
+        return [n for n, how in (("plant", o.plant), ("controller", o.controller), ("ecu", o.ecu))
+                if how != "external"]
+
+    # --- the bus -----------------------------------------------------------------------------
+    def _send(self, command: int) -> None:
+        msg = self.control.frame(command)
+        try:
+            self.bus.send(msg)
+        except Exception as exc:  # noqa: BLE001 - any bus's failure ends the run the same way
+            raise _BusFailed(f"the bus failed on send: {type(exc).__name__}: {exc}") from None
+        t = self._log(msg, is_rx=False)
+        self.cycles.add("BENCH_CONTROL", t)
+
+    def _log(self, msg: can.Message, is_rx: bool) -> float:
+        try:
+            return self.buslog.log(msg, is_rx)
+        except OSError as exc:
+            raise _WriteFailed(f"cannot write the bus log: {exc.strerror or exc}") from None
+
+    def _recv(self, timeout: float) -> can.Message | None:
+        try:
+            return self.bus.recv(timeout)
+        except Exception as exc:  # noqa: BLE001 - hub gone, adapter unplugged, ...
+            raise _BusFailed(f"the bus failed: {type(exc).__name__}: {exc}") from None
+
+    def _pump(self, timeout: float) -> str | None:
+        """Log, check and record the waiting frames; returns a reason to end the run, if any.
+
+        At most ``PUMP_BUDGET`` seconds of frames per call: a runner that falls behind (a loaded
+        machine) still gets round to its checks, and a fault still ends the run at once.
+        """
+        budget_end = time.perf_counter() + PUMP_BUDGET + timeout
+        msg = self._recv(timeout)
+        while msg is not None:
+            name = self.codec.name_of(msg)
+            if name is not None:   # cycle times are the sender's: its send time, not ours
+                self.cycles.add(name, msg.timestamp)
+            t = self._log(msg, is_rx=True)
+            reason = self.control.check(msg)
+            if reason is not None:
+                return reason
+            got = self.control.accept(msg, t)
+            if got is not None:
+                try:
+                    self.stream.add(*got)
+                except OSError as exc:
+                    raise _WriteFailed(f"cannot write the signals: {exc.strerror or exc}") from None
+            if time.perf_counter() > budget_end:
+                break
+            msg = self._recv(0.0)
+        return None
+
+    def _drain(self, limit: float) -> str | None:
+        """Take the frames still queued (for up to ``limit`` seconds); a reason to end, if any."""
+        end = time.monotonic() + limit
+        while time.monotonic() < end:
+            before = self.buslog.frames
+            reason = self._pump(0.0)
+            if reason is not None or self.buslog.frames == before:
+                return reason
+        return None
+
+    def _finished(self) -> bool:
+        return self.control.started and self.control.state("plant") == NodeState.STOPPED
+
+    # --- the run -----------------------------------------------------------------------------
+    def execute(self) -> BenchMetrics:
+        """Run the bench; returns its metrics (``verdict`` decided). Raises :class:`RunError` when
+        the bench could not start, and ``BusUnavailable`` when the bus cannot be opened."""
+        t_start = time.monotonic()
+        try:
+            self._open_bus()
+            self._make_folder()
+            self._start_nodes()
+            self._send(Command.START)
+            self.exit_reason = self._monitor()
+        except Interrupted as exc:
+            self._ignore_signals()
+            done = "" if self.control.started else " during start-up"
+            self.exit_reason = (f"terminated by {exc.signame}{done}" if exc.signame == "SIGTERM"
+                                else f"interrupted (Ctrl-C){done}")
+        except (_BusFailed, _WriteFailed) as exc:
+            self.exit_reason = str(exc)
+        except RunError as exc:
+            self.exit_reason = str(exc)
+            raise
+        finally:
+            self._ignore_signals()
+            self._shut_down()
+            self.wall = time.monotonic() - t_start
+            if self.out is not None and not self.control.started:
+                self._mark_failed()
+        return self._finish()
+
+    def _start_nodes(self) -> None:
+        cfg_path = self.out / "config.yaml"
+        for name in self._nodes():
+            extra = ["--duration", str(self.duration)] if name == "plant" else []
+            self.children.spawn(name, self.spec, cfg_path, self.opts.clock, extra)
+        pids = self.children.pids()
+        if self.hub is not None and self.hub.pid is not None:
+            pids["hub"] = self.hub.pid
+        (self.out / "nodes.json").write_text(json.dumps(pids))
+        log.info("hil run: %s, %s clock, %g s on %s; waiting for the nodes' heartbeats ...",
+                 self.opts.case, self.opts.clock, self.duration, self.spec)
+        self._wait_ready(self.opts.startup_timeout)
+
+    def _wait_ready(self, timeout: float) -> None:
+        deadline = time.monotonic() + timeout
+        missing = list(HEARTBEATS)
+        while time.monotonic() < deadline:
+            reason = self._pump(0.05)
+            if reason is not None:
+                raise RunError(reason)
+            missing = [n for n in HEARTBEATS if self.control.state(n) != NodeState.READY]
+            if not missing:
+                return
+            dead = self.children.dead(finished=False)
+            if dead is not None:
+                raise RunError(f"{dead.name} exited with code {dead.proc.returncode} during "
+                               f"start-up:\n{dead.tail()}")
+        hints = {"ecu": "is the real ECU powered and on this bus?",
+                 "plant": "is the external plant started on this bus?",
+                 "controller": "is the external controller started on this bus?"}
+        external = [hints[n] for n in missing if n not in self._nodes()]
+        raise RunError(f"no READY heartbeat from {', '.join(missing)} within {timeout:.0f} s"
+                       + (f" ({' '.join(external)})" if external else ""))
+
+    def _monitor(self) -> str:
+        from tqdm import tqdm
+
+        t0 = time.monotonic()
+        ctrl_period = self.codec.cycle_time("BENCH_CONTROL")
+        next_ctrl = next_check = t0 + ctrl_period
+        limit = 5.0 * self.duration + 30.0
+        bar = tqdm(total=self.n_ticks, unit="tick", unit_scale=True, leave=False, mininterval=0.5,
+                   disable=not self.opts.progress, desc="hil run", dynamic_ncols=True)
+        try:
+            while True:
+                reason = self._pump(0.02)
+                if reason is not None:
+                    return reason
+                now = time.monotonic()
+                if self._finished():
+                    reason = self._pump(0.2)   # the last answers still in flight
+                    return reason or self._completed()
+                dead = self.children.dead(finished=False)
+                if dead is not None:
+                    reason = self._drain(0.5)   # a frame still queued may say why it ended
+                    if reason is not None:
+                        return reason
+                    if self._finished():
+                        continue
+                    tail = dead.tail()
+                    log.warning("hil run: node %s died (exit code %s) after %d plant ticks%s",
+                                dead.name, dead.proc.returncode, self._ticks_run(),
+                                f"\n{tail}" if tail else "")
+                    return f"node {dead.name} died (exit code {dead.proc.returncode})"
+                faults = [n for n in HEARTBEATS if self.control.state(n) == NodeState.FAULT]
+                if faults:
+                    return f"fault reported by {', '.join(faults)}"
+                if now - t0 > limit:
+                    return f"timeout: the plant did not finish within {limit:.0f} s"
+                if now >= next_ctrl:   # cyclic, on absolute deadlines; ignored by running nodes
+                    self._send(Command.START)
+                    try:
+                        self.buslog.flush()
+                    except OSError as exc:
+                        raise _WriteFailed(f"cannot write the bus log: {exc.strerror}") from None
+                    next_ctrl += ctrl_period * (1 + int((now - next_ctrl) / ctrl_period))
+                if now >= next_check:
+                    next_check = now + 0.5
+                    if not self.out.is_dir():
+                        self._recreate_folder()
+                        return "the run folder was deleted during the run"
+                    self._progress(bar)
+        finally:
+            bar.close()
+
+    def _progress(self, bar) -> None:
+        hb = self.control.heartbeat.get("HEARTBEAT_PLANT", {})
+        stats = self.control.receiver.stats()
+        bar.update(self._ticks_run() - bar.n)
+        bar.set_postfix(late=int(hb.get("LATE_TICKS", 0)), lost=stats["lost"],
+                        e2e=stats["e2e_errors"], refresh=False)
+
+    def _ticks_run(self) -> int:
+        return self.stream.last_plant_tick + 1 if self.stream is not None else 0
+
+    def _completed(self) -> str:
+        ran = self._ticks_run()
+        if ran < self.n_ticks:
+            return f"stopped early: the plant ran {ran} of {self.n_ticks} ticks"
+        return COMPLETED
+
+    def _recreate_folder(self) -> None:
+        """The run folder vanished: make it again and copy back what is still open."""
+        self.folder_lost = True
+        self.out.mkdir(parents=True, exist_ok=True)
+        for path, fh in ((self.buslog.path, self.buslog.writer.file),
+                         (self.stream.csv_path, self.stream.csv_file)):
+            fh.flush()
+            with open(f"/proc/self/fd/{fh.fileno()}", "rb") as src, open(path, "wb") as dst:
+                shutil.copyfileobj(src, dst)
+        (self.out / "config.yaml").write_text(dump(self.cfg))
+
+    @staticmethod
+    def _ignore_signals() -> None:
+        """From here on the runner cleans up: a second Ctrl-C / SIGTERM must not cut that short."""
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, signal.SIG_IGN)
+
+    def _shut_down(self) -> None:
+        """Stop the nodes, close the bus and the files; every step runs whatever the others did."""
+        steps: list[tuple[str, Callable[[], None]]] = []
+        if self.control.started and self.bus is not None:
+            steps.append(("stop command", lambda: self._send(Command.STOP)))
+        if self.children is not None:
+            steps.append(("nodes", self.children.stop))
+        if self.buslog is not None:
+            steps.append(("bus log", self.buslog.close))
+        if self.bus is not None:
+            steps.append(("bus", self._close_bus))
+        if self.hub is not None:
+            steps.append(("embedded bus", self.hub.stop))
+        for what, step in steps:
+            log.debug("hil run: closing the %s (%.2f s)", what, time.monotonic())
+            try:
+                step()
+            except Exception as exc:  # noqa: BLE001 - the next step, and the metrics, still come
+                log.warning("hil run: while closing the %s: %s: %s", what, type(exc).__name__, exc)
+
+    def _close_bus(self) -> None:
+        try:
+            self.bus.shutdown()
+        finally:
+            # A bus whose own shutdown failed (e.g. its hub is gone) is still done with: mark it so
+            # through python-can's base class, or its __del__ tries again and prints a traceback.
+            if isinstance(self.bus, can.BusABC):
+                can.BusABC.shutdown(self.bus)
+
+    def _mark_failed(self) -> None:
+        """A run that never started still says so in its folder."""
+        try:
+            (self.out / "metrics.json").write_text(json.dumps(
+                {"verdict": "FAIL", "exit_reason": self.exit_reason, "out": str(self.out)}))
+        except OSError:
+            pass
+
+    # --- the result --------------------------------------------------------------------------
+    def _finish(self) -> BenchMetrics:
+        if self.stream is None:   # ended before the run folder existed
+            raise RunError(self.exit_reason)
+        notes = []
+        try:
+            self.stream.close()
+        except OSError as exc:
+            notes.append(f"signals not fully written: {exc.strerror or exc}")
+        log.debug("hil run: post-processing (%.2f s)", time.monotonic())
+        reports = self.children.reports()
+        rec = self.stream.metrics()
+        stats = self.control.receiver.stats()
+        plant = reports.get("plant") or {}
+        timing = plant.get("timing", {})
+        node_rx = [r["rx"] for r in reports.values() if r]
+        completed = self.exit_reason == COMPLETED
+        small = self.buslog.frames <= FAILED_RUN_POSTPROCESS_FRAMES
+        if self.opts.mf4 and (completed or small):
+            try:
+                write_bus_mf4(self.buslog.path, self.out / "bus.mf4", self.buslog.first or 0.0,
+                              self.buslog.epoch)
+            except (OSError, ValueError) as exc:
+                notes.append(f"no bus.mf4: {exc}")
+        for note in notes:
+            log.warning("hil run: %s", note)
+        reason = self.exit_reason if not notes or not completed else f"{COMPLETED}, but {notes[0]}"
+        m = BenchMetrics(
+            case=self.opts.case, clock=self.opts.clock, bus=self.spec, ecu=self.opts.ecu,
+            plant=self.opts.plant, controller=self.opts.controller,
+            duration_s=self.duration, wall_s=self.wall, exit_reason=reason,
+            ticks_expected=self.n_ticks, simulated_s=self._ticks_run() * self.tick,
+            rms_body_m=rec["rms_body_m"], rms_wheel_m=rec["rms_wheel_m"],
+            valve_active_s=rec["valve_active_s"],
+            ticks=plant.get("ticks", self._ticks_run()), ticks_recorded=rec["ticks_recorded"],
+            late_ticks=timing.get("late_ticks"), late_fraction=timing.get("late_fraction"),
+            tick_stalls={k: timing.get(k) for k in ("stalls", "stall_ms_total", "stall_ms_max",
+                                                    "late_after_stall", "late_other")},
+            tick_lateness_us=timing.get("lateness_us"),
+            tick_processing_us=timing.get("processing_us"),
+            stale_status=plant.get("stale_status"), answer_timeouts=plant.get("answer_timeouts"),
+            frames_lost=stats["lost"] + sum(r["lost"] for r in node_rx),
+            e2e_errors=stats["e2e_errors"] + sum(r["e2e_errors"] for r in node_rx),
+            frames_logged=self.buslog.frames,
+            loop_latency_us=plant.get("loop_latency_us"),
+            loop_latency_ticks=plant.get("loop_latency_ticks"),
+            loop_latency_from_tick_us=plant.get("loop_latency_from_tick_us"),
+            cycle_times=self.cycles.stats(), cycle_rule=RULE, node_options=list(self.opts.extra_node_args),
+            nodes=reports, out=str(self.out))
+        m.decide()
+        return m
+
