@@ -12,6 +12,7 @@ from hil.bench.control import CHAINED, SenderWatch
 from hil.bench.metrics import BenchMetrics
 from hil.bench.session import new_run_folder
 from hil.contract.codec import Codec, load_database
+from hil.contract.enums import EcuFault, EcuState
 
 
 @pytest.fixture(scope="module")
@@ -62,7 +63,8 @@ def test_signal_stream_keeps_a_window_and_writes_every_tick(tmp_path, codec) -> 
     for k in range(n):
         stream.add("PLANT_STATE", {"TICK": k, **STATE, "YS": ys[k]})
         if k % 2:   # half the ECU answers, a tick late
-            stream.add("ECU_STATUS", {"TICK": k - 1, "STATE": 2, "FAULT": 0, "GAP": 1e-4,
+            stream.add("ECU_STATUS", {"TICK": k - 1, "STATE": EcuState.ACTIVE,
+                                      "FAULT": EcuFault.NONE, "GAP": 1e-4,
                                       "F_VALVE": 1.0, "F_PZT": 2.0})
         assert stream.window.shape == shape
     stream.close()
@@ -75,7 +77,8 @@ def test_signal_stream_keeps_a_window_and_writes_every_tick(tmp_path, codec) -> 
     head = rows[0]
     assert "ys [m]" in head and "f_valve [N]" in head and "ecu_state" in head and "tick" in head
     state = head.index("ecu_state")
-    assert rows[1][head.index("tick")] == "0" and rows[1][state] == "2" and rows[2][state] == ""
+    assert rows[1][head.index("tick")] == "0" and rows[2][state] == ""
+    assert rows[1][state] == str(int(EcuState.ACTIVE))
 
 
 def test_verdict_follows_the_checks() -> None:

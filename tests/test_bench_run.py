@@ -275,7 +275,7 @@ def _running(cmd_out, *extra, duration="30"):
 def test_a_foreign_bench_control_ends_the_run(tmp_path):
     from hil.config import load
     from hil.contract.codec import Codec, load_database
-    from hil.contract.enums import Clock, Command
+    from hil.contract.enums import Clock, Command, scenario_of
     from hil.transport.connect import open_bus
 
     with hub() as spec:
@@ -283,7 +283,8 @@ def test_a_foreign_bench_control_ends_the_run(tmp_path):
         try:
             codec = Codec(load_database())
             with open_bus(spec, load()["bus"]) as bus:
-                bus.send(codec.encode("BENCH_CONTROL", {"COMMAND": Command.STOP, "SCENARIO": 0,
+                bus.send(codec.encode("BENCH_CONTROL", {"COMMAND": Command.STOP,
+                                                        "SCENARIO": scenario_of("active2"),
                                                         "CLOCK": Clock.LOCKSTEP}))
                 out, err = proc.communicate(timeout=30)
         finally:
