@@ -29,7 +29,7 @@ class BenchMetrics:
 
     case: str                      #: case of the configuration that was run
     clock: str                     #: realtime | lockstep
-    bus: str                       #: the --bus spec (or the embedded hub's)
+    bus: str                       #: the --bus spec (or the embedded bus's)
     ecu: str                       #: emulated | external
     plant: str                     #: process | external
     controller: str                #: process | external
