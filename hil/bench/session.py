@@ -127,6 +127,7 @@ class BenchRun:
         self.exit_reason = "not started"
         self.wall = 0.0
         self.folder_lost = False
+        self.prepared = False       # the run folder made and its files opened
 
     def observe(self, fn: Observer) -> None:
         """Call ``fn(msg, bench_time)`` for every frame the runner sends or receives."""
@@ -147,20 +148,25 @@ class BenchRun:
             raise BusUnavailable(f"cannot open the bus {spec}: {type(exc).__name__}: {exc}") from None
         self.bus = self.opts.wrap_bus(bus) if self.opts.wrap_bus else bus
 
+    def _clear_old_results(self) -> None:
+        """A reused --out loses an older run's files first: none of them can pass for this run's."""
+        if self.out is not None and self.out.is_dir():
+            for name in ARTEFACTS:
+                (self.out / name).unlink(missing_ok=True)
+
     def _make_folder(self) -> None:
         if self.out is None:
             stamp = time.strftime("%Y%m%d-%H%M%S")
             self.out = new_run_folder(Path("runs"), f"{stamp}-{self.opts.case}-{self.opts.clock}")
         else:
             self.out.mkdir(parents=True, exist_ok=True)
-            for name in ARTEFACTS:
-                (self.out / name).unlink(missing_ok=True)
         (self.out / "config.yaml").write_text(dump(self.cfg))
         self.buslog = BusLog(self.out / f"bus.{self.opts.log_format}")
         for fn in self.observers:
             self.buslog.observe(fn)
         self.stream = SignalStream(self.out, self.n_ticks, self.tick, self.codec, self.buslog.epoch)
         self.children = Children(self.out, list(self.opts.extra_node_args))
+        self.prepared = True
 
     def _nodes(self) -> list[str]:
         o = self.opts
@@ -235,6 +241,7 @@ class BenchRun:
         the bench could not start, and ``BusUnavailable`` when the bus cannot be opened."""
         t_start = time.monotonic()
         try:
+            self._clear_old_results()
             self._open_bus()
             self._make_folder()
             self._start_nodes()
@@ -254,7 +261,7 @@ class BenchRun:
             self._ignore_signals()
             self._shut_down()
             self.wall = time.monotonic() - t_start
-            if self.out is not None and not self.control.started:
+            if self.prepared and not self.control.started:
                 self._mark_failed()
         return self._finish()
 
@@ -415,7 +422,7 @@ class BenchRun:
 
     # --- the result --------------------------------------------------------------------------
     def _finish(self) -> BenchMetrics:
-        if self.stream is None:   # ended before the run folder existed
+        if not self.prepared:   # ended before the run folder existed
             raise RunError(self.exit_reason)
         notes = []
         try:
