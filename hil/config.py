@@ -38,9 +38,7 @@ SIGNED_OR_ZERO = {"road.bumps.*.position", "road.iso8608.seed", "supervisor.kalm
                   "pid.manual.kp", "pid.manual.ki", "pid.manual.kd",
                   "verdict.answer_timeouts_max", "verdict.frames_lost_max",
                   "verdict.e2e_errors_max", "verdict.safe_entries_max"}
-# Mappings whose keys are user-chosen names (new scenarios): a new entry may use any key of the
-# default entries and must give every key that all default entries of its kind (same first key's
-# value, e.g. the same ``mode``) have.
+# Mappings whose keys are user-chosen names (new scenarios), each shaped like the first entry.
 OPEN_MAPPINGS = {"cases"}
 MAX_FILE_BYTES = 1_000_000   # a configuration is a few kB; refuse anything this large unread
 MAX_NODES = 20_000           # YAML nodes after alias expansion (a "billion laughs" file is refused)
@@ -140,8 +138,9 @@ def _merge(base: Any, over: Any, schema: Any, path: str, marks: dict[str, Where]
             sub = f"{path}.{key}" if path else str(key)
             if key in schema:
                 out[key] = _merge(out.get(key), value, schema[key], sub, marks)
-            elif open_map:   # a new entry: any key of the default entries, the required ones given
-                out[key] = _new_entry(out.get(key), value, schema, sub, marks)
+            elif open_map:   # a new entry may use any key of the default entries
+                template = {k: v for entry in schema.values() for k, v in entry.items()}
+                out[key] = _merge(out.get(key), value, template, sub, marks)
             else:
                 known = ", ".join(sorted(map(str, schema)))
                 raise ConfigError(f"{sub}: unknown key{_where(marks.get(sub))}; known here: {known}")
@@ -156,22 +155,6 @@ def _merge(base: Any, over: Any, schema: Any, path: str, marks: dict[str, Where]
             raise ConfigError(f"{path}: expected {len(schema)} values, got {len(over)}{where}")
         return [_merge(None, item, schema[0], f"{path}.{i}", marks) for i, item in enumerate(over)]
     return _scalar(over, schema, path, where)
-
-
-def _new_entry(base: Any, value: Any, schema: dict, path: str, marks: dict[str, Where]) -> dict:
-    """A new entry of an open mapping (merged into ``base``, its earlier value if any), checked
-    against the default entries of its kind."""
-    template: dict[str, Any] = {}
-    for entry in schema.values():
-        template.update({k: v for k, v in entry.items() if k not in template})
-    entry = _merge(base, value, template, path, marks)
-    first = next(iter(next(iter(schema.values()))))
-    peers = [e for e in schema.values() if e.get(first) == entry.get(first)] or list(schema.values())
-    required = set.intersection(*(set(e) for e in peers))
-    missing = sorted(required - set(entry))
-    if missing:
-        raise ConfigError(f"{path}: missing {', '.join(missing)}{_where(marks.get(path))}")
-    return entry
 
 
 def _scalar(value: Any, schema: Any, path: str, where: str) -> Any:

@@ -134,7 +134,7 @@ LAUGHS = "a: &a [x, x, x, x, x, x, x, x, x]\n" + "".join(
     ("vehicle: !!python/object/apply:os.system [echo hi]\n", "not valid YAML"),
     (b"vehicle:\n  ms: \xff\n", "not UTF-8"),
     ("vehicle: {ms: .inf}\n", "finite number"),
-    ("cases: {mine: {mode: active}}\n", "cases.mine: missing index"),
+    ("cases: {mine: {mode: active}}\n", "cases.mine.index: required"),
     (LAUGHS, "aliases are expanded"),
 ])
 def test_hostile_configuration_is_one_line_exit_2_at_once(tmp_path, capsys, content, says) -> None:
