@@ -82,6 +82,9 @@ def test_signal_stream_keeps_a_window_and_writes_every_tick(tmp_path, codec) -> 
 
 
 def test_verdict_follows_the_checks() -> None:
+    from hil.config import load
+    from hil.report.bench import WIDTH, bench_summary
+
     fields = dict(case="a", clock="lockstep", bus="b", ecu="emulated", plant="process",
                   controller="process", duration_s=1.0, wall_s=1.0, ticks_expected=10,
                   simulated_s=1.0, rms_body_m=None, rms_wheel_m=None, valve_active_s=0.0, ticks=10,
@@ -90,18 +93,20 @@ def test_verdict_follows_the_checks() -> None:
                   answer_timeouts=0, frames_lost=0, e2e_errors=0, frames_logged=0,
                   loop_latency_us=None, loop_latency_ticks=None, loop_latency_from_tick_us=None,
                   cycle_times={}, cycle_rule="", node_options=[], nodes={}, out="")
+    t = np.arange(10) * 1e-3
+    signals = {"t": t, "ecu_state": np.full(10, float(EcuState.ACTIVE)),
+               "ecu_fault": np.full(10, float(EcuFault.NONE))}
+    limits = load()["verdict"]
     ok = BenchMetrics(exit_reason="completed", **fields)
-    ok.decide()
+    ok.judge(signals, limits)
     bad = BenchMetrics(exit_reason="stopped early: the plant ran 5 of 10 ticks", **fields)
-    bad.decide()
-    assert (ok.verdict, bad.verdict) == ("PASS", "FAIL")
-    assert ok.to_dict()["checks"][0]["ok"] is True
-    from hil.report.bench import WIDTH, bench_summary
-
+    bad.judge(signals, limits)
+    assert (ok.passed, bad.passed) == (True, False)
+    assert ok.ecu_safe_entries == 0 and ok.to_dict()["verdict"]["verdict"] == "PASS"
     for m in (ok, bad):
         m.bus = "remote:ws://" + "x" * 200   # long values are cut, not wrapped
         text = bench_summary(m.to_dict())
-        assert text.startswith(m.verdict + "  ")
+        assert text.startswith(m.verdict["verdict"] + "  ")
         assert all(len(line) <= WIDTH for line in text.splitlines())
 
 

@@ -292,7 +292,7 @@ def test_a_foreign_bench_control_ends_the_run(tmp_path):
     assert proc.returncode == 1 and "Traceback" not in err
     assert "did not send" in out, err[-2000:]
     m = json.loads((tmp_path / "metrics.json").read_text())
-    assert m["verdict"] == "FAIL" and "did not send" in m["exit_reason"]
+    assert m["verdict"]["verdict"] == "FAIL" and "did not send" in m["exit_reason"]
 
 
 def test_a_second_plant_ends_the_run(tmp_path):
@@ -303,7 +303,7 @@ def test_a_second_plant_ends_the_run(tmp_path):
     assert code == 1 and "Traceback" not in err
     # Found from the heartbeats already, before the start, or from PLANT_STATE after it.
     m = json.loads((tmp_path / "run" / "metrics.json").read_text())
-    assert m["verdict"] == "FAIL" and "two senders of" in m["exit_reason"]
+    assert m["verdict"]["verdict"] == "FAIL" and "two senders of" in m["exit_reason"]
 
 
 def test_sigterm_is_reported_with_the_time_simulated(tmp_path):
@@ -335,7 +335,7 @@ def test_deleted_run_folder_ends_the_run_with_its_results(tmp_path):
     # Ended within 2 s; then the nodes get 3 s to stop; the rest is margin for a loaded machine.
     assert took < 2.0 + 3.0 + 3.0
     m = json.loads((out / "metrics.json").read_text())
-    assert m["verdict"] == "FAIL"
+    assert m["verdict"]["verdict"] == "FAIL"
     assert "folder was deleted" in m["exit_reason"]
     assert (out / "bus.asc").stat().st_size > 100_000
 
@@ -364,7 +364,7 @@ def test_reused_out_keeps_no_old_result(tmp_path):
                             "--startup-timeout", "5", "--no-figures")
     assert code == 1
     doc = json.loads((tmp_path / "metrics.json").read_text())
-    assert doc["verdict"] == "FAIL" and "no READY heartbeat" in doc["exit_reason"]
+    assert doc["verdict"]["verdict"] == "FAIL" and "no READY heartbeat" in doc["exit_reason"]
 
 
 def test_ctrl_c_during_start_up(tmp_path):

@@ -1,8 +1,9 @@
 """The metrics of a bench run: one typed record, written as ``metrics.json`` and by ``--json``.
 
 Every figure is named here with its unit; :meth:`BenchMetrics.to_dict` gives the JSON document
-(its keys are the ones ``hil run --json`` has always printed, plus ``verdict`` and ``checks``).
-The exit code of ``hil run`` comes from :attr:`BenchMetrics.verdict` alone.
+(its keys are the ones ``hil run --json`` has always printed, plus the verdict and the ECU's
+state history). The exit code of ``hil run`` comes from :attr:`BenchMetrics.verdict` alone, set by
+:meth:`BenchMetrics.judge` through :func:`hil.bench.verdicts.judge_run`.
 """
 
 from __future__ import annotations
@@ -10,17 +11,10 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
+import numpy as np
+
 PASS, FAIL = "PASS", "FAIL"
 COMPLETED = "completed"
-
-
-@dataclass
-class Check:
-    """One line of the verdict: a named check, whether it held, and what was measured."""
-
-    name: str
-    ok: bool
-    detail: str = ""
 
 
 @dataclass
@@ -63,22 +57,28 @@ class BenchMetrics:
     out: str                       #: the run folder
     mil_rms_body_m: float | None = None    #: body RMS of the single-process bench simulation [m]
     rms_body_diff_pct: float | None = None  #: bench against that simulation [%]
-    verdict: str = FAIL            #: PASS or FAIL: the exit code of ``hil run`` follows it alone
-    checks: list[Check] = field(default_factory=list)  #: the lines the verdict was reached from
+    ecu_state: dict | None = None  #: the ECU's SAFE entries, time in SAFE, state sequence
+    ecu_safe_entries: int | None = None  #: SAFE entries of the ECU during the run
+    #: PASS / FAIL, its one-line reason and the checks (hil.bench.verdicts): the exit code
+    verdict: dict[str, Any] = field(default_factory=lambda: {"verdict": FAIL, "reason": "not judged",
+                                                             "checks": []})
 
-    def decide(self) -> None:
-        """The default verdict: PASS when the run completed (every tick ran, nothing wrong seen).
+    def judge(self, signals: dict[str, np.ndarray] | None, limits: dict[str, float]) -> None:
+        """The ECU's state history from the recorded ``signals`` and the run's verdict."""
+        from hil.bench.observers import state_history
+        from hil.bench.verdicts import judge_run
 
-        hil.bench.verdicts may add checks and decide otherwise; the run's exit code only reads
-        :attr:`verdict`.
-        """
-        self.checks.insert(0, Check("run completed", self.exit_reason == COMPLETED,
-                                    self.exit_reason))
-        self.verdict = PASS if all(c.ok for c in self.checks) else FAIL
+        if signals is not None and signals["t"].size:
+            got = ~np.isnan(signals["ecu_state"])
+            ecu = state_history(list(signals["t"][got]), [int(v) for v in signals["ecu_state"][got]],
+                                [int(v) for v in signals["ecu_fault"][got]], float(signals["t"][-1]))
+            self.ecu_state = {k: ecu[k] for k in ("safe_entries", "time_in_safe_s", "state_sequence")}
+            self.ecu_safe_entries = len(ecu["safe_entries"])
+        self.verdict = judge_run(self.to_dict(), limits).as_dict()
 
     @property
     def passed(self) -> bool:
-        return self.verdict == PASS
+        return self.verdict["verdict"] == PASS
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

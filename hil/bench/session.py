@@ -416,7 +416,8 @@ class BenchRun:
         """A run that never started still says so in its folder."""
         try:
             (self.out / "metrics.json").write_text(json.dumps(
-                {"verdict": "FAIL", "exit_reason": self.exit_reason, "out": str(self.out)}))
+                {"verdict": {"verdict": "FAIL", "reason": self.exit_reason, "checks": []},
+                 "exit_reason": self.exit_reason, "out": str(self.out)}))
         except OSError:
             pass
 
@@ -469,6 +470,5 @@ class BenchRun:
             loop_latency_from_tick_us=plant.get("loop_latency_from_tick_us"),
             cycle_times=self.cycles.stats(), cycle_rule=RULE, node_options=list(self.opts.extra_node_args),
             nodes=reports, out=str(self.out))
-        m.decide()
         return m
 

@@ -119,7 +119,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     except (RunError, BusUnavailable) as exc:
         print(f"hil run: {exc}", file=sys.stderr)
         return 1
-    if metrics.passed and args.compare:
+    if metrics.exit_reason == "completed" and args.compare:
         from hil.studies.mil import run_bench_sim
 
         log.info("hil run: single-process simulation of the same bench for comparison ...")
@@ -127,11 +127,20 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         metrics.mil_rms_body_m = mil["rms_body_m"]
         if metrics.rms_body_m and mil["rms_body_m"]:
             metrics.rms_body_diff_pct = 100.0 * (metrics.rms_body_m / mil["rms_body_m"] - 1.0)
+    try:
+        signals = read_signals(bench.stream.csv_path) if bench.n_ticks <= FIGURE_TICKS else None
+    except (OSError, ValueError):
+        signals = None   # the folder is gone or the disk full: judged without the ECU's history
+    metrics.judge(signals, cfg["verdict"])
     doc = metrics.to_dict()
     try:
         (bench.out / "metrics.json").write_text(json.dumps(doc, indent=2))
-        if not args.no_figures and metrics.passed and bench.n_ticks <= FIGURE_TICKS:
-            bench_figures(bench.out, read_signals(bench.stream.csv_path), doc, bench.buslog.path)
+        if not args.no_figures and metrics.exit_reason == "completed" and signals is not None:
+            from hil.testing.figures import ecu_state_png
+
+            bench_figures(bench.out, signals, doc, bench.buslog.path)
+            ecu_state_png(signals["t"], signals["ecu_state"], signals["ecu_fault"],
+                          bench.out / "ecu_state.png")
     except OSError as exc:
         print(f"hil run: cannot write the run folder {bench.out}: {exc.strerror or exc}",
               file=sys.stderr)
@@ -140,4 +149,6 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         print_json(doc)
     else:
         print(bench_summary(doc))
+    if not metrics.passed:
+        print(f"hil run: {metrics.verdict['reason']}", file=sys.stderr)
     return 0 if metrics.passed else 1

@@ -37,9 +37,24 @@ def _cycle_lines(m: dict) -> list[str]:
 
 
 def _check_lines(m: dict) -> list[str]:
-    return [f"  {'ok  ' if c['ok'] else 'FAIL'}  {c['name']}" + (f": {c['detail']}" if c["detail"]
-                                                                else "")
-            for c in m.get("checks") or []]
+    """One line per check of the verdict: ok or FAIL, measured against its limit."""
+    lines = []
+    for c in (m.get("verdict") or {}).get("checks", []):
+        unit = f" {c['unit']}" if c.get("unit") else ""
+        measured = "-" if c["measured"] is None else f"{c['measured']:.4g}{unit}"
+        lines.append(f"  {'ok  ' if c['verdict'] == 'PASS' else 'FAIL'}  {c['name']}: {measured} "
+                     f"(limit {c['op']} {c['limit']:.4g}{unit})")
+    return lines
+
+
+def _ecu_line(m: dict) -> list[str]:
+    ecu = m.get("ecu_state")
+    if not ecu:
+        return []
+    seq = ecu["state_sequence"]
+    trace = " -> ".join(seq[:6]) + (f" ... ({len(seq) - 1} changes)" if len(seq) > 6 else "")
+    return [f"  ECU state      {trace or '-'}; {len(ecu['safe_entries'])} SAFE entries, "
+            f"{ecu['time_in_safe_s']:.3f} s in SAFE"]
 
 
 def bench_summary(m: dict) -> str:
@@ -52,7 +67,7 @@ def bench_summary(m: dict) -> str:
         f", {st['late_after_stall']} of them after {st['stalls']} stalls")
     diff = m.get("rms_body_diff_pct")
     lines = [
-        f"{m['verdict']}  {m['case']}, {m['clock']} clock, {simulated:g} of {m['duration_s']:g} s "
+        f"{m['verdict']['verdict']}  {m['case']}, {m['clock']} clock, {simulated:g} of {m['duration_s']:g} s "
         f"simulated in {m['wall_s']:.1f} s",
         f"  result         {m['exit_reason']}",
         *_check_lines(m),
@@ -66,6 +81,7 @@ def bench_summary(m: dict) -> str:
         f"  body RMS       {_mm(m.get('rms_body_m'))} (single-process simulation "
         f"{_mm(m.get('mil_rms_body_m'))}" + ("" if diff is None else f", {diff:+.4f} %") + ")",
         f"  valve active   {m['valve_active_s']:.3f} s",
+        *_ecu_line(m),
         f"  bus            {m['bus']} (ECU {m['ecu']}, plant {m.get('plant', 'process')}, "
         f"controller {m.get('controller', 'process')})",
         f"  run folder     {m['out']}",
