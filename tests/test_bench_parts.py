@@ -127,3 +127,10 @@ def test_cycle_meter_agrees_with_the_whole_series() -> None:
     for key in ("std", "p99", "max"):
         assert got["jitter_ms"][key] == pytest.approx(want["jitter_ms"][key], abs=1e-3)
     assert got["rate_error_pct"] == pytest.approx(want["rate_error_pct"], abs=1e-9)
+
+
+def test_signals_of_a_run_without_a_tick_read_back_empty(tmp_path, codec) -> None:
+    stream = SignalStream(tmp_path, 100, 1e-3, codec, epoch=0.0)
+    stream.close()
+    sig = read_signals(stream.csv_path)
+    assert sig["t"].size == 0 and "ecu_state" in sig

@@ -250,7 +250,9 @@ def test_plant_and_controller_left_to_the_bus(tmp_path):
         code, m, err = hil_json("run", "--bus", spec, "--plant", "external",
                                 "--controller", "external", "--clock", "lockstep",
                                 "--duration", "1.0", "--out", str(tmp_path / "run"), "--no-figures")
-        assert code == 0, err[-2000:]
+        # The plant's timing is in its own report, not the runner's: the verdict says "not measured".
+        assert code == (0 if m["verdict"]["verdict"] == "PASS" else 1), err[-2000:]
+        assert m["exit_reason"] == "completed", err[-2000:]
         plant.wait(10)
     assert (m["plant"], m["controller"]) == ("external", "external")
     assert m["ticks_recorded"] == 1000 and set(m["nodes"]) == {"ecu"}

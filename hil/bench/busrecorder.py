@@ -197,6 +197,8 @@ def read_signals(path: Path) -> dict[str, np.ndarray]:
     with open(path, newline="") as fh:
         names = [h.split(" [")[0] for h in next(csv.reader(fh))]
     data = np.genfromtxt(path, delimiter=",", skip_header=1, ndmin=2)
+    if data.size == 0:   # not a single tick recorded
+        data = np.empty((0, len(names)))
     return {name: data[:, i] for i, name in enumerate(names)}
 
 
