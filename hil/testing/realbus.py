@@ -14,6 +14,7 @@ whatever answers on the bus for ``--ecu external``. Two ways to pace the plant:
 from __future__ import annotations
 
 import atexit
+import math
 import os
 import subprocess
 import sys
@@ -82,7 +83,7 @@ def drive_bus(network: VirtualNetwork, stations: list[Station], plant: PlantNode
         if clock == "lockstep":
             waited = time.monotonic()
             # the ECU's answer to tick k (the stimulus is ours, and may be a fault's victim)
-            while plant.status_tick < plant.tick - 1:
+            while math.isnan(plant.status_times[plant.tick - 1]):
                 if time.monotonic() - waited > answer_wait:
                     stats.answer_timeouts += 1
                     break
