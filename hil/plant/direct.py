@@ -198,25 +198,25 @@ def load_direct_model(cfg: dict[str, Any]) -> DirectModel:
     return _CACHE[key]
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _clip_inputs(m: DirectArrays, gap: float, vx: float) -> tuple[float, float]:
     return math.log(min(max(gap, m.gap_min), m.gap_max)), min(abs(vx), m.vx_max)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def direct_coefficient(m: DirectArrays, gap: float, vx: float) -> float:
     """C(GAP, Vx) [Ns/m] from ``DirectModel.packed`` (per-step kernel)."""
     x1, x2 = _clip_inputs(m, gap, vx)
     return math.exp(ts_eval(m.bellows, x1, x2, 0))
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def direct_bellows_force(m: DirectArrays, gap: float, vx: float) -> float:
     """Bellows force [N] from ``DirectModel.packed`` (per-step kernel)."""
     return direct_coefficient(m, gap, vx) * vx
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def direct_valve_force(m: DirectArrays, gap: float, vx: float) -> float:
     """Valve-core force F_valve [N], positive closing, from ``DirectModel.packed``."""
     x1, x2 = _clip_inputs(m, gap, vx)

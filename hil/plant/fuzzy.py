@@ -13,8 +13,8 @@ the same rules). Inputs are normalised to [0, 1] with the ranges given at fit ti
 are linear in the normalised inputs.
 
 Packed form (:class:`TSArrays`, a named record numba kernels take as it is): ``ranges`` =
-[lo1, hi1, lo2, hi2], the centres and sigmas of both inputs, and ``theta``, the consequents
-flattened as [output][rule = i1 * n2 + i2][p0, p1, p2].
+[lo1, hi1, lo2, hi2], the centres and gains (sqrt(1/2) / sigma) of both inputs, and ``theta``,
+the consequents flattened as [output][rule = i1 * n2 + i2][p0, p1, p2].
 """
 
 from __future__ import annotations
@@ -55,15 +55,21 @@ def _solve(phi: np.ndarray, y: np.ndarray, ridge: float) -> np.ndarray:
 class TSArrays(NamedTuple):
     """A fitted TS model as contiguous float64 arrays, for the per-step kernels.
 
-    ``work`` is the kernels' scratch for the second input's memberships (as firmware keeps a
-    static buffer: no allocation per evaluation); a record is used by one thread at a time.
+    The inputs are normalised as u = (x - lo) * scale. ``mfs`` holds [centres1, gains1,
+    centres2, gains2], the gains being sqrt(1/2) / sigma so that a membership is
+    exp(-(g (u - c))^2) (no division per evaluation). ``work`` is the kernels' scratch for both
+    inputs' memberships (as firmware keeps a static buffer: no allocation per evaluation); a
+    record is used by one thread at a time. Few arrays on purpose: every array of a record a
+    kernel takes costs reference counting at each call.
     """
 
-    ranges: np.ndarray
-    centres1: np.ndarray
-    sigmas1: np.ndarray
-    centres2: np.ndarray
-    sigmas2: np.ndarray
+    n1: int
+    n2: int
+    lo1: float
+    scale1: float
+    lo2: float
+    scale2: float
+    mfs: np.ndarray
     theta: np.ndarray       # flat: [output][rule][p0, p1, p2]
     work: np.ndarray
 
@@ -94,11 +100,14 @@ class TSModel:
 
     @property
     def packed(self) -> TSArrays:
-        def flat(a: np.ndarray) -> np.ndarray:
-            return np.ascontiguousarray(np.ravel(a), dtype=np.float64)
-        return TSArrays(flat(self.ranges), flat(self.centres1), flat(self.sigmas1),
-                        flat(self.centres2), flat(self.sigmas2), flat(self.theta),
-                        np.zeros(len(self.centres2)))
+        lo1, hi1, lo2, hi2 = (float(r) for r in self.ranges)
+        n1, n2 = len(self.centres1), len(self.centres2)
+        mfs = np.concatenate([self.centres1, math.sqrt(0.5) / self.sigmas1,
+                              self.centres2, math.sqrt(0.5) / self.sigmas2])
+        return TSArrays(n1, n2, lo1, 1.0 / (hi1 - lo1), lo2, 1.0 / (hi2 - lo2),
+                        np.ascontiguousarray(mfs, dtype=np.float64),
+                        np.ascontiguousarray(np.ravel(self.theta), dtype=np.float64),
+                        np.zeros(n1 + n2))
 
     def to_dict(self) -> dict[str, Any]:
         return {"ranges": self.ranges.tolist(),
@@ -150,59 +159,58 @@ def fit(x1: np.ndarray, x2: np.ndarray, y: np.ndarray, n_mfs: tuple[int, int] = 
     return TSModel(rng, c1, s1, c2, s2, theta.reshape(y2.shape[1], n1 * n2, 3))
 
 
-@njit(cache=True, fastmath=True)
-def _normalised_premises(m: TSArrays, x1: float, x2: float) -> tuple[float, float]:
-    """Normalised inputs (u1, u2); the second input's memberships into ``m.work``."""
-    u1 = (x1 - m.ranges[0]) / (m.ranges[1] - m.ranges[0])
-    u2 = (x2 - m.ranges[2]) / (m.ranges[3] - m.ranges[2])
-    for j in range(m.centres2.shape[0]):
-        d = (u2 - m.centres2[j]) / m.sigmas2[j]
-        m.work[j] = math.exp(-0.5 * d * d)
-    return u1, u2
+@njit(cache=True, fastmath=True, inline="always")
+def _premises(mfs: np.ndarray, work: np.ndarray, n1: int, n2: int, u1: float,
+              u2: float) -> float:
+    """Both inputs' Gaussian memberships into ``work`` (first input's, then second's); returns
+    the sum of the rules' firing strengths.
+
+    The grid's firing strengths are products w_ij = mu1_i mu2_j, so their sum is the product
+    of the two membership sums (no pass over the rules)."""
+    sum1 = 0.0
+    for i in range(n1):
+        d = mfs[n1 + i] * (u1 - mfs[i])
+        work[i] = math.exp(-d * d)
+        sum1 += work[i]
+    sum2 = 0.0
+    o = 2 * n1
+    for j in range(n2):
+        d = mfs[o + n2 + j] * (u2 - mfs[o + j])
+        work[n1 + j] = math.exp(-d * d)
+        sum2 += work[n1 + j]
+    return sum1 * sum2
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True, fastmath=True, inline="always")
+def _rules(theta: np.ndarray, work: np.ndarray, n1: int, n2: int, k: int, u1: float,
+           u2: float) -> float:
+    """Sum over the rules of w_ij (p0 + p1 u1 + p2 u2) for output ``k`` (memberships in work)."""
+    r = k * n1 * n2 * 3
+    num = 0.0
+    for i in range(n1):
+        row = 0.0
+        for j in range(n2):
+            row += work[n1 + j] * (theta[r] + theta[r + 1] * u1 + theta[r + 2] * u2)
+            r += 3
+        num += work[i] * row
+    return num
+
+
+@njit(cache=True, fastmath=True, inline="always")
 def ts_eval_pair(m: TSArrays, x1: float, x2: float, k0: int, k1: int) -> tuple[float, float]:
     """Outputs ``k0`` and ``k1`` of a packed TS model at one point, sharing the premises
     (per-step kernel: the memberships are computed once for both)."""
-    u1, u2 = _normalised_premises(m, x1, x2)
-    n1 = m.centres1.shape[0]
-    n2 = m.centres2.shape[0]
-    theta = m.theta
-    base0 = k0 * n1 * n2 * 3
-    base1 = k1 * n1 * n2 * 3
-    num0 = 0.0
-    num1 = 0.0
-    den = 0.0
-    for i in range(n1):
-        d = (u1 - m.centres1[i]) / m.sigmas1[i]
-        m1 = math.exp(-0.5 * d * d)
-        for j in range(n2):
-            w = m1 * m.work[j]
-            r0 = base0 + (i * n2 + j) * 3
-            r1 = base1 + (i * n2 + j) * 3
-            num0 += w * (theta[r0] + theta[r0 + 1] * u1 + theta[r0 + 2] * u2)
-            num1 += w * (theta[r1] + theta[r1 + 1] * u1 + theta[r1 + 2] * u2)
-            den += w
-    return num0 / den, num1 / den
+    u1 = (x1 - m.lo1) * m.scale1
+    u2 = (x2 - m.lo2) * m.scale2
+    den = _premises(m.mfs, m.work, m.n1, m.n2, u1, u2)
+    return (_rules(m.theta, m.work, m.n1, m.n2, k0, u1, u2) / den,
+            _rules(m.theta, m.work, m.n1, m.n2, k1, u1, u2) / den)
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True, fastmath=True, inline="always")
 def ts_eval(m: TSArrays, x1: float, x2: float, k: int) -> float:
     """Output ``k`` of the packed TS model ``m`` at (x1, x2) (per-step kernel)."""
-    u1, u2 = _normalised_premises(m, x1, x2)
-    n1 = m.centres1.shape[0]
-    n2 = m.centres2.shape[0]
-    theta = m.theta
-    base = k * n1 * n2 * 3
-    num = 0.0
-    den = 0.0
-    for i in range(n1):
-        d = (u1 - m.centres1[i]) / m.sigmas1[i]
-        m1 = math.exp(-0.5 * d * d)
-        for j in range(n2):
-            w = m1 * m.work[j]
-            r = base + (i * n2 + j) * 3
-            num += w * (theta[r] + theta[r + 1] * u1 + theta[r + 2] * u2)
-            den += w
-    return num / den
+    u1 = (x1 - m.lo1) * m.scale1
+    u2 = (x2 - m.lo2) * m.scale2
+    den = _premises(m.mfs, m.work, m.n1, m.n2, u1, u2)
+    return _rules(m.theta, m.work, m.n1, m.n2, k, u1, u2) / den

@@ -68,7 +68,7 @@ class QuarterCar:
         return CarParams(self.ms, self.mr, self.ks, self.kp, self.cp)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def damper_force(damper: DirectArrays, gap: float, c_fixed: float, vx: float) -> float:
     """Bellows force: the direct model at ``gap``, or C_fixed * Vx when ``c_fixed`` > 0 (the
     passive case, valve not modelled)."""
@@ -87,7 +87,7 @@ def _accel(car: CarParams, ys: float, yr: float, dys: float, dyr: float, f: floa
 
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _rk4_linear(car: CarParams, x: np.ndarray, dt: float, c: float, road: np.ndarray, i: int,
                 acc: np.ndarray) -> float:
     """One RK4 step with a linear damper F = c * Vx (all on scalars, no temporaries)."""
@@ -111,7 +111,7 @@ def _rk4_linear(car: CarParams, x: np.ndarray, dt: float, c: float, road: np.nda
     return f0
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def car_step(car: CarParams, x: np.ndarray, dt: float, damper: DirectArrays, gap: float, c_fixed: float,
              road: np.ndarray, i: int, acc: np.ndarray) -> float:
     """One RK4 step of the car in place.

@@ -10,6 +10,7 @@ The bench-shaped simulation (rates, one-tick delays, DBC quantization) is :mod:`
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import NamedTuple
@@ -101,7 +102,7 @@ class CaseResult:
     metrics: dict = field(default_factory=dict)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _record(tr: Trace, i: int, dt: float, x: np.ndarray, car: Car, f: float,
             acc: np.ndarray) -> None:
     tr.t[i] = (i + 1) * dt
@@ -125,11 +126,13 @@ def _active_loop(car: Car, valve: Valve, law: Law, est: Estimator, tr: Trace) ->
     y = np.zeros(3)
     demand = initial_demand(law, valve.state[GAP])
     f_prev = 0.0
+    params, damper, road, dt = car.params, car.damper, car.road, car.dt
+    state, coeffs, inverse = valve.state, valve.coeffs, valve.inverse
     for i in range(tr.t.shape[0]):
         vx = x[2] - x[3]
-        gap = valve.state[GAP]
+        gap = state[GAP]
         if est.enabled:
-            f_now = direct_bellows_force(car.damper, gap, vx)
+            f_now = direct_bellows_force(damper, gap, vx)
             y[0] = x[0] - x[1] + est.noise[i, 0]
             y[1] = acc[0] + est.noise[i, 1]
             y[2] = acc[1] + est.noise[i, 2]
@@ -138,12 +141,12 @@ def _active_loop(car: Car, valve: Valve, law: Law, est: Estimator, tr: Trace) ->
             xs = xa[:4]
         else:
             xs = x
-        demand = law_step(law, xs, xs[2] - xs[3], gap, demand, car.damper, valve.inverse)
-        f_valve = direct_valve_force(car.damper, gap, vx)
-        tr.f_pzt[i] = valve_pid_step(valve.state, valve.coeffs, demand.gap_ref, f_valve)
-        gap = valve.state[GAP]
-        f = car_step(car.params, x, car.dt, car.damper, gap, 0.0, car.road, i, acc)
-        _record(tr, i, car.dt, x, car, f, acc)
+        demand = law_step(law, xs, xs[2] - xs[3], gap, demand, damper, inverse)
+        f_valve = direct_valve_force(damper, gap, vx)
+        tr.f_pzt[i] = valve_pid_step(state, coeffs, demand.gap_ref, f_valve)
+        gap = state[GAP]
+        f = car_step(params, x, dt, damper, gap, 0.0, road, i, acc)
+        _record(tr, i, dt, x, car, f, acc)
         tr.gap[i] = gap
         tr.gap_ref[i] = demand.gap_ref
         tr.c_opt[i] = demand.c_opt
@@ -155,9 +158,10 @@ def _active_loop(car: Car, valve: Valve, law: Law, est: Estimator, tr: Trace) ->
 def _passive_loop(car: Car, c: float, tr: Trace) -> None:
     x = np.zeros(4)
     acc = np.zeros(2)
+    params, damper, road, dt = car.params, car.damper, car.road, car.dt
     for i in range(tr.t.shape[0]):
-        f = car_step(car.params, x, car.dt, car.damper, 0.0, c, car.road, i, acc)
-        _record(tr, i, car.dt, x, car, f, acc)
+        f = car_step(params, x, dt, damper, 0.0, c, road, i, acc)
+        _record(tr, i, dt, x, car, f, acc)
 
 
 def steps(cfg: Config) -> int:
@@ -169,6 +173,18 @@ def sensor_noise(cfg: Config, n: int) -> np.ndarray:
     k = cfg["supervisor"]["kalman"]
     std = np.array([k["deflection_noise"], k["acc_body_noise"], k["acc_wheel_noise"]])
     return np.random.default_rng(k["seed"]).standard_normal((n, 3)) * std
+
+
+_DESIGNS: dict[str, tuple[np.ndarray, KalmanDesign]] = {}
+
+
+def _designs(cfg: Config, dt: float) -> tuple[np.ndarray, KalmanDesign]:
+    """The LQR gain and the Kalman filter for ``cfg`` at period ``dt``, designed once per
+    configuration in a process (like the direct model: setup, not per-run work)."""
+    key = json.dumps([cfg, dt], sort_keys=True, default=str)
+    if key not in _DESIGNS:
+        _DESIGNS[key] = (lqr_from_config(cfg).k, kalman_from_config(cfg, dt))
+    return _DESIGNS[key]
 
 
 def run_case(cfg: Config, name: str) -> CaseResult:
@@ -185,9 +201,10 @@ def run_case(cfg: Config, name: str) -> CaseResult:
         d = DamperParams.from_config(cfg)
         coeffs = pack_valve_loop(ValveParams.from_config(cfg), resolve_gains(cfg))
         valve = Valve(coeffs, initial_state(coeffs, d.gap_max), pack_inverse(d))
-        law = law_from_config(cfg, name, dt, lqr_from_config(cfg).k)
+        k, kf = _designs(cfg, dt)
+        law = law_from_config(cfg, name, dt, k)
         use_kalman = cfg["supervisor"]["estimator"] == "kalman"
-        est = Estimator(use_kalman, kalman_from_config(cfg, dt),
+        est = Estimator(use_kalman, kf,
                         sensor_noise(cfg, n) if use_kalman else np.zeros((0, 3)))
         _active_loop(car, valve, law, est, tr)
     signals = tr._asdict()

@@ -123,7 +123,7 @@ def initial_demand(law: Law, gap_open: float) -> Demand:
     return Demand(MODE_OPEN, law.c_min, gap_open, 0.0)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _paper_law(p: Law, x: np.ndarray, vx: float, gap_reported: float, last: Demand,
                damper: DirectArrays) -> tuple[int, float]:
     crossed = p.sign_crossing and vx * last.vx < 0.0
@@ -145,14 +145,14 @@ def _paper_law(p: Law, x: np.ndarray, vx: float, gap_reported: float, last: Dema
     return MODE_ACTIVE, min(max(c_opt, p.c_min), p.c_max)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _force_law(p: Law, f_wanted: float, vx: float) -> tuple[int, float]:
     """C for a wanted damper force: F / Vx in [C_min, C_max], C_min if F opposes Vx."""
     c = min(max(f_wanted / vx, p.c_min), p.c_max) if f_wanted * vx > 0.0 else p.c_min
     return (MODE_ACTIVE if c > p.c_min else MODE_OPEN), c
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def law_step(p: Law, x: np.ndarray, vx: float, gap_reported: float, last: Demand,
              damper: DirectArrays, inv: InverseParams) -> Demand:
     """One supervisor tick of any strategy: the new demand."""
