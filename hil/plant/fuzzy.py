@@ -12,9 +12,9 @@ The model may have several outputs sharing the premises (a MIMO TS model = sever
 the same rules). Inputs are normalised to [0, 1] with the ranges given at fit time; consequents
 are linear in the normalised inputs.
 
-Packed form (:class:`TSArrays`, a named record numba kernels take as it is): ``ranges`` =
-[lo1, hi1, lo2, hi2], the centres and gains (sqrt(1/2) / sigma) of both inputs, and ``theta``,
-the consequents flattened as [output][rule = i1 * n2 + i2][p0, p1, p2].
+Packed form (:class:`TSArrays`, a named record numba kernels take as it is): the MF counts,
+the normalisation, the centres and gains (sqrt(1/2) / sigma) of both inputs, and ``theta``, the
+consequents flattened as [output][p0, p1, p2][rule = i1 * n2 + i2].
 """
 
 from __future__ import annotations
@@ -52,15 +52,20 @@ def _solve(phi: np.ndarray, y: np.ndarray, ridge: float) -> np.ndarray:
     return np.linalg.solve(gram, phi.T @ y).T
 
 
+# No normalised input is ever this: the scratch's "last input" slots start at it (finite, as
+# the kernels are compiled with fastmath).
+_NO_INPUT = -1e300
+
+
 class TSArrays(NamedTuple):
     """A fitted TS model as contiguous float64 arrays, for the per-step kernels.
 
     The inputs are normalised as u = (x - lo) * scale. ``mfs`` holds [centres1, gains1,
     centres2, gains2], the gains being sqrt(1/2) / sigma so that a membership is
-    exp(-(g (u - c))^2) (no division per evaluation). ``work`` is the kernels' scratch for both
-    inputs' memberships (as firmware keeps a static buffer: no allocation per evaluation); a
-    record is used by one thread at a time. Few arrays on purpose: every array of a record a
-    kernel takes costs reference counting at each call.
+    exp(-(g (u - c))^2) (no division per evaluation). ``theta`` is laid out
+    [output][p0, p1, p2][rule], so that an output is three dot products with the rules' firing
+    strengths. ``work`` is the kernels' scratch (:func:`scratch`), as firmware keeps a static
+    buffer: no allocation per evaluation; a record is used by one thread at a time.
     """
 
     n1: int
@@ -70,8 +75,16 @@ class TSArrays(NamedTuple):
     lo2: float
     scale2: float
     mfs: np.ndarray
-    theta: np.ndarray       # flat: [output][rule][p0, p1, p2]
+    theta: np.ndarray
     work: np.ndarray
+
+
+def scratch(n1: int, n2: int) -> np.ndarray:
+    """The kernels' scratch: [mu1 (n1), mu2 (n2), w (n1 n2), sum w, last u1, last u2], where w
+    are the rules' firing strengths and the last inputs those the memberships are for."""
+    work = np.zeros(n1 + n2 + n1 * n2 + 3)
+    work[-2:] = _NO_INPUT
+    return work
 
 
 @dataclass(frozen=True)
@@ -104,10 +117,10 @@ class TSModel:
         n1, n2 = len(self.centres1), len(self.centres2)
         mfs = np.concatenate([self.centres1, math.sqrt(0.5) / self.sigmas1,
                               self.centres2, math.sqrt(0.5) / self.sigmas2])
+        theta = np.transpose(self.theta, (0, 2, 1))       # [output][p][rule]
         return TSArrays(n1, n2, lo1, 1.0 / (hi1 - lo1), lo2, 1.0 / (hi2 - lo2),
                         np.ascontiguousarray(mfs, dtype=np.float64),
-                        np.ascontiguousarray(np.ravel(self.theta), dtype=np.float64),
-                        np.zeros(n1 + n2))
+                        np.ascontiguousarray(theta.ravel(), dtype=np.float64), scratch(n1, n2))
 
     def to_dict(self) -> dict[str, Any]:
         return {"ranges": self.ranges.tolist(),
@@ -160,40 +173,59 @@ def fit(x1: np.ndarray, x2: np.ndarray, y: np.ndarray, n_mfs: tuple[int, int] = 
 
 
 @njit(cache=True, fastmath=True, inline="always")
-def _premises(mfs: np.ndarray, work: np.ndarray, n1: int, n2: int, u1: float,
-              u2: float) -> float:
-    """Both inputs' Gaussian memberships into ``work`` (first input's, then second's); returns
-    the sum of the rules' firing strengths.
-
-    The grid's firing strengths are products w_ij = mu1_i mu2_j, so their sum is the product
-    of the two membership sums (no pass over the rules)."""
-    sum1 = 0.0
-    for i in range(n1):
-        d = mfs[n1 + i] * (u1 - mfs[i])
-        work[i] = math.exp(-d * d)
-        sum1 += work[i]
-    sum2 = 0.0
-    o = 2 * n1
-    for j in range(n2):
-        d = mfs[o + n2 + j] * (u2 - mfs[o + j])
-        work[n1 + j] = math.exp(-d * d)
-        sum2 += work[n1 + j]
-    return sum1 * sum2
+def _mfs_into(mfs: np.ndarray, at: int, n: int, u: float, work: np.ndarray, out: int) -> None:
+    """One input's n Gaussian memberships into ``work[out:out + n]`` (its centres at
+    ``mfs[at:]``, its gains after them)."""
+    for j in range(n):
+        d = mfs[at + n + j] * (u - mfs[at + j])
+        work[out + j] = math.exp(-d * d)
 
 
 @njit(cache=True, fastmath=True, inline="always")
-def _rules(theta: np.ndarray, work: np.ndarray, n1: int, n2: int, k: int, u1: float,
-           u2: float) -> float:
-    """Sum over the rules of w_ij (p0 + p1 u1 + p2 u2) for output ``k`` (memberships in work)."""
-    r = k * n1 * n2 * 3
-    num = 0.0
+def _premises(mfs: np.ndarray, work: np.ndarray, n1: int, n2: int, u1: float,
+              u2: float) -> None:
+    """The rules' firing strengths w_ij = mu1_i mu2_j, and their sum, into ``work``.
+
+    An input equal to the last one the record saw keeps its memberships (exact reuse: on a
+    step the supervisor and the car evaluate C at the same Vx, and the car's new GAP is the
+    supervisor's next reported GAP; over a plant tick GAP is held).
+    """
+    last = n1 + n2 + n1 * n2 + 1
+    same1 = u1 == work[last]
+    same2 = u2 == work[last + 1]
+    if same1 and same2:
+        return
+    if not same1:
+        _mfs_into(mfs, 0, n1, u1, work, 0)
+        work[last] = u1
+    if not same2:
+        _mfs_into(mfs, 2 * n1, n2, u2, work, n1)
+        work[last + 1] = u2
+    w = n1 + n2
+    total = 0.0
     for i in range(n1):
-        row = 0.0
         for j in range(n2):
-            row += work[n1 + j] * (theta[r] + theta[r + 1] * u1 + theta[r + 2] * u2)
-            r += 3
-        num += work[i] * row
-    return num
+            work[w] = work[i] * work[n1 + j]
+            total += work[w]
+            w += 1
+    work[w] = total
+
+
+@njit(cache=True, fastmath=True, inline="always")
+def _output(theta: np.ndarray, work: np.ndarray, n1: int, n2: int, k: int, u1: float,
+            u2: float) -> float:
+    """Output ``k``: sum_r w_r (p0_r + p1_r u1 + p2_r u2) / sum_r w_r (firing strengths in work)."""
+    n = n1 * n2
+    w = n1 + n2
+    p = 3 * n * k
+    s0 = 0.0
+    s1 = 0.0
+    s2 = 0.0
+    for r in range(n):
+        s0 += work[w + r] * theta[p + r]
+        s1 += work[w + r] * theta[p + n + r]
+        s2 += work[w + r] * theta[p + 2 * n + r]
+    return (s0 + s1 * u1 + s2 * u2) / work[w + n]
 
 
 @njit(cache=True, fastmath=True, inline="always")
@@ -202,9 +234,9 @@ def ts_eval_pair(m: TSArrays, x1: float, x2: float, k0: int, k1: int) -> tuple[f
     (per-step kernel: the memberships are computed once for both)."""
     u1 = (x1 - m.lo1) * m.scale1
     u2 = (x2 - m.lo2) * m.scale2
-    den = _premises(m.mfs, m.work, m.n1, m.n2, u1, u2)
-    return (_rules(m.theta, m.work, m.n1, m.n2, k0, u1, u2) / den,
-            _rules(m.theta, m.work, m.n1, m.n2, k1, u1, u2) / den)
+    _premises(m.mfs, m.work, m.n1, m.n2, u1, u2)
+    return (_output(m.theta, m.work, m.n1, m.n2, k0, u1, u2),
+            _output(m.theta, m.work, m.n1, m.n2, k1, u1, u2))
 
 
 @njit(cache=True, fastmath=True, inline="always")
@@ -212,5 +244,5 @@ def ts_eval(m: TSArrays, x1: float, x2: float, k: int) -> float:
     """Output ``k`` of the packed TS model ``m`` at (x1, x2) (per-step kernel)."""
     u1 = (x1 - m.lo1) * m.scale1
     u2 = (x2 - m.lo2) * m.scale2
-    den = _premises(m.mfs, m.work, m.n1, m.n2, u1, u2)
-    return _rules(m.theta, m.work, m.n1, m.n2, k, u1, u2) / den
+    _premises(m.mfs, m.work, m.n1, m.n2, u1, u2)
+    return _output(m.theta, m.work, m.n1, m.n2, k, u1, u2)
