@@ -199,14 +199,16 @@ def load_direct_model(cfg: dict[str, Any]) -> DirectModel:
 
 
 @njit(cache=True, inline="always")
-def _clip_inputs(m: DirectArrays, gap: float, vx: float) -> tuple[float, float]:
-    return math.log(min(max(gap, m.gap_min), m.gap_max)), min(abs(vx), m.vx_max)
+def _clip_inputs(gap_min: float, gap_max: float, vx_max: float, gap: float,
+                 vx: float) -> tuple[float, float]:
+    """The fuzzy inputs (ln GAP, |Vx|), clipped to the domain (scalars: see ts_eval_pair)."""
+    return math.log(min(max(gap, gap_min), gap_max)), min(abs(vx), vx_max)
 
 
 @njit(cache=True, inline="always")
 def direct_coefficient(m: DirectArrays, gap: float, vx: float) -> float:
     """C(GAP, Vx) [Ns/m] from ``DirectModel.packed`` (per-step kernel)."""
-    x1, x2 = _clip_inputs(m, gap, vx)
+    x1, x2 = _clip_inputs(m.gap_min, m.gap_max, m.vx_max, gap, vx)
     return math.exp(ts_eval(m.bellows, x1, x2, 0))
 
 
@@ -219,6 +221,6 @@ def direct_bellows_force(m: DirectArrays, gap: float, vx: float) -> float:
 @njit(cache=True, inline="always")
 def direct_valve_force(m: DirectArrays, gap: float, vx: float) -> float:
     """Valve-core force F_valve [N], positive closing, from ``DirectModel.packed``."""
-    x1, x2 = _clip_inputs(m, gap, vx)
+    x1, x2 = _clip_inputs(m.gap_min, m.gap_max, m.vx_max, gap, vx)
     odd, even = ts_eval_pair(m.valve, x1, x2, 0, 1)
     return vx * math.exp(odd) + vx * vx * math.exp(even)

@@ -173,76 +173,58 @@ def fit(x1: np.ndarray, x2: np.ndarray, y: np.ndarray, n_mfs: tuple[int, int] = 
 
 
 @njit(cache=True, fastmath=True, inline="always")
-def _mfs_into(mfs: np.ndarray, at: int, n: int, u: float, work: np.ndarray, out: int) -> None:
-    """One input's n Gaussian memberships into ``work[out:out + n]`` (its centres at
-    ``mfs[at:]``, its gains after them)."""
-    for j in range(n):
-        d = mfs[at + n + j] * (u - mfs[at + j])
-        work[out + j] = math.exp(-d * d)
-
-
-@njit(cache=True, fastmath=True, inline="always")
-def _premises(mfs: np.ndarray, work: np.ndarray, n1: int, n2: int, u1: float,
-              u2: float) -> None:
-    """The rules' firing strengths w_ij = mu1_i mu2_j, and their sum, into ``work``.
-
-    An input equal to the last one the record saw keeps its memberships (exact reuse: on a
-    step the supervisor and the car evaluate C at the same Vx, and the car's new GAP is the
-    supervisor's next reported GAP; over a plant tick GAP is held).
-    """
-    last = n1 + n2 + n1 * n2 + 1
-    same1 = u1 == work[last]
-    same2 = u2 == work[last + 1]
-    if same1 and same2:
-        return
-    if not same1:
-        _mfs_into(mfs, 0, n1, u1, work, 0)
-        work[last] = u1
-    if not same2:
-        _mfs_into(mfs, 2 * n1, n2, u2, work, n1)
-        work[last + 1] = u2
-    w = n1 + n2
-    total = 0.0
-    for i in range(n1):
-        for j in range(n2):
-            work[w] = work[i] * work[n1 + j]
-            total += work[w]
-            w += 1
-    work[w] = total
-
-
-@njit(cache=True, fastmath=True, inline="always")
-def _output(theta: np.ndarray, work: np.ndarray, n1: int, n2: int, k: int, u1: float,
-            u2: float) -> float:
-    """Output ``k``: sum_r w_r (p0_r + p1_r u1 + p2_r u2) / sum_r w_r (firing strengths in work)."""
-    n = n1 * n2
-    w = n1 + n2
-    p = 3 * n * k
-    s0 = 0.0
-    s1 = 0.0
-    s2 = 0.0
-    for r in range(n):
-        s0 += work[w + r] * theta[p + r]
-        s1 += work[w + r] * theta[p + n + r]
-        s2 += work[w + r] * theta[p + 2 * n + r]
-    return (s0 + s1 * u1 + s2 * u2) / work[w + n]
-
-
-@njit(cache=True, fastmath=True, inline="always")
 def ts_eval_pair(m: TSArrays, x1: float, x2: float, k0: int, k1: int) -> tuple[float, float]:
-    """Outputs ``k0`` and ``k1`` of a packed TS model at one point, sharing the premises
-    (per-step kernel: the memberships are computed once for both)."""
+    """Outputs ``k0`` and ``k1`` of a packed TS model at (x1, x2) (per-step kernel).
+
+    The memberships mu = exp(-(g (u - c))^2) of an input equal to the last one the record saw
+    are kept (exact reuse: on a step the supervisor and the car evaluate C at the same Vx, and
+    the car's new GAP is the supervisor's next reported GAP; over a plant tick GAP is held).
+    The rules' firing strengths are w_ij = mu1_i mu2_j (so their sum is the product of the two
+    membership sums), and an output is sum w (p0 + p1 u1 + p2 u2) / sum w: three dot products
+    with w. One body on purpose: numba counts references to the arrays at every call boundary.
+    """
+    n1, n2, mfs, work, theta = m.n1, m.n2, m.mfs, m.work, m.theta
+    n = n1 * n2
+    last = n1 + n2 + n + 1
     u1 = (x1 - m.lo1) * m.scale1
     u2 = (x2 - m.lo2) * m.scale2
-    _premises(m.mfs, m.work, m.n1, m.n2, u1, u2)
-    return (_output(m.theta, m.work, m.n1, m.n2, k0, u1, u2),
-            _output(m.theta, m.work, m.n1, m.n2, k1, u1, u2))
+    new1 = u1 != work[last]
+    new2 = u2 != work[last + 1]
+    if new1:
+        for i in range(n1):
+            d = mfs[n1 + i] * (u1 - mfs[i])
+            work[i] = math.exp(-d * d)
+        work[last] = u1
+    if new2:
+        c2 = 2 * n1
+        for j in range(n2):
+            d = mfs[c2 + n2 + j] * (u2 - mfs[c2 + j])
+            work[n1 + j] = math.exp(-d * d)
+        work[last + 1] = u2
+    w = n1 + n2
+    if new1 or new2:
+        total = 0.0
+        for i in range(n1):
+            for j in range(n2):
+                work[w + i * n2 + j] = work[i] * work[n1 + j]
+                total += work[w + i * n2 + j]
+        work[w + n] = total
+    p = 3 * n * k0
+    q = 3 * n * k1
+    a0 = a1 = a2 = b0 = b1 = b2 = 0.0
+    for r in range(n):
+        wr = work[w + r]
+        a0 += wr * theta[p + r]
+        a1 += wr * theta[p + n + r]
+        a2 += wr * theta[p + 2 * n + r]
+        b0 += wr * theta[q + r]
+        b1 += wr * theta[q + n + r]
+        b2 += wr * theta[q + 2 * n + r]
+    den = work[w + n]
+    return (a0 + a1 * u1 + a2 * u2) / den, (b0 + b1 * u1 + b2 * u2) / den
 
 
 @njit(cache=True, fastmath=True, inline="always")
 def ts_eval(m: TSArrays, x1: float, x2: float, k: int) -> float:
     """Output ``k`` of the packed TS model ``m`` at (x1, x2) (per-step kernel)."""
-    u1 = (x1 - m.lo1) * m.scale1
-    u2 = (x2 - m.lo2) * m.scale2
-    _premises(m.mfs, m.work, m.n1, m.n2, u1, u2)
-    return _output(m.theta, m.work, m.n1, m.n2, k, u1, u2)
+    return ts_eval_pair(m, x1, x2, k, k)[0]
