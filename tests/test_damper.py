@@ -152,6 +152,24 @@ def test_direct_kernels_equal_vectorized(model: direct.DirectModel) -> None:
     assert np.allclose(fv, model.valve_force(gaps, vs), rtol=1e-12, atol=1e-9)
 
 
+def test_direct_kernels_equal_vectorized_in_the_simulations_order(
+        model: direct.DirectModel) -> None:
+    # A simulation step evaluates C at (GAP, Vx), F_valve at (GAP, Vx), C at (GAP', Vx); the
+    # next step's GAP is GAP'. The kernels reuse memberships of repeated inputs: the values must
+    # equal the vectorized reference within 1e-9 relative all the same.
+    pk = model.packed
+    rng = np.random.default_rng(6)
+    gaps = rng.uniform(2e-5, 3.2e-4, 401)
+    vs = rng.uniform(-1.1, 1.1, 400)
+    got, want = [], []
+    for i, v in enumerate(vs):
+        g, g_new = gaps[i], gaps[i + 1]
+        got += [direct.direct_coefficient(pk, g, v), direct.direct_valve_force(pk, g, v),
+                direct.direct_coefficient(pk, g_new, v)]
+        want += [model.coefficient(g, v), model.valve_force(g, v), model.coefficient(g_new, v)]
+    assert np.allclose(got, np.array(want, dtype=float), rtol=1e-9, atol=0.0)
+
+
 def test_gap_outside_domain_is_clipped(model: direct.DirectModel,
                                        params: damper.DamperParams) -> None:
     assert model.coefficient(1e-6, 0.3) == model.coefficient(params.gap_min, 0.3)

@@ -54,3 +54,25 @@ def test_evaluate_broadcasts() -> None:
     m = fuzzy.fit(x1, x2, x1 + x2, (3, 3))
     assert m.evaluate(np.zeros((2, 3)), 0.5).shape == (2, 3, 1)
     assert m.evaluate(1.0, 0.5)[0] == pytest.approx(1.5, abs=1e-7)
+
+
+def test_kernel_equals_reference_along_a_simulation_like_sequence() -> None:
+    # The per-step kernel keeps an input's memberships while that input repeats (the simulation
+    # evaluates at (GAP, Vx), then (GAP', Vx), then (GAP', Vx'), ...): every output, in any
+    # order of calls, must equal the numpy reference within 1e-9 relative.
+    x1, x2 = _grid()
+    y = np.stack([np.cos(x1) + x2 + 3.0, x1 * x2 - 5.0], axis=1)
+    m = fuzzy.fit(x1, x2, y, (6, 5), refine=10)
+    pk = m.packed
+    rng = np.random.default_rng(2)
+    a, b = rng.uniform(-2.0, 3.0, 200), rng.uniform(0.0, 1.0, 200)
+    points = []
+    for i in range(199):
+        points += [(a[i], b[i]), (a[i + 1], b[i]), (a[i + 1], b[i]), (a[i + 1], b[i + 1])]
+    t1, t2 = np.array(points).T
+    ref = m.evaluate(t1, t2)
+    pair = np.array([fuzzy.ts_eval_pair(pk, p, q, 0, 1) for p, q in points])
+    single = np.array([fuzzy.ts_eval(pk, p, q, k % 2) for k, (p, q) in enumerate(points)])
+    assert np.allclose(pair, ref, rtol=1e-9, atol=0.0)
+    assert np.allclose(single, ref[np.arange(len(points)), np.arange(len(points)) % 2],
+                       rtol=1e-9, atol=0.0)
