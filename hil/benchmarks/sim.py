@@ -4,8 +4,9 @@ Each case of the configuration runs once to compile (numba) and warm up, then ``
 the median wall time gives the real-time factor (simulated seconds per wall second) at the
 paper's step. Side by side in the same run, the passive case is simulated by python-control
 (``control.forced_response`` of the linear quarter car with C fixed, road input w = [yW, dyW] on
-the same time grid): its body RMS must agree with the numba RK4 within ``--tolerance`` and the
-speed ratio of the two is printed.
+the same time grid): its body RMS must agree with the numba RK4 within ``--tolerance``, and
+every case's speed is given relative to it (the ratio holds on a shared machine where absolute
+speeds do not); the goal is every case at least ``SPEED_GOAL`` times python-control's.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import numpy as np
 from hil.config import Config
 
 TARGET_FACTOR = 50.0
+SPEED_GOAL = 5.0             # every case vs python-control's passive forced_response
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -87,16 +89,24 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                       "agrees": abs(diff) <= args.tolerance,
                       "python_control_wall_s": wall_pc,
                       "python_control_realtime_factor": duration / wall_pc,
-                      "speed_ratio_hil_over_python_control": wall_pc / ours["wall_s"]}
+                      "speed_ratio_hil_over_python_control": wall_pc / ours["wall_s"],
+                      "speed_goal": SPEED_GOAL}
+        for cs in cases.values():
+            cs["speed_over_python_control"] = wall_pc / cs["wall_s"]
+            cs["meets_speed_goal"] = cs["speed_over_python_control"] >= SPEED_GOAL
     doc = {"duration_s": duration, "dt_s": dt, "steps": int(round(duration / dt)),
            "target_factor": TARGET_FACTOR, "cases": cases, "python_control": comparison}
     if args.json:
         print_json(doc)
     else:
-        print(f"{'case':<10} {'wall [ms]':>10} {'x real time':>12} {'>= 50x':>7} {'RMS body [m]':>14}")
+        print(f"{'case':<10} {'wall [ms]':>10} {'x real time':>12} {'>= 50x':>7} {'RMS body [m]':>14}"
+              f" {'x python-control':>17}")
         for name, cs in cases.items():
+            ratio = (f"{cs['speed_over_python_control']:11.1f} "
+                     f"{'(ok)' if cs['meets_speed_goal'] else f'(<{SPEED_GOAL:g}x)':>5}"
+                     if comparison is not None else "")
             print(f"{name:<10} {1e3 * cs['wall_s']:10.1f} {cs['realtime_factor']:12.1f} "
-                  f"{'yes' if cs['meets_target'] else 'NO':>7} {cs['rms_body_m']:14.7f}")
+                  f"{'yes' if cs['meets_target'] else 'NO':>7} {cs['rms_body_m']:14.7f} {ratio}")
         if comparison is not None:
             cp = comparison
             print(f"{'python-control':<10} {1e3 * cp['python_control_wall_s']:10.1f} "

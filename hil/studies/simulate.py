@@ -175,15 +175,26 @@ def sensor_noise(cfg: Config, n: int) -> np.ndarray:
     return np.random.default_rng(k["seed"]).standard_normal((n, 3)) * std
 
 
-_DESIGNS: dict[str, tuple[np.ndarray, KalmanDesign]] = {}
+class _Designs(NamedTuple):
+    """What a configuration's controllers are designed to, once."""
+
+    valve_coeffs: np.ndarray   # firmware_sim's valve loop, auto-tuned PID
+    lqr_gain: np.ndarray
+    kalman: KalmanDesign
 
 
-def _designs(cfg: Config, dt: float) -> tuple[np.ndarray, KalmanDesign]:
-    """The LQR gain and the Kalman filter for ``cfg`` at period ``dt``, designed once per
-    configuration in a process (like the direct model: setup, not per-run work)."""
+_DESIGNS: dict[str, _Designs] = {}
+
+
+def _designs(cfg: Config, dt: float) -> _Designs:
+    """The PID coefficients (auto-tune), LQR gain and Kalman filter of ``cfg`` at period ``dt``,
+    designed once per configuration in a process (like the direct model: setup, not per-run
+    work; it also keeps the BLAS calls of the design, and their spinning worker threads, out
+    of the timed loop)."""
     key = json.dumps([cfg, dt], sort_keys=True, default=str)
     if key not in _DESIGNS:
-        _DESIGNS[key] = (lqr_from_config(cfg).k, kalman_from_config(cfg, dt))
+        _DESIGNS[key] = _Designs(pack_valve_loop(ValveParams.from_config(cfg), resolve_gains(cfg)),
+                                 lqr_from_config(cfg).k, kalman_from_config(cfg, dt))
     return _DESIGNS[key]
 
 
@@ -199,12 +210,12 @@ def run_case(cfg: Config, name: str) -> CaseResult:
         _passive_loop(car, case["c"], tr)
     else:
         d = DamperParams.from_config(cfg)
-        coeffs = pack_valve_loop(ValveParams.from_config(cfg), resolve_gains(cfg))
+        design = _designs(cfg, dt)
+        coeffs = design.valve_coeffs
         valve = Valve(coeffs, initial_state(coeffs, d.gap_max), pack_inverse(d))
-        k, kf = _designs(cfg, dt)
-        law = law_from_config(cfg, name, dt, k)
+        law = law_from_config(cfg, name, dt, design.lqr_gain)
         use_kalman = cfg["supervisor"]["estimator"] == "kalman"
-        est = Estimator(use_kalman, kf,
+        est = Estimator(use_kalman, design.kalman,
                         sensor_noise(cfg, n) if use_kalman else np.zeros((0, 3)))
         _active_loop(car, valve, law, est, tr)
     signals = tr._asdict()
