@@ -119,7 +119,7 @@ def car_step(car: CarParams, x: np.ndarray, dt: float, damper: DirectArrays, gap
     With ``c_fixed`` > 0 the damper is linear, F = c_fixed * Vx (passive case). Otherwise the
     direct model is evaluated once, at the start of the step, and its coefficient
     C = F_direct(GAP, Vx0) / Vx0 is held over the step with GAP (F = C * Vx at every stage): the
-    fuzzy model costs ~0.4 us an evaluation, and over one paper step (65.7 us) C moves by < 0.3 %
+    fuzzy model costs ~0.15 us an evaluation, and over one paper step (65.7 us) C moves by < 0.3 %
     (the turbulent term b|Vx|/GAP^2 with |dVx| < 5 mm/s), far below the fit error of the model.
 
     ``road`` holds [yW, dyW] rows at half steps: row 2i is t, 2i+1 is t + dt/2, 2i+2 is t + dt.
