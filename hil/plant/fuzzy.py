@@ -12,9 +12,9 @@ The model may have several outputs sharing the premises (a MIMO TS model = sever
 the same rules). Inputs are normalised to [0, 1] with the ranges given at fit time; consequents
 are linear in the normalised inputs.
 
-Packed form (:class:`TSArrays`, a named record numba kernels take as it is): ``ranges`` =
-[lo1, hi1, lo2, hi2], the centres and sigmas of both inputs, and ``theta``, the consequents
-flattened as [output][rule = i1 * n2 + i2][p0, p1, p2].
+Packed form (:class:`TSArrays`, a named record numba kernels take as it is): the MF counts,
+the normalisation, the centres and gains (sqrt(1/2) / sigma) of both inputs, and ``theta``, the
+consequents flattened as [output][p0, p1, p2][rule = i1 * n2 + i2].
 """
 
 from __future__ import annotations
@@ -52,20 +52,39 @@ def _solve(phi: np.ndarray, y: np.ndarray, ridge: float) -> np.ndarray:
     return np.linalg.solve(gram, phi.T @ y).T
 
 
+# No normalised input is ever this: the scratch's "last input" slots start at it (finite, as
+# the kernels are compiled with fastmath).
+_NO_INPUT = -1e300
+
+
 class TSArrays(NamedTuple):
     """A fitted TS model as contiguous float64 arrays, for the per-step kernels.
 
-    ``work`` is the kernels' scratch for the second input's memberships (as firmware keeps a
-    static buffer: no allocation per evaluation); a record is used by one thread at a time.
+    The inputs are normalised as u = (x - lo) * scale. ``mfs`` holds [centres1, gains1,
+    centres2, gains2], the gains being sqrt(1/2) / sigma so that a membership is
+    exp(-(g (u - c))^2) (no division per evaluation). ``theta`` is laid out
+    [output][p0, p1, p2][rule], so that an output is three dot products with the rules' firing
+    strengths. ``work`` is the kernels' scratch (:func:`scratch`), as firmware keeps a static
+    buffer: no allocation per evaluation; a record is used by one thread at a time.
     """
 
-    ranges: np.ndarray
-    centres1: np.ndarray
-    sigmas1: np.ndarray
-    centres2: np.ndarray
-    sigmas2: np.ndarray
-    theta: np.ndarray       # flat: [output][rule][p0, p1, p2]
+    n1: int
+    n2: int
+    lo1: float
+    scale1: float
+    lo2: float
+    scale2: float
+    mfs: np.ndarray
+    theta: np.ndarray
     work: np.ndarray
+
+
+def scratch(n1: int, n2: int) -> np.ndarray:
+    """The kernels' scratch: [mu1 (n1), mu2 (n2), w (n1 n2), sum w, last u1, last u2], where w
+    are the rules' firing strengths and the last inputs those the memberships are for."""
+    work = np.zeros(n1 + n2 + n1 * n2 + 3)
+    work[-2:] = _NO_INPUT
+    return work
 
 
 @dataclass(frozen=True)
@@ -94,11 +113,14 @@ class TSModel:
 
     @property
     def packed(self) -> TSArrays:
-        def flat(a: np.ndarray) -> np.ndarray:
-            return np.ascontiguousarray(np.ravel(a), dtype=np.float64)
-        return TSArrays(flat(self.ranges), flat(self.centres1), flat(self.sigmas1),
-                        flat(self.centres2), flat(self.sigmas2), flat(self.theta),
-                        np.zeros(len(self.centres2)))
+        lo1, hi1, lo2, hi2 = (float(r) for r in self.ranges)
+        n1, n2 = len(self.centres1), len(self.centres2)
+        mfs = np.concatenate([self.centres1, math.sqrt(0.5) / self.sigmas1,
+                              self.centres2, math.sqrt(0.5) / self.sigmas2])
+        theta = np.transpose(self.theta, (0, 2, 1))       # [output][p][rule]
+        return TSArrays(n1, n2, lo1, 1.0 / (hi1 - lo1), lo2, 1.0 / (hi2 - lo2),
+                        np.ascontiguousarray(mfs, dtype=np.float64),
+                        np.ascontiguousarray(theta.ravel(), dtype=np.float64), scratch(n1, n2))
 
     def to_dict(self) -> dict[str, Any]:
         return {"ranges": self.ranges.tolist(),
@@ -150,59 +172,59 @@ def fit(x1: np.ndarray, x2: np.ndarray, y: np.ndarray, n_mfs: tuple[int, int] = 
     return TSModel(rng, c1, s1, c2, s2, theta.reshape(y2.shape[1], n1 * n2, 3))
 
 
-@njit(cache=True, fastmath=True)
-def _normalised_premises(m: TSArrays, x1: float, x2: float) -> tuple[float, float]:
-    """Normalised inputs (u1, u2); the second input's memberships into ``m.work``."""
-    u1 = (x1 - m.ranges[0]) / (m.ranges[1] - m.ranges[0])
-    u2 = (x2 - m.ranges[2]) / (m.ranges[3] - m.ranges[2])
-    for j in range(m.centres2.shape[0]):
-        d = (u2 - m.centres2[j]) / m.sigmas2[j]
-        m.work[j] = math.exp(-0.5 * d * d)
-    return u1, u2
-
-
-@njit(cache=True, fastmath=True)
+@njit(cache=True, fastmath=True, inline="always")
 def ts_eval_pair(m: TSArrays, x1: float, x2: float, k0: int, k1: int) -> tuple[float, float]:
-    """Outputs ``k0`` and ``k1`` of a packed TS model at one point, sharing the premises
-    (per-step kernel: the memberships are computed once for both)."""
-    u1, u2 = _normalised_premises(m, x1, x2)
-    n1 = m.centres1.shape[0]
-    n2 = m.centres2.shape[0]
-    theta = m.theta
-    base0 = k0 * n1 * n2 * 3
-    base1 = k1 * n1 * n2 * 3
-    num0 = 0.0
-    num1 = 0.0
-    den = 0.0
-    for i in range(n1):
-        d = (u1 - m.centres1[i]) / m.sigmas1[i]
-        m1 = math.exp(-0.5 * d * d)
+    """Outputs ``k0`` and ``k1`` of a packed TS model at (x1, x2) (per-step kernel).
+
+    The memberships mu = exp(-(g (u - c))^2) of an input equal to the last one the record saw
+    are kept (exact reuse: on a step the supervisor and the car evaluate C at the same Vx, and
+    the car's new GAP is the supervisor's next reported GAP; over a plant tick GAP is held).
+    The rules' firing strengths are w_ij = mu1_i mu2_j (so their sum is the product of the two
+    membership sums), and an output is sum w (p0 + p1 u1 + p2 u2) / sum w: three dot products
+    with w. One body on purpose: numba counts references to the arrays at every call boundary.
+    """
+    n1, n2, mfs, work, theta = m.n1, m.n2, m.mfs, m.work, m.theta
+    n = n1 * n2
+    last = n1 + n2 + n + 1
+    u1 = (x1 - m.lo1) * m.scale1
+    u2 = (x2 - m.lo2) * m.scale2
+    new1 = u1 != work[last]
+    new2 = u2 != work[last + 1]
+    if new1:
+        for i in range(n1):
+            d = mfs[n1 + i] * (u1 - mfs[i])
+            work[i] = math.exp(-d * d)
+        work[last] = u1
+    if new2:
+        c2 = 2 * n1
         for j in range(n2):
-            w = m1 * m.work[j]
-            r0 = base0 + (i * n2 + j) * 3
-            r1 = base1 + (i * n2 + j) * 3
-            num0 += w * (theta[r0] + theta[r0 + 1] * u1 + theta[r0 + 2] * u2)
-            num1 += w * (theta[r1] + theta[r1 + 1] * u1 + theta[r1 + 2] * u2)
-            den += w
-    return num0 / den, num1 / den
+            d = mfs[c2 + n2 + j] * (u2 - mfs[c2 + j])
+            work[n1 + j] = math.exp(-d * d)
+        work[last + 1] = u2
+    w = n1 + n2
+    if new1 or new2:
+        total = 0.0
+        for i in range(n1):
+            for j in range(n2):
+                work[w + i * n2 + j] = work[i] * work[n1 + j]
+                total += work[w + i * n2 + j]
+        work[w + n] = total
+    p = 3 * n * k0
+    q = 3 * n * k1
+    a0 = a1 = a2 = b0 = b1 = b2 = 0.0
+    for r in range(n):
+        wr = work[w + r]
+        a0 += wr * theta[p + r]
+        a1 += wr * theta[p + n + r]
+        a2 += wr * theta[p + 2 * n + r]
+        b0 += wr * theta[q + r]
+        b1 += wr * theta[q + n + r]
+        b2 += wr * theta[q + 2 * n + r]
+    den = work[w + n]
+    return (a0 + a1 * u1 + a2 * u2) / den, (b0 + b1 * u1 + b2 * u2) / den
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True, fastmath=True, inline="always")
 def ts_eval(m: TSArrays, x1: float, x2: float, k: int) -> float:
     """Output ``k`` of the packed TS model ``m`` at (x1, x2) (per-step kernel)."""
-    u1, u2 = _normalised_premises(m, x1, x2)
-    n1 = m.centres1.shape[0]
-    n2 = m.centres2.shape[0]
-    theta = m.theta
-    base = k * n1 * n2 * 3
-    num = 0.0
-    den = 0.0
-    for i in range(n1):
-        d = (u1 - m.centres1[i]) / m.sigmas1[i]
-        m1 = math.exp(-0.5 * d * d)
-        for j in range(n2):
-            w = m1 * m.work[j]
-            r = base + (i * n2 + j) * 3
-            num += w * (theta[r] + theta[r + 1] * u1 + theta[r + 2] * u2)
-            den += w
-    return num / den
+    return ts_eval_pair(m, x1, x2, k, k)[0]

@@ -68,7 +68,7 @@ class QuarterCar:
         return CarParams(self.ms, self.mr, self.ks, self.kp, self.cp)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def damper_force(damper: DirectArrays, gap: float, c_fixed: float, vx: float) -> float:
     """Bellows force: the direct model at ``gap``, or C_fixed * Vx when ``c_fixed`` > 0 (the
     passive case, valve not modelled)."""
@@ -87,7 +87,7 @@ def _accel(car: CarParams, ys: float, yr: float, dys: float, dyr: float, f: floa
 
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _rk4_linear(car: CarParams, x: np.ndarray, dt: float, c: float, road: np.ndarray, i: int,
                 acc: np.ndarray) -> float:
     """One RK4 step with a linear damper F = c * Vx (all on scalars, no temporaries)."""
@@ -111,7 +111,7 @@ def _rk4_linear(car: CarParams, x: np.ndarray, dt: float, c: float, road: np.nda
     return f0
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def car_step(car: CarParams, x: np.ndarray, dt: float, damper: DirectArrays, gap: float, c_fixed: float,
              road: np.ndarray, i: int, acc: np.ndarray) -> float:
     """One RK4 step of the car in place.
@@ -119,7 +119,7 @@ def car_step(car: CarParams, x: np.ndarray, dt: float, damper: DirectArrays, gap
     With ``c_fixed`` > 0 the damper is linear, F = c_fixed * Vx (passive case). Otherwise the
     direct model is evaluated once, at the start of the step, and its coefficient
     C = F_direct(GAP, Vx0) / Vx0 is held over the step with GAP (F = C * Vx at every stage): the
-    fuzzy model costs ~0.4 us an evaluation, and over one paper step (65.7 us) C moves by < 0.3 %
+    fuzzy model costs ~0.15 us an evaluation, and over one paper step (65.7 us) C moves by < 0.3 %
     (the turbulent term b|Vx|/GAP^2 with |dVx| < 5 mm/s), far below the fit error of the model.
 
     ``road`` holds [yW, dyW] rows at half steps: row 2i is t, 2i+1 is t + dt/2, 2i+2 is t + dt.
