@@ -22,6 +22,7 @@ class Child:
     proc: subprocess.Popen
     log: Path
     report: Path
+    killed_by_fault: bool = False    # a node_kill fault ended it: not a death of the run
 
     def tail(self, lines: int = 5) -> str:
         try:
@@ -65,7 +66,7 @@ class Children:
         """A node that has ended, unless it ended cleanly after the run ``finished``."""
         for c in self.all:
             code = c.proc.poll()
-            if code is not None and not (code == 0 and finished):
+            if code is not None and not (code == 0 and finished) and not c.killed_by_fault:
                 return c
         return None
 

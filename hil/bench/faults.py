@@ -228,8 +228,12 @@ class FaultyBus(can.BusABC):
     """
 
     def __init__(self, bus: can.BusABC, codec: Codec, faults: Iterable[Fault], now: Now,
-                 on_event: Callable[[FaultEvent], None] | None = None, **kwargs: Any) -> None:
+                 on_event: Callable[[FaultEvent], None] | None = None,
+                 watch: Callable[[can.Message], None] | None = None, **kwargs: Any) -> None:
         self.bus, self.codec, self.now = bus, codec, now
+        #: sees every frame sent (before the faults) and received: a clock read from the bus
+        #: (:class:`PlantTime`) advances with it.
+        self._watch = watch
         self._faults = [_Active(f) for f in faults if f.kind not in NODE_KINDS]
         self.events: list[FaultEvent] = []
         self._on_event = on_event
@@ -243,6 +247,8 @@ class FaultyBus(can.BusABC):
 
     # --- the python-can interface ------------------------------------------------------------
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if self._watch is not None:
+            self._watch(msg)
         t = self.poll()
         name = self.codec.name_of(msg)
         out: can.Message | None = msg
@@ -265,7 +271,10 @@ class FaultyBus(can.BusABC):
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         self.poll()
-        return self.bus.recv(timeout), False
+        msg = self.bus.recv(timeout)
+        if msg is not None and self._watch is not None:
+            self._watch(msg)
+        return msg, False
 
     def shutdown(self) -> None:
         super().shutdown()
@@ -486,3 +495,247 @@ def write_events(path: str | Path, events: Iterable[FaultEvent]) -> None:
     import json
 
     Path(path).write_text(json.dumps([e.as_dict() for e in events], indent=2))
+
+
+# --- a timeline on a multi-process bench (hil run) --------------------------------------------
+class PlantTime:
+    """Bench time as a node of ``hil run`` sees it on the bus: the TICK of the newest PLANT_STATE
+    it sent or received, times the tick [s].
+
+    The plant is the bench's time master, so this is the time of ``signals.csv`` and of the
+    recorded ECU states, the same in every process; in lockstep it is the simulated time (a
+    fault 20 ms long spans 20 plant ticks whatever the machine's speed), in real time it follows
+    the wall clock. Give :meth:`see` to :class:`FaultyBus` as ``watch`` and :meth:`now` as ``now``.
+    """
+
+    def __init__(self, codec: Codec, tick: float) -> None:
+        self.codec, self.tick = codec, tick
+        self.frame_id = codec.message("PLANT_STATE").frame_id
+        self.t = 0.0
+
+    def see(self, msg: can.Message) -> None:
+        if msg.arbitration_id != self.frame_id or msg.is_extended_id:
+            return
+        decoded = self.codec.decode(msg)
+        if decoded is not None:
+            self.t = max(self.t, int(decoded[1]["TICK"]) * self.tick)
+
+    def now(self) -> float:
+        return self.t
+
+
+def owner(codec: Codec, fault: Fault) -> str:
+    """The DBC node whose transmitter carries ``fault``: the sender of its message; the runner
+    (``RUNNER``) for a babbling id and for pausing or killing a node."""
+    if fault.message is None:
+        return "RUNNER"
+    senders = codec.message(fault.message).senders
+    return senders[0] if senders else "RUNNER"
+
+
+#: Frame faults that leave the ECU without a valid GAP_CMD for as long as they last.
+_DEPRIVING = frozenset({"stop", "crc", "dlc"})
+
+
+def expects_safe(fault: Fault, tick: float, safe_after_cycles: int) -> bool:
+    """True when ``fault`` should put the ECU in SAFE: it withholds valid GAP_CMDs (or pauses /
+    kills the controller) for longer than the ECU's command watchdog (``safe_after_cycles``
+    PLANT_STATE frames, one more for the tick the fault starts in)."""
+    span = (safe_after_cycles + 1) * tick
+    long_enough = (fault.duration is None and fault.count is None) or (
+        fault.duration is not None and fault.duration > span) or (
+        fault.count is not None and fault.count > safe_after_cycles + 1)
+    if fault.kind in NODE_KINDS:
+        return fault.param("node") == "controller" and long_enough
+    if fault.message != "GAP_CMD":
+        return False
+    deprives = (fault.kind in _DEPRIVING
+                or (fault.kind == "drop" and fault.param("probability") >= 1.0
+                    and fault.param("every") == 1)
+                or (fault.kind == "counter" and fault.param("mode") in ("freeze", "value"))
+                or (fault.kind == "cycle_scale" and fault.param("factor") > safe_after_cycles + 1))
+    return deprives and long_enough
+
+
+def fault_to_dict(fault: Fault) -> dict[str, Any]:
+    """``fault`` as a mapping :func:`faults_from_dicts` reads back (a run folder's faults.yaml)."""
+    doc: dict[str, Any] = {"kind": fault.kind, "start": fault.start}
+    for key in ("message", "duration", "count"):
+        if getattr(fault, key) is not None:
+            doc[key] = getattr(fault, key)
+    if fault.name:
+        doc["name"] = fault.name
+    return {**doc, **fault.params}
+
+
+class EdgeMarks:
+    """The edges of a whole timeline as one observer sees bench time pass (:meth:`poll`): every
+    start, and every end of a fault with a duration. It marks a bus log while the run goes; a
+    fault ended by a ``count`` ends where its transmitter counted it (that node's events)."""
+
+    def __init__(self, faults: Iterable[Fault], now: Now,
+                 on_event: Callable[[FaultEvent], None]) -> None:
+        self._faults = [_Active(f) for f in faults]
+        self.now, self._on_event = now, on_event
+
+    def poll(self) -> None:
+        t = self.now()
+        new: list[FaultEvent] = []
+        for st in self._faults:
+            st.update(t, new)
+        for ev in sorted(new, key=lambda e: e.t):
+            self._on_event(ev)
+
+
+def load_timeline(path: str | Path, codec: Codec, nodes: Iterable[str] = ("plant", "controller", "ecu")
+                  ) -> list[Fault]:
+    """The fault timeline of ``hil run --faults FILE``: a scenario file (``faults:`` list, see
+    :mod:`hil.testing.scenario`) without a stimulus, each fault on a bench transmitter and each
+    paused / killed node one of ``nodes``. ``ConfigError`` (exit 2) with file:line otherwise."""
+    import yaml
+
+    from hil.config import ConfigError
+    from hil.testing.scenario import load_scenario
+
+    sc = load_scenario(path, codec)
+    text = Path(path).read_text()
+    root = yaml.compose(text, Loader=yaml.SafeLoader)
+    marks = {k.value: v for k, v in root.value} if isinstance(root, yaml.MappingNode) else {}
+
+    def where(key: str, i: int | None = None) -> str:
+        node = marks.get(key)
+        if i is not None and isinstance(node, yaml.SequenceNode):
+            node = node.value[i]
+        return f" ({path}:{node.start_mark.line + 1})" if node is not None else f" ({path})"
+
+    for key in ("stimulus", "duration"):
+        if key in marks:
+            raise ConfigError(f"{key}: not for hil run (the controller drives the ECU; --duration "
+                              f"sets the length); a faults file has only 'faults'{where(key)}")
+    nodes = list(nodes)
+    for i, f in enumerate(sc.faults):
+        if owner(codec, f) == "ECU":
+            raise ConfigError(f"faults.{i}: {f.kind}: {f.message} is sent by the ECU under test; "
+                              f"faults go on the bench's transmitters{where('faults', i)}")
+        if f.kind in NODE_KINDS and f.param("node") not in nodes:
+            raise ConfigError(f"faults.{i}: {f.kind}: no node {f.param('node')!r} started by this "
+                              f"run; known: {', '.join(nodes)}{where('faults', i)}")
+    return sc.faults
+
+
+def write_timeline(path: str | Path, faults: Iterable[Fault]) -> None:
+    """``faults`` as a faults file (:func:`load_timeline` reads it back): what ``hil run`` gives
+    its nodes."""
+    import yaml
+
+    Path(path).write_text(yaml.safe_dump({"faults": [fault_to_dict(f) for f in faults]},
+                                         sort_keys=False))
+
+
+class _ChildHandle(ProcessHandle):
+    """A node process of ``hil run``: killed by a fault, its end is expected (``Child.killed_by_fault``)."""
+
+    def __init__(self, child: Any) -> None:
+        super().__init__(child.proc)
+        self.child = child
+
+    def kill(self) -> None:
+        self.child.killed_by_fault = True
+        super().kill()
+
+
+class RunFaults:
+    """A fault timeline on the runner's side of ``hil run`` (:class:`hil.bench.session.BenchRun`).
+
+    It writes the timeline for the nodes (:meth:`write`: each applies the faults on its own
+    messages), applies the runner's (BENCH_CONTROL, babble: :meth:`wrap`), pauses / kills node
+    processes by pid, marks every edge in the live bus log (:class:`EdgeMarks`, :meth:`poll`) and
+    at the end gathers every transmitter's exact edges (:meth:`finish`). Bench time is
+    :class:`PlantTime` read from the runner's bus.
+    """
+
+    def __init__(self, codec: Codec, faults: Iterable[Fault], tick: float, safe_after_cycles: int) -> None:
+        self.codec, self.timeline, self.tick = codec, list(faults), tick
+        self.safe_after_cycles = safe_after_cycles
+        for f in self.timeline:
+            if owner(codec, f) == "ECU":
+                raise FaultError(f"{f.kind}: {f.message} is sent by the ECU under test; faults go "
+                                 "on the bench's transmitters")
+            if f.kind == "node_pause" and f.param("node") == "plant":
+                raise FaultError("node_pause: not the plant, the bench's clock (paused, no bench "
+                                 "time passes to resume it): kill it, or pause the controller or ECU")
+        self.time = PlantTime(codec, tick)
+        self.events: list[FaultEvent] = []      # the runner's own edges (its bus, the nodes)
+        self.bus: FaultyBus | None = None
+        self.nodes: NodeFaults | None = None
+        self.marks: EdgeMarks | None = None
+
+    def write(self, path: Path) -> Path:
+        write_timeline(path, self.timeline)
+        return path
+
+    def wrap(self, bus: can.BusABC) -> FaultyBus:
+        """The runner's bus with its faults; it also reads the bench time off the bus."""
+        mine = [f for f in self.timeline if owner(self.codec, f) == "RUNNER" and f.kind not in NODE_KINDS]
+        self.bus = FaultyBus(bus, self.codec, mine, self.time.now, self.events.append, watch=self.time.see)
+        return self.bus
+
+    def start(self, children: Any, buslog: Any) -> None:
+        """The nodes are up (``children``: :class:`hil.bench.children.Children`); ``buslog`` is
+        the run's :class:`hil.bench.busrecorder.BusLog`, marked from here on."""
+        handles = {c.name: _ChildHandle(c) for c in children.all}
+        self.nodes = NodeFaults(self.timeline, handles, self.time.now, self.events.append)
+        mark = getattr(buslog.writer, "log_event", None)
+        if mark is not None:
+            self.marks = EdgeMarks(self.timeline, self.time.now, lambda ev: mark(
+                f"hil fault {ev.edge}: {ev.label}", buslog.epoch + max(buslog.now(), buslog.last)))
+
+    def poll(self) -> None:
+        if self.nodes is not None:
+            self.nodes.poll()
+        if self.marks is not None:
+            self.marks.poll()
+
+    def release(self) -> None:
+        """Resume every node a fault paused (so that it can end with the run)."""
+        if self.nodes is not None:
+            for f in self.timeline:
+                if f.kind == "node_pause":
+                    self.nodes.handles[f.param("node")].resume()
+
+    def finish(self, reports: dict[str, dict | None], out: Path, end: float) -> list[dict[str, Any]]:
+        """Every edge (the runner's and each node's report's) into ``out/bus.faults.json``;
+        returns the fault windows for metrics.json (:func:`fault_windows`)."""
+        events = list(self.events)
+        for report in reports.values():
+            for e in ((report or {}).get("faults") or {}).get("events", []):
+                events.append(FaultEvent(**e))
+        events.sort(key=lambda e: e.t)
+        write_events(out / "bus.faults.json", events)
+        return fault_windows(self.codec, self.timeline, events, end, self.tick, self.safe_after_cycles)
+
+
+def fault_windows(codec: Codec, faults: Iterable[Fault], events: list[FaultEvent], end: float,
+                  tick: float, safe_after_cycles: int) -> list[dict[str, Any]]:
+    """Per fault of the timeline: what it hit, where it was applied, its start and end bench
+    times (``None``: it never started; ``ended`` False: it lasted to the run's end) and whether
+    the ECU must react (``expects_safe``, within ``reaction_limit_s``: the watchdog's cycles)."""
+    pending = list(events)
+    out = []
+    for f in faults:
+        start = next((e for e in pending if e.label == f.label and e.edge == "start"), None)
+        stop = None
+        if start is not None:
+            pending.remove(start)
+            stop = next((e for e in pending if e.label == f.label and e.edge == "end"), None)
+            if stop is not None:
+                pending.remove(stop)
+        target = f.message or f.params.get("node") or f"0x{f.param('id'):03X}"
+        out.append({"label": f.label, "kind": f.kind, "target": target,
+                    "signal": f.params.get("signal"), "transmitter": owner(codec, f),
+                    "start_s": None if start is None else start.t,
+                    "end_s": None if start is None else (end if stop is None else stop.t),
+                    "ended": stop is not None,
+                    "expects_safe": expects_safe(f, tick, safe_after_cycles),
+                    "reaction_limit_s": (safe_after_cycles + 1) * tick})
+    return out

@@ -59,6 +59,10 @@ class BenchMetrics:
     rms_body_diff_pct: float | None = None  #: bench against that simulation [%]
     ecu_state: dict | None = None  #: the ECU's SAFE entries, time in SAFE, state sequence
     ecu_safe_entries: int | None = None  #: SAFE entries of the ECU during the run
+    #: the injected faults: target, transmitter, start / end bench times [s] (hil.bench.faults)
+    faults: list[dict[str, Any]] = field(default_factory=list)
+    #: per fault, the ECU's reaction: SAFE after its start, SAFE left after its end [ms]
+    fault_reactions: list[dict[str, Any]] = field(default_factory=list)
     #: PASS / FAIL, its one-line reason and the checks (hil.bench.verdicts): the exit code
     verdict: dict[str, Any] = field(default_factory=lambda: {"verdict": FAIL, "reason": "not judged",
                                                              "checks": []})
@@ -74,6 +78,10 @@ class BenchMetrics:
                                 [int(v) for v in signals["ecu_fault"][got]], float(signals["t"][-1]))
             self.ecu_state = {k: ecu[k] for k in ("safe_entries", "time_in_safe_s", "state_sequence")}
             self.ecu_safe_entries = len(ecu["safe_entries"])
+            if self.faults:
+                from hil.bench.observers import fault_reactions
+
+                self.fault_reactions = fault_reactions(self.faults, ecu["safe_entries"])
         self.verdict = judge_run(self.to_dict(), limits).as_dict()
 
     @property

@@ -272,3 +272,31 @@ def _reactions(events: list[FaultEvent], entries: list[dict]) -> list[dict]:
                     "safe_after_s": None if first is None else round(first["t"] - ev.t, NS),
                     "reason": None if first is None else first["fault"]})
     return out
+
+
+def _in_window(t: float, w: dict) -> bool:
+    return w["start_s"] is not None and w["start_s"] <= t <= w["end_s"] + w["reaction_limit_s"]
+
+
+def fault_reactions(windows: list[dict], safe_entries: list[dict]) -> list[dict]:
+    """Per fault window of a run (:func:`hil.bench.faults.fault_windows`): how the ECU reacted —
+    ``safe_after_ms`` from the fault's start to its first SAFE entry within the window (and the
+    reaction limit after it), ``left_safe_after_ms`` from the fault's end to leaving SAFE again."""
+    out = []
+    for w in windows:
+        first = next((e for e in safe_entries if _in_window(e["t"], w)), None)
+        left = None
+        if first is not None and w["ended"] and first.get("left_t") is not None:
+            left = round((first["left_t"] - w["end_s"]) * 1e3, 6)
+        out.append({"fault": w["label"], "start_s": w["start_s"], "end_s": w["end_s"],
+                    "ended": w["ended"], "expects_safe": w["expects_safe"],
+                    "limit_ms": round(w["reaction_limit_s"] * 1e3, 6),
+                    "safe_after_ms": None if first is None else round((first["t"] - w["start_s"]) * 1e3, 6),
+                    "reason": None if first is None else first["fault"],
+                    "left_safe_after_ms": left})
+    return out
+
+
+def unexplained_safe(safe_entries: list[dict], windows: list[dict]) -> int:
+    """SAFE entries outside every fault's window (its start to its end plus the reaction limit)."""
+    return sum(1 for e in safe_entries if not any(_in_window(e["t"], w) for w in windows))

@@ -5,6 +5,12 @@ processes and their supervision), :mod:`hil.bench.busrecorder` (the bus log and 
 streamed to disk), :mod:`hil.bench.control` (BENCH_CONTROL, heartbeats, foreign senders) and
 :mod:`hil.bench.metrics` (the typed result).
 
+Faults (``RunOptions.faults``, ``hil run --faults FILE``): the run folder gets the timeline as
+``faults.yaml``, every node gets ``--faults`` with it and applies the faults on the messages it
+sends; the runner applies its own (BENCH_CONTROL, babble) on its bus and pauses / kills nodes by
+pid (:class:`hil.bench.faults.RunFaults`). Their edges are marked in the bus log as they pass,
+written exactly (each transmitter's own) to ``bus.faults.json`` and ``metrics.json``.
+
 Seams for fault injection and verdicts: ``RunOptions.wrap_bus`` wraps the runner's bus,
 ``RunOptions.extra_node_args`` reaches every node's command line (and so its bus), and
 :meth:`BenchRun.observe` sees every frame with its bench time. The run's exit code comes from
@@ -32,6 +38,7 @@ from hil.bench.busrecorder import BusLog, Observer, SignalStream, write_bus_mf4
 from hil.bench.children import Children
 from hil.bench.control import HEARTBEATS, Control
 from hil.bench.cycle import RULE, CycleTimes
+from hil.bench.faults import Fault, RunFaults
 from hil.bench.metrics import COMPLETED, BenchMetrics
 from hil.config import Config, dump
 from hil.contract.codec import Codec, load_database
@@ -47,6 +54,7 @@ FAILED_RUN_POSTPROCESS_FRAMES = 20_000
 PUMP_BUDGET = 0.05
 #: Files a run writes: removed from a reused --out first, so nothing of an older run survives.
 ARTEFACTS = ("metrics.json", "config.yaml", "nodes.json", "bus.asc", "bus.blf", "bus.mf4",
+             "faults.yaml", "bus.faults.json", "ecu_state.png",
              "signals.csv", "signals.mf4", "signals.png", "timing_histogram.png", "cycle_times.png",
              *(f"{n}.{ext}" for n in HEARTBEATS for ext in ("log", "json", "npz")))
 
@@ -87,6 +95,7 @@ class RunOptions:
     progress: bool = True
     extra_node_args: list[str] = field(default_factory=list)
     wrap_bus: Callable[[can.BusABC], can.BusABC] | None = None
+    faults: list[Fault] = field(default_factory=list)   # the timeline (hil.bench.faults)
 
 
 def raise_interrupted(signum: int, frame: FrameType | None) -> None:
@@ -128,6 +137,8 @@ class BenchRun:
         self.wall = 0.0
         self.folder_lost = False
         self.prepared = False       # the run folder made and its files opened
+        self.faults = (RunFaults(self.codec, opts.faults, self.tick, cfg["bench"]["safe_after_cycles"])
+                       if opts.faults else None)
 
     def observe(self, fn: Observer) -> None:
         """Call ``fn(msg, bench_time)`` for every frame the runner sends or receives."""
@@ -146,7 +157,8 @@ class BenchRun:
             raise
         except Exception as exc:  # noqa: BLE001 - a driver missing in python-can's own way
             raise BusUnavailable(f"cannot open the bus {spec}: {type(exc).__name__}: {exc}") from None
-        self.bus = self.opts.wrap_bus(bus) if self.opts.wrap_bus else bus
+        bus = self.opts.wrap_bus(bus) if self.opts.wrap_bus else bus
+        self.bus = self.faults.wrap(bus) if self.faults is not None else bus
 
     def _clear_old_results(self) -> None:
         """A reused --out loses an older run's files first: none of them can pass for this run's."""
@@ -165,7 +177,10 @@ class BenchRun:
         for fn in self.observers:
             self.buslog.observe(fn)
         self.stream = SignalStream(self.out, self.n_ticks, self.tick, self.codec, self.buslog.epoch)
-        self.children = Children(self.out, list(self.opts.extra_node_args))
+        node_args = list(self.opts.extra_node_args)
+        if self.faults is not None:
+            node_args += ["--faults", str(self.faults.write(self.out / "faults.yaml"))]
+        self.children = Children(self.out, node_args)
         self.prepared = True
 
     def _nodes(self) -> list[str]:
@@ -274,6 +289,8 @@ class BenchRun:
         if self.hub is not None and self.hub.pid is not None:
             pids["hub"] = self.hub.pid
         (self.out / "nodes.json").write_text(json.dumps(pids))
+        if self.faults is not None:
+            self.faults.start(self.children, self.buslog)
         log.info("hil run: %s, %s clock, %g s on %s; waiting for the nodes' heartbeats ...",
                  self.opts.case, self.opts.clock, self.duration, self.spec)
         self._wait_ready(self.opts.startup_timeout)
@@ -313,6 +330,8 @@ class BenchRun:
                 reason = self._pump(0.02)
                 if reason is not None:
                     return reason
+                if self.faults is not None:
+                    self.faults.poll()
                 now = time.monotonic()
                 if self._finished():
                     reason = self._pump(0.2)   # the last answers still in flight
@@ -388,6 +407,8 @@ class BenchRun:
         steps: list[tuple[str, Callable[[], None]]] = []
         if self.control.started and self.bus is not None:
             steps.append(("stop command", lambda: self._send(Command.STOP)))
+        if self.faults is not None:
+            steps.append(("paused nodes", self.faults.release))
         if self.children is not None:
             steps.append(("nodes", self.children.stop))
         if self.buslog is not None:
@@ -437,6 +458,7 @@ class BenchRun:
         plant = reports.get("plant") or {}
         timing = plant.get("timing", {})
         node_rx = [r["rx"] for r in reports.values() if r]
+        faults = [] if self.faults is None else self.faults.finish(reports, self.out, self.duration)
         completed = self.exit_reason == COMPLETED
         small = self.buslog.frames <= FAILED_RUN_POSTPROCESS_FRAMES
         if self.opts.mf4 and (completed or small):
@@ -469,6 +491,6 @@ class BenchRun:
             loop_latency_ticks=plant.get("loop_latency_ticks"),
             loop_latency_from_tick_us=plant.get("loop_latency_from_tick_us"),
             cycle_times=self.cycles.stats(), cycle_rule=RULE, node_options=list(self.opts.extra_node_args),
-            nodes=reports, out=str(self.out))
+            nodes=reports, out=str(self.out), faults=faults)
         return m
 

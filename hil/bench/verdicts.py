@@ -54,6 +54,8 @@ def _fmt(v: float) -> str:
 @dataclass
 class Verdict:
     checks: list[Check] = field(default_factory=list)
+    #: checks left out, and why (e.g. those the injected faults perturb by design)
+    not_judged: list[str] = field(default_factory=list)
 
     @property
     def passed(self) -> bool:
@@ -71,19 +73,30 @@ class Verdict:
 
     def as_dict(self) -> dict[str, Any]:
         return {"verdict": "PASS" if self.passed else "FAIL", "reason": self.reason(),
-                "checks": [c.as_dict() for c in self.checks]}
+                "checks": [c.as_dict() for c in self.checks], "not_judged": self.not_judged}
 
 
-def judge_run(metrics: dict[str, Any], limits: dict[str, float], faults_injected: bool = False) -> Verdict:
+#: Checks a fault on the bus perturbs by design: with faults injected they say nothing of the run.
+PERTURBED = ("frames lost", "E2E errors", "expired answer waits", "deviation from the simulation")
+
+
+def judge_run(metrics: dict[str, Any], limits: dict[str, float]) -> Verdict:
     """The validity of a bench run (``hil run``'s metrics) against ``cfg["verdict"]`` limits.
 
-    A run that did not complete fails on that alone; a SAFE entry counts as unexpected only when
-    no fault was injected."""
+    A run that did not complete fails on that alone. Without injected faults a SAFE entry is
+    unexpected. With faults (``metrics["faults"]``, ``metrics["fault_reactions"]``) a SAFE entry
+    within a fault's window is expected, each fault that withholds valid commands must put the
+    ECU in SAFE within the watchdog's cycles and, once over, let it leave SAFE within as many;
+    the checks of :data:`PERTURBED` are not judged."""
     checks = [Check("completed", 1.0 if metrics.get("exit_reason") == "completed" else 0.0, 1.0, "==",
                     note=str(metrics.get("exit_reason")))]
     late = metrics.get("late_fraction")
     checks.append(Check("late ticks", None if late is None else 100.0 * late,
                         limits["late_ticks_max_pct"], unit="%"))
+    windows = [w for w in metrics.get("faults") or [] if w.get("start_s") is not None]
+    if windows:
+        return Verdict(checks + _fault_checks(metrics, windows, limits),
+                       [f"{name} (perturbed by the injected faults)" for name in PERTURBED])
     checks.append(Check("expired answer waits", metrics.get("answer_timeouts"),
                         limits["answer_timeouts_max"]))
     checks.append(Check("frames lost", metrics.get("frames_lost"), limits["frames_lost_max"]))
@@ -92,7 +105,23 @@ def judge_run(metrics: dict[str, Any], limits: dict[str, float], faults_injected
     if dev is not None:
         checks.append(Check("deviation from the simulation", abs(dev), limits["sim_deviation_max_pct"],
                             unit="%"))
-    if not faults_injected:
-        checks.append(Check("unexpected SAFE entries", metrics.get("ecu_safe_entries"),
-                            limits["safe_entries_max"]))
+    checks.append(Check("unexpected SAFE entries", metrics.get("ecu_safe_entries"),
+                        limits["safe_entries_max"]))
     return Verdict(checks)
+
+
+def _fault_checks(metrics: dict[str, Any], windows: list[dict], limits: dict[str, float]) -> list[Check]:
+    from hil.bench.observers import unexplained_safe
+
+    ecu = metrics.get("ecu_state")
+    checks = [Check("unexpected SAFE entries",
+                    None if ecu is None else unexplained_safe(ecu["safe_entries"], windows),
+                    limits["safe_entries_max"], note="SAFE entries outside every fault's window")]
+    for r in metrics.get("fault_reactions") or []:
+        if not r["expects_safe"] or r["start_s"] is None:
+            continue
+        checks.append(Check(f"SAFE after {r['fault']}", r["safe_after_ms"], r["limit_ms"], unit="ms"))
+        if r["ended"]:
+            checks.append(Check(f"left SAFE after {r['fault']}", r["left_safe_after_ms"],
+                                r["limit_ms"], unit="ms"))
+    return checks

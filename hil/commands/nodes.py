@@ -24,7 +24,11 @@ Fault injection, for the tests: ``--slow-tick-us N`` makes each tick of this nod
 (a busy wait after the tick's work), ``--slow-node NAME`` restricts it to one node when the option
 is given to all of them (``hil run`` passes node options to every node). ``--ecu-defect NAME``
 (repeatable; ``hil ecu --defect NAME`` is the same) seeds a defect in the emulated ECU
-(:mod:`firmware_sim.defects`, docs/ecu_interface.md); the other nodes ignore it.
+(:mod:`firmware_sim.defects`, docs/ecu_interface.md); the other nodes ignore it. ``--faults FILE``
+(``hil run`` passes its timeline to every node) wraps the node's bus in a
+:class:`~hil.bench.faults.FaultyBus` with the faults on the messages the DBC says this node sends,
+timed on the bench time read from PLANT_STATE (:class:`~hil.bench.faults.PlantTime`); their edges
+go into the report (``faults``).
 """
 
 from __future__ import annotations
@@ -60,6 +64,9 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         p.add_argument("--max-seconds", type=float, help="wall-clock limit of this process")
         p.add_argument("--parent", type=int, metavar="PID",
                        help="end when process PID is gone (hil run passes its own)")
+        p.add_argument("--faults", metavar="FILE",
+                       help="fault timeline (YAML, as `hil run --faults` takes): the faults on the "
+                            "messages this node sends (by the DBC's sender) are applied to its bus")
         if name == "ecu":
             p.add_argument("--defect", action="append", default=[], choices=DEFECT_NAMES,
                            metavar="NAME", help="seed a defect (repeatable; = --ecu-defect)")
@@ -186,6 +193,14 @@ def build_codec(args: argparse.Namespace):
     return codec
 
 
+def node_faults(path: str, codec, sender: str) -> list:
+    """The faults of the timeline in ``path`` on the messages ``sender`` (a DBC node) transmits;
+    a bad file is a ``ValueError`` (``ConfigError``) naming file:line."""
+    from hil.bench.faults import load_timeline, owner
+
+    return [f for f in load_timeline(path, codec) if owner(codec, f) == sender]
+
+
 def frame_loop_latency(node, runtime) -> np.ndarray:
     """Seconds from PLANT_STATE k going to the bus to ECU_STATUS k received, per answered tick.
 
@@ -237,12 +252,19 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
             parse_cpus(args.cpu)
         codec = build_codec(args)
         node = build_node(args.node, cfg, args)
+        faults = node_faults(args.faults, codec, node.name) if args.faults else []
         bus = open_bus(spec, cfg_bus, receive_ids=[codec.message(n).frame_id for n in node.rx])
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     except BusUnavailable as exc:
         print(f"hil {args.node}: {exc}", file=sys.stderr)
         return 1
+    if faults:
+        from hil.bench.faults import FaultyBus, PlantTime
+
+        bench_time = PlantTime(codec, cfg["bench"]["tick"])
+        bus = FaultyBus(bus, codec, faults, bench_time.now, watch=bench_time.see)
+        _warn(args.node, f"fault injection: {len(faults)} fault(s) on its messages")
     runtime = Runtime(node, bus, codec, clock=wall_clock(args.clock),
                       answer_wait=cfg["bench"]["lockstep_timeout" if args.clock == "lockstep"
                                               else "realtime_wait"],
@@ -278,6 +300,9 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         gc_doc["end_collected"] = gc.collect()
     report = node_report(node, runtime, {"rt": rt, "gc": gc_doc,
                                          "slow_tick_us": runtime.slow_tick * 1e6})
+    if faults:
+        report["faults"] = {"events": [e.as_dict() for e in bus.events],
+                            "frames_dropped": bus.dropped, "frames_injected": bus.injected}
     if args.report:
         Path(args.report).write_text(json.dumps(report, indent=2))
         if args.node == "plant":

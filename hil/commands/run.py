@@ -62,6 +62,11 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--no-compare", dest="compare", action="store_false",
                    help="skip the single-process simulation of the same bench after the run")
+    p.add_argument("--faults", metavar="FILE",
+                   help="fault timeline (YAML: a 'faults' list, see README 'Testing your ECU'): "
+                        "applied by the plant, the controller and the runner to the messages each "
+                        "sends, nodes paused / killed by pid; edges in bus.asc, bus.faults.json, "
+                        "metrics.json and the figures")
     add_timing_arguments(p)   # --rt, --cpu, --gc, --slow-tick-us: passed on to the nodes
     p.add_argument("--startup-timeout", type=seconds(3600.0), default=60.0, metavar="S",
                    help="longest wait for every node's READY heartbeat (default 60 s: the first "
@@ -104,14 +109,26 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
             parse_spec(spec)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
+    faults = []
+    if args.faults:
+        from hil.bench.faults import load_timeline
+        from hil.contract.codec import Codec, load_database
+
+        started = [n for n, how in (("plant", args.plant), ("controller", args.controller),
+                                    ("ecu", args.ecu)) if how not in ("external",)]
+        faults = load_timeline(args.faults, Codec(load_database()), started)   # ConfigError: exit 2
     out = Path(args.out) if args.out else None
     check_out(out if out is not None else Path("runs"))
     opts = RunOptions(case=args.case, clock=args.clock, duration=args.duration, bus=spec,
                       ecu=args.ecu, plant=args.plant, controller=args.controller, out=out,
                       log_format=args.log_format, mf4=args.mf4,
                       startup_timeout=args.startup_timeout,
-                      progress=log.isEnabledFor(logging.INFO), extra_node_args=timing_node_args(args))
-    bench = BenchRun(cfg, opts)
+                      progress=log.isEnabledFor(logging.INFO), extra_node_args=timing_node_args(args),
+                      faults=faults)
+    try:
+        bench = BenchRun(cfg, opts)
+    except ValueError as exc:    # a fault the runner cannot apply (FaultError)
+        raise UsageError(f"--faults {args.faults}: {exc}") from None
     for sig in (signal.SIGINT, signal.SIGTERM):   # `kill PID` ends the run as Ctrl-C does
         signal.signal(sig, raise_interrupted)
     try:
@@ -136,11 +153,12 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     try:
         (bench.out / "metrics.json").write_text(json.dumps(doc, indent=2))
         if not args.no_figures and metrics.exit_reason == "completed" and signals is not None:
+            from hil.report.bench import fault_events
             from hil.testing.figures import ecu_state_png
 
             bench_figures(bench.out, signals, doc, bench.buslog.path)
             ecu_state_png(signals["t"], signals["ecu_state"], signals["ecu_fault"],
-                          bench.out / "ecu_state.png")
+                          bench.out / "ecu_state.png", fault_events(metrics.faults))
     except OSError as exc:
         print(f"hil run: cannot write the run folder {bench.out}: {exc.strerror or exc}",
               file=sys.stderr)

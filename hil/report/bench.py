@@ -1,4 +1,5 @@
-"""The end-of-run summary and figures of a bench run (``hil run``)."""
+"""The end-of-run summary and figures of a bench run (``hil run``); injected faults are lines of
+the summary and shaded spans of the figures (signals.png, ecu_state.png)."""
 
 from __future__ import annotations
 
@@ -57,6 +58,37 @@ def _ecu_line(m: dict) -> list[str]:
             f"{ecu['time_in_safe_s']:.3f} s in SAFE"]
 
 
+def _fault_lines(m: dict) -> list[str]:
+    """One line per injected fault: its window and the ECU's reaction."""
+    reactions = {r["fault"]: r for r in m.get("fault_reactions") or []}
+    lines = []
+    for w in m.get("faults") or []:
+        if w["start_s"] is None:
+            lines.append(f"  fault          {w['label']}: never started (after the run's end)")
+            continue
+        r = reactions.get(w["label"], {})
+        safe = ("" if r.get("safe_after_ms") is None else
+                f"; ECU SAFE after {r['safe_after_ms']:.3g} ms")
+        left = "" if r.get("left_safe_after_ms") is None else f", left {r['left_safe_after_ms']:.3g} ms after"
+        expect = " (SAFE expected)" if w["expects_safe"] else ""
+        lines.append(f"  fault          {w['label']} by {w['transmitter'].lower()}, "
+                     f"{w['start_s']:.4g}-{w['end_s']:.4g} s{expect}{safe}{left}")
+    return lines
+
+
+def fault_events(windows: list[dict]) -> list:
+    """The fault windows of a run's metrics as start / end edges (for the figures' shading)."""
+    from hil.bench.faults import FaultEvent
+
+    events = []
+    for w in windows:
+        if w["start_s"] is not None:
+            events.append(FaultEvent(w["start_s"], "start", w["label"], w["kind"]))
+            if w["ended"]:
+                events.append(FaultEvent(w["end_s"], "end", w["label"], w["kind"]))
+    return sorted(events, key=lambda e: e.t)
+
+
 def bench_summary(m: dict) -> str:
     """The end-of-run summary of ``hil run``: the verdict first, every line within 100 columns."""
     simulated = m.get("simulated_s", m["duration_s"])
@@ -82,6 +114,7 @@ def bench_summary(m: dict) -> str:
         f"{_mm(m.get('mil_rms_body_m'))}" + ("" if diff is None else f", {diff:+.4f} %") + ")",
         f"  valve active   {m['valve_active_s']:.3f} s",
         *_ecu_line(m),
+        *_fault_lines(m),
         f"  bus            {m['bus']} (ECU {m['ecu']}, plant {m.get('plant', 'process')}, "
         f"controller {m.get('controller', 'process')})",
         f"  run folder     {m['out']}",
@@ -104,9 +137,14 @@ def bench_figures(out: Path, sig: dict[str, np.ndarray], metrics: dict, log: Pat
     axes[1].set(ylabel="GAP [µm]")
     axes[2].plot(sig["t"], sig["c_opt"], label="C_opt")
     axes[2].set(ylabel="C_opt [Ns/m]", xlabel="time [s]")
+    events = fault_events(metrics.get("faults") or [])
     for ax in axes:
         ax.grid(alpha=0.3)
         ax.legend(loc="upper right")
+        if events:
+            from hil.testing.figures import shade_faults
+
+            shade_faults(ax, events, float(sig["t"][-1]) if sig["t"].size else 0.0)
     fig.tight_layout()
     paths = [out / "signals.png"]
     fig.savefig(paths[0], dpi=110)
