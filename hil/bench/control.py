@@ -29,13 +29,19 @@ class _Chains:
     def __init__(self) -> None:
         self.last: list[int] = []
         self.growth: list[int] = []
+        self.recent = 0     # the chain the previous frame continued: tried first
 
     def offer(self, counter: int) -> bool:
-        """Take one counter; True when two senders are evident."""
-        for i, last in enumerate(self.last):
-            if e2e.counter_delta(last, counter) == 1:
+        """Take one counter; True when two senders are evident.
+
+        The chain the previous frame continued is tried first: one sender's counter, resumed
+        after a gap (a burst of lost frames), passes the old chain's next value within one
+        counter cycle and must not be taken for that chain's sender."""
+        for i in sorted(range(len(self.last)), key=lambda i: i != self.recent):
+            if e2e.counter_delta(self.last[i], counter) == 1:
                 self.last[i] = counter
                 self.growth[i] += 1
+                self.recent = i
                 return len(self.last) == 2 and min(self.growth) >= CHAINED
         if len(self.last) == 2:   # a third start: keep the chain that grew (the other broke)
             keep = 0 if self.growth[0] >= self.growth[1] else 1
@@ -43,6 +49,7 @@ class _Chains:
         self.growth = [0] * len(self.last)
         self.last.append(counter)
         self.growth.append(1)
+        self.recent = len(self.last) - 1
         return False
 
 

@@ -600,12 +600,12 @@ def load_timeline(path: str | Path, codec: Codec, nodes: Iterable[str] = ("plant
     sc = load_scenario(path, codec)
     text = Path(path).read_text()
     root = yaml.compose(text, Loader=yaml.SafeLoader)
-    marks = {k.value: v for k, v in root.value} if isinstance(root, yaml.MappingNode) else {}
+    marks = {k.value: (k, v) for k, v in root.value} if isinstance(root, yaml.MappingNode) else {}
 
     def where(key: str, i: int | None = None) -> str:
-        node = marks.get(key)
-        if i is not None and isinstance(node, yaml.SequenceNode):
-            node = node.value[i]
+        node = marks[key][0] if key in marks else None
+        if i is not None and isinstance(marks[key][1], yaml.SequenceNode):
+            node = marks[key][1].value[i]
         return f" ({path}:{node.start_mark.line + 1})" if node is not None else f" ({path})"
 
     for key in ("stimulus", "duration"):
@@ -688,7 +688,8 @@ class RunFaults:
         mark = getattr(buslog.writer, "log_event", None)
         if mark is not None:
             self.marks = EdgeMarks(self.timeline, self.time.now, lambda ev: mark(
-                f"hil fault {ev.edge}: {ev.label}", buslog.epoch + max(buslog.now(), buslog.last)))
+                f"hil fault {ev.edge}: {ev.label} (bench time {ev.t:.6f} s)",
+                buslog.epoch + max(buslog.now(), buslog.last)))
 
     def poll(self) -> None:
         if self.nodes is not None:

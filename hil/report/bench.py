@@ -67,12 +67,11 @@ def _fault_lines(m: dict) -> list[str]:
             lines.append(f"  fault          {w['label']}: never started (after the run's end)")
             continue
         r = reactions.get(w["label"], {})
-        safe = ("" if r.get("safe_after_ms") is None else
-                f"; ECU SAFE after {r['safe_after_ms']:.3g} ms")
-        left = "" if r.get("left_safe_after_ms") is None else f", left {r['left_safe_after_ms']:.3g} ms after"
+        safe = "" if r.get("safe_after_ms") is None else f", SAFE +{r['safe_after_ms']:.3g} ms"
+        left = "" if r.get("left_safe_after_ms") is None else f", left +{r['left_safe_after_ms']:.3g} ms"
         expect = " (SAFE expected)" if w["expects_safe"] else ""
-        lines.append(f"  fault          {w['label']} by {w['transmitter'].lower()}, "
-                     f"{w['start_s']:.4g}-{w['end_s']:.4g} s{expect}{safe}{left}")
+        lines.append(f"  fault          {w['label']} ({w['transmitter'].lower()}) "
+                     f"{w['start_s']:.4g}-{w['end_s']:.4g} s{safe}{left}{expect}")
     return lines
 
 
