@@ -6,10 +6,11 @@ import json
 
 import can
 import pytest
-
 from bench_helpers import hil_json
+
 from hil.bench.control import SenderWatch
 from hil.bench.faults import (
+    FaultEvent,
     FaultyBus,
     PlantTime,
     RunFaults,
@@ -132,9 +133,8 @@ def test_the_plant_cannot_be_paused(codec) -> None:
 
 def _metrics(codec, safe_entries: list[dict], fault=None) -> dict:
     fault = fault or make_fault("stop", 0.2, "GAP_CMD", duration=0.02)
-    from hil.bench.faults import FaultEvent
-
-    events = [FaultEvent(0.2, "start", fault.label, fault.kind), FaultEvent(0.22, "end", fault.label, fault.kind)]
+    events = [FaultEvent(0.2, "start", fault.label, fault.kind),
+              FaultEvent(0.22, "end", fault.label, fault.kind)]
     windows = fault_windows(codec, [fault], events, 0.5, 1e-3, 5)
     return {"exit_reason": "completed", "late_fraction": 0.0, "answer_timeouts": 20,
             "frames_lost": 3, "e2e_errors": 0, "ecu_safe_entries": len(safe_entries),

@@ -533,6 +533,9 @@ def owner(codec: Codec, fault: Fault) -> str:
     return senders[0] if senders else "RUNNER"
 
 
+#: Ticks a node may run past a pause / kill's start: the runner signals it when it sees the
+#: start tick on the bus, by when the node may have answered that tick and the next.
+NODE_LAG_TICKS = 2
 #: Frame faults that leave the ECU without a valid GAP_CMD for as long as they last.
 _DEPRIVING = frozenset({"stop", "crc", "dlc"})
 
@@ -720,7 +723,8 @@ def fault_windows(codec: Codec, faults: Iterable[Fault], events: list[FaultEvent
                   tick: float, safe_after_cycles: int) -> list[dict[str, Any]]:
     """Per fault of the timeline: what it hit, where it was applied, its start and end bench
     times (``None``: it never started; ``ended`` False: it lasted to the run's end) and whether
-    the ECU must react (``expects_safe``, within ``reaction_limit_s``: the watchdog's cycles)."""
+    the ECU must react (``expects_safe``, within ``reaction_limit_s``: the watchdog's cycles and
+    the tick the fault starts in, plus :data:`NODE_LAG_TICKS` for a node paused or killed)."""
     pending = list(events)
     out = []
     for f in faults:
@@ -738,5 +742,6 @@ def fault_windows(codec: Codec, faults: Iterable[Fault], events: list[FaultEvent
                     "end_s": None if start is None else (end if stop is None else stop.t),
                     "ended": stop is not None,
                     "expects_safe": expects_safe(f, tick, safe_after_cycles),
-                    "reaction_limit_s": (safe_after_cycles + 1) * tick})
+                    "reaction_limit_s": (safe_after_cycles + 1 + (NODE_LAG_TICKS if f.kind in NODE_KINDS
+                                                                  else 0)) * tick})
     return out

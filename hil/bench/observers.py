@@ -14,6 +14,10 @@ checked — the wire's view, not a receiver's (a frame with a bad CRC is in the 
   answered;
 * ``ecu``: the ECU's STATE/FAULT trace, SAFE entries (time, reason) and time in SAFE;
 * ``reactions``: per injected fault, the time from its start to the ECU's first SAFE frame.
+
+For ``hil run`` (the ECU's states from the recorded signals, the fault windows from every
+transmitter): :func:`fault_reactions` (SAFE after a fault's start, SAFE left after its end) and
+:func:`unexplained_safe` (SAFE entries no fault explains), which the run's verdict judges.
 """
 
 from __future__ import annotations
