@@ -205,3 +205,37 @@ def test_an_ecu_that_reacts_too_late_fails_the_run(tmp_path):
     failed = [c["name"] for c in doc["verdict"]["checks"] if c["verdict"] == "FAIL"]
     assert "SAFE after stop GAP_CMD" in failed, doc["verdict"]["reason"]
     assert "SAFE after stop GAP_CMD" in err
+
+
+@pytest.mark.slow
+def test_runner_faults_from_python(tmp_path):
+    """RunOptions.faults: the runner babbles (its bus log has the frames) and pauses the
+    controller by pid; the ECU goes SAFE for the pause and no other time."""
+    import signal
+
+    from hil.bench.busrecorder import read_signals
+    from hil.bench.session import BenchRun, RunOptions
+    from hil.config import load
+
+    cfg = load(None, ["bench.lockstep_timeout=0.05"])
+    faults = [make_fault("babble", 0.1, duration=0.01, id=0x7F0, rate=2000.0),
+              make_fault("node_pause", 0.2, duration=0.03, node="controller")]
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        bench = BenchRun(cfg, RunOptions(case="active2", clock="lockstep", duration=0.3,
+                                         out=tmp_path / "run", mf4=False, progress=False,
+                                         faults=faults))
+        m = bench.execute()
+    finally:
+        for s, h in handlers.items():
+            signal.signal(s, h)
+    m.judge(read_signals(bench.stream.csv_path), cfg["verdict"])
+    assert m.exit_reason == "completed"
+    babble, pause = m.faults
+    assert (babble["transmitter"], babble["start_s"], babble["end_s"]) == ("RUNNER", 0.1, pytest.approx(0.11))
+    assert pause["expects_safe"] and pause["start_s"] == 0.2
+    babbled = [msg for msg in can.LogReader(str(tmp_path / "run" / "bus.asc")) if msg.arbitration_id == 0x7F0]
+    assert len(babbled) == pytest.approx(2000.0 * 0.01, abs=1)
+    reaction = next(r for r in m.fault_reactions if r["fault"] == pause["label"])
+    assert 0 < reaction["safe_after_ms"] <= pause["reaction_limit_s"] * 1e3
+    assert m.passed, m.verdict["reason"]

@@ -229,8 +229,12 @@ class FaultyBus(can.BusABC):
 
     def __init__(self, bus: can.BusABC, codec: Codec, faults: Iterable[Fault], now: Now,
                  on_event: Callable[[FaultEvent], None] | None = None,
-                 watch: Callable[[can.Message], None] | None = None, **kwargs: Any) -> None:
+                 watch: Callable[[can.Message], None] | None = None,
+                 on_wire: Callable[[can.Message], None] | None = None, **kwargs: Any) -> None:
         self.bus, self.codec, self.now = bus, codec, now
+        #: called with every frame as it goes onto the wrapped bus (passed, altered, released
+        #: late, babbled): the sender's own bus log records what the bus carried.
+        self._on_wire = on_wire
         #: sees every frame sent (before the faults) and received: a clock read from the bus
         #: (:class:`PlantTime`) advances with it.
         self._watch = watch
@@ -267,7 +271,7 @@ class FaultyBus(can.BusABC):
             self._seq += 1
             heapq.heappush(self._delayed, (release, self._seq, out))
             return
-        self.bus.send(out, timeout)
+        self._put(out, timeout)
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         self.poll()
@@ -290,11 +294,16 @@ class FaultyBus(can.BusABC):
         t = self.now()
         self._update(t)
         while self._delayed and self._delayed[0][0] <= t:
-            self.bus.send(heapq.heappop(self._delayed)[2])
+            self._put(heapq.heappop(self._delayed)[2])
         for st in self._faults:
             if st.fault.kind == "babble" and st.started:
                 self._babble(st, t)
         return t
+
+    def _put(self, msg: can.Message, timeout: float | None = None) -> None:
+        self.bus.send(msg, timeout)
+        if self._on_wire is not None:
+            self._on_wire(msg)
 
     def _update(self, t: float) -> None:
         new: list[FaultEvent] = []
@@ -314,9 +323,9 @@ class FaultyBus(can.BusABC):
             if due > t or (f.duration is not None and due >= f.start + f.duration) or (
                     f.count is not None and st.affected >= f.count):
                 return
-            self.bus.send(can.Message(arbitration_id=f.param("id"), is_extended_id=False,
-                                      is_fd=f.param("length") > 8, timestamp=due,
-                                      data=bytes([0xAA] * f.param("length"))))
+            self._put(can.Message(arbitration_id=f.param("id"), is_extended_id=False,
+                                  is_fd=f.param("length") > 8, timestamp=due,
+                                  data=bytes([0xAA] * f.param("length"))))
             st.affected += 1
             self.injected += 1
 
@@ -673,14 +682,26 @@ class RunFaults:
         self.nodes: NodeFaults | None = None
         self.marks: EdgeMarks | None = None
 
+    def check_started(self, nodes: Iterable[str]) -> None:
+        """``FaultError`` for a fault on a node this run does not start (``--plant external``...):
+        nobody would apply it."""
+        nodes = list(nodes)
+        for f in self.timeline:
+            node = owner(self.codec, f).lower() if f.kind not in NODE_KINDS else f.param("node")
+            if node != "runner" and node not in nodes:
+                raise FaultError(f"{f.label}: the {node} is not started by this run (external), "
+                                 "so nobody applies this fault")
+
     def write(self, path: Path) -> Path:
         write_timeline(path, self.timeline)
         return path
 
-    def wrap(self, bus: can.BusABC) -> FaultyBus:
-        """The runner's bus with its faults; it also reads the bench time off the bus."""
+    def wrap(self, bus: can.BusABC, on_wire: Callable[[can.Message], None]) -> FaultyBus:
+        """The runner's bus with its faults (``on_wire``: each frame it puts on the bus, for the
+        bus log); it also reads the bench time off the bus."""
         mine = [f for f in self.timeline if owner(self.codec, f) == "RUNNER" and f.kind not in NODE_KINDS]
-        self.bus = FaultyBus(bus, self.codec, mine, self.time.now, self.events.append, watch=self.time.see)
+        self.bus = FaultyBus(bus, self.codec, mine, self.time.now, self.events.append,
+                             watch=self.time.see, on_wire=on_wire)
         return self.bus
 
     def start(self, children: Any, buslog: Any) -> None:

@@ -139,6 +139,8 @@ class BenchRun:
         self.prepared = False       # the run folder made and its files opened
         self.faults = (RunFaults(self.codec, opts.faults, self.tick, cfg["bench"]["safe_after_cycles"])
                        if opts.faults else None)
+        if self.faults is not None:
+            self.faults.check_started(self._nodes())
 
     def observe(self, fn: Observer) -> None:
         """Call ``fn(msg, bench_time)`` for every frame the runner sends or receives."""
@@ -158,7 +160,7 @@ class BenchRun:
         except Exception as exc:  # noqa: BLE001 - a driver missing in python-can's own way
             raise BusUnavailable(f"cannot open the bus {spec}: {type(exc).__name__}: {exc}") from None
         bus = self.opts.wrap_bus(bus) if self.opts.wrap_bus else bus
-        self.bus = self.faults.wrap(bus) if self.faults is not None else bus
+        self.bus = self.faults.wrap(bus, self._sent) if self.faults is not None else bus
 
     def _clear_old_results(self) -> None:
         """A reused --out loses an older run's files first: none of them can pass for this run's."""
@@ -193,10 +195,18 @@ class BenchRun:
         msg = self.control.frame(command)
         try:
             self.bus.send(msg)
+        except _WriteFailed:
+            raise
         except Exception as exc:  # noqa: BLE001 - any bus's failure ends the run the same way
             raise _BusFailed(f"the bus failed on send: {type(exc).__name__}: {exc}") from None
+        if self.faults is None:    # with faults, what went on the bus is logged as it went
+            self._sent(msg)
+
+    def _sent(self, msg: can.Message) -> None:
+        """A frame the runner put on the bus: into the bus log (Tx) and the cycle times."""
         t = self._log(msg, is_rx=False)
-        self.cycles.add("BENCH_CONTROL", t)
+        if self.codec.name_of(msg) == "BENCH_CONTROL":
+            self.cycles.add("BENCH_CONTROL", t)
 
     def _log(self, msg: can.Message, is_rx: bool) -> float:
         try:
