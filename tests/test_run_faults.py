@@ -165,9 +165,7 @@ def test_verdict_expects_the_safe_a_fault_causes_and_fails_when_it_does_not_come
 def _run(tmp_path, *extra: str):
     faults = _file(tmp_path, STOP)
     return hil_json("run", "--clock", "lockstep", "--duration", "0.4", "--faults", str(faults),
-                    "--out", str(tmp_path / "run"), "--no-compare", "--no-figures",
-                    # each stopped GAP_CMD costs the lockstep plant one expired wait
-                    "--set", "bench.lockstep_timeout=0.05", *extra)
+                    "--out", str(tmp_path / "run"), "--no-compare", "--no-figures", *extra)
 
 
 @pytest.mark.slow
@@ -185,6 +183,8 @@ def test_lockstep_run_with_gap_cmd_stopped(tmp_path, cfg):
     assert r["reason"] == label(EcuFault.COMMAND_TIMEOUT)
     assert 0 < r["left_safe_after_ms"] <= (n + 1) * tick * 1e3
     assert doc["ecu_state"]["state_sequence"][-2:] == [label(EcuState.SAFE), label(EcuState.ACTIVE)]
+    # the lockstep plant knew the timeline: it waited for none of the 20 withheld commands
+    assert doc["answer_timeouts"] == 0 and doc["nodes"]["plant"]["answers_withheld_by_faults"] == 20
     run = tmp_path / "run"
     codec = Codec(load_database())
     # the bus log as python-can reads it (the marks skipped): no GAP_CMD of the stopped ticks
@@ -217,7 +217,7 @@ def test_runner_faults_from_python(tmp_path):
     from hil.bench.session import BenchRun, RunOptions
     from hil.config import load
 
-    cfg = load(None, ["bench.lockstep_timeout=0.05"])
+    cfg = load()
     faults = [make_fault("babble", 0.1, duration=0.01, id=0x7F0, rate=2000.0),
               make_fault("node_pause", 0.2, duration=0.03, node="controller")]
     handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}

@@ -766,3 +766,25 @@ def fault_windows(codec: Codec, faults: Iterable[Fault], events: list[FaultEvent
                     "reaction_limit_s": (safe_after_cycles + 1 + (NODE_LAG_TICKS if f.kind in NODE_KINDS
                                                                   else 0)) * tick})
     return out
+
+
+#: Kinds that can keep a frame from its receivers (absent, late, or dropped by their E2E check).
+WITHHOLDING = frozenset({"stop", "drop", "cycle_scale", "delay", "crc", "dlc", "counter"})
+
+
+def withholds(faults: Iterable[Fault], message: str, t: float, tick: float,
+              node: str | None = None) -> bool:
+    """True when a fault of the timeline may keep the ``message`` frame sent at bench time ``t``
+    from its receivers (as :class:`FaultyBus` times its windows; a ``count`` as frames of one a
+    tick), or pauses / kills ``node``, its sender: a lockstep plant does not wait for it."""
+    for f in faults:
+        hits = (f.message == message and f.kind in WITHHOLDING) or (
+            node is not None and f.kind in NODE_KINDS and f.param("node") == node)
+        if not hits or t < f.start:
+            continue
+        if f.duration is not None:
+            if t < f.start + f.duration:
+                return True
+        elif f.count is None or t < f.start + f.count * tick:
+            return True
+    return False

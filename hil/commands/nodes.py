@@ -165,8 +165,13 @@ def drop_realtime(doc: dict) -> None:
             pass
 
 
-def build_node(name: str, cfg: Config, args: argparse.Namespace):
+def build_node(name: str, cfg: Config, args: argparse.Namespace, timeline: list | None = None):
+    """The node ``name``; with a fault ``timeline`` the lockstep plant does not wait for the
+    answers it withholds (:mod:`hil.bench.faultgate`)."""
     if name == "plant":
+        if timeline and args.clock == "lockstep":
+            from hil.bench.faultgate import FaultGatedPlant
+            return FaultGatedPlant(cfg, args.duration, timeline)
         from hil.nodes.plant import PlantNode
         return PlantNode(cfg, args.duration)
     if name == "controller":
@@ -191,14 +196,6 @@ def build_codec(args: argparse.Namespace):
     if args.node == "ecu" and "wrong_data_id" in ecu_defects(args):
         codec = Codec(codec.db, {"ECU_STATUS": codec.data_id("ECU_STATUS") ^ WRONG_DATA_ID_XOR})
     return codec
-
-
-def node_faults(path: str, codec, sender: str) -> list:
-    """The faults of the timeline in ``path`` on the messages ``sender`` (a DBC node) transmits;
-    a bad file is a ``ValueError`` (``ConfigError``) naming file:line."""
-    from hil.bench.faults import load_timeline, owner
-
-    return [f for f in load_timeline(path, codec) if owner(codec, f) == sender]
 
 
 def frame_loop_latency(node, runtime) -> np.ndarray:
@@ -240,6 +237,7 @@ def node_report(node, runtime, extra: dict | None = None) -> dict:
 
 
 def run(args: argparse.Namespace, cfg: Config) -> int:
+    from hil.bench.faults import load_timeline, owner
     from hil.cli import UsageError, print_json
     from hil.runtime.clock import wall_clock
     from hil.runtime.node import Runtime
@@ -251,8 +249,9 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         if args.cpu:
             parse_cpus(args.cpu)
         codec = build_codec(args)
-        node = build_node(args.node, cfg, args)
-        faults = node_faults(args.faults, codec, node.name) if args.faults else []
+        timeline = load_timeline(args.faults, codec) if args.faults else []
+        node = build_node(args.node, cfg, args, timeline)
+        faults = [f for f in timeline if owner(codec, f) == node.name]
         bus = open_bus(spec, cfg_bus, receive_ids=[codec.message(n).frame_id for n in node.rx])
     except ValueError as exc:
         raise UsageError(str(exc)) from None
@@ -300,6 +299,8 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         gc_doc["end_collected"] = gc.collect()
     report = node_report(node, runtime, {"rt": rt, "gc": gc_doc,
                                          "slow_tick_us": runtime.slow_tick * 1e6})
+    if getattr(node, "excused", 0):
+        report["answers_withheld_by_faults"] = node.excused
     if faults:
         report["faults"] = {"events": [e.as_dict() for e in bus.events],
                             "frames_dropped": bus.dropped, "frames_injected": bus.injected}
