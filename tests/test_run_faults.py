@@ -18,6 +18,7 @@ from hil.bench.faults import (
     fault_windows,
     load_timeline,
     make_fault,
+    withholds,
     write_timeline,
 )
 from hil.bench.observers import fault_reactions
@@ -124,6 +125,20 @@ def test_which_faults_must_trip_the_ecu(codec) -> None:
                  make_fault("stop", 0.1, "PLANT_ROAD", duration=0.05)]
     assert all(expects_safe(f, tick, n) for f in trips)
     assert not any(expects_safe(f, tick, n) for f in not_trips)
+
+
+def test_the_lockstep_plant_knows_which_answers_a_fault_withholds() -> None:
+    tick = 1e-3
+    timeline = [make_fault("stop", 0.2, "GAP_CMD", duration=0.02),
+                make_fault("crc", 0.3, "PLANT_STATE", count=3),
+                make_fault("signal_override", 0.1, "GAP_CMD", duration=0.5, signal="C_OPT", value=0.0),
+                make_fault("node_pause", 0.35, duration=0.01, node="ecu")]
+    stopped = [k for k in range(400) if withholds(timeline, "GAP_CMD", k * tick, tick)]
+    assert stopped == list(range(200, 220))           # a changed signal still arrives: waited for
+    assert [k for k in range(400) if withholds(timeline, "PLANT_STATE", k * tick, tick)] == [300, 301, 302]
+    paused = [k for k in range(400) if withholds(timeline, "ECU_STATUS", k * tick, tick, "ecu")]
+    assert paused == list(range(350, 360))
+    assert not withholds(timeline, "ECU_STATUS", 0.355, tick)    # not without its sender's name
 
 
 def test_the_plant_cannot_be_paused(codec) -> None:
