@@ -8,7 +8,8 @@ from hil.bench.faults import FaultError, FaultyBus, make_fault
 from hil.bench.observers import FrameLog
 from hil.contract.codec import Codec, load_database
 from hil.contract.enums import Mode
-from hil.testing.virtual import VirtualNetwork
+from hil.runtime.clock import VirtualClock
+from hil.transport.inprocess import InProcessBus
 
 TICK = 1e-3
 
@@ -20,18 +21,25 @@ def codec():
 
 def _run(codec, faults, n=50, message="GAP_CMD"):
     """Send ``n`` frames of ``message``, one per tick, through the faults; returns the log and bus."""
-    net = VirtualNetwork()
+    clock = VirtualClock()
+    listener = InProcessBus(f"faults-{id(clock)}")
+    bus = FaultyBus(InProcessBus(f"faults-{id(clock)}"), codec, faults, clock.now)
     log = FrameLog(codec)
-    net.taps.append(log)
-    listener = net.port("listener")
-    bus = FaultyBus(net.port("sender"), codec, faults, net.clock)
+
+    def heard():           # what the bus carried, stamped with the bench time it was sent at
+        msg = listener.recv(0.0)
+        while msg is not None:
+            msg.timestamp = clock.now()
+            log(msg)
+            msg = listener.recv(0.0)
+
     for k in range(n):
-        net.now = k * TICK
+        clock.advance_to(k * TICK)
         bus.send(codec.encode(message, {"MODE": Mode.ACTIVE, "TICK": k, "GAP_REF": 5e-4, "C_OPT": 0.0}))
-        net.deliver()
-    net.now = n * TICK
+        heard()
+    clock.advance_to(n * TICK)
     bus.poll()
-    net.deliver()
+    heard()
     bus.shutdown()
     listener.shutdown()
     return log, bus

@@ -15,7 +15,8 @@ any babble. Faults go on the bench's transmitters, each wrapped in a
 from __future__ import annotations
 
 import contextlib
-import time
+import itertools
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -31,20 +32,27 @@ from hil.bench.faults import (
     FaultEvent,
     FaultyBus,
     NodeFaults,
-    ProcessHandle,
     make_fault,
 )
 from hil.bench.observers import FrameLog, Observations, observe
 from hil.bench.stimuli import Constant, Profile, Stimulus, StimulusNode
 from hil.config import Config, load
-from hil.contract.codec import Codec, Receiver, load_database
+from hil.contract.codec import Codec, load_database
 from hil.contract.enums import Clock, Command, scenario_of
 from hil.nodes.ecu import emulated_ecu
 from hil.nodes.plant import PlantNode
-from hil.testing import virtual
+from hil.runtime.clock import VirtualClock
+from hil.runtime.node import Node, Runtime
+from hil.runtime.virtual import VirtualBench
+from hil.testing.runner import BenchRunner, RuntimeHandle
+from hil.transport.inprocess import InProcessBus
 
 ECUS = ("emulated", "external")
 CLOCKS = ("lockstep", "virtual", "realtime")
+#: In process, the nodes start this many ticks before bench time 0: the ECU leaves INIT on its
+#: first tick, so START at 0 finds it READY, and the plant's tick at 0 is its first of the run.
+POWER_UP_TICKS = 2
+_RUNS = itertools.count()
 
 
 class BenchError(RuntimeError):
@@ -180,82 +188,67 @@ class Bench:
         with contextlib.ExitStack() as stack:
             return self._run(duration, stack)
 
-    def _run(self, duration: float, stack: contextlib.ExitStack) -> Result:
-        lk = None if self.in_process else self._link()
-        uplink = None if lk is None else lk.uplink
-        t0 = [time.perf_counter()]
-        clock_fn = (lambda: time.perf_counter() - t0[0]) if self.clock == "realtime" else None
-        net = virtual.VirtualNetwork(clock_fn, uplink)
-        log = FrameLog(self.codec)
-        events: list[FaultEvent] = []
-        plant = PlantNode(self.cfg, duration)
-        nodes = {"plant": plant, "controller": StimulusNode(self.stimulus, self.tick)}
+    def _nodes(self, duration: float) -> dict[str, Node]:
+        """The nodes of a run by handle name, in the order a virtual bench steps them: the runner
+        first (its tick opens each instant: node faults, BENCH_CONTROL), then the plant, the
+        stimulus and, in process, the ECU."""
+        bench_clock = Clock.REALTIME if self.clock == "realtime" else Clock.LOCKSTEP
+        nodes: dict[str, Node] = {
+            "runner": BenchRunner(self.codec, self.tick, int(scenario_of(self.case)), bench_clock),
+            "plant": PlantNode(self.cfg, duration),
+            "controller": StimulusNode(self.stimulus, self.tick)}
         if self.in_process:
             nodes["ecu"] = self._ecu_node()
-        senders = {"plant": "PLANT", "controller": "CONTROLLER", "runner": "RUNNER"}
-        ports = {}
-        for key in [*nodes, "runner"]:
-            port = net.port(key)
-            mine = [f for f in self.faults if self._owner(f) == senders.get(key)]
-            ports[key] = FaultyBus(port, self.codec, mine, net.clock, events.append) if mine else port
-            stack.callback(ports[key].shutdown)
-        stations = {k: virtual.station(n, ports[k], self._node_codec(k)) for k, n in nodes.items()}
-        handles: dict[str, Any] = dict(stations)
-        if lk is not None and lk.proc is not None:
-            handles["ecu"] = ProcessHandle(lk.proc)     # SIGSTOP / SIGCONT / SIGKILL by pid
-        node_faults = NodeFaults([f for f in self.faults if f.kind in NODE_KINDS], handles,
-                                 net.clock, events.append)
-        runner = ports["runner"]
-        scenario = int(scenario_of(self.case))
-        control_every = max(1, round((self.codec.cycle_time("BENCH_CONTROL") or 0.1) / self.tick))
-        bench_clock = Clock.REALTIME if self.clock == "realtime" else Clock.LOCKSTEP
+        return nodes
 
-        def control(command: int) -> None:
-            runner.send(self.codec.encode("BENCH_CONTROL", {"COMMAND": command, "SCENARIO": scenario,
-                                                            "CLOCK": bench_clock}))
+    def _port(self, node: Node, bus: can.BusABC, now: Callable[[], float],
+              events: list[FaultEvent]) -> can.BusABC:
+        """``bus`` with the faults of ``node``'s transmitter, if it has any."""
+        mine = [f for f in self.faults if self._owner(f) == node.name]
+        return FaultyBus(bus, self.codec, mine, now, events.append) if mine else bus
 
-        for st in stations.values():      # power-up: the ECU leaves INIT on its first tick
-            st.node.on_tick(0.0)
-        if lk is not None:
-            lk.drain()
-            if not lk.ready:
-                self._wait_ready(net, list(stations.values()), lk.proc)
-                lk.ready = True
-        t0[0] = time.perf_counter()       # real time: bench time 0 is the start
-        net.taps.append(log)              # the log starts with the run
-        control(Command.START)
-        virtual.settle(net, list(stations.values()))
+    def _run(self, duration: float, stack: contextlib.ExitStack) -> Result:
+        events: list[FaultEvent] = []
+        log = FrameLog(self.codec)
+        nodes = self._nodes(duration)
+        node_faults = [f for f in self.faults if f.kind in NODE_KINDS]
+        if not self.in_process:
+            from hil.testing.realbus import run_on_bus
 
-        def before_tick(k: int) -> None:
-            node_faults.poll()
-            if k % control_every == 0 and k:
-                control(Command.START)     # cyclic, as the runner does; running nodes ignore it
-
-        pace = None
-        if uplink is None:
-            virtual.drive(net, list(stations.values()), plant, plant.n_ticks, before_tick)
-        else:
-            from hil.testing.realbus import drive_bus
-
-            wait = self.cfg["bench"]["lockstep_timeout" if self.clock != "realtime" else "realtime_wait"]
-            pace = drive_bus(net, list(stations.values()), plant, plant.n_ticks, before_tick,
-                             self.clock, wait)
-            if not any(f.kind in NODE_KINDS and f.param("node") == "ecu" for f in self.faults):
+            pace = run_on_bus(self, nodes, node_faults, log, events, stack)
+            if not any(f.param("node") == "ecu" for f in node_faults):
                 self._check_pace(pace)     # (a paused or killed ECU makes the waits expire)
-        net.now = plant.n_ticks * self.tick
-        if lk is None:        # on a bus the ECU keeps running for the next run (see Link)
-            control(Command.STOP)
-        virtual.settle(net, list(stations.values()))
-        for st in stations.values():      # each node's last heartbeat, as its runtime ends
-            if st.alive:
-                st.runtime.heartbeat()
-        net.deliver()
-        obs = observe(log, events, end=duration, timer_wall=uplink is not None and self.clock != "realtime")
-        if pace is not None:
-            obs.pace = {"answer_timeouts": pace.answer_timeouts, "late_ticks": pace.late_ticks,
-                        "ticks": pace.ticks}
-        return Result(log, sorted(events, key=lambda e: e.t), obs, duration, self.cfg,
-                      stopped=lk is None)
+            obs = observe(log, events, end=duration, timer_wall=self.clock != "realtime")
+            obs.pace = pace.as_dict()
+            return Result(log, sorted(events, key=lambda e: e.t), obs, duration, self.cfg,
+                          stopped=False)
+        clock = VirtualClock(-POWER_UP_TICKS * self.tick)
+        channel = f"hil-test-{next(_RUNS)}"
+        runtimes: dict[str, Runtime] = {}
+        for key, node in nodes.items():
+            port = self._port(node, InProcessBus(channel), clock.now, events)
+            stack.callback(port.shutdown)
+            runtimes[key] = Runtime(node, port, self._node_codec(key), clock)
+        driver = VirtualBench(clock, list(runtimes.values()))
+        runner = nodes["runner"]
+        runner.node_faults = NodeFaults(
+            node_faults, {k: RuntimeHandle(driver, rt) for k, rt in runtimes.items() if k != "runner"},
+            clock.now, events.append)
+        # Power-up: every node's first tick (the ECU leaves INIT) before START at bench time 0.
+        driver.run(until=lambda: clock.now() > -(POWER_UP_TICKS - 0.5) * self.tick, max_time=0.0)
+        monitor = InProcessBus(channel)       # the log starts with the run
+        stack.callback(monitor.shutdown)
+        driver.tap(monitor, log)
+        plant = nodes["plant"]
+        limit = 2.0 * duration + 1.0
+        driver.run(until=plant.finished, max_time=limit)
+        clock.advance_to(plant.n_ticks * self.tick)
+        runner.control(Command.STOP)
+        others = [rt for k, rt in runtimes.items() if k != "runner"]
+        driver.run(until=lambda: all(rt.done() or rt in driver.paused for rt in others),
+                   max_time=limit)
+        obs = observe(log, events, end=duration)
+        return Result(log, sorted(events, key=lambda e: e.t), obs, duration, self.cfg)
 
     def _node_codec(self, key: str) -> Codec:
         """Each node its own codec (its own E2E counters, as on a bus); the ECU's with the wrong
@@ -290,24 +283,6 @@ class Bench:
                 raise BenchError(f"--bus {self.bus}: {exc}") from None
 
         return realbus.link((self.bus, self.ecu, self.clock, self.defect), make)
-
-    def _wait_ready(self, net: Any, stations: list, proc: Any) -> None:
-        from hil.testing.realbus import wait_ecu_ready
-
-        rx = Receiver(self.codec, ["HEARTBEAT_ECU"])
-        seen: dict[str, Any] = {}
-
-        def tap(msg: Any, wall: float) -> None:
-            if rx.update(msg, 0.0) == "HEARTBEAT_ECU":
-                seen["hb"] = rx.values("HEARTBEAT_ECU")
-
-        net.taps.append(tap)
-        try:
-            wait_ecu_ready(net, stations, lambda: seen.get("hb"), 60.0, proc)
-        except RuntimeError as exc:
-            raise BenchError(str(exc)) from None
-        finally:
-            net.taps.remove(tap)
 
     def _owner(self, fault: Fault) -> str:
         if fault.message is None:

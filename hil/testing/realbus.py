@@ -1,32 +1,48 @@
 """The test bench on a real bus: the bench-side nodes in this process, the ECU elsewhere.
 
-The plant, the stimulus and the runner's port stay on the in-process
-:class:`~hil.testing.virtual.VirtualNetwork`, joined to the bus (``--bus``, or the embedded bus)
-by its uplink; the ECU is a separate process — `hil ecu` started here for ``--ecu emulated``, or
-whatever answers on the bus for ``--ecu external``. Two ways to pace the plant:
+The runner, the plant and the stimulus run as in process — each under its
+:class:`~hil.runtime.node.Runtime` on the in-process bus, driven by a
+:class:`~hil.runtime.virtual.VirtualBench` — and one more port of that bus is bridged to the real
+one (``--bus``, or the embedded bus): every local frame goes out, every frame from outside comes
+in. The ECU is a separate process — `hil ecu` started here for ``--ecu emulated``, or whatever
+answers on the bus for ``--ecu external``. The driver's idle hook paces the bench:
 
-* ``lockstep``: tick k + 1 runs once the ECU_STATUS answering tick k has arrived (bounded by
-  ``bench.lockstep_timeout``, counted), so the bench time k * tick is independent of
-  the machine's load and the verdicts equal the in-process ones;
-* ``realtime``: tick k at t0 + k * tick of the wall clock; the bench time is the wall clock.
+* ``lockstep``: before the clock moves past plant tick k, it waits for the ECU_STATUS answering
+  tick k (bounded by ``bench.lockstep_timeout``, counted), so the bench time k * tick is
+  independent of the machine's load and the verdicts equal the in-process ones;
+* ``realtime``: the clock moves to a deadline when the wall clock gets there (frames that come
+  before are handled at their arrival); the bench time is the wall clock since the start.
 """
 
 from __future__ import annotations
 
 import atexit
-import math
+import contextlib
 import os
 import subprocess
 import sys
 import tempfile
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
+from typing import TYPE_CHECKING
 
+import can
+
+from hil.bench.faults import FaultEvent, NodeFaults, ProcessHandle
+from hil.bench.observers import FrameLog
+from hil.contract.codec import Codec, Receiver
 from hil.contract.enums import NodeState
-from hil.nodes.plant import PlantNode
+from hil.runtime.clock import VirtualClock
+from hil.runtime.node import Node, Runtime
 from hil.runtime.process import terminate
-from hil.testing.virtual import Station, VirtualNetwork, settle, tick_all
+from hil.runtime.virtual import VirtualBench
+from hil.testing.runner import RuntimeHandle
+from hil.transport.inprocess import InProcessBus
+
+if TYPE_CHECKING:
+    from hil.bench.faults import Fault
+    from hil.testing.bench import Bench
 
 
 @dataclass
@@ -34,6 +50,9 @@ class PaceStats:
     answer_timeouts: int = 0
     late_ticks: int = 0
     ticks: int = 0
+
+    def as_dict(self) -> dict[str, int]:
+        return asdict(self)
 
 
 def spawn_ecu(spec: str, clock: str, defect: str | None, log_path: str) -> subprocess.Popen:
@@ -45,54 +64,131 @@ def spawn_ecu(spec: str, clock: str, defect: str | None, log_path: str) -> subpr
                                 start_new_session=True)
 
 
-def wait_ecu_ready(network: VirtualNetwork, stations: list[Station], heartbeat: Callable[[], dict | None],
-                   timeout: float, proc: subprocess.Popen | None) -> None:
-    """Until the ECU's heartbeat says READY (or RUNNING: an external ECU left running), pumping
-    the bus; ``RuntimeError`` with the reason otherwise."""
+def wait_ecu_ready(uplink: can.BusABC, receiver: Receiver, timeout: float,
+                   proc: subprocess.Popen | None) -> None:
+    """Until the ECU's heartbeat says READY (or RUNNING: an external ECU left running);
+    ``RuntimeError`` with the reason otherwise."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        network.pull(0.05)
-        settle(network, stations)
-        hb = heartbeat()
-        if hb is not None and hb["STATE"] in (NodeState.READY, NodeState.RUNNING):
-            return
+        msg = uplink.recv(0.05)
+        if msg is not None and receiver.update(msg, 0.0) == "HEARTBEAT_ECU":
+            if receiver.values("HEARTBEAT_ECU")["STATE"] in (NodeState.READY, NodeState.RUNNING):
+                return
         if proc is not None and proc.poll() is not None:
             raise RuntimeError(f"hil ecu exited with code {proc.returncode} before its READY heartbeat")
     raise RuntimeError(f"no READY heartbeat from the ECU within {timeout:g} s "
                        "(is it powered and on this bus?)")
 
 
-def drive_bus(network: VirtualNetwork, stations: list[Station], plant: PlantNode, n_ticks: int,
-              before_tick: Callable[[int], None], clock: str, answer_wait: float) -> PaceStats:
-    """The plant's ticks against an ECU on the uplink (see the module doc)."""
-    stats = PaceStats()
-    period = plant.period
-    for k in range(n_ticks):
-        if clock == "realtime":       # the network's clock is the wall clock since the start
-            due = k * period
-            while (left := due - network.clock()) > 0:
-                network.pull(min(left, 2e-4))
-                settle(network, stations)
-            if network.clock() - due > 0.5 * period:
-                stats.late_ticks += 1
-        else:
-            network.now = k * period
-        before_tick(k)
-        tick_all(network, stations)
-        settle(network, stations)
-        if clock == "lockstep":
-            waited = time.monotonic()
-            # the ECU's answer to tick k (the stimulus is ours, and may be a fault's victim)
-            while math.isnan(plant.status_times[plant.tick - 1]):
-                if time.monotonic() - waited > answer_wait:
-                    stats.answer_timeouts += 1
-                    break
-                network.pull(2e-4)
-                settle(network, stations)
-        stats.ticks += 1
-        if plant.finished():
-            break
-    return stats
+class Pacer:
+    """The idle hook of a bench on a real bus (see the module doc): brings the bus's frames in
+    through ``bridge`` and decides when the virtual clock may move."""
+
+    def __init__(self, clock: VirtualClock, uplink: can.BusABC, bridge: can.BusABC, plant: Node,
+                 codec: Codec, mode: str, answer_wait: float) -> None:
+        self.clock, self.uplink, self.bridge, self.plant = clock, uplink, bridge, plant
+        self.codec = codec
+        self.answered: set[int] = set()     # the TICKs of the ECU_STATUS frames that came in
+        self.mode, self.answer_wait = mode, answer_wait
+        self.stats = PaceStats()
+        self.t0 = time.perf_counter() - clock.now()     # real time: the wall clock's bench time 0
+        self._given_up = -1                              # lockstep: the last tick waited for in vain
+        self._until: float | None = None
+        self._ticks = 0                                  # real time: the plant ticks judged
+        self._reached = clock.now()
+
+    def pull(self, timeout: float) -> bool:
+        """The bus's frames onto the in-process bus: waits up to ``timeout`` for the first."""
+        msg = self.uplink.recv(max(timeout, 0.0))
+        came = msg is not None
+        while msg is not None:
+            decoded = self.codec.decode(msg)
+            if decoded is not None and decoded[0] == "ECU_STATUS":
+                self.answered.add(int(decoded[1]["TICK"]))
+            self.bridge.send(msg)
+            msg = self.uplink.recv(0.0)
+        return came
+
+    def forward(self, msg: can.Message, sent: float) -> None:
+        """A local frame out on the bus (a tap on the bridge)."""
+        self.uplink.send(can.Message(arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id,
+                                     is_fd=msg.is_fd, bitrate_switch=msg.bitrate_switch,
+                                     data=msg.data, timestamp=time.time()))
+
+    def __call__(self, now: float, later: float) -> bool:
+        return self._realtime(now, later) if self.mode == "realtime" else self._lockstep()
+
+    def _realtime(self, now: float, later: float) -> bool:
+        if self.plant.tick != self._ticks:       # the plant ticked at ``now``: was it late?
+            self._ticks = self.plant.tick
+            if self._reached - now > 0.5 * self.plant.period:
+                self.stats.late_ticks += 1
+        while (left := later - (time.perf_counter() - self.t0)) > 0:
+            if self.pull(min(left, 2e-4)):
+                self.clock.advance_to(min(time.perf_counter() - self.t0, later))
+                return True
+        self._reached = time.perf_counter() - self.t0    # the wall clock got to ``later`` then
+        return self.pull(0.0)
+
+    def _lockstep(self) -> bool:
+        k = self.plant.tick - 1      # the tick just sent (its runtime may have ended with it)
+        while k > self._given_up and k not in self.answered:
+            if self._until is None:
+                self._until = time.monotonic() + self.answer_wait
+            if time.monotonic() > self._until:
+                self.stats.answer_timeouts += 1
+                self._given_up = k
+                break
+            if self.pull(2e-4):
+                return True
+        self._until = None
+        return self.pull(0.0)
+
+
+def run_on_bus(bench: Bench, nodes: dict[str, Node], node_faults: list[Fault], log: FrameLog,
+               events: list[FaultEvent], stack: contextlib.ExitStack) -> PaceStats:
+    """One run of ``bench`` against the ECU on its bus (see the module doc); fills ``log`` and
+    ``events``, returns how well the bench kept its pace."""
+    lk = bench._link()
+    lk.drain()
+    if not lk.ready:
+        try:
+            wait_ecu_ready(lk.uplink, Receiver(bench.codec, ["HEARTBEAT_ECU"]), 60.0, lk.proc)
+        except RuntimeError as exc:
+            from hil.testing.bench import BenchError
+
+            raise BenchError(str(exc)) from None
+        lk.ready = True
+    from hil.testing.bench import POWER_UP_TICKS
+
+    clock = VirtualClock(-POWER_UP_TICKS * bench.tick)
+    channel = f"hil-test-bus-{id(nodes)}"
+    runtimes: dict[str, Runtime] = {}
+    for key, node in nodes.items():
+        port = bench._port(node, InProcessBus(channel), clock.now, events)
+        stack.callback(port.shutdown)
+        runtimes[key] = Runtime(node, port, bench._node_codec(key), clock)
+    driver = VirtualBench(clock, list(runtimes.values()))
+    handles = {k: RuntimeHandle(driver, rt) for k, rt in runtimes.items() if k != "runner"}
+    if lk.proc is not None:
+        handles["ecu"] = ProcessHandle(lk.proc)     # SIGSTOP / SIGCONT / SIGKILL by pid
+    nodes["runner"].node_faults = NodeFaults(node_faults, handles, clock.now, events.append)
+    bridge = InProcessBus(channel)
+    stack.callback(bridge.shutdown)
+    plant = nodes["plant"]
+    wait = bench.cfg["bench"]["lockstep_timeout" if bench.clock != "realtime" else "realtime_wait"]
+    pacer = Pacer(clock, lk.uplink, bridge, plant, bench.codec, bench.clock, wait)
+    driver.tap(bridge, pacer.forward)
+    driver.idle = pacer
+    driver.run(until=lambda: clock.now() > -(POWER_UP_TICKS - 0.5) * bench.tick, max_time=0.0)
+    monitor = InProcessBus(channel)          # the log starts with the run
+    stack.callback(monitor.shutdown)
+    driver.tap(monitor, log)
+    pacer.t0 = time.perf_counter() - clock.now()
+    limit = 1.0 + plant.n_ticks * (plant.period + wait)
+    driver.run(until=plant.finished, max_time=limit)
+    pacer.stats.ticks = plant.tick
+    return pacer.stats
 
 
 class Link:
