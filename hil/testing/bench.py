@@ -32,6 +32,7 @@ from hil.bench.faults import (
     FaultEvent,
     FaultyBus,
     NodeFaults,
+    NodeHandle,
     make_fault,
 )
 from hil.bench.observers import FrameLog, Observations, observe
@@ -222,24 +223,9 @@ class Bench:
             obs.pace = pace.as_dict()
             return Result(log, sorted(events, key=lambda e: e.t), obs, duration, self.cfg,
                           stopped=False)
-        clock = VirtualClock(-POWER_UP_TICKS * self.tick)
-        channel = f"hil-test-{next(_RUNS)}"
-        runtimes: dict[str, Runtime] = {}
-        for key, node in nodes.items():
-            port = self._port(node, InProcessBus(channel), clock.now, events)
-            stack.callback(port.shutdown)
-            runtimes[key] = Runtime(node, port, self._node_codec(key), clock)
-        driver = VirtualBench(clock, list(runtimes.values()))
-        runner = nodes["runner"]
-        runner.node_faults = NodeFaults(
-            node_faults, {k: RuntimeHandle(driver, rt) for k, rt in runtimes.items() if k != "runner"},
-            clock.now, events.append)
-        # Power-up: every node's first tick (the ECU leaves INIT) before START at bench time 0.
-        driver.run(until=lambda: clock.now() > -(POWER_UP_TICKS - 0.5) * self.tick, max_time=0.0)
-        monitor = InProcessBus(channel)       # the log starts with the run
-        stack.callback(monitor.shutdown)
-        driver.tap(monitor, log)
-        plant = nodes["plant"]
+        driver, runtimes, channel = self._bench_side(nodes, node_faults, events, stack)
+        self._start(driver, channel, log, stack)
+        plant, runner, clock = nodes["plant"], nodes["runner"], driver.clock
         limit = 2.0 * duration + 1.0
         driver.run(until=plant.finished, max_time=limit)
         clock.advance_to(plant.n_ticks * self.tick)
@@ -249,6 +235,37 @@ class Bench:
                    max_time=limit)
         obs = observe(log, events, end=duration)
         return Result(log, sorted(events, key=lambda e: e.t), obs, duration, self.cfg)
+
+    def _bench_side(self, nodes: dict[str, Node], node_faults: list[Fault], events: list[FaultEvent],
+                    stack: contextlib.ExitStack, ecu: NodeHandle | None = None,
+                    ) -> tuple[VirtualBench, dict[str, Runtime], str]:
+        """Each node under its runtime on a fresh in-process channel, its transmitter's faults
+        wrapped around its port, all on one virtual clock :data:`POWER_UP_TICKS` before bench
+        time 0; the runner applies the node faults (to ``ecu`` too: an ECU process)."""
+        clock = VirtualClock(-POWER_UP_TICKS * self.tick)
+        channel = f"hil-test-{next(_RUNS)}"
+        runtimes: dict[str, Runtime] = {}
+        for key, node in nodes.items():
+            port = self._port(node, InProcessBus(channel), clock.now, events)
+            stack.callback(port.shutdown)
+            runtimes[key] = Runtime(node, port, self._node_codec(key), clock)
+        driver = VirtualBench(clock, list(runtimes.values()))
+        handles: dict[str, NodeHandle] = {k: RuntimeHandle(driver, rt) for k, rt in runtimes.items()
+                                          if k != "runner"}
+        if ecu is not None:
+            handles["ecu"] = ecu
+        nodes["runner"].node_faults = NodeFaults(node_faults, handles, clock.now, events.append)
+        return driver, runtimes, channel
+
+    def _start(self, driver: VirtualBench, channel: str, log: FrameLog,
+               stack: contextlib.ExitStack) -> None:
+        """Power-up (every node's first tick: the ECU leaves INIT), then ``log`` on a port of its
+        own: the log starts with the run, at bench time 0, where the runner sends START."""
+        driver.run(until=lambda: driver.clock.now() > -(POWER_UP_TICKS - 0.5) * self.tick,
+                   max_time=0.0)
+        monitor = InProcessBus(channel)
+        stack.callback(monitor.shutdown)
+        driver.tap(monitor, log)
 
     def _node_codec(self, key: str) -> Codec:
         """Each node its own codec (its own E2E counters, as on a bus); the ECU's with the wrong

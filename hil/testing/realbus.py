@@ -29,15 +29,13 @@ from typing import TYPE_CHECKING
 
 import can
 
-from hil.bench.faults import FaultEvent, NodeFaults, ProcessHandle
+from hil.bench.faults import FaultEvent, ProcessHandle
 from hil.bench.observers import FrameLog
 from hil.contract.codec import Codec, Receiver
 from hil.contract.enums import NodeState
 from hil.runtime.clock import VirtualClock
-from hil.runtime.node import Node, Runtime
+from hil.runtime.node import Node
 from hil.runtime.process import terminate
-from hil.runtime.virtual import VirtualBench
-from hil.testing.runner import RuntimeHandle
 from hil.transport.inprocess import InProcessBus
 
 if TYPE_CHECKING:
@@ -159,32 +157,17 @@ def run_on_bus(bench: Bench, nodes: dict[str, Node], node_faults: list[Fault], l
 
             raise BenchError(str(exc)) from None
         lk.ready = True
-    from hil.testing.bench import POWER_UP_TICKS
-
-    clock = VirtualClock(-POWER_UP_TICKS * bench.tick)
-    channel = f"hil-test-bus-{id(nodes)}"
-    runtimes: dict[str, Runtime] = {}
-    for key, node in nodes.items():
-        port = bench._port(node, InProcessBus(channel), clock.now, events)
-        stack.callback(port.shutdown)
-        runtimes[key] = Runtime(node, port, bench._node_codec(key), clock)
-    driver = VirtualBench(clock, list(runtimes.values()))
-    handles = {k: RuntimeHandle(driver, rt) for k, rt in runtimes.items() if k != "runner"}
-    if lk.proc is not None:
-        handles["ecu"] = ProcessHandle(lk.proc)     # SIGSTOP / SIGCONT / SIGKILL by pid
-    nodes["runner"].node_faults = NodeFaults(node_faults, handles, clock.now, events.append)
+    driver, _, channel = bench._bench_side(
+        nodes, node_faults, events, stack, ProcessHandle(lk.proc) if lk.proc is not None else None)
     bridge = InProcessBus(channel)
     stack.callback(bridge.shutdown)
     plant = nodes["plant"]
     wait = bench.cfg["bench"]["lockstep_timeout" if bench.clock != "realtime" else "realtime_wait"]
-    pacer = Pacer(clock, lk.uplink, bridge, plant, bench.codec, bench.clock, wait)
+    pacer = Pacer(driver.clock, lk.uplink, bridge, plant, bench.codec, bench.clock, wait)
     driver.tap(bridge, pacer.forward)
     driver.idle = pacer
-    driver.run(until=lambda: clock.now() > -(POWER_UP_TICKS - 0.5) * bench.tick, max_time=0.0)
-    monitor = InProcessBus(channel)          # the log starts with the run
-    stack.callback(monitor.shutdown)
-    driver.tap(monitor, log)
-    pacer.t0 = time.perf_counter() - clock.now()
+    bench._start(driver, channel, log, stack)
+    pacer.t0 = time.perf_counter() - driver.clock.now()
     limit = 1.0 + plant.n_ticks * (plant.period + wait)
     driver.run(until=plant.finished, max_time=limit)
     pacer.stats.ticks = plant.tick
