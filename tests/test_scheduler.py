@@ -407,3 +407,45 @@ def test_inprocess_bus_is_a_bus_spec():
         codec = Codec(DB)
         a.send(codec.encode("GAP_CMD", codec.initial_values("GAP_CMD")))
         assert codec.decode(b.recv(0))[0] == "GAP_CMD"
+
+
+def test_virtual_bench_taps_pause_resume_and_kill():
+    """A tap sees every frame once, at the bench time it was sent; a paused runtime neither
+    ticks nor hears (what reached it meanwhile is lost), a killed one ends without the last
+    heartbeat of a runtime that finishes."""
+    clock = VirtualClock()
+    channel = f"sched-{next(_channels)}"
+    ping = Runtime(Pinger(40), InProcessBus(channel), Codec(DB), clock)
+    pong = Runtime(Echo(), InProcessBus(channel), Codec(DB), clock)
+    bench = VirtualBench(clock, [ping, pong])
+    listener = InProcessBus(channel)
+    seen: list[tuple[str, int, float, float]] = []
+    codec = Codec(DB)
+
+    def observe(msg: can.Message, sent: float) -> None:
+        name, values = codec.decode(msg)
+        seen.append((name, int(values.get("TICK", -1)), msg.timestamp, sent))
+
+    bench.tap(listener, observe)
+    actions = {10 * P: bench.pause, 20 * P: bench.resume, 30 * P: bench.kill}
+
+    def disturb(now: float) -> None:
+        for at in [a for a in actions if now >= a - 1e-12]:
+            actions.pop(at)(pong)
+
+    bench.before_instant = disturb
+    try:
+        bench.run(until=ping.done, max_time=1.0)
+    finally:
+        for bus in (ping.bus, pong.bus, listener):
+            bus.shutdown()
+    # Tick i goes out at (i + 1) * P: ticks 9..18 went while the echo was paused, 29.. after it died.
+    want = [i for i in range(40) if not (9 <= i < 19 or i >= 29)]
+    assert sorted(ping.node.answered) == want
+    pings = [(t, stamp) for name, _, t, stamp in seen if name == "PLANT_STATE"]
+    assert len(pings) == 40
+    np.testing.assert_allclose([t for t, _ in pings], (np.arange(40) + 1) * P, atol=1e-12)
+    assert all(t == stamp for t, stamp in pings)
+    assert [tick for name, tick, _, _ in seen if name == "ECU_STATUS"] == want
+    heartbeats = [name for name, *_ in seen if name.startswith("HEARTBEAT")]
+    assert heartbeats.count("HEARTBEAT_ECU") == 1 and heartbeats.count("HEARTBEAT_PLANT") == 2
