@@ -250,8 +250,11 @@ def test_plant_and_controller_left_to_the_bus(tmp_path):
         code, m, err = hil_json("run", "--bus", spec, "--plant", "external",
                                 "--controller", "external", "--clock", "lockstep",
                                 "--duration", "1.0", "--out", str(tmp_path / "run"), "--no-figures")
-        # The plant's timing is in its own report, not the runner's: the verdict says "not measured".
-        assert code == (0 if m["verdict"]["verdict"] == "PASS" else 1), err[-2000:]
+        # The plant's report stays with it: late ticks come from its heartbeat, the answer waits
+        # are not judged (and say so), and a clean lockstep run passes.
+        assert code == 0 and m["verdict"]["verdict"] == "PASS", err[-2000:]
+        assert m["late_ticks"] == 0
+        assert any("external plant" in n for n in m["verdict"]["not_judged"])
         assert m["exit_reason"] == "completed", err[-2000:]
         plant.wait(10)
     assert (m["plant"], m["controller"]) == ("external", "external")

@@ -386,6 +386,15 @@ class BenchRun:
         bar.set_postfix(late=int(hb.get("LATE_TICKS", 0)), lost=stats["lost"],
                         e2e=stats["e2e_errors"], refresh=False)
 
+    def _heartbeat_timing(self) -> dict:
+        """Late ticks of a plant whose report stays on its own machine (``--plant external``):
+        its last heartbeat's LATE_TICKS (saturating at the signal's maximum) over the ticks run."""
+        hb = self.control.heartbeat.get("HEARTBEAT_PLANT")
+        ticks = self._ticks_run()
+        if hb is None or not ticks:
+            return {}
+        return {"late_ticks": int(hb["LATE_TICKS"]), "late_fraction": int(hb["LATE_TICKS"]) / ticks}
+
     def _ticks_run(self) -> int:
         return self.stream.last_plant_tick + 1 if self.stream is not None else 0
 
@@ -466,7 +475,7 @@ class BenchRun:
         rec = self.stream.metrics()
         stats = self.control.receiver.stats()
         plant = reports.get("plant") or {}
-        timing = plant.get("timing", {})
+        timing = plant.get("timing") or self._heartbeat_timing()
         node_rx = [r["rx"] for r in reports.values() if r]
         faults = [] if self.faults is None else self.faults.finish(reports, self.out, self.duration)
         completed = self.exit_reason == COMPLETED

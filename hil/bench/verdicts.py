@@ -97,8 +97,12 @@ def judge_run(metrics: dict[str, Any], limits: dict[str, float]) -> Verdict:
     if windows:
         return Verdict(checks + _fault_checks(metrics, windows, limits),
                        [f"{name} (perturbed by the injected faults)" for name in PERTURBED])
-    checks.append(Check("expired answer waits", metrics.get("answer_timeouts"),
-                        limits["answer_timeouts_max"]))
+    not_judged = []
+    if metrics.get("plant") == "external" and metrics.get("answer_timeouts") is None:
+        not_judged.append("expired answer waits (an external plant keeps its report)")
+    else:
+        checks.append(Check("expired answer waits", metrics.get("answer_timeouts"),
+                            limits["answer_timeouts_max"]))
     checks.append(Check("frames lost", metrics.get("frames_lost"), limits["frames_lost_max"]))
     checks.append(Check("E2E errors", metrics.get("e2e_errors"), limits["e2e_errors_max"]))
     dev = metrics.get("rms_body_diff_pct")
@@ -107,7 +111,7 @@ def judge_run(metrics: dict[str, Any], limits: dict[str, float]) -> Verdict:
                             unit="%"))
     checks.append(Check("unexpected SAFE entries", metrics.get("ecu_safe_entries"),
                         limits["safe_entries_max"]))
-    return Verdict(checks)
+    return Verdict(checks, not_judged)
 
 
 def _fault_checks(metrics: dict[str, Any], windows: list[dict], limits: dict[str, float]) -> list[Check]:
