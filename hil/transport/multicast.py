@@ -35,6 +35,7 @@ import ctypes
 import fcntl
 import ipaddress
 import os
+import select
 import socket
 import struct
 import tempfile
@@ -185,7 +186,6 @@ class LoopbackMulticastBus(can.BusABC):
         self._view = memoryview(self._buf)
         self._ancillary = socket.CMSG_SPACE(_OVFL.size)
         self._ids: frozenset[int] | None = None
-        self._timeout: float | None = None
         self._kernel_drops = 0
         self._sent = 0
         #: Datagrams refused: too long, not a python-can record, or not a valid CAN frame.
@@ -199,6 +199,7 @@ class LoopbackMulticastBus(can.BusABC):
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF)
             sock.setsockopt(socket.SOL_SOCKET, SO_RXQ_OVFL, 1)
+            sock.setblocking(False)
             loop = socket.inet_aton(LOOPBACK)
             sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, loop)
             sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
@@ -242,12 +243,19 @@ class LoopbackMulticastBus(can.BusABC):
             pass      # no socket filters here: the same checks run in Python
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
-        if timeout != self._timeout:
-            self._sock.settimeout(timeout)
-            self._timeout = timeout
+        # The socket never blocks; the wait is select()'s, which keeps a sub-millisecond timeout
+        # (a socket timeout is a poll() rounded up to whole milliseconds: a node waiting 0.3 ms
+        # for its next tick would wake 1 ms later, and its tick would be late).
+        if timeout is None or timeout > 0:
+            try:
+                readable, _, _ = select.select([self._sock], [], [], timeout)
+            except OSError as exc:
+                raise can.CanOperationError(f"udp_loopback: receive failed: {exc}") from exc
+            if not readable:
+                return None, False
         try:
             nbytes, ancdata, flags, sender = self._sock.recvmsg_into([self._view], self._ancillary)
-        except (TimeoutError, BlockingIOError):
+        except BlockingIOError:
             return None, False
         except OSError as exc:
             raise can.CanOperationError(f"udp_loopback: receive failed: {exc}") from exc
