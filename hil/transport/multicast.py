@@ -60,6 +60,8 @@ _OVFL = struct.Struct("@I")
 #: than a lock holder is descheduled on a loaded machine, short against a stalled member.
 LOCK_WAIT = 20e-3
 LOCK_POLL = 50e-6
+#: How long a waiter for the send lock yields its CPU before it polls at LOCK_POLL.
+LOCK_SPIN = 300e-6
 _TRUNC = int(socket.MSG_TRUNC)
 SO_ATTACH_FILTER = getattr(socket, "SO_ATTACH_FILTER", 26)
 _MESSAGE_KEYS = frozenset(("timestamp", "arbitration_id", "is_extended_id", "is_remote_frame",
@@ -305,19 +307,34 @@ class LoopbackMulticastBus(can.BusABC):
 
     def _lock(self) -> bool:
         """Take the bus's send lock, waiting at most :data:`LOCK_WAIT`: a member stopped while
-        it holds the lock must not stall the others (the frame then goes out unordered)."""
-        deadline = None
+        it holds the lock must not stall the others (the frame then goes out unordered).
+
+        A holder is inside one ``sendto`` (microseconds), but that ``sendto`` wakes the frame's
+        receivers, which may preempt it on its CPU: the waiter therefore yields its CPU (to the
+        holder, when they share one) for the first :data:`LOCK_SPIN`, and only then sleeps
+        :data:`LOCK_POLL` between tries. A fixed sleep from the first miss made every answer
+        sent while the lock was held wait 50-100 µs more.
+        """
+        try:
+            fcntl.flock(self._lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            return True
+        except BlockingIOError:
+            pass
+        start = time.perf_counter()
         while True:
+            waited = time.perf_counter() - start
+            if waited >= LOCK_WAIT:
+                self.unordered += 1
+                return False
+            if waited < LOCK_SPIN:
+                os.sched_yield()
+            else:
+                time.sleep(LOCK_POLL)
             try:
                 fcntl.flock(self._lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
                 return True
             except BlockingIOError:
-                now = time.perf_counter()
-                deadline = deadline or now + LOCK_WAIT
-                if now >= deadline:
-                    self.unordered += 1
-                    return False
-                time.sleep(LOCK_POLL)
+                continue
 
     def shutdown(self) -> None:
         super().shutdown()
