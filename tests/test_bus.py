@@ -230,6 +230,29 @@ def test_a_member_stopped_in_mid_send_delays_a_send_by_at_most_the_lock_wait(spe
     assert waited < 0.5                         # the lock wait is 20 ms; 0.5 s would be a stall
 
 
+def test_a_sub_millisecond_receive_timeout_is_kept(spec):
+    """A node waiting 0.3 ms for its next tick must not sleep a whole millisecond (a socket
+    timeout is a poll() rounded up to whole ms): judged against a 1 ms select() on this machine,
+    now, by medians."""
+    (bus,) = members(spec, 1)
+    waits, ref = [], []
+    try:
+        for _ in range(60):
+            t0 = time.perf_counter()
+            assert bus.recv(timeout=0.3e-3) is None
+            t1 = time.perf_counter()
+            select.select([], [], [], 1e-3)
+            t2 = time.perf_counter()
+            waits.append(t1 - t0)
+            ref.append(t2 - t1)
+    finally:
+        bus.shutdown()
+    waits.sort()
+    ref.sort()
+    assert waits[len(waits) // 2] >= 0.3e-3
+    assert waits[len(waits) // 2] < 0.8 * ref[len(ref) // 2]
+
+
 def _record(**over) -> bytes:
     fields = {"timestamp": 0.0, "arbitration_id": 3, "is_extended_id": False, "is_remote_frame": False,
               "is_error_frame": False, "channel": None, "dlc": 8, "data": bytes(8), "is_fd": True,
