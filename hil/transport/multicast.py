@@ -62,6 +62,7 @@ LOCK_WAIT = 20e-3
 LOCK_POLL = 50e-6
 #: How long a waiter for the send lock yields its CPU before it polls at LOCK_POLL.
 LOCK_SPIN = 300e-6
+_REALTIME = (getattr(os, "SCHED_FIFO", -1), getattr(os, "SCHED_RR", -1))
 _TRUNC = int(socket.MSG_TRUNC)
 SO_ATTACH_FILTER = getattr(socket, "SO_ATTACH_FILTER", 26)
 _MESSAGE_KEYS = frozenset(("timestamp", "arbitration_id", "is_extended_id", "is_remote_frame",
@@ -313,7 +314,7 @@ class LoopbackMulticastBus(can.BusABC):
         receivers, which may preempt it on its CPU: the waiter therefore yields its CPU (to the
         holder, when they share one) for the first :data:`LOCK_SPIN`, and only then sleeps
         :data:`LOCK_POLL` between tries. A fixed sleep from the first miss made every answer
-        sent while the lock was held wait 50-100 µs more.
+        sent while the lock was held wait 50-100 µs more. A real-time (``--rt``) waiter only sleeps.
         """
         try:
             fcntl.flock(self._lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -321,12 +322,15 @@ class LoopbackMulticastBus(can.BusABC):
         except BlockingIOError:
             pass
         start = time.perf_counter()
+        # A SCHED_FIFO task's yield gives way to no lower priority: it would spin over the holder.
+        realtime = hasattr(os, "sched_getscheduler") and os.sched_getscheduler(0) in _REALTIME
+        spin = 0.0 if realtime else LOCK_SPIN
         while True:
             waited = time.perf_counter() - start
             if waited >= LOCK_WAIT:
                 self.unordered += 1
                 return False
-            if waited < LOCK_SPIN:
+            if waited < spin:
                 os.sched_yield()
             else:
                 time.sleep(LOCK_POLL)
