@@ -35,6 +35,7 @@ import ctypes
 import fcntl
 import ipaddress
 import os
+import select
 import socket
 import struct
 import tempfile
@@ -59,6 +60,9 @@ _OVFL = struct.Struct("@I")
 #: than a lock holder is descheduled on a loaded machine, short against a stalled member.
 LOCK_WAIT = 20e-3
 LOCK_POLL = 50e-6
+#: How long a waiter for the send lock yields its CPU before it polls at LOCK_POLL.
+LOCK_SPIN = 300e-6
+_REALTIME = (getattr(os, "SCHED_FIFO", -1), getattr(os, "SCHED_RR", -1))
 _TRUNC = int(socket.MSG_TRUNC)
 SO_ATTACH_FILTER = getattr(socket, "SO_ATTACH_FILTER", 26)
 _MESSAGE_KEYS = frozenset(("timestamp", "arbitration_id", "is_extended_id", "is_remote_frame",
@@ -185,7 +189,6 @@ class LoopbackMulticastBus(can.BusABC):
         self._view = memoryview(self._buf)
         self._ancillary = socket.CMSG_SPACE(_OVFL.size)
         self._ids: frozenset[int] | None = None
-        self._timeout: float | None = None
         self._kernel_drops = 0
         self._sent = 0
         #: Datagrams refused: too long, not a python-can record, or not a valid CAN frame.
@@ -199,6 +202,7 @@ class LoopbackMulticastBus(can.BusABC):
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF)
             sock.setsockopt(socket.SOL_SOCKET, SO_RXQ_OVFL, 1)
+            sock.setblocking(False)
             loop = socket.inet_aton(LOOPBACK)
             sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, loop)
             sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
@@ -242,12 +246,19 @@ class LoopbackMulticastBus(can.BusABC):
             pass      # no socket filters here: the same checks run in Python
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
-        if timeout != self._timeout:
-            self._sock.settimeout(timeout)
-            self._timeout = timeout
+        # The socket never blocks; the wait is select()'s, which keeps a sub-millisecond timeout
+        # (a socket timeout is a poll() rounded up to whole milliseconds: a node waiting 0.3 ms
+        # for its next tick would wake 1 ms later, and its tick would be late).
+        if timeout is None or timeout > 0:
+            try:
+                readable, _, _ = select.select([self._sock], [], [], timeout)
+            except OSError as exc:
+                raise can.CanOperationError(f"udp_loopback: receive failed: {exc}") from exc
+            if not readable:
+                return None, False
         try:
             nbytes, ancdata, flags, sender = self._sock.recvmsg_into([self._view], self._ancillary)
-        except (TimeoutError, BlockingIOError):
+        except BlockingIOError:
             return None, False
         except OSError as exc:
             raise can.CanOperationError(f"udp_loopback: receive failed: {exc}") from exc
@@ -297,19 +308,37 @@ class LoopbackMulticastBus(can.BusABC):
 
     def _lock(self) -> bool:
         """Take the bus's send lock, waiting at most :data:`LOCK_WAIT`: a member stopped while
-        it holds the lock must not stall the others (the frame then goes out unordered)."""
-        deadline = None
+        it holds the lock must not stall the others (the frame then goes out unordered).
+
+        A holder is inside one ``sendto`` (microseconds), but that ``sendto`` wakes the frame's
+        receivers, which may preempt it on its CPU: the waiter therefore yields its CPU (to the
+        holder, when they share one) for the first :data:`LOCK_SPIN`, and only then sleeps
+        :data:`LOCK_POLL` between tries. A fixed sleep from the first miss made every answer
+        sent while the lock was held wait 50-100 µs more. A real-time (``--rt``) waiter only sleeps.
+        """
+        try:
+            fcntl.flock(self._lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            return True
+        except BlockingIOError:
+            pass
+        start = time.perf_counter()
+        # A SCHED_FIFO task's yield gives way to no lower priority: it would spin over the holder.
+        realtime = hasattr(os, "sched_getscheduler") and os.sched_getscheduler(0) in _REALTIME
+        spin = 0.0 if realtime else LOCK_SPIN
         while True:
+            waited = time.perf_counter() - start
+            if waited >= LOCK_WAIT:
+                self.unordered += 1
+                return False
+            if waited < spin:
+                os.sched_yield()
+            else:
+                time.sleep(LOCK_POLL)
             try:
                 fcntl.flock(self._lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
                 return True
             except BlockingIOError:
-                now = time.perf_counter()
-                deadline = deadline or now + LOCK_WAIT
-                if now >= deadline:
-                    self.unordered += 1
-                    return False
-                time.sleep(LOCK_POLL)
+                continue
 
     def shutdown(self) -> None:
         super().shutdown()
