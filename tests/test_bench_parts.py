@@ -97,6 +97,15 @@ def test_verdict_follows_the_checks() -> None:
     signals = {"t": t, "ecu_state": np.full(10, float(EcuState.ACTIVE)),
                "ecu_fault": np.full(10, float(EcuFault.NONE))}
     limits = load()["verdict"]
+    # The plant watchdog's SAFE at the last tick (the plant has stopped) is listed, not judged;
+    # the same SAFE one tick earlier is a SAFE entry of the run.
+    for at, judged in ((9, 0), (8, 1)):
+        end = dict(signals, ecu_state=signals["ecu_state"].copy(), ecu_fault=signals["ecu_fault"].copy())
+        end["ecu_state"][at:], end["ecu_fault"][at:] = float(EcuState.SAFE), float(EcuFault.PLANT_TIMEOUT)
+        m = BenchMetrics(exit_reason="completed", **fields)
+        m.judge(end, limits)
+        assert m.ecu_safe_entries == judged and len(m.ecu_state["safe_after_last_tick"]) == 1 - judged
+        assert m.passed == (judged == 0)
     ok = BenchMetrics(exit_reason="completed", **fields)
     ok.judge(signals, limits)
     bad = BenchMetrics(exit_reason="stopped early: the plant ran 5 of 10 ticks", **fields)

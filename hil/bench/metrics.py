@@ -13,6 +13,8 @@ from typing import Any
 
 import numpy as np
 
+from hil.contract.enums import EcuFault, label
+
 PASS, FAIL = "PASS", "FAIL"
 COMPLETED = "completed"
 
@@ -77,11 +79,18 @@ class BenchMetrics:
             ecu = state_history(list(signals["t"][got]), [int(v) for v in signals["ecu_state"][got]],
                                 [int(v) for v in signals["ecu_fault"][got]], float(signals["t"][-1]))
             self.ecu_state = {k: ecu[k] for k in ("safe_entries", "time_in_safe_s", "state_sequence")}
-            self.ecu_safe_entries = len(ecu["safe_entries"])
+            # The plant falls silent after its last tick by design: the ECU's plant watchdog then
+            # (rightly) goes SAFE before STOP arrives. Such an entry is listed, not judged.
+            end = float(signals["t"][-1])
+            after = [e for e in ecu["safe_entries"]
+                     if e["fault"] == label(EcuFault.PLANT_TIMEOUT) and e["t"] >= end]
+            self.ecu_state["safe_entries"] = [e for e in ecu["safe_entries"] if e not in after]
+            self.ecu_state["safe_after_last_tick"] = after
+            self.ecu_safe_entries = len(self.ecu_state["safe_entries"])
             if self.faults:
                 from hil.bench.observers import fault_reactions
 
-                self.fault_reactions = fault_reactions(self.faults, ecu["safe_entries"])
+                self.fault_reactions = fault_reactions(self.faults, self.ecu_state["safe_entries"])
         self.verdict = judge_run(self.to_dict(), limits).as_dict()
 
     @property
