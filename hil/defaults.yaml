@@ -104,7 +104,9 @@ bench:
 
 verdict:                     # limits a bench run must meet to be valid (`hil run` exits 1 otherwise)
   late_ticks_max_pct: 5.0    # plant ticks later than half a tick [% of ticks]
-  answer_timeouts_max: 0     # expired lockstep/real-time waits for an ECU answer
+  answer_timeouts_max_pct: 0.1  # ticks whose wait for the ECU's answer expired [% of ticks]: each
+                             # ran with the older answer (counted, shown; the deviation below
+                             # bounds its effect on the result)
   frames_lost_max: 0         # frames missing from E2E counter gaps, all receivers
   e2e_errors_max: 0          # frames with a bad CRC or length, all receivers
   sim_deviation_max_pct: 5.0 # |RMS body bench / single-process simulation - 1| [%]

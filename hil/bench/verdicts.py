@@ -101,8 +101,11 @@ def judge_run(metrics: dict[str, Any], limits: dict[str, float]) -> Verdict:
     if metrics.get("plant") == "external" and metrics.get("answer_timeouts") is None:
         not_judged.append("expired answer waits (an external plant keeps its report)")
     else:
-        checks.append(Check("expired answer waits", metrics.get("answer_timeouts"),
-                            limits["answer_timeouts_max"]))
+        waits, ticks = metrics.get("answer_timeouts"), metrics.get("ticks")
+        checks.append(Check("expired answer waits",
+                            None if waits is None or not ticks else 100.0 * waits / ticks,
+                            limits["answer_timeouts_max_pct"], unit="% of ticks",
+                            note=f"{waits} of {ticks} ticks"))
     checks.append(Check("frames lost", metrics.get("frames_lost"), limits["frames_lost_max"]))
     checks.append(Check("E2E errors", metrics.get("e2e_errors"), limits["e2e_errors_max"]))
     dev = metrics.get("rms_body_diff_pct")

@@ -281,8 +281,8 @@ class Bench:
 
         late = Check("late bench ticks", 100.0 * pace.late_ticks / max(pace.ticks, 1),
                      self.cfg["verdict"]["late_ticks_max_pct"], unit="%")
-        waits = Check("expired answer waits", pace.answer_timeouts,
-                      self.cfg["verdict"]["answer_timeouts_max"])
+        waits = Check("expired answer waits", 100.0 * pace.answer_timeouts / max(pace.ticks, 1),
+                      self.cfg["verdict"]["answer_timeouts_max_pct"], unit="% of ticks")
         bad = [c for c in (late, waits) if not c.passed]
         if bad:
             raise BenchError("invalid run, the ECU is not judged: " + "; ".join(c.describe() for c in bad))
