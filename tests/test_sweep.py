@@ -11,7 +11,15 @@ import pytest
 from hil.cli import main
 from hil.config import ConfigError, load
 from hil.studies.cells import run_cell
-from hil.studies.sweep import SEED_KEY, cells, parse_param, run_local, sweep
+from hil.studies.sweep import (
+    BLAS_THREAD_VARIABLES,
+    SEED_KEY,
+    cells,
+    one_blas_thread,
+    parse_param,
+    run_local,
+    sweep,
+)
 
 SHORT = ["simulation.duration=0.3", "road.profile=iso8608", "road.iso8608.length=10.0"]
 
@@ -115,3 +123,14 @@ def test_dask_local_cluster_gives_the_same_numbers(cfg) -> None:
     local = dict(run_local(cfg, jobs, 1))
     dask = dict(run_dask(cfg, jobs, "local", 2))
     assert dask == local
+
+
+def test_workers_start_with_one_blas_thread_and_the_environment_is_restored(monkeypatch):
+    import os
+
+    monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
+    monkeypatch.setenv("OMP_NUM_THREADS", "3")            # the user's own choice is kept
+    with one_blas_thread():
+        assert os.environ["OPENBLAS_NUM_THREADS"] == "1" and os.environ["OMP_NUM_THREADS"] == "3"
+    assert "OPENBLAS_NUM_THREADS" not in os.environ and os.environ["OMP_NUM_THREADS"] == "3"
+    assert set(BLAS_THREAD_VARIABLES) >= {"OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS"}

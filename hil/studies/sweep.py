@@ -14,9 +14,11 @@ values, the seeds and the cases.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import itertools
 import json
+import os
 import traceback
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -141,6 +143,31 @@ def _pool_cell(job: tuple[dict, str]) -> dict:
     return safe_cell(_WORKER_CFG["cfg"], *job)
 
 
+#: Thread counts of the BLAS / OpenMP libraries numpy and scipy may load.
+BLAS_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+@contextlib.contextmanager
+def one_blas_thread() -> Iterator[None]:
+    """Worker processes started meanwhile use one BLAS thread each (unless the user set one).
+
+    A cell's LQR / Kalman / PID designs call BLAS, whose idle threads spin: with a thread pool
+    per worker, two workers on two cores ran slower than one (measured: 36 s against 19 s for
+    500 cells; 14 s with one BLAS thread per worker). The variables are read when a worker's
+    numpy loads, so they are set around the pool's start and restored after."""
+    saved = {k: os.environ.get(k) for k in BLAS_THREAD_VARIABLES}
+    for k in BLAS_THREAD_VARIABLES:
+        os.environ.setdefault(k, "1")
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
 def run_local(cfg: Config, jobs: list[tuple[dict, str]], workers: int) -> Iterator[tuple[int, dict]]:
     """(job index, result) as cells finish, on ``workers`` processes (1: in this process)."""
     if workers <= 1:
@@ -151,8 +178,8 @@ def run_local(cfg: Config, jobs: list[tuple[dict, str]], workers: int) -> Iterat
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor, as_completed
     ctx = mp.get_context("spawn")      # no fork of a process that may hold threads
-    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
-                             initargs=(cfg,)) as pool:
+    with one_blas_thread(), ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
+                                                initargs=(cfg,)) as pool:
         futures = {pool.submit(_pool_cell, job): i for i, job in enumerate(jobs)}
         for f in as_completed(futures):
             yield futures[f], f.result()
@@ -165,8 +192,9 @@ def run_dask(cfg: Config, jobs: list[tuple[dict, str]], scheduler: str,
     from dask.distributed import Client, LocalCluster, as_completed
     cluster = None
     if scheduler == "local":
-        cluster = LocalCluster(n_workers=max(1, workers), threads_per_worker=1, processes=True,
-                               host="127.0.0.1", dashboard_address=None)
+        with one_blas_thread():
+            cluster = LocalCluster(n_workers=max(1, workers), threads_per_worker=1, processes=True,
+                                   host="127.0.0.1", dashboard_address=None)
         client = Client(cluster)
     else:
         client = Client(scheduler, timeout=10)
