@@ -34,7 +34,7 @@ from hil.bench.cycle import cycle_stats
 from hil.bench.faults import FaultEvent
 from hil.contract import e2e
 from hil.contract.codec import Codec
-from hil.contract.enums import EcuFault, EcuState, label
+from hil.contract.enums import EcuFault, EcuState, label_of
 
 NS = 9   # times are rounded to the nanosecond: bench times are sums of float ticks
 
@@ -241,7 +241,7 @@ def state_history(t: list[float], state: list[int], fault: list[int], end: float
             continue
         if s == EcuState.SAFE and safe_since is None:
             safe_since = t[i]
-            entries.append({"t": t[i], "fault": _fault_label(fault[i])})
+            entries.append({"t": t[i], "fault": label_of(EcuFault, fault[i])})
         elif s != EcuState.SAFE and safe_since is not None:
             in_safe += t[i] - safe_since
             entries[-1]["left_t"] = t[i]
@@ -249,21 +249,7 @@ def state_history(t: list[float], state: list[int], fault: list[int], end: float
     if safe_since is not None:
         in_safe += end - safe_since
     return {"t": list(t), "state": list(state), "fault": list(fault), "safe_entries": entries,
-            "time_in_safe_s": in_safe, "state_sequence": [_state_label(s) for s in _runs(state)]}
-
-
-def _fault_label(v: int) -> str:
-    try:
-        return label(EcuFault(v))
-    except ValueError:
-        return str(v)
-
-
-def _state_label(v: int) -> str:
-    try:
-        return label(EcuState(v))
-    except ValueError:
-        return str(v)
+            "time_in_safe_s": in_safe, "state_sequence": [label_of(EcuState, s) for s in _runs(state)]}
 
 
 def _reactions(events: list[FaultEvent], entries: list[dict]) -> list[dict]:

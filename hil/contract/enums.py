@@ -26,6 +26,15 @@ def label(enum_value: IntEnum) -> str:
     return enum_value.name.lower()
 
 
+def label_of(enum: type[IntEnum], value: int) -> str:
+    """The DBC label of ``value`` in ``enum``, or the number itself when the table has none
+    (a received value outside the value table, shown as it came)."""
+    try:
+        return label(enum(value))
+    except ValueError:
+        return str(value)
+
+
 #: Heartbeat STATE of every bench node (the three heartbeats share one table).
 NodeState = value_enum("NodeState", "HEARTBEAT_PLANT", "STATE")
 #: BENCH_CONTROL.COMMAND, .SCENARIO and .CLOCK.

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from hil import Step
-from hil.contract.enums import EcuFault, EcuState, NodeState, label
+from hil.contract.enums import EcuFault, EcuState, NodeState, label_of
 
 GAP_LOW, GAP_HIGH = 150e-6, 200e-6    # a 50 µm step inside the valve's range (ECU-M02)
 STEP_AT = 0.05
@@ -117,14 +117,7 @@ def test_heartbeat(clean, hil):
     ended = seq[-1] == NodeState.STOPPED or not clean.stopped
     ok = monotone and NodeState.RUNNING in seq and ended
     hil.check("ECU-T03", 1.0 if ok else 0.0, 1.0, "==",
-              note="sequence " + " -> ".join(_node_label(s) for s in seq))
-
-
-def _node_label(v: int) -> str:
-    try:
-        return label(NodeState(v))
-    except ValueError:
-        return str(v)
+              note="sequence " + " -> ".join(label_of(NodeState, s) for s in seq))
 
 
 def test_own_frames_e2e(clean, hil):
