@@ -292,9 +292,9 @@ class BenchRun:
 
     def _start_nodes(self) -> None:
         cfg_path = self.out / "config.yaml"
-        for name in self._nodes():
-            extra = ["--duration", str(self.duration)] if name == "plant" else []
-            self.children.spawn(name, self.spec, cfg_path, self.opts.clock, extra)
+        for name in self._nodes():   # the plant stops after it, every node sizes its records
+            self.children.spawn(name, self.spec, cfg_path, self.opts.clock,
+                                ["--duration", str(self.duration)])
         pids = self.children.pids()
         if self.hub is not None and self.hub.pid is not None:
             pids["hub"] = self.hub.pid

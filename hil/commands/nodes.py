@@ -58,8 +58,9 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         p = sub.add_parser(name, parents=[common], help=f"run the {name} node alone on a bus")
         add_bus_arguments(p)
         p.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime")
-        if name == "plant":
-            p.add_argument("--duration", type=float, help="simulated seconds (default: simulation.duration)")
+        p.add_argument("--duration", type=float,
+                       help="simulated seconds (default: simulation.duration); the plant stops "
+                            "after them, every node reserves its per-tick records for them")
         p.add_argument("--report", metavar="FILE", help="write the node's statistics (JSON) at the end")
         p.add_argument("--max-seconds", type=float, help="wall-clock limit of this process")
         p.add_argument("--parent", type=int, metavar="PID",
@@ -198,6 +199,20 @@ def build_codec(args: argparse.Namespace):
     return codec
 
 
+#: A node ticking on the wall clock while a lockstep plant sets the pace ticks for the run's wall
+#: time, not its simulated time: measured on the 2-core VM, lockstep runs at 0.4-1 x real time.
+LOCKSTEP_HEADROOM = 3.0
+
+
+def record_capacity(node, args: argparse.Namespace, cfg: Config) -> int:
+    """Ticks the node's per-tick records are reserved for (:class:`hil.runtime.timing.Series`):
+    the plant's exactly; the others' the run's, with ``LOCKSTEP_HEADROOM`` in lockstep."""
+    if args.node == "plant":
+        return node.n_ticks
+    ticks = (args.duration or cfg["simulation"]["duration"]) / node.period
+    return int(ticks * (LOCKSTEP_HEADROOM if args.clock == "lockstep" else 1.0)) + 1000
+
+
 def frame_loop_latency(node, runtime) -> np.ndarray:
     """Seconds from PLANT_STATE k going to the bus to ECU_STATUS k received, per answered tick.
 
@@ -267,7 +282,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     runtime = Runtime(node, bus, codec, clock=wall_clock(args.clock),
                       answer_wait=cfg["bench"]["lockstep_timeout" if args.clock == "lockstep"
                                               else "realtime_wait"],
-                      tick_gated=args.node == "plant")
+                      tick_gated=args.node == "plant", capacity=record_capacity(node, args, cfg))
     signal.signal(signal.SIGTERM, lambda *_: runtime.stop())
     if args.node == "plant":
         runtime.trace_sends("PLANT_STATE")

@@ -67,7 +67,7 @@ class PlantNode(Node):
         self.damper = load_direct_model(cfg).packed
         self.gap0 = DamperParams.from_config(cfg).gap_max
         self.noise = (sensor_noise(cfg, self.n_ticks)
-                      if cfg["supervisor"]["estimator"] == "kalman" else np.zeros((self.n_ticks, 3)))
+                      if cfg["supervisor"]["estimator"] == "kalman" else np.full((self.n_ticks, 3), 0.0))
         self.state = READY
         self.stale_status = 0
         self.foreign_answers = 0
@@ -89,7 +89,8 @@ class PlantNode(Node):
         self.acc = np.zeros(2)
         self.tick = 0
         self.gap = self.gap0
-        self.command_seen = np.zeros(self.n_ticks, dtype=bool)
+        # np.full, not np.zeros: every page written now, so the run filling them grows no memory.
+        self.command_seen = np.full(self.n_ticks, False)
         self.gaps = np.full(self.n_ticks, np.nan)
         self.send_times = np.full(self.n_ticks, np.nan)
         self.status_times = np.full(self.n_ticks, np.nan)

@@ -103,7 +103,7 @@ class Runtime:
 
     def __init__(self, node: Node, bus: can.BusABC, codec: Codec, clock: Clock | str = "realtime",
                  answer_wait: float = 0.5, log: Callable[[can.Message], None] | None = None,
-                 tick_gated: bool = False) -> None:
+                 tick_gated: bool = False, capacity: int = 4096) -> None:
         self.node, self.bus, self.codec = node, bus, codec
         #: The time of this node; a bus wrapper that needs it calls ``runtime.clock.now()``.
         #: Given by name (``"realtime"``, ``"lockstep"``: ``--clock``) it is the wall clock.
@@ -111,7 +111,9 @@ class Runtime:
         self.answer_wait = answer_wait
         self.tick_gated = tick_gated
         self.receiver = Receiver(codec, list(node.rx), policy=node.rx_policy)
-        self.timing = TimingStats(node.period)
+        #: Ticks the per-tick records (timing, traced sends) are reserved for (:class:`Series`).
+        self.capacity = capacity
+        self.timing = TimingStats(node.period, capacity)
         self.answer_timeouts = 0
         self.tx_frames = 0
         self._log = log
@@ -132,7 +134,7 @@ class Runtime:
     def trace_sends(self, name: str) -> None:
         """Record ``(TICK, clock.now())`` of every ``name`` frame, taken just before it goes to
         the bus (:meth:`sent`): the send side of a latency measured at the frame."""
-        self._sent[name] = (Series(), Series())
+        self._sent[name] = (Series(self.capacity), Series(self.capacity))
 
     def sent(self, name: str) -> tuple[np.ndarray, np.ndarray]:
         """``(ticks, times)`` recorded for a message given to :meth:`trace_sends`."""

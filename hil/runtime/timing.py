@@ -1,4 +1,4 @@
-"""Timing statistics cheap enough to leave on: samples go into preallocated arrays.
+"""Timing statistics cheap enough to leave on: samples go into arrays reserved at start.
 
 A tick is *late* when it starts more than half a period after its absolute deadline (the rule of
 :class:`hil.runtime.node.Runtime`); lateness is reported in µs, clipped at 0 (a tick never starts early).
@@ -68,10 +68,16 @@ def percentiles(samples: np.ndarray, scale: float = 1e6) -> dict[str, float | in
 
 
 class Series:
-    """A growable float64 sample buffer (doubling, so appends stay O(1) amortized)."""
+    """A float64 sample buffer reserved up front.
+
+    ``capacity`` samples are allocated and written once here, so their pages are resident from
+    the start: a long run filling them does not grow its process's memory (an array from
+    ``np.zeros`` or ``np.empty`` is only paged in as it is written). Past the capacity it doubles
+    (appends stay O(1) amortized): size it to the run.
+    """
 
     def __init__(self, capacity: int = 4096) -> None:
-        self._data = np.empty(capacity)
+        self._data = np.full(max(int(capacity), 1), np.nan)
         self._n = 0
 
     def add(self, value: float) -> None:
@@ -86,12 +92,13 @@ class Series:
 
 
 class TimingStats:
-    """Tick lateness against the absolute deadline and processing time per tick."""
+    """Tick lateness against the absolute deadline and processing time per tick, for up to
+    ``capacity`` ticks without allocating (:class:`Series`)."""
 
-    def __init__(self, period: float) -> None:
+    def __init__(self, period: float, capacity: int = 4096) -> None:
         self.period = period
-        self.lateness = Series()
-        self.processing = Series()
+        self.lateness = Series(capacity)
+        self.processing = Series(capacity)
 
     def record_tick(self, lateness: float, processing: float) -> None:
         self.lateness.add(lateness)
@@ -137,7 +144,7 @@ def bare_tick_loop(ticks: int, period: float) -> TimingStats:
     Late ticks here are what the machine gave (preemption, VM pauses, the catch-up after them);
     timing tests bound the bench relative to this, measured in the same run.
     """
-    stats = TimingStats(period)
+    stats = TimingStats(period, ticks)
     deadline = time.perf_counter() + period
     for _ in range(ticks):
         now = time.perf_counter()
