@@ -138,6 +138,7 @@ def test_cycle_meter_agrees_with_the_whole_series() -> None:
     assert got["rate_error_pct"] == pytest.approx(want["rate_error_pct"], abs=1e-9)
 
 
+@pytest.mark.filterwarnings("error")     # numpy's "genfromtxt: Empty input file" among them
 def test_signals_of_a_run_without_a_tick_read_back_empty(tmp_path, codec) -> None:
     stream = SignalStream(tmp_path, 100, 1e-3, codec, epoch=0.0)
     stream.close()

@@ -196,9 +196,9 @@ def read_signals(path: Path) -> dict[str, np.ndarray]:
     """``signals.csv`` back as columns (names without their units), missing values as NaN."""
     with open(path, newline="") as fh:
         names = [h.split(" [")[0] for h in next(csv.reader(fh))]
-    data = np.genfromtxt(path, delimiter=",", skip_header=1, ndmin=2)
-    if data.size == 0:   # not a single tick recorded
-        data = np.empty((0, len(names)))
+        empty = not fh.readline()   # not a single tick recorded (genfromtxt would warn)
+        data = (np.empty((0, len(names))) if empty
+                else np.genfromtxt(path, delimiter=",", skip_header=1, ndmin=2))
     return {name: data[:, i] for i, name in enumerate(names)}
 
 
