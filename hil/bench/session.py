@@ -136,6 +136,8 @@ class BenchRun:
         self.exit_reason = "not started"
         self.wall = 0.0
         self.folder_lost = False
+        self.bus_failed = False                    # the runner's bus raised: not used again
+        self.shutdown_failure: str | None = None   # ... as it was shut down after the run
         self.prepared = False       # the run folder made and its files opened
         self.faults = (RunFaults(self.codec, opts.faults, self.tick, cfg["bench"]["safe_after_cycles"])
                        if opts.faults else None)
@@ -198,7 +200,7 @@ class BenchRun:
         except _WriteFailed:
             raise
         except Exception as exc:  # noqa: BLE001 - any bus's failure ends the run the same way
-            raise _BusFailed(f"the bus failed on send: {type(exc).__name__}: {exc}") from None
+            raise _BusFailed(self._bus_failed("send", exc)) from None
         if self.faults is None:    # with faults, what went on the bus is logged as it went
             self._sent(msg)
 
@@ -217,8 +219,13 @@ class BenchRun:
     def _recv(self, timeout: float) -> can.Message | None:
         try:
             return self.bus.recv(timeout)
-        except Exception as exc:  # noqa: BLE001 - hub gone, adapter unplugged, ...
-            raise _BusFailed(f"the bus failed: {type(exc).__name__}: {exc}") from None
+        except Exception as exc:  # noqa: BLE001 - socket closed, adapter unplugged, ...
+            raise _BusFailed(self._bus_failed("receive", exc)) from None
+
+    def _bus_failed(self, what: str, exc: BaseException) -> str:
+        """The reason a failed bus ends the run with; from then on it is not used again."""
+        self.bus_failed = True
+        return f"the bus {self.spec} failed on {what}: {type(exc).__name__}: {exc}"
 
     def _pump(self, timeout: float) -> str | None:
         """Log, check and record the waiting frames; returns a reason to end the run, if any.
@@ -424,7 +431,7 @@ class BenchRun:
     def _shut_down(self) -> None:
         """Stop the nodes, close the bus and the files; every step runs whatever the others did."""
         steps: list[tuple[str, Callable[[], None]]] = []
-        if self.control.started and self.bus is not None:
+        if self.control.started and self.bus is not None and not self.bus_failed:
             steps.append(("stop command", lambda: self._send(Command.STOP)))
         if self.faults is not None:
             steps.append(("paused nodes", self.faults.release))
@@ -446,6 +453,9 @@ class BenchRun:
     def _close_bus(self) -> None:
         try:
             self.bus.shutdown()
+        except Exception as exc:  # noqa: BLE001 - a failed bus; the results still come
+            if not self.bus_failed:   # the first failure is the one the run ends with
+                self.shutdown_failure = self._bus_failed("shutdown", exc)
         finally:
             # A bus whose own shutdown failed (e.g. its hub is gone) is still done with: mark it so
             # through python-can's base class, or its __del__ tries again and prints a traceback.
@@ -486,9 +496,14 @@ class BenchRun:
                               self.buslog.epoch)
             except (OSError, ValueError) as exc:
                 notes.append(f"no bus.mf4: {exc}")
-        for note in notes:
-            log.warning("hil run: %s", note)
+        # A bus that failed as it was closed (the runner's or a node's) fails a completed run.
+        notes += [f"node {n}: {r['bus_failure']}" for n, r in reports.items() if r and r.get("bus_failure")]
+        if self.shutdown_failure:
+            notes.append(self.shutdown_failure)
         reason = self.exit_reason if not notes or not completed else f"{COMPLETED}, but {notes[0]}"
+        for note in notes:
+            if note not in reason:    # the reason is printed as the run's one line
+                log.warning("hil run: %s", note)
         m = BenchMetrics(
             case=self.opts.case, clock=self.opts.clock, bus=self.spec, ecu=self.opts.ecu,
             plant=self.opts.plant, controller=self.opts.controller,

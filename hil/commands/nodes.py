@@ -41,6 +41,7 @@ import signal
 import sys
 from pathlib import Path
 
+import can
 import numpy as np
 
 from firmware_sim.defects import DEFECT_NAMES
@@ -300,20 +301,29 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     print(f"hil {args.node}: ready on {spec} ({args.clock}, {rt['policy']}"
           f"{' cpu ' + ','.join(map(str, rt['cpus'])) if 'cpus' in rt else ''}, gc {args.gc})",
           file=sys.stderr)
+    failure = None    # the bus failed: one line, the report still written, exit 1
     try:
         runtime.run(args.max_seconds, args.parent)
     except KeyboardInterrupt:
         pass
+    except (OSError, can.CanError) as exc:
+        failure = f"the bus {spec} failed: {type(exc).__name__}: {exc}"
     finally:
         drop_realtime(rt)
         watch.remove()
+    try:
         bus.shutdown()
+    except (OSError, can.CanError) as exc:
+        failure = failure or f"the bus {spec} failed on shutdown: {type(exc).__name__}: {exc}"
+        can.BusABC.shutdown(bus)   # done with all the same: its __del__ must not try again
     gc_doc = {"mode": args.gc, **watch.summary()}
     if args.gc == "disable":
         gc.enable()
         gc_doc["end_collected"] = gc.collect()
     report = node_report(node, runtime, {"rt": rt, "gc": gc_doc,
                                          "slow_tick_us": runtime.slow_tick * 1e6})
+    if failure is not None:
+        report["bus_failure"] = failure
     if getattr(node, "excused", 0):
         report["answers_withheld_by_faults"] = node.excused
     if faults:
@@ -328,4 +338,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                      loop_latency_from_tick_us=node.loop_latency() * 1e6)
     if args.json:
         print_json(report)
+    if failure is not None:
+        print(f"hil {args.node}: {failure}", file=sys.stderr)
+        return 1
     return 0

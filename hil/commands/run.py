@@ -167,6 +167,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         print_json(doc)
     else:
         print(bench_summary(doc))
-    if not metrics.passed:
-        print(f"hil run: {metrics.verdict['reason']}", file=sys.stderr)
+    if not metrics.passed:   # why: how the run ended, else the limits it broke
+        why = metrics.verdict["reason"] if metrics.exit_reason == "completed" else metrics.exit_reason
+        print(f"hil run: {why}", file=sys.stderr)
     return 0 if metrics.passed else 1
