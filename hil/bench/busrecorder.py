@@ -196,9 +196,12 @@ def read_signals(path: Path) -> dict[str, np.ndarray]:
     """``signals.csv`` back as columns (names without their units), missing values as NaN."""
     with open(path, newline="") as fh:
         names = [h.split(" [")[0] for h in next(csv.reader(fh))]
-        empty = not fh.readline()   # not a single tick recorded (genfromtxt would warn)
-        data = (np.empty((0, len(names))) if empty
-                else np.genfromtxt(path, delimiter=",", skip_header=1, ndmin=2))
+        empty = not fh.readline()   # not a single tick recorded (numpy would warn)
+    # loadtxt, not genfromtxt: genfromtxt holds every field as a Python object (a 300 s run's
+    # file took the runner from 250 to 740 MB), loadtxt parses in C (+30 MB, 0.9 s).
+    data = (np.empty((0, len(names))) if empty
+            else np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2,
+                            converters=lambda cell: float(cell) if cell else np.nan))
     return {name: data[:, i] for i, name in enumerate(names)}
 
 
