@@ -65,6 +65,9 @@ class BenchMetrics:
     faults: list[dict[str, Any]] = field(default_factory=list)
     #: per fault, the ECU's reaction: SAFE after its start, SAFE left after its end [ms]
     fault_reactions: list[dict[str, Any]] = field(default_factory=list)
+    #: each bus member's own counts (runner, nodes): datagrams refused as no valid CAN frame,
+    #: frames the kernel dropped for a member that did not read in time (hil.transport.connect)
+    bus_counts: dict[str, dict[str, int | None]] = field(default_factory=dict)
     #: PASS / FAIL, its one-line reason and the checks (hil.bench.verdicts): the exit code
     verdict: dict[str, Any] = field(default_factory=lambda: {"verdict": FAIL, "reason": "not judged",
                                                              "checks": []})

@@ -43,7 +43,7 @@ from hil.bench.metrics import COMPLETED, BenchMetrics
 from hil.config import Config, dump
 from hil.contract.codec import Codec, load_database
 from hil.contract.enums import Command, NodeState
-from hil.transport.connect import BusUnavailable, EmbeddedBus, embedded_bus, open_bus
+from hil.transport.connect import BusUnavailable, EmbeddedBus, bus_counts, embedded_bus, open_bus
 
 log = logging.getLogger("hil.run")
 
@@ -128,6 +128,7 @@ class BenchRun:
         self.spec = opts.bus or ""
         self.hub: EmbeddedBus | None = None     # the embedded bus, when no --bus was given
         self.bus: can.BusABC | None = None
+        self.member: can.BusABC | None = None
         self.buslog: BusLog | None = None
         self.stream: SignalStream | None = None
         self.children: Children | None = None
@@ -161,6 +162,7 @@ class BenchRun:
             raise
         except Exception as exc:  # noqa: BLE001 - a driver missing in python-can's own way
             raise BusUnavailable(f"cannot open the bus {spec}: {type(exc).__name__}: {exc}") from None
+        self.member = bus   # the bus itself, under any wrapper: its counts go into the metrics
         bus = self.opts.wrap_bus(bus) if self.opts.wrap_bus else bus
         self.bus = self.faults.wrap(bus, self._sent) if self.faults is not None else bus
 
@@ -525,6 +527,8 @@ class BenchRun:
             loop_latency_ticks=plant.get("loop_latency_ticks"),
             loop_latency_from_tick_us=plant.get("loop_latency_from_tick_us"),
             cycle_times=self.cycles.stats(), cycle_rule=RULE, node_options=list(self.opts.extra_node_args),
-            nodes=reports, out=str(self.out), faults=faults)
+            nodes=reports, out=str(self.out), faults=faults,
+            bus_counts={"runner": bus_counts(self.member),
+                        **{n: r.get("bus", {}) for n, r in reports.items() if r}})
         return m
 

@@ -46,7 +46,13 @@ import numpy as np
 
 from firmware_sim.defects import DEFECT_NAMES
 from hil.config import Config
-from hil.transport.connect import BusUnavailable, add_bus_arguments, bus_from_args, open_bus
+from hil.transport.connect import (
+    BusUnavailable,
+    add_bus_arguments,
+    bus_counts,
+    bus_from_args,
+    open_bus,
+)
 
 NODES = ("plant", "controller", "ecu")
 # --rt: the ECU answers each PLANT_STATE first, the plant takes the answer before the controller
@@ -269,6 +275,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         node = build_node(args.node, cfg, args, timeline)
         faults = [f for f in timeline if owner(codec, f) == node.name]
         bus = open_bus(spec, cfg_bus, receive_ids=[codec.message(n).frame_id for n in node.rx])
+        member = bus     # the bus itself, under any fault wrapper: its counts go into the report
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     except BusUnavailable as exc:
@@ -320,7 +327,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     if args.gc == "disable":
         gc.enable()
         gc_doc["end_collected"] = gc.collect()
-    report = node_report(node, runtime, {"rt": rt, "gc": gc_doc,
+    report = node_report(node, runtime, {"rt": rt, "gc": gc_doc, "bus": bus_counts(member),
                                          "slow_tick_us": runtime.slow_tick * 1e6})
     if failure is not None:
         report["bus_failure"] = failure

@@ -135,6 +135,16 @@ def open_bus(spec: str | None, cfg_bus: dict[str, Any], receive_ids: list[int] |
         raise BusUnavailable(f"cannot open {interface} bus {channel!r}: {exc}") from exc
 
 
+#: What a member of the embedded bus counts (:class:`hil.transport.multicast.LoopbackMulticastBus`).
+BUS_COUNTS = ("rejected", "dropped", "unordered")
+
+
+def bus_counts(bus: can.BusABC) -> dict[str, int | None]:
+    """A bus member's own counts: datagrams refused (not a valid CAN frame), frames the kernel
+    dropped for it (it did not read in time), sends without the order lock; {} for other buses."""
+    return {k: getattr(bus, k) for k in BUS_COUNTS if hasattr(bus, k)}
+
+
 def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     """The standard bus options: ``--bus`` (or python-can's ``-i/--interface`` + ``-c/--channel``),
     ``--bitrate``, ``--data-bitrate``, ``--fd/--no-fd``."""
