@@ -2,15 +2,16 @@
 
 ``python -m hil.bench.soak --duration 1800`` runs ``hil run --clock lockstep`` for that many
 simulated seconds (lockstep goes as fast as the machine allows: on the shared 2-core VM about
-0.4-1 x real time), reads VmRSS of the runner and of each node from ``/proc`` every ``--every``
-seconds, and prints a table (stderr) and a JSON verdict (stdout): memory flat within
+real time, 300 s in 303 s), reads VmRSS of the runner and of each node from ``/proc`` every
+``--every`` seconds, and prints a table (stderr) and a JSON verdict (stdout): memory flat within
 ±``--tolerance`` %, the run completed, 0 frames lost.
 
 Fair to every process: the reference of a process is its first sample once the run has been
 *running* (the first signals on disk, i.e. past the start-up and the kernels' compilation) for
 ``--warm-up`` seconds; a sample counts only while the plant still runs (its report, written when
-it ends, is not there yet), so the end-of-run work is no part of the soak. Judged is the largest
-deviation from the reference over those samples (``band_pct``); ``drift_pct`` is the last one.
+it ends, is not there yet), so the end-of-run work is no part of the soak (its peak is shown,
+``after_run_peak_mb``). Judged is the largest deviation from the reference over those samples
+(``memory_band_pct``); ``memory_drift_pct`` is the last one's.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ class Sample(NamedTuple):
     t: float                        # seconds since the run started running (negative: before)
     rss_mb: dict[str, float | None]  # per process; None once it is gone
     steady: bool                    # past the warm-up, the plant still running
+    ended: bool = False             # the plant has ended: the runner's end-of-run work
 
 
 def rss_mb(pid: int) -> float | None:
@@ -72,6 +74,17 @@ def memory_band(samples: list[Sample], names: list[str]) -> tuple[dict[str, floa
     return band, drift
 
 
+def after_run_peak(samples: list[Sample]) -> dict[str, float]:
+    """Per process, the largest RSS [MB] sampled after the plant ended (post-processing: not
+    judged, shown because it is what a long run's end costs)."""
+    peak: dict[str, float] = {}
+    for s in samples:
+        for name, v in s.rss_mb.items():
+            if s.ended and v is not None:
+                peak[name] = max(v, peak.get(name, 0.0))
+    return peak
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m hil.bench.soak", description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=1800.0,
@@ -106,7 +119,7 @@ def main(argv: list[str] | None = None) -> int:
         row = {n: rss_mb(p) for n, p in pids.items()}
         t = now - t_run
         samples.append(Sample(t, row, t >= args.warm_up and plant_running
-                              and all(v is not None for v in row.values())))
+                              and all(v is not None for v in row.values()), not plant_running))
         print(f"  {t:7.0f} s {'*' if samples[-1].steady else ' '} " + "  ".join(
             f"{n} {v:6.1f} MB" for n, v in row.items() if v is not None), file=sys.stderr, flush=True)
     out, err = proc.communicate()
@@ -123,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
                       "exit_reason": m.get("exit_reason"), "frames_logged": m.get("frames_logged"),
                       "frames_lost": m.get("frames_lost"), "warm_up_s": args.warm_up,
                       "tolerance_pct": args.tolerance, "memory_band_pct": band,
-                      "memory_drift_pct": drift,
+                      "memory_drift_pct": drift, "after_run_peak_mb": after_run_peak(samples),
                       "samples": [{"t_s": round(s.t), "steady": s.steady, **s.rss_mb}
                                   for s in samples]}, indent=1))
     return 0 if ok else 1
