@@ -165,3 +165,44 @@ def test_hostile_datagrams_are_refused_counted_and_not_logged(hostile_run):
     frames = list(can.ASCReader(str(out / "bus.asc")))
     assert len(frames) == m["frames_logged"]
     assert all(len(f.data) <= 64 and len(f.data) == f.dlc for f in frames)
+
+
+def test_a_node_that_stops_is_found_by_its_silent_heartbeat(tmp_path):
+    """Item 2: a node that hangs (SIGSTOP: alive, silent) ends the run within about a second,
+    naming it; the old bench ran on with the ECU in SAFE and ended "completed"."""
+    import os
+    import signal
+
+    from hil.bench.session import HEARTBEAT_SILENCE_CYCLES
+
+    proc = subprocess.Popen([*HIL, "run", "--clock", "lockstep", "--duration", "60", "--out",
+                             str(tmp_path), "--no-figures", "--no-mf4", "--no-compare"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    pids = None
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and proc.poll() is None:
+            log = tmp_path / "bus.asc"
+            if (tmp_path / "nodes.json").exists() and log.exists() and log.stat().st_size > 300_000:
+                pids = json.loads((tmp_path / "nodes.json").read_text())
+                break
+            time.sleep(0.05)
+        assert pids is not None, "the run did not get going"
+        os.kill(pids["ecu"], signal.SIGSTOP)
+        stopped = time.monotonic()
+        _, err = proc.communicate(timeout=60)
+        took = time.monotonic() - stopped
+    finally:
+        if pids is not None:
+            try:
+                os.kill(pids["ecu"], signal.SIGCONT)
+            except ProcessLookupError:
+                pass
+        end(proc)
+    assert proc.returncode == 1 and "Traceback" not in err
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    assert m["exit_reason"].startswith("no heartbeat from ecu for "), m["exit_reason"]
+    assert m["exit_reason"] in err
+    assert 0 < m["simulated_s"] < 60
+    # Found after HEARTBEAT_SILENCE_CYCLES cycles (1 s); the rest is the nodes' 3 s grace to end.
+    assert took < HEARTBEAT_SILENCE_CYCLES * 0.1 + 1.0 + 3.0 + 3.0

@@ -52,6 +52,11 @@ log = logging.getLogger("hil.run")
 FAILED_RUN_POSTPROCESS_FRAMES = 20_000
 #: Longest time one pass of the runner's loop spends on frames before its checks [s].
 PUMP_BUDGET = 0.05
+#: Heartbeat cycles (DBC) a running node may stay silent while the others' frames come before
+#: the run ends: it hangs, is stopped or has lost the bus (issue 12: the old bench ran on for
+#: thousands of ticks with its ECU in SAFE and ended "completed").
+HEARTBEAT_SILENCE_CYCLES = 10
+HEARTBEAT_NAMES = frozenset(HEARTBEATS.values())
 #: Files a run writes: removed from a reused --out first, so nothing of an older run survives.
 ARTEFACTS = ("metrics.json", "config.yaml", "nodes.json", "bus.asc", "bus.blf", "bus.mf4",
              "faults.yaml", "bus.faults.json", "ecu_state.png",
@@ -137,6 +142,11 @@ class BenchRun:
         self.exit_reason = "not started"
         self.wall = 0.0
         self.folder_lost = False
+        self.heard: dict[str, float] = {}    # heartbeat name -> the runner's clock when last read
+        self.last_heard = 0.0                # ... and the last frame of any sender
+        # A node a fault pauses or kills is silent by design.
+        self.silence_excused = {f.param("node") for f in opts.faults
+                                if f.kind in ("node_pause", "node_kill")}
         self.bus_failed = False                    # the runner's bus raised: not used again
         self.shutdown_failure: str | None = None   # ... as it was shut down after the run
         self.prepared = False       # the run folder made and its files opened
@@ -242,6 +252,9 @@ class BenchRun:
             if name is not None:   # cycle times are the sender's: its send time, not ours
                 self.cycles.add(name, msg.timestamp)
             t = self._log(msg, is_rx=True)
+            self.last_heard = t
+            if name in HEARTBEAT_NAMES:
+                self.heard[name] = t
             reason = self.control.check(msg)
             if reason is not None:
                 return reason
@@ -370,6 +383,9 @@ class BenchRun:
                 faults = [n for n in HEARTBEATS if self.control.state(n) == NodeState.FAULT]
                 if faults:
                     return f"fault reported by {', '.join(faults)}"
+                reason = self._silent_node()
+                if reason is not None:
+                    return reason
                 if now - t0 > limit:
                     return f"timeout: the plant did not finish within {limit:.0f} s"
                 if now >= next_ctrl:   # cyclic, on absolute deadlines; ignored by running nodes
@@ -387,6 +403,22 @@ class BenchRun:
                     self._progress(bar)
         finally:
             bar.close()
+
+    def _silent_node(self) -> str | None:
+        """A node whose heartbeat stopped while the bus still carried other frames.
+
+        Silence is measured on the runner's clock between frames it read, in their order: a
+        runner that falls behind reads the silent node's last heartbeat as late as the frames
+        after it, so its own lag is never taken for a node's silence."""
+        for node, hb in HEARTBEATS.items():
+            cycle = self.codec.cycle_time(hb)
+            seen = self.heard.get(hb)
+            if node in self.silence_excused or seen is None or not cycle:
+                continue
+            if self.last_heard - seen > HEARTBEAT_SILENCE_CYCLES * cycle:
+                return (f"no heartbeat from {node} for {self.last_heard - seen:.1f} s (its cycle is "
+                        f"{cycle * 1e3:g} ms): it hangs, is stopped or lost the bus")
+        return None
 
     def _progress(self, bar) -> None:
         hb = self.control.heartbeat.get("HEARTBEAT_PLANT", {})
