@@ -51,24 +51,38 @@ class Frame:
 
 
 class FrameLog:
-    """Collects the frame stream; call it with each frame (a tap), read :attr:`frames`."""
+    """Collects the frame stream; call it with each frame (a tap), read :attr:`frames`.
+
+    A call only keeps the frame (it may run in a real-time bench's reader thread); the frames
+    are decoded when :attr:`frames` is first read after it."""
 
     def __init__(self, codec: Codec) -> None:
         self.codec = codec
-        self.frames: list[Frame] = []
+        self._frames: list[Frame] = []
         #: the frames as they were on the bus (timestamp = bench time), for a bus log
         self.messages: list[can.Message] = []
+        self._walls: list[float] = []
 
     def __call__(self, msg: can.Message, wall: float | None = None) -> None:
         self.messages.append(msg)
+        self._walls.append(msg.timestamp if wall is None else wall)
+
+    @property
+    def frames(self) -> list[Frame]:
+        """Every frame of the log, decoded and checked (E2E CRC, counter)."""
+        for msg, wall in zip(self.messages[len(self._frames):], self._walls[len(self._frames):],
+                             strict=True):
+            self._frames.append(self._decode(msg, wall))
+        return self._frames
+
+    def _decode(self, msg: can.Message, wall: float) -> Frame:
         name = self.codec.name_of(msg)
         decoded = self.codec.decode(msg) if name is not None else None
         data_id = self.codec.data_id(name) if name is not None else None
         crc_ok = data_id is None or e2e.check(msg.data, data_id)
         counter = e2e.counter(msg.data) if data_id is not None and len(msg.data) >= 2 else None
-        self.frames.append(Frame(msg.timestamp, msg.timestamp if wall is None else wall, name,
-                                 msg.arbitration_id,
-                                 decoded[1] if decoded is not None else None, crc_ok, counter))
+        return Frame(msg.timestamp, wall, name, msg.arbitration_id,
+                     decoded[1] if decoded is not None else None, crc_ok, counter)
 
     def signal(self, message: str, signal: str, valid_only: bool = True) -> tuple[np.ndarray, np.ndarray]:
         """``(t, values)`` of one DBC signal over the run; ``valid_only``: frames with a good CRC."""

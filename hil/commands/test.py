@@ -28,6 +28,9 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument("--ecu", choices=("emulated", "external"), default="emulated")
     p.add_argument("--bus", metavar="SPEC", help="bus spec as in `hil run --bus`")
     p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
+    p.add_argument("--rt", action="store_true",
+                   help="on a bus (--clock realtime, --bus, --ecu external): the bench's threads and "
+                        "the emulated ECU SCHED_FIFO, as `hil run --rt` (warns if refused)")
     p.add_argument("--defect", choices=DEFECTS, help="run against the emulated ECU with this defect")
     p.add_argument("--defects", action="store_true",
                    help="run once per seeded defect: the defect -> requirement table")
@@ -86,6 +89,7 @@ def run_suite(args: argparse.Namespace, defect: str | None, junit: Path | None) 
             f"--hil-clock={args.clock}"]
     argv += [f"--hil-bus={args.bus}"] if args.bus else []
     argv += [f"--hil-defect={defect}"] if defect else []
+    argv += ["--hil-rt"] if args.rt else []
     argv += [f"--hil-config={args.config}"] if args.config else []
     argv += [f"--junitxml={junit}", f"--hil-log-dir={junit.parent / 'logs'}"] if junit else []
     argv += ["-k", args.select] if args.select else []

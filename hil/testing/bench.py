@@ -124,13 +124,16 @@ class Bench:
     ``realtime``."""
 
     def __init__(self, cfg: Config | None = None, ecu: str = "emulated", bus: str | None = None,
-                 clock: str = "lockstep", case: str | None = None, defect: str | None = None) -> None:
+                 clock: str = "lockstep", case: str | None = None, defect: str | None = None,
+                 rt: bool = False) -> None:
         if ecu not in ECUS:
             raise BenchError(f"unknown ecu {ecu!r}; known: {', '.join(ECUS)}")
         if clock not in CLOCKS:
             raise BenchError(f"unknown clock {clock!r}; known: {', '.join(CLOCKS)}")
         self.cfg = cfg if cfg is not None else load()
         self.ecu, self.bus, self.clock, self.defect = ecu, bus, clock, defect
+        #: on a bus: the bench's threads and the emulated ECU's process SCHED_FIFO (`hil run --rt`)
+        self.rt = rt
         self.case = case or next(c for c, s in self.cfg["cases"].items() if s["mode"] != "passive")
         self.codec = Codec(load_database())
         self.stimulus = Stimulus(gap_ref=Constant(self.cfg["damper"]["gap_max"] / 2))
@@ -216,7 +219,7 @@ class Bench:
         if not self.in_process:
             from hil.testing.realbus import run_on_bus
 
-            pace = run_on_bus(self, nodes, node_faults, log, events, stack)
+            pace = run_on_bus(self, nodes, node_faults, log, events)
             if not any(f.param("node") == "ecu" for f in node_faults):
                 self._check_pace(pace)     # (a paused or killed ECU makes the waits expire)
             obs = observe(log, events, end=duration, timer_wall=self.clock != "realtime")
@@ -237,11 +240,10 @@ class Bench:
         return Result(log, sorted(events, key=lambda e: e.t), obs, duration, self.cfg)
 
     def _bench_side(self, nodes: dict[str, Node], node_faults: list[Fault], events: list[FaultEvent],
-                    stack: contextlib.ExitStack, ecu: NodeHandle | None = None,
-                    ) -> tuple[VirtualBench, dict[str, Runtime], str]:
+                    stack: contextlib.ExitStack) -> tuple[VirtualBench, dict[str, Runtime], str]:
         """Each node under its runtime on a fresh in-process channel, its transmitter's faults
         wrapped around its port, all on one virtual clock :data:`POWER_UP_TICKS` before bench
-        time 0; the runner applies the node faults (to ``ecu`` too: an ECU process)."""
+        time 0; the runner applies the node faults."""
         clock = VirtualClock(-POWER_UP_TICKS * self.tick)
         channel = f"hil-test-{next(_RUNS)}"
         runtimes: dict[str, Runtime] = {}
@@ -252,8 +254,6 @@ class Bench:
         driver = VirtualBench(clock, list(runtimes.values()))
         handles: dict[str, NodeHandle] = {k: RuntimeHandle(driver, rt) for k, rt in runtimes.items()
                                           if k != "runner"}
-        if ecu is not None:
-            handles["ecu"] = ecu
         nodes["runner"].node_faults = NodeFaults(node_faults, handles, clock.now, events.append)
         return driver, runtimes, channel
 
@@ -295,11 +295,11 @@ class Bench:
         def make() -> realbus.Link:
             try:
                 return realbus.Link(self.bus, self.cfg["bus"], self.ecu, self.clock, self.defect,
-                                    int(scenario_of(self.case)))
+                                    int(scenario_of(self.case)), self.rt)
             except (BusUnavailable, ValueError) as exc:
                 raise BenchError(f"--bus {self.bus}: {exc}") from None
 
-        return realbus.link((self.bus, self.ecu, self.clock, self.defect), make)
+        return realbus.link((self.bus, self.ecu, self.clock, self.defect, self.rt), make)
 
     def _owner(self, fault: Fault) -> str:
         if fault.message is None:

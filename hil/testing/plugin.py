@@ -1,7 +1,8 @@
 """The pytest plugin (entry point ``pytest11: hil``): a ``bench`` per test, requirement checks.
 
 Options: ``--hil-ecu emulated|external``, ``--hil-bus SPEC``, ``--hil-clock lockstep|realtime``,
-``--hil-defect NAME`` (the emulated ECU with a seeded defect), ``--hil-config FILE``.
+``--hil-defect NAME`` (the emulated ECU with a seeded defect), ``--hil-rt`` (SCHED_FIFO on a bus),
+``--hil-config FILE``.
 
 Fixtures:
 
@@ -39,6 +40,8 @@ def pytest_addoption(parser: pytest.Parser) -> None:
                 help="bench clock (default: lockstep)")
     g.addoption("--hil-defect", default=None, metavar="NAME",
                 help="seeded defect of the emulated ECU (proof that the tests can fail)")
+    g.addoption("--hil-rt", action="store_true",
+                help="on a bus: the bench's threads and the emulated ECU SCHED_FIFO (as hil run --rt)")
     g.addoption("--hil-config", default=None, metavar="FILE", help="configuration YAML")
     g.addoption("--hil-log-dir", default=None, metavar="DIR",
                 help="write each figured run's bus log (ASC with fault events) here")
@@ -53,7 +56,7 @@ def bench_factory(request: pytest.FixtureRequest) -> Callable[..., Bench]:
 
     def make(**kw: Any) -> Bench:
         args = {"ecu": opt("--hil-ecu"), "bus": opt("--hil-bus"), "clock": opt("--hil-clock"),
-                "defect": opt("--hil-defect"), **kw}
+                "defect": opt("--hil-defect"), "rt": opt("--hil-rt"), **kw}
         try:
             return Bench(cfg, **args)
         except BenchError as exc:

@@ -1,46 +1,55 @@
 """The test bench on a real bus: the bench-side nodes in this process, the ECU elsewhere.
 
-The runner, the plant and the stimulus run as in process — each under its
-:class:`~hil.runtime.node.Runtime` on the in-process bus, driven by a
-:class:`~hil.runtime.virtual.VirtualBench` — and one more port of that bus is bridged to the real
-one (``--bus``, or the embedded bus): every local frame goes out, every frame from outside comes
-in. The ECU is a separate process — `hil ecu` started here for ``--ecu emulated``, or whatever
-answers on the bus for ``--ecu external``. The driver's idle hook paces the bench:
+The runner, the plant and the stimulus run each under its own :class:`~hil.runtime.node.Runtime`
+on the wall clock of the run (:class:`~hil.runtime.clock.RealTimeClock` for ``realtime``,
+:class:`~hil.runtime.clock.LockstepClock` for ``lockstep``), each in a thread of its own and on
+a port of its own on the bus (``--bus``, or the embedded bus), as the nodes of ``hil run`` run
+each in a process: :meth:`Runtime.run` is the only loop, and the plant is the gated node of that
+scheduler — in lockstep it ticks as soon as the ECU_STATUS answering the previous tick is in
+(bounded by ``bench.lockstep_timeout``), in real time at its deadline, waiting at most
+``bench.realtime_wait`` for that answer. The ECU is a separate process — `hil ecu` started here
+for ``--ecu emulated``, or whatever answers on the bus for ``--ecu external``.
 
-* ``lockstep``: before the clock moves past plant tick k, it waits for the ECU_STATUS answering
-  tick k (bounded by ``bench.lockstep_timeout``, counted), so the bench time k * tick is
-  independent of the machine's load and the verdicts equal the in-process ones;
-* ``realtime``: the clock moves to a deadline when the wall clock gets there (frames that come
-  before are handled at their arrival); the bench time is the wall clock since the start.
+Bench time is the plant's: every port's faults run on the TICK of the newest PLANT_STATE it saw
+(:class:`~hil.bench.faults.PlantTime`, as in ``hil run``). The frame log is one more port, read
+by python-can's :class:`can.Notifier`; in lockstep a frame is stamped with that plant time (the
+answers of tick k at k * tick, whatever the machine's speed), in real time with the time its
+sender stamped on it, since bench time 0.
 """
 
 from __future__ import annotations
 
 import atexit
 import contextlib
+import gc
 import os
 import subprocess
 import sys
 import tempfile
+import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import can
 
-from hil.bench.faults import FaultEvent, ProcessHandle
+from hil.bench.faults import FaultEvent, FaultyBus, NodeFaults, NodeHandle, PlantTime, ProcessHandle
 from hil.bench.observers import FrameLog
 from hil.contract.codec import Codec, Receiver
 from hil.contract.enums import NodeState
-from hil.runtime.clock import VirtualClock
-from hil.runtime.node import Node
+from hil.runtime.clock import RealTimeClock, wall_clock
+from hil.runtime.node import Node, Runtime
 from hil.runtime.process import terminate
-from hil.transport.inprocess import InProcessBus
 
 if TYPE_CHECKING:
     from hil.bench.faults import Fault
     from hil.testing.bench import Bench
+
+
+#: `hil ecu --rt`'s default ``--rt-priority``: the bench's threads get the plant's priority above
+#: it, the ECU process its own (higher) one.
+RT_BASE_PRIORITY = 10
 
 
 @dataclass
@@ -53,10 +62,13 @@ class PaceStats:
         return asdict(self)
 
 
-def spawn_ecu(spec: str, clock: str, defect: str | None, log_path: str) -> subprocess.Popen:
-    """`hil ecu` on ``spec`` in a session of its own, ending with this process (``--parent``)."""
+def spawn_ecu(spec: str, clock: str, defect: str | None, log_path: str, rt: bool = False,
+              ) -> subprocess.Popen:
+    """`hil ecu` on ``spec`` in a session of its own, ending with this process (``--parent``);
+    ``rt``: with ``--rt`` (SCHED_FIFO above the bench's threads, as `hil run --rt` gives it)."""
     cmd = [sys.executable, "-m", "hil", "ecu", "--bus", spec, "--clock", clock,
-           "--parent", str(os.getpid())] + (["--defect", defect] if defect else [])
+           "--parent", str(os.getpid())] + (["--defect", defect] if defect else []) + (
+           ["--rt"] if rt else [])
     with open(log_path, "w") as fh:
         return subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                 start_new_session=True)
@@ -78,100 +90,203 @@ def wait_ecu_ready(uplink: can.BusABC, receiver: Receiver, timeout: float,
                        "(is it powered and on this bus?)")
 
 
-class Pacer:
-    """The idle hook of a bench on a real bus (see the module doc): brings the bus's frames in
-    through ``bridge`` and decides when the virtual clock may move."""
+class BenchClock:
+    """A wall clock (``--clock``'s) read as bench time, which starts at -``lead``."""
 
-    def __init__(self, clock: VirtualClock, uplink: can.BusABC, bridge: can.BusABC, plant: Node,
-                 codec: Codec, mode: str, answer_wait: float) -> None:
-        self.clock, self.uplink, self.bridge, self.plant = clock, uplink, bridge, plant
-        self.codec = codec
-        self.answered: set[int] = set()     # the TICKs of the ECU_STATUS frames that came in
-        self.mode, self.answer_wait = mode, answer_wait
-        self.stats = PaceStats()
-        self.t0 = time.perf_counter() - clock.now()     # real time: the wall clock's bench time 0
-        self._given_up = -1                              # lockstep: the last tick waited for in vain
-        self._until: float | None = None
-        self._ticks = 0                                  # real time: the plant ticks judged
-        self._reached = clock.now()
+    def __init__(self, wall: RealTimeClock, lead: float) -> None:
+        self.wall, self.lead = wall, lead
+        self.lockstep = wall.lockstep
+        self.start()
 
-    def pull(self, timeout: float) -> bool:
-        """The bus's frames onto the in-process bus: waits up to ``timeout`` for the first."""
-        msg = self.uplink.recv(max(timeout, 0.0))
-        came = msg is not None
-        while msg is not None:
-            decoded = self.codec.decode(msg)
-            if decoded is not None and decoded[0] == "ECU_STATUS":
-                self.answered.add(int(decoded[1]["TICK"]))
-            self.bridge.send(msg)
-            msg = self.uplink.recv(0.0)
-        return came
+    def start(self) -> None:
+        """Bench time -``lead`` is now."""
+        self.origin = self.wall.now() + self.lead
+        #: bench time 0 on the epoch scale of the frames' send timestamps
+        self.epoch = time.time() + self.lead
 
-    def forward(self, msg: can.Message, sent: float) -> None:
-        """A local frame out on the bus (a tap on the bridge)."""
-        self.uplink.send(can.Message(arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id,
-                                     is_fd=msg.is_fd, bitrate_switch=msg.bitrate_switch,
-                                     data=msg.data, timestamp=time.time()))
+    def now(self) -> float:
+        return self.wall.now() - self.origin
 
-    def __call__(self, now: float, later: float) -> bool:
-        return self._realtime(now, later) if self.mode == "realtime" else self._lockstep()
+    def spend(self, seconds: float, since: float) -> None:
+        self.wall.spend(seconds, since + self.origin)
 
-    def _realtime(self, now: float, later: float) -> bool:
-        if self.plant.tick != self._ticks:       # the plant ticked at ``now``: was it late?
-            self._ticks = self.plant.tick
-            if self._reached - now > 0.5 * self.plant.period:
-                self.stats.late_ticks += 1
-        while (left := later - (time.perf_counter() - self.t0)) > 0:
-            if self.pull(min(left, 2e-4)):
-                self.clock.advance_to(min(time.perf_counter() - self.t0, later))
-                return True
-        self._reached = time.perf_counter() - self.t0    # the wall clock got to ``later`` then
-        return self.pull(0.0)
+    def timestamp(self) -> float:
+        return self.wall.timestamp()
 
-    def _lockstep(self) -> bool:
-        k = self.plant.tick - 1      # the tick just sent (its runtime may have ended with it)
-        while k > self._given_up and k not in self.answered:
-            if self._until is None:
-                self._until = time.monotonic() + self.answer_wait
-            if time.monotonic() > self._until:
-                self.stats.answer_timeouts += 1
-                self._given_up = k
-                break
-            if self.pull(2e-4):
-                return True
-        self._until = None
-        return self.pull(0.0)
+
+class NodePort(can.BusABC):
+    """A bench node's port, which the runner's node faults pause (its thread blocks at the next
+    read or send, as a stopped process would; what reached it meanwhile is lost) and kill (it
+    sends nothing more)."""
+
+    def __init__(self, bus: can.BusABC, **kwargs: Any) -> None:
+        self.bus = bus
+        self.runtime: Runtime | None = None
+        self._running = threading.Event()
+        self._running.set()
+        self.killed = False
+        super().__init__(channel=getattr(bus, "channel_info", "port"), **kwargs)
+
+    def _hold(self) -> None:
+        if not self._running.is_set():
+            self._running.wait()
+            while self.bus.recv(0.0) is not None:
+                pass
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self._hold()
+        if not self.killed:
+            self.bus.send(msg, timeout)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        self._hold()
+        return self.bus.recv(timeout), False
+
+    def shutdown(self) -> None:
+        super().shutdown()
+        self.bus.shutdown()
+
+    def pause(self) -> None:
+        self._running.clear()
+
+    def resume(self) -> None:
+        self._running.set()
+
+    def kill(self) -> None:
+        self.killed = True
+        if self.runtime is not None:
+            self.runtime.stop()
+        self._running.set()
+
+
+class LogPort(can.Listener):
+    """The bench's frame log on a port of its own (see the module doc for the stamps)."""
+
+    def __init__(self, log: FrameLog, clock: BenchClock, plant_time: PlantTime, tick: float) -> None:
+        self.log, self.clock, self.plant_time, self.tick = log, clock, plant_time, tick
+
+    def on_message_received(self, msg: can.Message) -> None:
+        self.plant_time.see(msg)
+        sent = msg.timestamp
+        t = self.plant_time.now() if self.clock.lockstep else sent - self.clock.epoch
+        if self.clock.now() < -0.5 * self.tick or t < -0.5 * self.tick:
+            return                      # powering up: the log starts with the run
+        msg.timestamp = t
+        self.log(msg, sent)
 
 
 def run_on_bus(bench: Bench, nodes: dict[str, Node], node_faults: list[Fault], log: FrameLog,
-               events: list[FaultEvent], stack: contextlib.ExitStack) -> PaceStats:
+               events: list[FaultEvent]) -> PaceStats:
     """One run of ``bench`` against the ECU on its bus (see the module doc); fills ``log`` and
-    ``events``, returns how well the bench kept its pace."""
+    ``events``, returns how well the plant kept its pace."""
+    from hil.testing.bench import POWER_UP_TICKS, BenchError
+    from hil.transport.connect import open_bus
+
     lk = bench._link()
     lk.drain()
     if not lk.ready:
         try:
             wait_ecu_ready(lk.uplink, Receiver(bench.codec, ["HEARTBEAT_ECU"]), 60.0, lk.proc)
         except RuntimeError as exc:
-            from hil.testing.bench import BenchError
-
             raise BenchError(str(exc)) from None
         lk.ready = True
-    driver, _, channel = bench._bench_side(
-        nodes, node_faults, events, stack, ProcessHandle(lk.proc) if lk.proc is not None else None)
-    bridge = InProcessBus(channel)
-    stack.callback(bridge.shutdown)
-    plant = nodes["plant"]
-    wait = bench.cfg["bench"]["lockstep_timeout" if bench.clock != "realtime" else "realtime_wait"]
-    pacer = Pacer(driver.clock, lk.uplink, bridge, plant, bench.codec, bench.clock, wait)
-    driver.tap(bridge, pacer.forward)
-    driver.idle = pacer
-    bench._start(driver, channel, log, stack)
-    pacer.t0 = time.perf_counter() - driver.clock.now()
-    limit = 1.0 + plant.n_ticks * (plant.period + wait)
-    driver.run(until=plant.finished, max_time=limit)
-    pacer.stats.ticks = plant.tick
-    return pacer.stats
+    cfg, tick, codec = bench.cfg, bench.tick, bench.codec
+    wait = cfg["bench"]["lockstep_timeout" if bench.clock == "lockstep" else "realtime_wait"]
+    clock = BenchClock(wall_clock(bench.clock), POWER_UP_TICKS * tick)
+    plant_state = codec.message("PLANT_STATE").frame_id
+    ports: dict[str, NodePort] = {}
+    runtimes: dict[str, Runtime] = {}
+    times: dict[str, PlantTime] = {}     # each port's bench time
+    opened: list[can.BusABC] = []
+    try:
+        for key, node in nodes.items():
+            ids = {codec.message(n).frame_id for n in node.rx} | {plant_state}
+            raw = open_bus(lk.spec, cfg["bus"], receive_ids=sorted(ids))
+            mine = [f for f in bench.faults if bench._owner(f) == node.name]
+            times[key] = PlantTime(codec, tick)
+            ports[key] = port = NodePort(FaultyBus(raw, codec, mine, times[key].now, events.append,
+                                                   watch=times[key].see))
+            opened.append(port)
+            port.runtime = runtimes[key] = Runtime(node, port, Codec(codec.db), clock,
+                                                   answer_wait=wait, tick_gated=key == "plant")
+        handles: dict[str, NodeHandle] = {k: p for k, p in ports.items() if k != "runner"}
+        if lk.proc is not None:
+            handles["ecu"] = ProcessHandle(lk.proc)
+        runner = nodes["runner"]
+        runner.node_faults = NodeFaults(node_faults, handles, times["runner"].now, events.append)
+        monitor = open_bus(lk.spec, cfg["bus"])
+        opened.append(monitor)
+        plant = nodes["plant"]
+        with fifo(bench.rt):     # the threads started here inherit the policy
+            reader = can.Notifier(monitor, [LogPort(log, clock, PlantTime(codec, tick), tick)],
+                                  timeout=0.05)
+            _run_threads(runtimes, clock, reader,
+                         limit=1.0 + POWER_UP_TICKS * tick + plant.n_ticks * (tick + wait),
+                         grace=wait + 2 * tick)
+    finally:
+        for bus in opened:
+            bus.shutdown()
+    rt = runtimes["plant"]
+    return PaceStats(answer_timeouts=rt.answer_timeouts, late_ticks=plant.late_ticks, ticks=plant.tick)
+
+
+@contextlib.contextmanager
+def fifo(requested: bool) -> Iterator[None]:
+    """With ``requested``, this thread — and every thread it starts meanwhile (they inherit the
+    policy) — runs SCHED_FIFO at the priority `hil run --rt` gives the plant, then goes back to
+    SCHED_OTHER; refused (no root or CAP_SYS_NICE), a warning on stderr and SCHED_OTHER."""
+    granted = False
+    if requested:
+        from hil.commands.nodes import RT_PRIORITY_OFFSET
+
+        prio = RT_BASE_PRIORITY + RT_PRIORITY_OFFSET["plant"]
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+            granted = True
+        except (OSError, AttributeError) as exc:
+            print(f"hil bench: --rt: SCHED_FIFO priority {prio} refused ({exc}); running SCHED_OTHER",
+                  file=sys.stderr)
+    try:
+        yield
+    finally:
+        if granted:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+
+def _run_threads(runtimes: dict[str, Runtime], clock: BenchClock, notifier: can.Notifier,
+                 limit: float, grace: float) -> None:
+    """Every runtime's :meth:`Runtime.run` in a thread of its own until the plant has finished,
+    then the others are stopped; the log keeps reading ``grace`` seconds more (the last answers).
+    What exists at the start is frozen for the garbage collector (a collection then has only the
+    run's own objects to walk, not the whole process's)."""
+    errors: list[BaseException] = []
+
+    def run(rt: Runtime) -> None:
+        try:
+            rt.run(max_seconds=limit)
+        except BaseException as exc:     # re-raised in the caller's thread
+            errors.append(exc)
+            for other in runtimes.values():
+                other.stop()
+
+    threads = {k: threading.Thread(target=run, args=(rt,), name=f"hil-bench-{k}", daemon=True)
+               for k, rt in runtimes.items()}
+    gc.freeze()
+    clock.start()
+    try:
+        for t in threads.values():
+            t.start()
+        threads["plant"].join()
+        time.sleep(grace)
+    finally:
+        for rt in runtimes.values():
+            rt.stop()
+        for t in threads.values():
+            t.join()
+        notifier.stop()
+        gc.unfreeze()
+    if errors:
+        raise errors[0]
 
 
 class Link:
@@ -181,7 +296,7 @@ class Link:
     it RUNNING) and gets BENCH_CONTROL stop only from :meth:`close`."""
 
     def __init__(self, spec: str | None, cfg_bus: dict, ecu: str, clock: str, defect: str | None,
-                 scenario: int) -> None:
+                 scenario: int, rt: bool = False) -> None:
         from hil.transport.connect import embedded_bus, open_bus
 
         self.embedded = embedded_bus() if spec is None else None
@@ -196,7 +311,7 @@ class Link:
         if ecu == "emulated":
             self.log = tempfile.NamedTemporaryFile(prefix="hil-ecu-", suffix=".log", delete=False).name
             self.proc = spawn_ecu(self.spec, "realtime" if clock == "realtime" else "lockstep",
-                                  defect, self.log)
+                                  defect, self.log, rt)
         self.ready = False
         self.scenario = scenario     # BENCH_CONTROL.SCENARIO of the session's stop
 
