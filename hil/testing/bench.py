@@ -25,6 +25,7 @@ import can
 import numpy as np
 
 from firmware_sim.defects import WRONG_DATA_ID_XOR, Defects
+from hil.bench.faultgate import FaultGatedPlant
 from hil.bench.faults import (
     NODE_KINDS,
     Fault,
@@ -197,9 +198,13 @@ class Bench:
         first (its tick opens each instant: node faults, BENCH_CONTROL), then the plant, the
         stimulus and, in process, the ECU."""
         bench_clock = Clock.REALTIME if self.clock == "realtime" else Clock.LOCKSTEP
+        # On a bus the plant waits for the ECU's answers (a gated node): not for those a fault
+        # withholds, as in `hil run --faults`.
+        plant = (FaultGatedPlant(self.cfg, duration, self.faults) if self.faults and not self.in_process
+                 else PlantNode(self.cfg, duration))
         nodes: dict[str, Node] = {
             "runner": BenchRunner(self.codec, self.tick, int(scenario_of(self.case)), bench_clock),
-            "plant": PlantNode(self.cfg, duration),
+            "plant": plant,
             "controller": StimulusNode(self.stimulus, self.tick)}
         if self.in_process:
             nodes["ecu"] = self._ecu_node()

@@ -22,6 +22,7 @@ from __future__ import annotations
 import atexit
 import contextlib
 import gc
+import math
 import os
 import subprocess
 import sys
@@ -160,19 +161,39 @@ class NodePort(can.BusABC):
 
 
 class LogPort(can.Listener):
-    """The bench's frame log on a port of its own (see the module doc for the stamps)."""
+    """The bench's frame log on a port of its own: every frame of the run, from the runner's
+    first START to the end of the plant's last tick, stamped with the bench time of the plant
+    (PLANT_STATE TICK k is at k * tick): in lockstep the plant's time when it came, in real time
+    the time its sender stamped on it, counted from the plant's schedule — the earliest of the
+    PLANT_STATE k stamps less k ticks (a tick runs at its deadline or later, never before).
+    :meth:`flush` gives them to the log once the run is over."""
 
-    def __init__(self, log: FrameLog, clock: BenchClock, plant_time: PlantTime, tick: float) -> None:
-        self.log, self.clock, self.plant_time, self.tick = log, clock, plant_time, tick
+    def __init__(self, codec: Codec, clock: BenchClock, tick: float, end: float) -> None:
+        self.codec, self.clock, self.tick, self.end = codec, clock, tick, end
+        self.plant_time = PlantTime(codec, tick)
+        self._state_id = codec.message("PLANT_STATE").frame_id
+        self._kept: list[tuple[can.Message, float]] = []    # (frame, plant time when it came)
+        self._origin = math.inf          # real time: the earliest PLANT_STATE stamp less its ticks
 
     def on_message_received(self, msg: can.Message) -> None:
-        self.plant_time.see(msg)
-        sent = msg.timestamp
-        t = self.plant_time.now() if self.clock.lockstep else sent - self.clock.epoch
-        if self.clock.now() < -0.5 * self.tick or t < -0.5 * self.tick:
+        if self.clock.now() < -0.5 * self.tick:
             return                      # powering up: the log starts with the run
-        msg.timestamp = t
-        self.log(msg, sent)
+        if self.clock.lockstep:
+            self.plant_time.see(msg)
+        elif msg.arbitration_id == self._state_id:
+            decoded = self.codec.decode(msg)
+            if decoded is not None:
+                self._origin = min(self._origin, msg.timestamp - int(decoded[1]["TICK"]) * self.tick)
+        self._kept.append((msg, self.plant_time.now()))
+
+    def flush(self, log: FrameLog) -> None:
+        origin = self._origin if math.isfinite(self._origin) else self.clock.epoch
+        for msg, plant_t in self._kept:
+            sent = msg.timestamp
+            t = plant_t if self.clock.lockstep else sent - origin
+            if -0.5 * self.tick <= t <= self.end:
+                msg.timestamp = t
+                log(msg, sent)
 
 
 def run_on_bus(bench: Bench, nodes: dict[str, Node], node_faults: list[Fault], log: FrameLog,
@@ -217,12 +238,12 @@ def run_on_bus(bench: Bench, nodes: dict[str, Node], node_faults: list[Fault], l
         monitor = open_bus(lk.spec, cfg["bus"])
         opened.append(monitor)
         plant = nodes["plant"]
+        port = LogPort(codec, clock, tick, end=plant.n_ticks * tick)
         with fifo(bench.rt):     # the threads started here inherit the policy
-            reader = can.Notifier(monitor, [LogPort(log, clock, PlantTime(codec, tick), tick)],
-                                  timeout=0.05)
-            _run_threads(runtimes, clock, reader,
+            _run_threads(runtimes, clock, can.Notifier(monitor, [port], timeout=0.05),
                          limit=1.0 + POWER_UP_TICKS * tick + plant.n_ticks * (tick + wait),
                          grace=wait + 2 * tick)
+        port.flush(log)
     finally:
         for bus in opened:
             bus.shutdown()
