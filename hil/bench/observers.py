@@ -22,6 +22,7 @@ transmitter): :func:`fault_reactions` (SAFE after a fault's start, SAFE left aft
 
 from __future__ import annotations
 
+import math
 from collections import Counter, defaultdict
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -30,7 +31,7 @@ from typing import Any
 import can
 import numpy as np
 
-from hil.bench.cycle import cycle_stats
+from hil.bench.cycle import SLOW, cycle_stats
 from hil.bench.faults import FaultEvent
 from hil.contract import e2e
 from hil.contract.codec import Codec
@@ -110,11 +111,16 @@ class Observations:
 
 
 def observe(log: FrameLog, events: Iterable[FaultEvent] = (), dead_cycles: float = 3.0,
-            end: float | None = None, timer_wall: bool = False) -> Observations:
+            end: float | None = None, timer_wall: bool = False,
+            answer_ticks: float | None = None) -> Observations:
     """Everything the observers see in ``log``; ``events`` are the injected faults' edges.
 
     ``timer_wall``: the cycle times of the ECU's heartbeat (its own timer, not an answer) on
-    the sender's wall clock — for a lockstep bench, whose bench time is not the ECU's time."""
+    the sender's wall clock — for a lockstep bench, whose bench time is not the ECU's time.
+    ``answer_ticks`` (the tick [s]): the ECU's state history, and so its reactions to faults,
+    on the ticks its answers answer — counted in cycles, as its requirements are, and not
+    lengthened by each answer's latency on a real-time bus (judged apart, ``latency``). In
+    lockstep an answer is at the time of its tick anyway."""
     codec, frames = log.codec, log.frames
     end = end if end is not None else (frames[-1].t if frames else 0.0)
     obs = Observations()
@@ -132,8 +138,8 @@ def observe(log: FrameLog, events: Iterable[FaultEvent] = (), dead_cycles: float
         obs.e2e[name] = _e2e(codec, name, fs)
     obs.nodes = _nodes(codec, by_name, unknown, dead_cycles, end)
     obs.out_of_range = _out_of_range(codec, by_name)
-    obs.latency = _latency(by_name)
-    obs.ecu = ecu_history(by_name.get("ECU_STATUS", []), end)
+    obs.latency = _latency(by_name, codec.cycle_time("ECU_STATUS"))
+    obs.ecu = ecu_history(by_name.get("ECU_STATUS", []), end, answer_ticks)
     obs.reactions = _reactions(list(events), obs.ecu["safe_entries"])
     return obs
 
@@ -212,7 +218,11 @@ def _out_of_range(codec: Codec, by_name: dict[str, list[Frame]]) -> dict[str, in
     return dict(counts)
 
 
-def _latency(by_name: dict[str, list[Frame]]) -> dict[str, Any]:
+def _latency(by_name: dict[str, list[Frame]], cycle: float | None) -> dict[str, Any]:
+    """ECU_STATUS k after PLANT_STATE k. ``cycle_violations``: the answers' period against the
+    period of the PLANT_STATE frames they answer (an answer keeps its question's cycle), off by
+    more than the cycle rule's tolerance (:data:`~hil.bench.cycle.SLOW` - 1 of ``cycle``) —
+    the ECU's own share of its cycle, whatever the plant's jitter (real time)."""
     sent = {int(f.values["TICK"]): f.t for f in by_name.get("PLANT_STATE", [])
             if f.values is not None and f.crc_ok}
     answered: dict[int, float] = {}
@@ -226,17 +236,22 @@ def _latency(by_name: dict[str, list[Frame]]) -> dict[str, Any]:
         elif k in sent:
             answered[k] = round(f.t - sent[k], NS)
     lat = np.array(list(answered.values()))
+    ticks = sorted(answered)
+    steps = [abs(answered[b] - answered[a]) for a, b in zip(ticks, ticks[1:], strict=False) if b == a + 1]
+    tolerance = (SLOW - 1.0) * cycle if cycle else math.inf
     return {"answered": len(answered), "plant_ticks": len(sent),
             "unanswered": len(set(sent) - set(answered)), "extra": extra,
+            "cycle_violations": sum(1 for d in steps if d > tolerance),
             "max_s": float(lat.max()) if lat.size else None,
             "p99_s": float(np.percentile(lat, 99)) if lat.size else None,
             "answers_s": {int(k): float(v) for k, v in answered.items()}}
 
 
-def ecu_history(status: list[Frame], end: float) -> dict[str, Any]:
-    """STATE/FAULT of the ECU over time from its ECU_STATUS frames: see :func:`state_history`."""
-    rows = [(f.t, int(f.values["STATE"]), int(f.values["FAULT"])) for f in status
-            if f.values is not None and f.crc_ok]
+def ecu_history(status: list[Frame], end: float, tick: float | None = None) -> dict[str, Any]:
+    """STATE/FAULT of the ECU over time from its ECU_STATUS frames: see :func:`state_history`.
+    With ``tick``, each frame is at the tick it answers (TICK x ``tick``), not when it came."""
+    rows = [(f.t if tick is None else int(f.values["TICK"]) * tick, int(f.values["STATE"]),
+             int(f.values["FAULT"])) for f in status if f.values is not None and f.crc_ok]
     t, state, fault = (list(c) for c in zip(*rows, strict=True)) if rows else ([], [], [])
     return state_history(t, state, fault, end)
 

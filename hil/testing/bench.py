@@ -227,7 +227,9 @@ class Bench:
             pace = run_on_bus(self, nodes, node_faults, log, events)
             if not any(f.param("node") == "ecu" for f in node_faults):
                 self._check_pace(pace)     # (a paused or killed ECU makes the waits expire)
-            obs = observe(log, events, end=duration, timer_wall=self.clock != "realtime")
+            realtime = self.clock == "realtime"
+            obs = observe(log, events, end=duration, timer_wall=not realtime,
+                          answer_ticks=self.tick if realtime else None)
             obs.pace = pace.as_dict()
             return Result(log, sorted(events, key=lambda e: e.t), obs, duration, self.cfg,
                           stopped=False)
