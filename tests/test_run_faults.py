@@ -254,3 +254,40 @@ def test_runner_faults_from_python(tmp_path):
     reaction = next(r for r in m.fault_reactions if r["fault"] == pause["label"])
     assert 0 < reaction["safe_after_ms"] <= pause["reaction_limit_s"] * 1e3
     assert m.passed, m.verdict["reason"]
+
+
+def test_count_ended_fault_gets_its_end_marked_in_the_asc_log(tmp_path, codec) -> None:
+    """A fault ended after N frames ends where its transmitter counted them: that end goes into
+    the bus log after the run, in time order, from the fault's own start mark."""
+    from hil.bench.faults import mark_count_ends
+
+    counted = make_fault("drop", 0.010, "GAP_CMD", count=3)
+    timed = make_fault("stop", 0.012, "PLANT_STATE", duration=0.002)
+    path = tmp_path / "bus.asc"
+    writer = can.ASCWriter(str(path))
+    epoch = 1_700_000_000.0
+    for k in range(20):
+        t = k * 1e-3
+        for f in (counted, timed):      # the live marks (EdgeMarks): starts and timed ends
+            if abs(t - f.start) < 1e-9:
+                writer.log_event(f"hil fault start: {f.label} (bench time {t:.6f} s)", epoch + t)
+        if abs(t - 0.014) < 1e-9:
+            writer.log_event(f"hil fault end: {timed.label} (bench time {t:.6f} s)", epoch + t)
+        writer.on_message_received(can.Message(arbitration_id=0x100, data=bytes(8), timestamp=epoch + t))
+    writer.stop()
+    events = [FaultEvent(0.010, "start", counted.label, counted.kind),
+              FaultEvent(0.0125, "end", counted.label, counted.kind),
+              FaultEvent(0.012, "start", timed.label, timed.kind),
+              FaultEvent(0.014, "end", timed.label, timed.kind)]
+    assert mark_count_ends(path, [counted, timed], events) == 1
+    lines = path.read_text().splitlines()
+    marks = [ln.split("hil fault ")[1] for ln in lines if "hil fault" in ln]
+    assert marks == [f"start: {counted.label} (bench time 0.010000 s)",
+                     f"start: {timed.label} (bench time 0.012000 s)",
+                     f"end: {counted.label} (bench time 0.012500 s)",
+                     f"end: {timed.label} (bench time 0.014000 s)"]
+    end = next(ln for ln in lines if f"end: {counted.label}" in ln)
+    assert float(end.split()[0]) == pytest.approx(0.0125)
+    before = lines[lines.index(end) - 1]
+    assert float(before.split()[0]) <= 0.0125 < float(lines[lines.index(end) + 1].split()[0])
+    assert len(list(can.LogReader(str(path)))) == 20      # python-can still reads every frame

@@ -35,6 +35,7 @@ from __future__ import annotations
 import heapq
 import math
 import random
+import re
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -583,7 +584,8 @@ def fault_to_dict(fault: Fault) -> dict[str, Any]:
 class EdgeMarks:
     """The edges of a whole timeline as one observer sees bench time pass (:meth:`poll`): every
     start, and every end of a fault with a duration. It marks a bus log while the run goes; a
-    fault ended by a ``count`` ends where its transmitter counted it (that node's events)."""
+    fault ended by a ``count`` ends where its transmitter counted it (that node's events), marked
+    after the run (:func:`mark_count_ends`)."""
 
     def __init__(self, faults: Iterable[Fault], now: Now,
                  on_event: Callable[[FaultEvent], None]) -> None:
@@ -597,6 +599,41 @@ class EdgeMarks:
             st.update(t, new)
         for ev in sorted(new, key=lambda e: e.t):
             self._on_event(ev)
+
+
+_ASC_LINE = re.compile(r"^\s*(\d+\.\d+)\s")
+_ASC_START = re.compile(r"^\s*(\d+\.\d+) hil fault start: (.+) \(bench time (-?\d+\.\d+) s\)$")
+
+
+def mark_count_ends(path: str | Path, faults: Iterable[Fault], events: Iterable[FaultEvent]) -> int:
+    """Insert into the ASC log ``path`` (marked live by :class:`EdgeMarks`) the end of each fault
+    ended by a ``count`` (and not a duration, which :class:`EdgeMarks` marks), at the bench time
+    its transmitter counted it (``events``), in time order; returns how many. The log's time of a
+    bench time comes from the fault's own start mark (``hil fault start: LABEL (bench time T s)``)."""
+    counted = {f.label for f in faults if f.count is not None and f.duration is None}
+    ends = [e for e in events if e.edge == "end" and e.label in counted]
+    if not ends:
+        return 0
+    lines = Path(path).read_text().splitlines(keepends=True)
+    starts = {m.group(2): float(m.group(1)) - float(m.group(3))
+              for m in map(_ASC_START.match, lines) if m is not None}
+    marks = sorted((e.t + starts[e.label], e) for e in ends if e.label in starts)
+    out, i = [], 0
+    for line in lines:
+        m = _ASC_LINE.match(line)
+        while i < len(marks) and m is not None and float(m.group(1)) > marks[i][0]:
+            out.append(_end_line(*marks[i]))
+            i += 1
+        out.append(line)
+    tail = len(out) - (1 if out and out[-1].startswith("End TriggerBlock") else 0)
+    out[tail:tail] = [_end_line(*mark) for mark in marks[i:]]
+    Path(path).write_text("".join(out))
+    return len(marks)
+
+
+def _end_line(asc_t: float, ev: FaultEvent) -> str:
+    return can.ASCWriter.FORMAT_EVENT.format(
+        timestamp=asc_t, message=f"hil fault end: {ev.label} (bench time {ev.t:.6f} s)")
 
 
 def load_timeline(path: str | Path, codec: Codec, nodes: Iterable[str] = ("plant", "controller", "ecu")
@@ -737,6 +774,8 @@ class RunFaults:
                 events.append(FaultEvent(**e))
         events.sort(key=lambda e: e.t)
         write_events(out / "bus.faults.json", events)
+        if (out / "bus.asc").exists():
+            mark_count_ends(out / "bus.asc", self.timeline, events)
         return fault_windows(self.codec, self.timeline, events, end, self.tick, self.safe_after_cycles)
 
 
@@ -776,9 +815,11 @@ def withholds(faults: Iterable[Fault], message: str, t: float, tick: float,
               node: str | None = None) -> bool:
     """True when a fault of the timeline may keep the ``message`` frame sent at bench time ``t``
     from its receivers (as :class:`FaultyBus` times its windows; a ``count`` as frames of one a
-    tick), or pauses / kills ``node``, its sender: a lockstep plant does not wait for it."""
+    tick) or makes it answer another tick (its TICK overridden or frozen), or pauses / kills
+    ``node``, its sender: a lockstep plant does not wait for it."""
     for f in faults:
-        hits = (f.message == message and f.kind in WITHHOLDING) or (
+        retimed = f.kind in ("signal_override", "signal_freeze") and f.param("signal") == "TICK"
+        hits = (f.message == message and (f.kind in WITHHOLDING or retimed)) or (
             node is not None and f.kind in NODE_KINDS and f.param("node") == node)
         if not hits or t < f.start:
             continue

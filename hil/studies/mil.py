@@ -3,9 +3,10 @@
 The plant, the controller and the emulated ECU run exactly as in ``hil run`` — each its own
 :class:`~hil.runtime.node.Runtime` and codec, every frame through the DBC (quantization, E2E) and
 each node's receiver — on an in-process python-can bus (:mod:`hil.transport.inprocess`), driven
-on a virtual clock (:class:`~hil.runtime.virtual.VirtualBench`). A small runner node sends
-BENCH_CONTROL as the bench runner does (START once every heartbeat says READY, then cyclically;
-STOP when the plant has stopped) and records what the bus carries. Hence a lockstep bench run
+on a virtual clock (:class:`~hil.runtime.virtual.VirtualBench`). The runner node
+(:class:`hil.nodes.runner.RunnerNode`, following the heartbeats) sends BENCH_CONTROL as the
+bench runner does (START once every heartbeat says READY, then cyclically; STOP when the plant
+has stopped) and records what the bus carries. Hence a lockstep bench run
 must equal this, to float round-off, and a real-time run should come close.
 
 ``bench.quantize: false`` gives the bench as if the bus carried exact floats, to measure what the
@@ -22,17 +23,16 @@ import can
 from hil.bench.recorder import Recorder
 from hil.config import Config
 from hil.contract.codec import Codec, load_database
-from hil.contract.enums import Clock, Command, scenario_of
+from hil.contract.enums import scenario_of
 from hil.nodes.controller import ControllerNode
 from hil.nodes.ecu import emulated_ecu
 from hil.nodes.plant import PlantNode
+from hil.nodes.runner import RunnerNode
 from hil.runtime.clock import VirtualClock
-from hil.runtime.node import READY, RUNNING, STOPPED, Node, Runtime
+from hil.runtime.node import Runtime
 from hil.runtime.virtual import VirtualBench
 from hil.studies.simulate import CaseResult
 from hil.transport.inprocess import InProcessBus
-
-HEARTBEATS = ("HEARTBEAT_PLANT", "HEARTBEAT_CONTROLLER", "HEARTBEAT_ECU")
 
 
 class ExactFrame(can.Message):
@@ -65,42 +65,6 @@ class ExactCodec(Codec):
         return decoded[0], {**decoded[1], **msg.exact}
 
 
-class RunnerNode(Node):
-    """The RUNNER of the DBC in one process: BENCH_CONTROL out, everything recorded."""
-
-    name = "RUNNER"
-    rx = ("PLANT_STATE", "GAP_CMD", "ECU_STATUS", *HEARTBEATS)
-
-    def __init__(self, codec: Codec, recorder: Recorder, scenario: int) -> None:
-        super().__init__(codec.cycle_time("BENCH_CONTROL"))
-        self.recorder, self.scenario = recorder, scenario
-        self.node_states: dict[str, int] = {}
-        self.state = READY
-
-    def _control(self, command: int) -> None:
-        self.send("BENCH_CONTROL", {"COMMAND": command, "SCENARIO": self.scenario,
-                                    "CLOCK": Clock.LOCKSTEP})
-
-    def on_frame(self, name: str, values: dict[str, Any], now: float) -> None:
-        if name not in HEARTBEATS:
-            self.recorder.add(name, values)
-            return
-        self.node_states[name] = int(values["STATE"])
-        if self.state == READY and all(self.node_states.get(n) == READY for n in HEARTBEATS):
-            self._control(Command.START)
-            self.state = RUNNING
-        elif self.state == RUNNING and self.node_states["HEARTBEAT_PLANT"] == STOPPED:
-            self._control(Command.STOP)
-            self.state = STOPPED
-
-    def on_tick(self, now: float) -> None:
-        if self.state == RUNNING:       # cyclic, as the bench runner; ignored by running nodes
-            self._control(Command.START)
-
-    def finished(self) -> bool:
-        return False    # it listens until the bench has settled
-
-
 class SingleProcessBench:
     """The bench of ``cfg`` for one case on one virtual clock, built and ready to :meth:`run`.
 
@@ -113,7 +77,8 @@ class SingleProcessBench:
         self.clock = VirtualClock()
         self.plant = PlantNode(cfg, duration)
         self.recorder = Recorder(self.plant.n_ticks, self.plant.period)
-        runner = RunnerNode(codec_type(db), self.recorder, scenario_of(case))
+        runner = RunnerNode(codec_type(db), scenario_of(case), follow_heartbeats=True,
+                            recorder=self.recorder)
         nodes = [self.plant, ControllerNode(cfg), emulated_ecu(cfg, clock="lockstep"), runner]
         channel = f"mil-{id(self)}"
         self.answer_wait = cfg["bench"]["lockstep_timeout"]

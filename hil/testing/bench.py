@@ -43,10 +43,11 @@ from hil.contract.codec import Codec, load_database
 from hil.contract.enums import Clock, Command, scenario_of
 from hil.nodes.ecu import emulated_ecu
 from hil.nodes.plant import PlantNode
+from hil.nodes.runner import RunnerNode
 from hil.runtime.clock import VirtualClock
 from hil.runtime.node import Node, Runtime
 from hil.runtime.virtual import VirtualBench
-from hil.testing.runner import BenchRunner, RuntimeHandle
+from hil.testing.runner import RuntimeHandle
 from hil.transport.inprocess import InProcessBus
 
 ECUS = ("emulated", "external")
@@ -203,7 +204,7 @@ class Bench:
         plant = (FaultGatedPlant(self.cfg, duration, self.faults) if self.faults and not self.in_process
                  else PlantNode(self.cfg, duration))
         nodes: dict[str, Node] = {
-            "runner": BenchRunner(self.codec, self.tick, int(scenario_of(self.case)), bench_clock),
+            "runner": RunnerNode(self.codec, int(scenario_of(self.case)), bench_clock, self.tick),
             "plant": plant,
             "controller": StimulusNode(self.stimulus, self.tick)}
         if self.in_process:
