@@ -4,6 +4,7 @@ the summary and shaded spans of the figures (signals.png, ecu_state.png)."""
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -127,24 +128,7 @@ def bench_figures(out: Path, sig: dict[str, np.ndarray], metrics: dict, log: Pat
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
-    axes[0].plot(sig["t"], sig["ys"] * 1e3, label="body")
-    axes[0].plot(sig["t"], sig["yr"] * 1e3, label="wheel", alpha=0.7)
-    axes[0].set(ylabel="displacement [mm]", title=f"Bench run {metrics['case']} ({metrics['clock']})")
-    axes[1].plot(sig["t"], sig["gap_ref"] * 1e6, label="GAP_ref")
-    axes[1].plot(sig["t"], sig["gap"] * 1e6, label="GAP", alpha=0.8)
-    axes[1].set(ylabel="GAP [µm]")
-    axes[2].plot(sig["t"], sig["c_opt"], label="C_opt")
-    axes[2].set(ylabel="C_opt [Ns/m]", xlabel="time [s]")
-    events = fault_events(metrics.get("faults") or [])
-    for ax in axes:
-        ax.grid(alpha=0.3)
-        ax.legend(loc="upper right")
-        if events:
-            from hil.testing.figures import shade_faults
-
-            shade_faults(ax, events, float(sig["t"][-1]) if sig["t"].size else 0.0)
-    fig.tight_layout()
+    fig = signals_figure(sig, metrics)
     paths = [out / "signals.png"]
     fig.savefig(paths[0], dpi=110)
     plt.close(fig)
@@ -166,6 +150,34 @@ def bench_figures(out: Path, sig: dict[str, np.ndarray], metrics: dict, log: Pat
     if log.exists() and metrics.get("cycle_times"):
         paths.append(cycle_figure(log, out / "cycle_times.png"))
     return paths
+
+
+def signals_figure(sig: dict[str, np.ndarray], metrics: dict) -> Any:
+    """``signals.png``: body and wheel, GAP and GAP_REF, C_opt, each axes with a shaded span
+    per injected fault of ``metrics``."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
+    axes[0].plot(sig["t"], sig["ys"] * 1e3, label="body")
+    axes[0].plot(sig["t"], sig["yr"] * 1e3, label="wheel", alpha=0.7)
+    axes[0].set(ylabel="displacement [mm]", title=f"Bench run {metrics['case']} ({metrics['clock']})")
+    axes[1].plot(sig["t"], sig["gap_ref"] * 1e6, label="GAP_ref")
+    axes[1].plot(sig["t"], sig["gap"] * 1e6, label="GAP", alpha=0.8)
+    axes[1].set(ylabel="GAP [µm]")
+    axes[2].plot(sig["t"], sig["c_opt"], label="C_opt")
+    axes[2].set(ylabel="C_opt [Ns/m]", xlabel="time [s]")
+    events = fault_events(metrics.get("faults") or [])
+    for ax in axes:
+        ax.grid(alpha=0.3)
+        ax.legend(loc="upper right")
+        if events:
+            from hil.testing.figures import shade_faults
+
+            shade_faults(ax, events, float(sig["t"][-1]) if sig["t"].size else 0.0)
+    fig.tight_layout()
+    return fig
 
 
 def cycle_figure(log: Path, path: Path) -> Path:

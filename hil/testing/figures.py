@@ -41,7 +41,17 @@ def _state_axes(ax: Any, t: Any, state: Any, fault: Any) -> None:
 
 
 def result_png(result: Any, title: str) -> bytes:
-    """A PNG of ``result`` (a :class:`hil.Result`)."""
+    """A PNG of ``result`` (a :class:`hil.Result`): :func:`result_figure`."""
+    fig = result_figure(result, title)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=80)
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def result_figure(result: Any, title: str) -> Any:
+    """The figure of ``result``: GAP and GAP_REF above, STATE and FAULT below, each axes with a
+    shaded span per injected fault."""
     fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(7, 4.5), sharex=True,
                                    gridspec_kw={"height_ratios": [2, 1]})
     t, gap = result.signal("ECU_STATUS.GAP")
@@ -58,14 +68,18 @@ def result_png(result: Any, title: str) -> bytes:
     for ax in (ax1, ax2):
         shade_faults(ax, result.events, result.duration)
     fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=80)
-    plt.close(fig)
-    return buf.getvalue()
+    return fig
 
 
 def ecu_state_png(t: Any, state: Any, fault: Any, path: Any, events: list | None = None) -> None:
     """The ECU's STATE and FAULT over a run (``hil run``'s ``ecu_state.png``)."""
+    fig = ecu_state_figure(t, state, fault, events)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def ecu_state_figure(t: Any, state: Any, fault: Any, events: list | None = None) -> Any:
+    """The figure of :func:`ecu_state_png`, a shaded span per fault of ``events``."""
     fig, ax = plt.subplots(figsize=(8, 2.6))
     _state_axes(ax, t, state, fault)
     ax.set_xlabel("t [s]")
@@ -73,5 +87,4 @@ def ecu_state_png(t: Any, state: Any, fault: Any, path: Any, events: list | None
     if events:
         shade_faults(ax, events, float(t[-1]) if len(t) else 0.0)
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    return fig
