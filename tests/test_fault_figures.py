@@ -55,7 +55,8 @@ def test_test_bench_figure_shades_each_fault(two_faults):
 def test_ecu_state_figure_shades_a_fault_that_never_ended():
     t = np.arange(0.0, 0.1, 1e-3)
     state, fault = np.zeros_like(t), np.zeros_like(t)
-    events = [FaultEvent(0.02, "start", "stop GAP_CMD", "stop"), FaultEvent(0.03, "end", "stop GAP_CMD", "stop"),
+    events = [FaultEvent(0.02, "start", "stop GAP_CMD", "stop"),
+              FaultEvent(0.03, "end", "stop GAP_CMD", "stop"),
               FaultEvent(0.07, "start", "crc GAP_CMD", "crc")]
     fig = ecu_state_figure(t, state, fault, events)
     try:

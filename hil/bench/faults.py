@@ -190,6 +190,12 @@ class FaultEvent:
         return {"t": self.t, "edge": self.edge, "label": self.label, "kind": self.kind}
 
 
+#: Bench times closer than this [s] are the same instant: a tick's time is k * tick on the bus
+#: (PlantTime) and a sum of ticks on a virtual clock, and an edge at 0.1 + 0.05 must fall on the
+#: same tick in both.
+EDGE_TOLERANCE = 1e-9
+
+
 class _Active:
     """The run-time state of one fault: its window, affected frames and memory (freeze)."""
 
@@ -204,6 +210,7 @@ class _Active:
 
     def update(self, t: float, events: list[FaultEvent]) -> None:
         f = self.fault
+        t += EDGE_TOLERANCE
         if not self.started and t >= f.start:
             self.started = True
             events.append(FaultEvent(f.start, "start", f.label, f.kind))
@@ -821,6 +828,7 @@ def withholds(faults: Iterable[Fault], message: str, t: float, tick: float,
         retimed = f.kind in ("signal_override", "signal_freeze") and f.param("signal") == "TICK"
         hits = (f.message == message and (f.kind in WITHHOLDING or retimed)) or (
             node is not None and f.kind in NODE_KINDS and f.param("node") == node)
+        t += EDGE_TOLERANCE
         if not hits or t < f.start:
             continue
         if f.duration is not None:
