@@ -103,19 +103,20 @@ def run_suite(args: argparse.Namespace, defect: str | None, junit: Path | None) 
 def verdict_table(outcome: Outcome) -> str:
     from hil.testing.requirements import REQUIREMENTS
 
-    rows = [("requirement", "test", "measured", "limit", "verdict")]
+    rows = [("requirement", "test", "measured", "limit", "verdict", "note")]
     for c in outcome.checks:
         m = "—" if c["measured"] is None else f"{c['measured']:.4g}"
         unit = f" {c['unit']}" if c["unit"] else ""
-        rows.append((c["name"], c["test"], m + unit, f"{c['op']} {c['limit']:.4g}{unit}", c["verdict"]))
+        rows.append((c["name"], c["test"], m + unit, f"{c['op']} {c['limit']:.4g}{unit}", c["verdict"],
+                     c.get("note") or ""))
     checked = {c["test"] for c in outcome.checks}
     for t in outcome.tests:
         if t["outcome"] == "skipped":
-            rows.append(("—", t["test"], "skipped", t["reason"][:70], "SKIP"))
+            rows.append(("—", t["test"], "skipped", t["reason"][:70], "SKIP", ""))
         elif t["outcome"] == "failed" and t["test"] not in checked:
-            rows.append(("—", t["test"], "not judged", t["reason"][:70], "ERROR"))
-    widths = [max(len(r[i]) for r in rows) for i in range(5)]
-    lines = ["  ".join(v.ljust(w) for v, w in zip(r, widths, strict=True)) for r in rows]
+            rows.append(("—", t["test"], "not judged", t["reason"][:70], "ERROR", ""))
+    widths = [max(len(r[i]) for r in rows) for i in range(6)]
+    lines = ["  ".join(v.ljust(w) for v, w in zip(r, widths, strict=True)).rstrip() for r in rows]
     lines.insert(1, "  ".join("-" * w for w in widths))
     missing = sorted(set(REQUIREMENTS) - {c["name"] for c in outcome.checks})
     if missing:

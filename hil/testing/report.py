@@ -23,7 +23,7 @@ def write_html(path: Path, title: str, outcome: Any) -> None:
         rows.append(f"<tr class={c['verdict']}><td>{e(c['name'])}</td>"
                     f"<td>{e(REQUIREMENTS.get(c['name'], ''))}</td><td>{e(c['test'])}</td>"
                     f"<td>{e(m)}</td><td>{e(c['op'])} {c['limit']:.4g}{e(unit)}</td>"
-                    f"<td>{c['verdict']}</td></tr>")
+                    f"<td>{c['verdict']}</td><td>{e(c.get('note') or '')}</td></tr>")
     sections = []
     for t in outcome.tests:
         imgs = "".join(f'<img alt="{e(t["test"])}" src="data:image/png;base64,{f}">' for f in t["figures"])
@@ -35,5 +35,5 @@ def write_html(path: Path, title: str, outcome: Any) -> None:
         f"<style>{STYLE}</style></head><body><h1>{e(title)}</h1>"
         f"<p class={verdict}>verdict: <b>{verdict}</b>, {len(outcome.checks)} checks, "
         f"{outcome.wall_s:.1f} s</p><table><tr><th>requirement</th><th>statement</th><th>test</th>"
-        f"<th>measured</th><th>limit</th><th>verdict</th></tr>{''.join(rows)}</table>"
+        f"<th>measured</th><th>limit</th><th>verdict</th><th>note</th></tr>{''.join(rows)}</table>"
         f"<h2>Tests</h2>{''.join(sections)}</body></html>", encoding="utf-8")

@@ -81,7 +81,8 @@ def test_goes_safe(bench, hil, requirement):
     hil.figure(r, f"{requirement}: {fault.label}")
     limit = _cycles(r, r.cfg["bench"]["safe_after_cycles"] + 1)
     hil.check(requirement, reaction["safe_after_s"], limit, unit="s",
-              note=f"SAFE reason {reaction['reason']}")
+              note=f"SAFE reason {reaction['reason']}" + (
+                  "; real time: timed on the ticks answered" if bench.clock == "realtime" else ""))
     hil.check("ECU-S06", 1.0 if reaction["reason"] == reason else 0.0, 1.0, "==",
               note=f"FAULT {reaction['reason']}, expected {reason}")
     start, end = r.fault_window(fault.label)
@@ -157,5 +158,7 @@ def test_survives_babbling_node(bench, hil):
     bench.inject("babble", FAULT_AT, duration=FAULT_FOR, id=0x005, rate=rate)
     r = bench.run(RUN)
     hil.figure(r, f"babbling node 0x005 at {rate / 1e3:g} kHz")
-    hil.check("ECU-B01", r.observations.latency["unanswered"], 0, unit="ticks unanswered")
+    note = f"babble at {rate / 1e3:g} kHz" + (" (real time: what the bus carries here, see README)"
+                                              if bench.clock == "realtime" else "")
+    hil.check("ECU-B01", r.observations.latency["unanswered"], 0, unit="ticks unanswered", note=note)
     hil.check("ECU-B01", len(r.observations.ecu["safe_entries"]), 0, unit="SAFE entries")
