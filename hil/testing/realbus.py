@@ -53,6 +53,13 @@ if TYPE_CHECKING:
 RT_BASE_PRIORITY = 10
 
 
+#: The GIL switch interval during a run [s]: the threads that read and send frames release the
+#: GIL at every socket call and take it straight back, so a waiter (the plant at its deadline)
+#: gets it only once it asks the holder to drop it — after 5 ms by default, five ticks. Measured
+#: (6 runs each, load 9): the plant's worst lateness 0.3-2.1 ms at 5 ms, 0.15-0.6 ms at 100 µs.
+SWITCH_INTERVAL = 100e-6
+
+
 @dataclass
 class PaceStats:
     answer_timeouts: int = 0
@@ -279,7 +286,8 @@ def _run_threads(runtimes: dict[str, Runtime], clock: BenchClock, notifier: can.
     """Every runtime's :meth:`Runtime.run` in a thread of its own until the plant has finished,
     then the others are stopped; the log keeps reading ``grace`` seconds more (the last answers).
     What exists at the start is frozen for the garbage collector (a collection then has only the
-    run's own objects to walk, not the whole process's)."""
+    run's own objects to walk, not the whole process's), and a thread waiting for the GIL asks
+    for it after :data:`SWITCH_INTERVAL`, not Python's 5 ms."""
     errors: list[BaseException] = []
 
     def run(rt: Runtime) -> None:
@@ -293,6 +301,8 @@ def _run_threads(runtimes: dict[str, Runtime], clock: BenchClock, notifier: can.
     threads = {k: threading.Thread(target=run, args=(rt,), name=f"hil-bench-{k}", daemon=True)
                for k, rt in runtimes.items()}
     gc.freeze()
+    switch = sys.getswitchinterval()
+    sys.setswitchinterval(SWITCH_INTERVAL)
     clock.start()
     try:
         for t in threads.values():
@@ -305,6 +315,7 @@ def _run_threads(runtimes: dict[str, Runtime], clock: BenchClock, notifier: can.
         for t in threads.values():
             t.join()
         notifier.stop()
+        sys.setswitchinterval(switch)
         gc.unfreeze()
     if errors:
         raise errors[0]
