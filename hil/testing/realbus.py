@@ -99,12 +99,13 @@ def wait_ecu_ready(uplink: can.BusABC, receiver: Receiver, timeout: float,
 
 
 class BenchClock:
-    """A wall clock (``--clock``'s) read as bench time, which starts at -``lead``."""
+    """A wall clock (``--clock``'s) read as bench time, which starts at -``lead`` when
+    :meth:`start` is called (before that, it reads -inf: the run has not begun)."""
 
     def __init__(self, wall: RealTimeClock, lead: float) -> None:
         self.wall, self.lead = wall, lead
         self.lockstep = wall.lockstep
-        self.start()
+        self.origin = self.epoch = math.inf
 
     def start(self) -> None:
         """Bench time -``lead`` is now."""
@@ -136,10 +137,7 @@ class NodePort(can.BusABC):
         super().__init__(channel=getattr(bus, "channel_info", "port"), **kwargs)
 
     def _hold(self) -> None:
-        if not self._running.is_set():
-            self._running.wait()
-            while self.bus.recv(0.0) is not None:
-                pass
+        self._running.wait()
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         self._hold()
@@ -158,6 +156,10 @@ class NodePort(can.BusABC):
         self._running.clear()
 
     def resume(self) -> None:
+        """Run again; what reached the port while paused is dropped first (the node, held in
+        :meth:`_hold`, reads nothing meanwhile)."""
+        while self.bus.recv(0.0) is not None:
+            pass
         self._running.set()
 
     def kill(self) -> None:

@@ -1,0 +1,85 @@
+"""The parts of the test bench on a real bus that decide its time base: the frame log's stamps
+and the node ports that node faults pause and kill (deterministic, no bus)."""
+
+from __future__ import annotations
+
+import threading
+
+import can
+import pytest
+
+from hil.bench.observers import FrameLog
+from hil.contract.codec import Codec, load_database
+from hil.runtime.clock import LockstepClock, RealTimeClock
+from hil.testing.realbus import BenchClock, LogPort, NodePort
+from hil.transport.inprocess import InProcessBus
+
+TICK = 1e-3
+
+
+@pytest.fixture
+def codec():
+    return Codec(load_database())
+
+
+def _frame(codec, name, k, sent):
+    """``name`` with TICK ``k`` (every other signal 0), sent at ``sent``."""
+    msg = codec.encode(name, {**{s.name: 0 for s in codec.message(name).signals}, "TICK": k})
+    msg.timestamp = sent
+    return msg
+
+
+def _state(codec, k, sent):
+    return _frame(codec, "PLANT_STATE", k, sent)
+
+
+def test_real_time_log_is_on_the_plant_schedule_and_ends_with_the_run(codec):
+    clock = BenchClock(RealTimeClock(), 0.0)
+    port = LogPort(codec, clock, TICK, end=4 * TICK)
+    port.on_message_received(_state(codec, 0, 50.0))        # before start(): not the run's
+    clock.start()
+    epoch = 1000.0
+    # tick 1 is the least late: it defines the schedule; tick 0 came 0.3 ms late
+    for k, late in ((0, 3e-4), (1, 0.0), (2, 1e-4), (3, 2e-4)):
+        port.on_message_received(_state(codec, k, epoch + k * TICK + late))
+    port.on_message_received(_state(codec, 5, epoch + 5 * TICK))   # after the run's end: cut
+    log = FrameLog(codec)
+    port.flush(log)
+    t = [f.t for f in log.frames]
+    assert t == pytest.approx([3e-4, TICK, 2 * TICK + 1e-4, 3 * TICK + 2e-4], abs=1e-9)
+    assert [f.wall for f in log.frames][0] == epoch + 3e-4    # the sender's stamp is kept
+
+
+def test_lockstep_log_stamps_each_frame_with_the_plant_time_it_came_at(codec):
+    clock = BenchClock(LockstepClock(), 0.0)
+    clock.start()
+    port = LogPort(codec, clock, TICK, end=1.0)
+    port.on_message_received(_state(codec, 7, 0.0))
+    status = _frame(codec, "ECU_STATUS", 7, 123.0)         # a wall stamp: not the bench's time
+    port.on_message_received(status)
+    log = FrameLog(codec)
+    port.flush(log)
+    assert [f.t for f in log.frames] == [7 * TICK, 7 * TICK]
+
+
+def test_node_port_pause_blocks_its_node_and_drops_what_came_and_kill_silences_it():
+    bus, peer = InProcessBus("realbus-port"), InProcessBus("realbus-port")
+    port = NodePort(bus)
+    got = []
+    try:
+        port.pause()
+        reader = threading.Thread(target=lambda: got.append(port.recv(1.0)))
+        reader.start()
+        peer.send(can.Message(arbitration_id=1, data=b"\x01"))     # arrives while paused
+        reader.join(0.2)
+        assert reader.is_alive()                                  # the paused node does not run
+        port.resume()
+        peer.send(can.Message(arbitration_id=2, data=b"\x02"))
+        reader.join(1.0)
+        assert [m.arbitration_id for m in got] == [2]            # what came while paused is lost
+        port.kill()
+        port.send(can.Message(arbitration_id=3, data=b"\x03"))
+        assert peer.recv(0.05) is None                            # a killed node sends nothing
+    finally:
+        port.shutdown()
+        peer.shutdown()
