@@ -143,13 +143,18 @@ def test_force_limit(bench, hil):
     hil.check("ECU-F05", float(np.abs(f).max()), r.cfg["valve"]["force_limit"], unit="N")
 
 
-def test_bus_discipline(clean, hil):
+def test_bus_discipline(clean, bench, hil):
     unknown = clean.observations.nodes["unknown_ids"]["ids"]
     hil.check("ECU-T04", sum(v["frames"] for v in unknown.values()), 0, unit="frames of non-DBC ids")
-    # ECU_STATUS answers PLANT_STATE: its cycle is the plant's plus the ECU's own share, judged
-    # here (the plant's jitter on a real-time bus is the bench's, judged as late bench ticks)
-    hil.check("ECU-T04", clean.observations.latency["cycle_violations"], 0,
-              unit="ECU_STATUS cycle violations", note="period against the PLANT_STATE it answers")
+    if bench.clock != "realtime":
+        viol = clean.observations.cycles["ECU_STATUS"].get("violations", {}).get("total")
+        hil.check("ECU-T04", viol, 0, unit="ECU_STATUS cycle violations")
+    else:
+        # ECU_STATUS answers PLANT_STATE: in real time its cycle is the plant's jitter (the
+        # bench's, judged as late bench ticks) plus the ECU's own share, judged here
+        hil.check("ECU-T04", clean.observations.latency["cycle_violations"], 0,
+                  unit="ECU_STATUS cycle violations",
+                  note="real time: its period against the PLANT_STATE it answers")
 
 
 def test_survives_babbling_node(bench, hil):
