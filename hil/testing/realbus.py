@@ -70,13 +70,22 @@ class PaceStats:
         return asdict(self)
 
 
+def rt_cpus() -> tuple[int, int] | None:
+    """With ``--rt`` on a machine of two CPUs or more: the ECU's CPU and the bench's (the first
+    and the last this process may use), so that neither preempts the other; None on one CPU."""
+    cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+    return (cpus[0], cpus[-1]) if len(cpus) >= 2 else None
+
+
 def spawn_ecu(spec: str, clock: str, defect: str | None, log_path: str, rt: bool = False,
               ) -> subprocess.Popen:
     """`hil ecu` on ``spec`` in a session of its own, ending with this process (``--parent``);
-    ``rt``: with ``--rt`` (SCHED_FIFO above the bench's threads, as `hil run --rt` gives it)."""
+    ``rt``: with ``--rt`` (SCHED_FIFO above the bench's threads, as `hil run --rt` gives it) on a
+    CPU of its own (:func:`rt_cpus`)."""
+    cpus = rt_cpus() if rt else None
     cmd = [sys.executable, "-m", "hil", "ecu", "--bus", spec, "--clock", clock,
            "--parent", str(os.getpid())] + (["--defect", defect] if defect else []) + (
-           ["--rt"] if rt else [])
+           ["--rt"] if rt else []) + (["--cpu", str(cpus[0])] if cpus else [])
     with open(log_path, "w") as fh:
         return subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                 start_new_session=True)
@@ -263,9 +272,16 @@ def run_on_bus(bench: Bench, nodes: dict[str, Node], node_faults: list[Fault], l
 @contextlib.contextmanager
 def fifo(requested: bool) -> Iterator[None]:
     """With ``requested``, this thread — and every thread it starts meanwhile (they inherit the
-    policy) — runs SCHED_FIFO at the priority `hil run --rt` gives the plant, then goes back to
-    SCHED_OTHER; refused (no root or CAP_SYS_NICE), a warning on stderr and SCHED_OTHER."""
+    policy and the CPU set) — runs SCHED_FIFO at the priority `hil run --rt` gives the plant, on
+    the bench's CPU of :func:`rt_cpus` (measured at load 5.5 on 2 CPUs: the plant's worst
+    lateness over 6 runs 0.3-3 ms sharing both CPUs with the ECU, 0.1-1 ms apart from it), then
+    goes back to SCHED_OTHER on every CPU; refused (no root or CAP_SYS_NICE), a warning on
+    stderr and SCHED_OTHER."""
     granted = False
+    cpus = rt_cpus() if requested else None
+    every = os.sched_getaffinity(0) if cpus else None
+    if cpus:
+        os.sched_setaffinity(0, {cpus[1]})
     if requested:
         from hil.commands.nodes import RT_PRIORITY_OFFSET
 
@@ -281,6 +297,8 @@ def fifo(requested: bool) -> Iterator[None]:
     finally:
         if granted:
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        if every:
+            os.sched_setaffinity(0, every)
 
 
 def _run_threads(runtimes: dict[str, Runtime], clock: BenchClock, notifier: can.Notifier,
