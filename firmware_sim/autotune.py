@@ -40,15 +40,18 @@ as the ``paper`` gain set (``hil tune`` reports them side by side).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
+import hashlib
+import json
 import math
+import os
 from dataclasses import dataclass
-from typing import Any
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
-import control
 import numpy as np
 from numba import njit
-from scipy.optimize import minimize
 
 from firmware_sim.valve_loop import (
     GAP,
@@ -59,6 +62,9 @@ from firmware_sim.valve_loop import (
     pack_valve_loop,
     valve_pid_step,
 )
+
+if TYPE_CHECKING:
+    import control
 
 _STEP_FROM, _STEP_TO = 50e-6, 150e-6
 _ZETA_WEIGHT = 10.0       # weight of (zeta_min - zeta)^2
@@ -315,6 +321,8 @@ def digital_metrics(valve: ValveParams, gains: PidGains, duration: float = 0.2) 
 
 def continuous_loop(valve: ValveParams, gains: PidGains, filtered: bool = True) -> control.TransferFunction:
     """GAP_ref -> GAP of the continuous loop: P and I on the error, D (filtered) on -GAP."""
+    import control  # python-control (and the matplotlib it loads) only for `hil tune`
+
     s = control.tf("s")
     plant = 1 / (valve.mv * s**2 + valve.cv * s + valve.kv)
     c_pi = gains.kp + gains.ki / s
@@ -325,6 +333,8 @@ def continuous_loop(valve: ValveParams, gains: PidGains, filtered: bool = True) 
 
 def continuous_metrics(valve: ValveParams, gains: PidGains, filtered: bool = True) -> ContinuousMetrics:
     """2 % settling, overshoot and least pole damping of the continuous closed loop."""
+    import control
+
     loop = continuous_loop(valve, gains, filtered)
     poles = np.asarray(control.poles(loop))
     stable = bool(np.all(poles.real < 0))
@@ -357,6 +367,8 @@ def cancellation_gains(valve: ValveParams, zeta: float, omega: float,
 
 def tune_gains(model: ValveParams, spec: TuneSpec) -> PidGains:
     """The gains meeting ``spec`` on ``model`` with the firmware's discrete loop."""
+    from scipy.optimize import minimize
+
     target_ts = _TARGET_FRACTION * spec.settling_time
     omega = _WN_TS_2PCT / target_ts
     n = int(round(5 * spec.settling_time / model.dt))
@@ -399,9 +411,44 @@ def autotune(valve: ValveParams, spec: TuneSpec) -> TuneResult:
                       step_response(ident, gains))
 
 
+def _cache_file(valve: ValveParams, spec: TuneSpec) -> Path:
+    """Where the gains tuned for (valve, spec) are kept, beside numba's cache of this package.
+
+    The name hashes the inputs, this module's and the loop's source and the numpy/scipy versions,
+    so an edit of any of them misses the cache (as numba's ``cache=True`` does)."""
+    import scipy
+
+    h = hashlib.sha256(repr((valve, spec, np.__version__, scipy.__version__)).encode())
+    for module in (__file__, Path(__file__).with_name("valve_loop.py")):
+        h.update(Path(module).read_bytes())
+    return Path(__file__).with_name("__pycache__") / f"autotune-{h.hexdigest()[:24]}.json"
+
+
+def tuned_gains(valve: ValveParams, spec: TuneSpec) -> PidGains:
+    """:func:`autotune`'s gains, read from a file cache when this exact tuning ran before.
+
+    Every bench process (ECU, runner's comparison) needs them at start-up, and the tuning takes
+    0.5-2.5 s of CPU each time; the file holds the same floats (JSON round-trips them exactly).
+    An unwritable cache (a read-only install) only means tuning every time."""
+    path = _cache_file(valve, spec)
+    try:
+        return PidGains(**json.loads(path.read_text()))
+    except (OSError, ValueError, TypeError):
+        pass
+    gains = autotune(valve, spec).gains
+    try:
+        path.parent.mkdir(exist_ok=True)
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
+        tmp.write_text(json.dumps(dataclasses.asdict(gains)))
+        os.replace(tmp, path)
+    except OSError:
+        pass
+    return gains
+
+
 def resolve_gains(cfg: dict[str, Any]) -> PidGains:
     """PID gains per ``pid.gains``: autotune (default), paper or manual."""
     which = cfg["pid"]["gains"]
     if which == "autotune":
-        return autotune(ValveParams.from_config(cfg), TuneSpec.from_config(cfg)).gains
+        return tuned_gains(ValveParams.from_config(cfg), TuneSpec.from_config(cfg))
     return PidGains.from_config(cfg, which)

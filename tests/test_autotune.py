@@ -9,6 +9,7 @@ import math
 import numpy as np
 import pytest
 
+import firmware_sim.autotune as autotune_module
 from firmware_sim.autotune import (
     TuneSpec,
     autotune,
@@ -21,6 +22,7 @@ from firmware_sim.autotune import (
     relay_identify,
     resolve_gains,
     step_trajectory,
+    tuned_gains,
 )
 from firmware_sim.valve_loop import PidGains, ValveParams, initial_state, pack_valve_loop
 from hil.cli import main
@@ -151,3 +153,25 @@ def test_hil_tune_text(capsys):
     assert "DC gain" in out and "ultimate gain" in out and "identified" in out
     assert "UNSTABLE" in out.splitlines()[[i for i, line in enumerate(out.splitlines())
                                            if line.strip().startswith("paper")][0]]
+
+
+def test_tuned_gains_cache_holds_the_exact_autotune_result(valve, monkeypatch):
+    """The start-up cache of every bench process: the same floats as tuning, a tuning only when
+    the file is missing or unreadable (a spec that differs is another file)."""
+    spec = dataclasses.replace(TuneSpec(), zeta=0.69)
+    path = autotune_module._cache_file(valve, spec)
+    path.unlink(missing_ok=True)
+    expected = autotune(valve, spec).gains
+    assert tuned_gains(valve, spec) == expected and path.exists()
+    assert path != autotune_module._cache_file(valve, TuneSpec())
+
+    def no_tuning(*_):
+        raise AssertionError("tuned again although the cache holds the gains")
+
+    monkeypatch.setattr(autotune_module, "autotune", no_tuning)
+    assert tuned_gains(valve, spec) == expected
+    path.write_text("{not json")
+    monkeypatch.undo()
+    assert tuned_gains(valve, spec) == expected
+    assert PidGains(**json.loads(path.read_text())) == expected
+    path.unlink()

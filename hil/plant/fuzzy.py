@@ -25,7 +25,6 @@ from typing import Any, NamedTuple
 
 import numpy as np
 from numba import njit
-from scipy.optimize import least_squares
 
 _SIGMA_MIN = 1e-3
 
@@ -165,6 +164,8 @@ def fit(x1: np.ndarray, x2: np.ndarray, y: np.ndarray, n_mfs: tuple[int, int] = 
 
     params = start
     if refine > 0:
+        from scipy.optimize import least_squares  # fitting only: the bench evaluates, never fits
+
         params = least_squares(residuals, start, method="trf", max_nfev=refine,
                                x_scale=np.abs(start) + 0.1).x
     c1, s1, c2, s2 = split(params)

@@ -15,7 +15,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import NamedTuple
 
-import control
 import numpy as np
 
 from hil.config import Config
@@ -55,6 +54,8 @@ class LqrDesign:
 
 def design_lqr(car: QuarterCar, c_design: float, q: np.ndarray, r: float, q_set: str) -> LqrDesign:
     """Solve the LQR on A(c_design); raises ValueError if (A, B) is not controllable."""
+    import control  # here, not at the top: python-control loads matplotlib, which the plant and
+    #                 the ECU processes (importing this module's types) do not need at start-up
     a, b = car.a(c_design), car.b()
     rank = np.linalg.matrix_rank(control.ctrb(a, b))
     if rank < a.shape[0]:
@@ -95,6 +96,8 @@ class KalmanDesign(NamedTuple):
 
 def design_kalman(car: QuarterCar, period: float, noise_std: np.ndarray,
                   road_velocity_psd: float, road_correlation_time: float) -> KalmanDesign:
+    import control
+
     ms, mr, kp, cp = car.ms, car.mr, car.kp, car.cp
     aa = np.zeros((5, 5))
     aa[:4, :4] = car.a(0.0)
