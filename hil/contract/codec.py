@@ -21,6 +21,7 @@ signals, multiplexing) is encoded and decoded by cantools itself.
 
 from __future__ import annotations
 
+import functools
 from collections import Counter
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -42,9 +43,17 @@ DATA_ID_ATTRIBUTE = "E2EDataID"
 
 def load_database(path: str | Path | None = None) -> Database:
     """Load the bench DBC: ``path``, or the one shipped in this package (package data, so a wheel
-    carries it; ``dbc/active_damper.dbc`` in the repository links to it)."""
+    carries it; ``dbc/active_damper.dbc`` in the repository links to it).
+
+    The packaged one is parsed once per process and shared (every node, bench and codec of a
+    process reads it, none changes it): treat it as read-only."""
     if path is not None:
         return cantools.database.load_file(str(path), strict=True)
+    return _packaged_database()
+
+
+@functools.cache
+def _packaged_database() -> Database:
     text = resources.files("hil.contract").joinpath(DBC_FILE).read_text(encoding="utf-8")
     return cantools.database.load_string(text, database_format="dbc", strict=True)
 
