@@ -163,7 +163,7 @@ def test_a_slow_node_is_reported_not_hidden(slow, bus_args, tmp_path):
 
 def test_bench_latency_benchmark_json(bus_args):
     code, doc, err = hil_json("bench", "latency", *(bus_args or ["--buses", "udp_loopback"]),
-                              "--ticks", "1000", "--duration", "1")
+                              "--ticks", "1000", "--duration", "1", "--loop", "1")
     assert code == 0, err[-3000:]
     assert "floor" in err   # progress goes to stderr
     (name, r), = doc["buses"].items()

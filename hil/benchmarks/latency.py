@@ -261,21 +261,25 @@ def _start(args: list[str]) -> subprocess.Popen:
     return p
 
 
+def _ready(role: str, p: subprocess.Popen) -> None:
+    if p.stdout.readline().decode().strip() != "ready":
+        raise RuntimeError(f"floor peer {role} did not start (exit {p.poll()})")
+
+
 def floor(spec: str, ticks: int, period: float, work: Path) -> dict:
     """The ping-pong with the bench's topology on ``spec``."""
     procs: list[subprocess.Popen] = []
     out = str(work / "floor")
     try:
-        def start(role: str) -> subprocess.Popen:
-            p = _start([role, spec, str(ticks), repr(period), out])
-            procs.append(p)
-            line = p.stdout.readline().decode().strip()
-            if line != "ready":
-                raise RuntimeError(f"floor peer {role} did not start (exit {p.poll()})")
-            return p
+        # The answering peers start together (their start-up is import time), the plant once
+        # they all listen.
         for role in ("listener", "controller", "ecu"):
-            start(role)
-        ping = start("plant")
+            procs.append(_start([role, spec, str(ticks), repr(period), out]))
+        for role, p in zip(("listener", "controller", "ecu"), procs, strict=True):
+            _ready(role, p)
+        ping = _start(["plant", spec, str(ticks), repr(period), out])
+        procs.append(ping)
+        _ready("plant", ping)
         ping.wait(timeout=ticks * period * 5 + 60)
         for p in procs:
             p.wait(timeout=10)
