@@ -34,6 +34,7 @@ STATUS_RING = 64
 class ControllerNode(Node):
     name = "CONTROLLER"
     rx = ("PLANT_STATE", "ECU_STATUS", "BENCH_CONTROL")
+    periodic = False     # every GAP_CMD answers a PLANT_STATE: all its work is in on_frame
 
     def __init__(self, cfg: Config) -> None:
         bench = cfg["bench"]

@@ -51,6 +51,10 @@ class Node:
     name: ClassVar[str]            # DBC node name: PLANT, CONTROLLER, ECU
     rx: ClassVar[tuple[str, ...]]  # DBC messages this node receives
     rx_policy: RxPolicy = STRICT  # what its receiver drops (the E2E rule; defects relax it)
+    #: False: the node only reacts to frames (:meth:`on_tick` does nothing), so its runtime
+    #: schedules no tick: a wake-up every period that would only do bookkeeping costs a process
+    #: switch and a cold cache each time. Its heartbeat and frames run as before.
+    periodic: ClassVar[bool] = True
 
     def __init__(self, period: float) -> None:
         self.period = period
@@ -196,9 +200,11 @@ class Runtime:
         """
         node, period = self.node, self.node.period
         if self._next_tick is None:      # started now: tick 1 one period from here
-            self._next_tick, self._next_hb = now + period, now
+            ticks = node.periodic or self.slow_tick > 0   # a slow tick injected is a tick
+            self._next_tick, self._next_hb = (now + period) if ticks else math.inf, now
         self._drain()
         if now >= self._next_hb:
+            self.receiver.check_timeouts(now)   # a node without ticks checks them here too
             self.heartbeat()
             self._next_hb += self.hb_period * (1 + int((now - self._next_hb) / self.hb_period))
         gated = self.tick_gated and node.state == RUNNING
