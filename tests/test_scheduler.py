@@ -216,6 +216,36 @@ def test_heartbeats_on_their_dbc_cycle_time():
     assert rt.tx_frames == 350 + int(350 * P / hb) + 1 + 1
 
 
+class ReactiveEcho(Echo):
+    """Echo without a periodic task: everything it does is in on_frame."""
+
+    periodic = False
+
+
+@pytest.mark.parametrize("slow", [0.0, 1e-5])
+def test_a_node_without_a_periodic_task_is_not_ticked(slow):
+    """It answers every frame at once and sends its heartbeats on their cycle, but its runtime
+    schedules no tick (no wake-up per period); an injected slow tick is a tick again."""
+    n = 350
+    clock = VirtualClock()
+    channel = f"sched-{next(_channels)}"
+    ping = Runtime(Pinger(n), InProcessBus(channel), Codec(DB), clock, answer_wait=WAIT,
+                   tick_gated=True)
+    pong = Runtime(ReactiveEcho(), InProcessBus(channel), Codec(DB), clock)
+    pong.slow_tick = slow
+    try:
+        VirtualBench(clock, [ping, pong]).run(until=ping.done, max_time=1.0)
+    finally:
+        ping.bus.shutdown()
+        pong.bus.shutdown()
+    assert set(range(n - 1)) <= ping.node.answered and ping.answer_timeouts == 0   # the last: after its end
+    assert ping.timing.summary().late_ticks == 0
+    hb = Codec(DB).cycle_time("HEARTBEAT_ECU")
+    assert pong.tx_frames == n + int(n * P / hb) + 1        # answers, heartbeats from t = 0
+    expected_ticks = 0 if slow == 0 else int(round(n * P / ECHO_PERIOD))
+    assert pong.timing.summary().ticks == pytest.approx(expected_ticks, abs=1)
+
+
 # --- the bench itself on the virtual clock ------------------------------------------------------
 
 CASE, DURATION = "active2", 0.3
