@@ -101,16 +101,26 @@ def test_killed_node_ends_the_run(tmp_path):
             time.sleep(0.2)
         assert pids is not None and not hb.exists(), "the run did not get going"
         os.kill(pids["controller"], signal.SIGKILL)
-        killed = time.monotonic()
-        out, err = proc.communicate(timeout=30)
-        took = time.monotonic() - killed
+        out, err = proc.communicate(timeout=60)
     finally:
         end(proc)
     assert proc.returncode == 1
     assert "node controller died" in err
-    assert took < 2.0 + 3.0   # the run ends within 2 s; the rest is writing the run folder
     frames = list(can.ASCReader(str(tmp_path / "bus.asc")))
     assert len(frames) > 1000
+    # The run stops the bench within 2 s of the death, on its own log's clock (the wall time to
+    # write the run folder afterwards is the machine's, not asserted): from the controller's
+    # last frame to the STOP the runner sends.
+    from hil.contract.codec import Codec, load_database
+    from hil.contract.enums import Command
+
+    codec = Codec(load_database())
+    controller = {codec.message(n).frame_id for n in ("GAP_CMD", "HEARTBEAT_CONTROLLER")}
+    control = codec.message("BENCH_CONTROL").frame_id
+    died = max(f.timestamp for f in frames if f.arbitration_id in controller)
+    stops = [f.timestamp for f in frames if f.arbitration_id == control and f.timestamp >= died
+             and codec.decode(f)[1]["COMMAND"] == Command.STOP]
+    assert stops and stops[0] - died < 2.0
     assert "node controller died" in json.loads((tmp_path / "metrics.json").read_text())["exit_reason"]
 
 

@@ -3,6 +3,7 @@ what a hostile or stalled peer can do to it, and python-can's own tools on it.""
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import os
 import select
@@ -325,6 +326,22 @@ def test_no_network_route_embedded_works_stock_fails_clearly():
     assert "stock python-can's udp_multicast needs a route" in out.stdout, out.stdout + out.stderr
 
 
+def udp_backlog(pid: int) -> int:
+    """Bytes waiting in the receive queues of process ``pid``'s UDP sockets (/proc/net/udp)."""
+    inodes = set()
+    for fd in os.listdir(f"/proc/{pid}/fd"):
+        with contextlib.suppress(OSError):
+            link = os.readlink(f"/proc/{pid}/fd/{fd}")
+            if link.startswith("socket:["):
+                inodes.add(link[8:-1])
+    backlog = 0
+    for line in Path("/proc/net/udp").read_text().splitlines()[1:]:
+        fields = line.split()
+        if fields[9] in inodes:
+            backlog += int(fields[4].split(":")[1], 16)
+    return backlog
+
+
 def test_can_logger_and_cantools_decode_read_our_frames(tmp_path, spec):
     log = tmp_path / "bus.log"
     group, port = spec.split(":")[1:]
@@ -338,7 +355,12 @@ def test_can_logger_and_cantools_decode_read_our_frames(tmp_path, spec):
         with open_bus(spec, CFG_BUS) as bus:
             for _ in range(5):
                 bus.send(codec.encode("PLANT_STATE", values))
-            time.sleep(0.5)
+            # Ctrl-C once the logger has read them all (a loaded machine may not have run it yet;
+            # a fixed sleep raced with that), then a moment to write the last one
+            deadline = time.monotonic() + 60
+            while udp_backlog(logger.pid) and time.monotonic() < deadline:
+                time.sleep(0.02)
+            time.sleep(0.2)
     finally:
         stop(logger, signal.SIGINT)       # the logger flushes and closes its file on Ctrl-C
         logger.stdout.close()
