@@ -51,7 +51,7 @@ for i in $(seq "$runs"); do
     printf 'run %2d/%d: exit %d, wall %4d.%d s, load before %s:%s\n' \
         "$i" "$runs" "$rc" $((wall_ds / 10)) $((wall_ds % 10)) "$load" "$summary"
     if [ "$rc" -ne 0 ]; then
-        grep -E '^(FAILED|ERROR) ' "$work/run$i.log" | sed 's/^/    /' || true
+        sed -nE 's/^_{3,} (.+) _{3,}$/    failed: \1/p' "$work/run$i.log"
         cp "$work/run$i.log" "${TMPDIR:-/tmp}/suite_under_load_run$i.log"
         echo "    log: ${TMPDIR:-/tmp}/suite_under_load_run$i.log"
     fi
