@@ -373,8 +373,10 @@ def bench_run(cfg: Config, spec: str | None, case: str, duration: float, out: Pa
               node_args: list[str]) -> dict:
     from hil.bench.runner import BenchRun, RunOptions
 
+    # No bus.mf4: python-can's MF4Writer takes ~0.5 ms per frame after the run, for a file
+    # nobody reads here.
     opts = RunOptions(case=case, clock="realtime", duration=duration, bus=spec, out=out,
-                      progress=False, extra_node_args=node_args)
+                      progress=False, extra_node_args=node_args, mf4=False)
     return BenchRun(cfg, opts).execute().to_dict()
 
 
