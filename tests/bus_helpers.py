@@ -29,6 +29,9 @@ ANSWERS = {"controller": ("PLANT_STATE", "GAP_CMD"), "ecu": ("GAP_CMD", "ECU_STA
 WATCHED = ["PLANT_STATE", "GAP_CMD", "ECU_STATUS"]
 LAST_SEEN = {"plant": "ECU_STATUS", "controller": "ECU_STATUS", "ecu": "GAP_CMD"}  # own frames never return
 IDLE_LIMIT = 3.0
+#: How long a node waits for its first frame: the others may still be starting (imports on a
+#: loaded machine take seconds); the idle limit counts only once frames have come.
+START_LIMIT = 60.0
 
 
 def percentile(xs: list[float], q: float) -> float:
@@ -67,7 +70,8 @@ def run_node(role: str, spec: str, ticks: int) -> dict:
         msg = bus.recv(max(wait, 0.0))
         now = time.perf_counter()
         if msg is None:
-            done = now - t_last > IDLE_LIMIT or (role == "plant" and k >= ticks and now - t_last > 0.5)
+            idle = IDLE_LIMIT if frames else START_LIMIT
+            done = now - t_last > idle or (role == "plant" and k >= ticks and now - t_last > 0.5)
             continue
         t_last = now
         name = rx.update(msg, now)

@@ -366,7 +366,9 @@ def test_can_logger_and_cantools_decode_read_our_frames(tmp_path, spec):
         logger.stdout.close()
     out = subprocess.run([sys.executable, "-m", "cantools", "decode", "-s", str(DBC)],
                          stdin=log.open(), capture_output=True, text=True, check=True).stdout
-    line = next(x for x in out.splitlines() if "PLANT_STATE(" in x)
+    lines = [x for x in out.splitlines() if "PLANT_STATE(" in x]
+    assert lines, f"no PLANT_STATE decoded; the logger wrote {log.read_text()[:400]!r}"
+    line = lines[0]
     assert "TICK: 42" in line and "YS: 0.0123456 m" in line and "VX: -0.5 m/s" in line
 
 
