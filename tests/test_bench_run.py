@@ -80,7 +80,7 @@ def test_external_ecu_gives_the_emulated_result(tmp_path):
 
 def test_external_ecu_that_never_answers_fails_clearly(tmp_path):
     code, m, err = hil_json("run", "--ecu", "external", "--duration", "1", "--out", str(tmp_path),
-                            "--startup-timeout", "10", "--no-figures")
+                            "--startup-timeout", "20", "--no-figures")
     assert code == 1
     assert m is None
     assert "no READY heartbeat from ecu" in err and "real ECU" in err
