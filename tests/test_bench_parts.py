@@ -42,6 +42,18 @@ def test_one_sender_with_lost_frames_is_one_sender(codec) -> None:
     assert all(watch.offer("PLANT_STATE", f) is None for f in kept)
 
 
+def test_one_sender_losing_bursts_is_never_two_senders(codec) -> None:
+    """A starved receiver loses bursts of every length: its counters jump now and then, and
+    sometimes land on an older chain's next value; that is loss, not a second sender."""
+    frames = _frames(codec, 3000)
+    rng = np.random.default_rng(3)
+    keep = np.ones(len(frames), dtype=bool)
+    for start in rng.integers(0, len(frames), 120):
+        keep[start: start + rng.integers(1, 20)] = False
+    watch = SenderWatch(codec)
+    assert [i for i, f in enumerate(frames) if keep[i] and watch.offer("PLANT_STATE", f)] == []
+
+
 def test_a_second_sender_is_found(codec) -> None:
     watch = SenderWatch(codec)
     first = _frames(Codec(load_database()), 50)

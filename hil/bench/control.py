@@ -4,9 +4,12 @@ sender of a message.
 
 A second sender is told by the E2E counter: each sender's counter steps by one per frame, so one
 sender is one chain of counters (a lost frame breaks it once, and the chain goes on from the new
-value). Two senders give two chains advancing side by side: when a frame continues neither of the
-two chains followed and both have grown by ``CHAINED`` frames since the second began, there are
-two senders.
+value). Two senders give two chains advancing side by side, the frames passing from one to the
+other again and again: when both chains have grown by ``CHAINED`` frames since the second began
+and the frames have passed between them ``CHAINED`` times, there are two senders. One sender
+whose frames are lost passes to another chain only at a gap, and rarely back (its counter would
+have to land on the stale chain's next value), so lost frames are never taken for a second
+sender.
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ class _Chains:
         self.last: list[int] = []
         self.growth: list[int] = []
         self.recent = 0     # the chain the previous frame continued: tried first
+        self.switches = 0   # frames continuing the other chain than the previous frame did
 
     def offer(self, counter: int) -> bool:
         """Take one counter; True when two senders are evident.
@@ -41,12 +45,15 @@ class _Chains:
             if e2e.counter_delta(self.last[i], counter) == 1:
                 self.last[i] = counter
                 self.growth[i] += 1
+                self.switches += i != self.recent
                 self.recent = i
-                return len(self.last) == 2 and min(self.growth) >= CHAINED
+                return (len(self.last) == 2 and min(self.growth) >= CHAINED
+                        and self.switches >= CHAINED)
         if len(self.last) == 2:   # a third start: keep the chain that grew (the other broke)
             keep = 0 if self.growth[0] >= self.growth[1] else 1
             self.last = [self.last[keep]]
         self.growth = [0] * len(self.last)
+        self.switches = 0
         self.last.append(counter)
         self.growth.append(1)
         self.recent = len(self.last) - 1
