@@ -85,9 +85,9 @@ class TuneSpec:
     relay_cycles: int = 12
 
     @classmethod
-    def from_config(cls, cfg: dict[str, Any]) -> TuneSpec:
-        p = cfg["pid"]
-        return cls(float(p["settling_time"]), float(p["zeta"]), float(p["derivative_filter"]))
+    def from_config(cls, pid: Any) -> TuneSpec:
+        """From the configuration's ``pid`` record (the bench's ``PidConfig``)."""
+        return cls(float(pid.settling_time), float(pid.zeta), float(pid.derivative_filter))
 
 
 @dataclass(frozen=True)
@@ -446,9 +446,9 @@ def tuned_gains(valve: ValveParams, spec: TuneSpec) -> PidGains:
     return gains
 
 
-def resolve_gains(cfg: dict[str, Any]) -> PidGains:
-    """PID gains per ``pid.gains``: autotune (default), paper or manual."""
-    which = cfg["pid"]["gains"]
-    if which == "autotune":
-        return tuned_gains(ValveParams.from_config(cfg), TuneSpec.from_config(cfg))
-    return PidGains.from_config(cfg, which)
+def resolve_gains(valve: ValveParams, pid: Any) -> PidGains:
+    """PID gains per ``pid.gains`` of the configuration's ``pid`` record: autotune (default, on
+    ``valve``), paper or manual."""
+    if pid.gains == "autotune":
+        return tuned_gains(valve, TuneSpec.from_config(pid))
+    return PidGains.from_config(pid, pid.gains)

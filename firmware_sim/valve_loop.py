@@ -57,9 +57,9 @@ class ValveParams:
     dt: float
 
     @classmethod
-    def from_config(cls, cfg: dict[str, Any]) -> ValveParams:
-        v = cfg["valve"]
-        return cls(**{name: float(v[name]) for name in cls.__dataclass_fields__})
+    def from_config(cls, valve: Any) -> ValveParams:
+        """From the configuration's ``valve`` record (the bench's ``ValveConfig``)."""
+        return cls(**{name: float(getattr(valve, name)) for name in cls.__dataclass_fields__})
 
     @property
     def wn(self) -> float:
@@ -90,11 +90,11 @@ class PidGains:
     derivative_filter: float = 10.0
 
     @classmethod
-    def from_config(cls, cfg: dict[str, Any], gain_set: str) -> PidGains:
-        """The fixed set ``pid.<gain_set>`` (``paper`` or ``manual``)."""
-        g = cfg["pid"][gain_set]
-        return cls(float(g["kp"]), float(g["ki"]), float(g["kd"]),
-                   float(cfg["pid"]["derivative_filter"]))
+    def from_config(cls, pid: Any, gain_set: str) -> PidGains:
+        """The fixed set ``pid.<gain_set>`` (``paper`` or ``manual``) of the configuration's
+        ``pid`` record (the bench's ``PidConfig``)."""
+        g = getattr(pid, gain_set)
+        return cls(float(g.kp), float(g.ki), float(g.kd), float(pid.derivative_filter))
 
 
 def pack_valve_loop(valve: ValveParams, gains: PidGains) -> np.ndarray:

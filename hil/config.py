@@ -3,6 +3,8 @@
 The defaults file is also the schema: a key that is not in it is unknown, a value must have the
 type of its default (an int is accepted where a float is expected), and list items of a list of
 mappings follow its first item. Errors name the dotted key, and the file and line where known.
+Once valid, the data is built once into the frozen records of :mod:`hil.config_types`
+(:class:`Config`); nothing reads or changes the YAML's dicts after that.
 """
 
 from __future__ import annotations
@@ -16,7 +18,9 @@ from typing import Any
 
 import yaml
 
-Config = dict[str, Any]
+from hil.config_types import Config, as_dict, from_dict
+
+Tree = dict[str, Any]    # configuration data as YAML gives it, before it is typed
 
 ENUMS: dict[str, tuple[str, ...]] = {
     "pid.gains": ("autotune", "paper", "manual"),
@@ -113,7 +117,7 @@ def _compose(text: str, name: str) -> tuple[Any, dict[str, Where]]:
     return data, marks
 
 
-def defaults() -> Config:
+def defaults() -> Tree:
     """The packaged defaults: the paper's values and the documented choices."""
     text = resources.files("hil").joinpath("defaults.yaml").read_text()
     return _compose(text, "defaults.yaml")[0]
@@ -177,7 +181,7 @@ def _scalar(value: Any, schema: Any, path: str, where: str) -> Any:
     return value
 
 
-def _check_values(cfg: Config, marks: dict[str, Where]) -> None:
+def _check_values(cfg: Tree, marks: dict[str, Where]) -> None:
     def walk(node: Any, path: str) -> None:
         if isinstance(node, dict):
             for k, v in node.items():
@@ -251,7 +255,7 @@ def _deep_update(base: Any, over: Any) -> Any:
     return over
 
 
-def _nest(key: str, value: Any, current: Config) -> Any:
+def _nest(key: str, value: Any, current: Tree) -> Any:
     """Turn ``a.b.0.c=v`` into an override tree, copying lists from ``current``."""
     parts = key.split(".")
 
@@ -295,23 +299,23 @@ def load(path: str | Path | None = None, sets: list[str] | None = None) -> Confi
         key, value = _parse_set(item)
         cfg = _merge(cfg, _nest(key, value, cfg), schema, "", {})
     _check_values(cfg, marks)
-    return cfg
+    return from_dict(Config, cfg)
 
 
 def override(cfg: Config, values: dict[str, Any]) -> Config:
-    """``cfg`` with dotted keys set to ``values`` (already typed, as a sweep produces them),
-    checked like ``--set``; ``cfg`` itself is not changed."""
+    """A new ``cfg`` with dotted keys set to ``values`` (already typed, as a sweep produces
+    them), checked like ``--set``."""
     schema = defaults()
-    out = copy.deepcopy(cfg)
+    out = as_dict(cfg)
     for key, value in values.items():
         out = _merge(out, _nest(key, value, out), schema, "", {})
     _check_values(out, {})
-    return out
+    return from_dict(Config, out)
 
 
 def dump(cfg: Config) -> str:
     """The resolved configuration as YAML, loadable again with ``--config``."""
-    return yaml.safe_dump(cfg, sort_keys=False, default_flow_style=None, width=100)
+    return yaml.safe_dump(as_dict(cfg), sort_keys=False, default_flow_style=None, width=100)
 
 
 def sub_steps(period: float, max_step: float) -> int:

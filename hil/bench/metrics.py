@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from hil.config_types import VerdictConfig
 from hil.contract.enums import EcuFault, label
 
 PASS, FAIL = "PASS", "FAIL"
@@ -72,7 +73,7 @@ class BenchMetrics:
     verdict: dict[str, Any] = field(default_factory=lambda: {"verdict": FAIL, "reason": "not judged",
                                                              "checks": []})
 
-    def judge(self, signals: dict[str, np.ndarray] | None, limits: dict[str, float]) -> None:
+    def judge(self, signals: dict[str, np.ndarray] | None, limits: VerdictConfig) -> None:
         """The ECU's state history from the recorded ``signals`` and the run's verdict."""
         from hil.bench.observers import state_history
         from hil.bench.verdicts import judge_run

@@ -124,8 +124,8 @@ def new_run_folder(base: Path, name: str) -> Path:
 class BenchRun:
     def __init__(self, cfg: Config, opts: RunOptions) -> None:
         self.cfg, self.opts = cfg, opts
-        self.duration = opts.duration or cfg["simulation"]["duration"]
-        self.tick = cfg["bench"]["tick"]
+        self.duration = opts.duration or cfg.simulation.duration
+        self.tick = cfg.bench.tick
         self.n_ticks = int(round(self.duration / self.tick))
         self.codec = Codec(load_database())
         self.control = Control(self.codec, opts.case, opts.clock)
@@ -150,7 +150,7 @@ class BenchRun:
         self.bus_failed = False                    # the runner's bus raised: not used again
         self.shutdown_failure: str | None = None   # ... as it was shut down after the run
         self.prepared = False       # the run folder made and its files opened
-        self.faults = (RunFaults(self.codec, opts.faults, self.tick, cfg["bench"]["safe_after_cycles"])
+        self.faults = (RunFaults(self.codec, opts.faults, self.tick, cfg.bench.safe_after_cycles)
                        if opts.faults else None)
         if self.faults is not None:
             self.faults.check_started(self._nodes())
@@ -167,7 +167,7 @@ class BenchRun:
             spec = self.hub.spec
         self.spec = spec
         try:
-            bus = open_bus(spec, self.cfg["bus"])
+            bus = open_bus(spec, self.cfg.bus)
         except (BusUnavailable, ValueError):
             raise
         except Exception as exc:  # noqa: BLE001 - a driver missing in python-can's own way

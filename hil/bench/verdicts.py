@@ -12,6 +12,8 @@ import operator
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
+from hil.config_types import VerdictConfig
+
 OPS = {"<=": operator.le, "<": operator.lt, ">=": operator.ge, ">": operator.gt, "==": operator.eq}
 
 
@@ -80,8 +82,8 @@ class Verdict:
 PERTURBED = ("frames lost", "E2E errors", "expired answer waits", "deviation from the simulation")
 
 
-def judge_run(metrics: dict[str, Any], limits: dict[str, float]) -> Verdict:
-    """The validity of a bench run (``hil run``'s metrics) against ``cfg["verdict"]`` limits.
+def judge_run(metrics: dict[str, Any], limits: VerdictConfig) -> Verdict:
+    """The validity of a bench run (``hil run``'s metrics) against the ``verdict`` limits.
 
     A run that did not complete fails on that alone. Without injected faults a SAFE entry is
     unexpected. With faults (``metrics["faults"]``, ``metrics["fault_reactions"]``) a SAFE entry
@@ -92,7 +94,7 @@ def judge_run(metrics: dict[str, Any], limits: dict[str, float]) -> Verdict:
                     note=str(metrics.get("exit_reason")))]
     late = metrics.get("late_fraction")
     checks.append(Check("late ticks", None if late is None else 100.0 * late,
-                        limits["late_ticks_max_pct"], unit="%"))
+                        limits.late_ticks_max_pct, unit="%"))
     windows = [w for w in metrics.get("faults") or [] if w.get("start_s") is not None]
     if windows:
         return Verdict(checks + _fault_checks(metrics, windows, limits),
@@ -104,26 +106,26 @@ def judge_run(metrics: dict[str, Any], limits: dict[str, float]) -> Verdict:
         waits, ticks = metrics.get("answer_timeouts"), metrics.get("ticks")
         checks.append(Check("expired answer waits",
                             None if waits is None or not ticks else 100.0 * waits / ticks,
-                            limits["answer_timeouts_max_pct"], unit="% of ticks",
+                            limits.answer_timeouts_max_pct, unit="% of ticks",
                             note=f"{waits} of {ticks} ticks"))
-    checks.append(Check("frames lost", metrics.get("frames_lost"), limits["frames_lost_max"]))
-    checks.append(Check("E2E errors", metrics.get("e2e_errors"), limits["e2e_errors_max"]))
+    checks.append(Check("frames lost", metrics.get("frames_lost"), limits.frames_lost_max))
+    checks.append(Check("E2E errors", metrics.get("e2e_errors"), limits.e2e_errors_max))
     dev = metrics.get("rms_body_diff_pct")
     if dev is not None:
-        checks.append(Check("deviation from the simulation", abs(dev), limits["sim_deviation_max_pct"],
+        checks.append(Check("deviation from the simulation", abs(dev), limits.sim_deviation_max_pct,
                             unit="%"))
     checks.append(Check("unexpected SAFE entries", metrics.get("ecu_safe_entries"),
-                        limits["safe_entries_max"]))
+                        limits.safe_entries_max))
     return Verdict(checks, not_judged)
 
 
-def _fault_checks(metrics: dict[str, Any], windows: list[dict], limits: dict[str, float]) -> list[Check]:
+def _fault_checks(metrics: dict[str, Any], windows: list[dict], limits: VerdictConfig) -> list[Check]:
     from hil.bench.observers import unexplained_safe
 
     ecu = metrics.get("ecu_state")
     checks = [Check("unexpected SAFE entries",
                     None if ecu is None else unexplained_safe(ecu["safe_entries"], windows),
-                    limits["safe_entries_max"], note="SAFE entries outside every fault's window")]
+                    limits.safe_entries_max, note="SAFE entries outside every fault's window")]
     for r in metrics.get("fault_reactions") or []:
         if not r["expects_safe"] or r["start_s"] is None:
             continue

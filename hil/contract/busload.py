@@ -38,6 +38,8 @@ from typing import Any
 
 from cantools.database import Database, Message
 
+from hil.config_types import BusConfig, Config
+
 FD_ARBITRATION_BITS = 17       # SOF, ID, RRS, IDE, FDF, res, BRS
 FD_CONTROL_DATA_BITS = 5       # ESI, DLC (data phase, before the data bytes)
 TAIL_BITS = 13                 # CRC delimiter, ACK slot, ACK delimiter, EOF, IFS
@@ -60,16 +62,16 @@ def fd_frame_time(n: int, nominal_bitrate: float, data_bitrate: float) -> float:
     return nominal_bits / nominal_bitrate + data_bits / data_bitrate
 
 
-def frame_time(message: Message, cfg_bus: dict[str, Any]) -> float | None:
+def frame_time(message: Message, cfg_bus: BusConfig) -> float | None:
     """Worst-case frame time [s] of ``message`` on the configured bus; None if it cannot be sent
     there (an FD frame on a classic bus)."""
     if message.is_fd:
-        return fd_frame_time(message.length, cfg_bus["bitrate"], cfg_bus["data_bitrate"]) \
-            if cfg_bus["fd"] else None
-    return classic_frame_bits(message.length) / cfg_bus["bitrate"] if message.length <= 8 else None
+        return fd_frame_time(message.length, cfg_bus.bitrate, cfg_bus.data_bitrate) \
+            if cfg_bus.fd else None
+    return classic_frame_bits(message.length) / cfg_bus.bitrate if message.length <= 8 else None
 
 
-def bus_load(db: Database, cfg_bus: dict[str, Any]) -> dict[str, Any]:
+def bus_load(db: Database, cfg_bus: BusConfig) -> dict[str, Any]:
     """Per-message and total worst-case load (fraction of bus time) on the configured bus."""
     rows, errors, total = [], [], 0.0
     for m in db.messages:
@@ -83,11 +85,11 @@ def bus_load(db: Database, cfg_bus: dict[str, Any]) -> dict[str, Any]:
                      "cycle_ms": m.cycle_time, "senders": list(m.senders),
                      "receivers": sorted(m.receivers), "frame_us": None if t is None else t * 1e6,
                      "load": load})
-    return {"bitrate": cfg_bus["bitrate"], "data_bitrate": cfg_bus["data_bitrate"],
-            "fd": cfg_bus["fd"], "messages": rows, "total": total, "errors": errors}
+    return {"bitrate": cfg_bus.bitrate, "data_bitrate": cfg_bus.data_bitrate,
+            "fd": cfg_bus.fd, "messages": rows, "total": total, "errors": errors}
 
 
-def required_ranges(cfg: dict[str, Any]) -> dict[tuple[str, str], tuple[float, float]]:
+def required_ranges(cfg: Config) -> dict[tuple[str, str], tuple[float, float]]:
     """Conservative static bounds ``(message, signal) -> (lo, hi)`` the DBC ranges must cover.
 
     A first, physics-based version until simulated extremes are fed in: road amplitude A (largest
@@ -97,32 +99,32 @@ def required_ranges(cfg: dict[str, Any]) -> dict[tuple[str, str], tuple[float, f
     with every term at its bound; valve-core force as the pressure on the unbalanced stem, doubled
     for the flow force.
     """
-    veh, dmp, road = cfg["vehicle"], cfg["damper"], cfg["road"]
-    speed = road["speed_kmh"] / 3.6
-    bumps = road["bumps"] if road["profile"] == "bumps" else []
-    amp = max((b["height"] for b in bumps), default=0.05)
-    v_road = max((math.pi * b["height"] * speed / b["length"] for b in bumps), default=1.0)
+    veh, dmp, road = cfg.vehicle, cfg.damper, cfg.road
+    speed = road.speed
+    bumps = road.bumps if road.profile == "bumps" else ()
+    amp = max((b.height for b in bumps), default=0.05)
+    v_road = max((math.pi * b.height * speed / b.length for b in bumps), default=1.0)
     pos, vel = 2 * amp, 2 * v_road
     defl, vx = 2 * pos, 2 * vel
-    f_damper = dmp["c_max"] * vx
-    acc_body = (veh["ks"] * defl + f_damper) / veh["ms"]
-    acc_wheel = (veh["ks"] * defl + f_damper + veh["kp"] * (pos + amp)
-                 + veh["cp"] * (vel + v_road)) / veh["mr"]
+    f_damper = dmp.c_max * vx
+    acc_body = (veh.ks * defl + f_damper) / veh.ms
+    acc_wheel = (veh.ks * defl + f_damper + veh.kp * (pos + amp)
+                 + veh.cp * (vel + v_road)) / veh.mr
     area = math.pi / 4
-    dp = f_damper / (area * dmp["bellows_diameter"] ** 2)
-    f_valve = 2 * dp * area * dmp["stem_diameter"] ** 2
-    ticks = math.ceil(cfg["simulation"]["duration"] / cfg["bench"]["tick"])
+    dp = f_damper / (area * dmp.bellows_diameter ** 2)
+    f_valve = 2 * dp * area * dmp.stem_diameter ** 2
+    ticks = math.ceil(cfg.simulation.duration / cfg.bench.tick)
     sym = {("PLANT_STATE", "YS"): pos, ("PLANT_STATE", "YR"): pos,
            ("PLANT_STATE", "DYS"): vel, ("PLANT_STATE", "DYR"): vel,
            ("PLANT_STATE", "VX"): vx, ("PLANT_STATE", "DEFLECTION"): defl,
            ("PLANT_STATE", "ACC_BODY"): acc_body, ("PLANT_STATE", "ACC_WHEEL"): acc_wheel,
            ("PLANT_ROAD", "ROAD_HEIGHT"): amp, ("PLANT_ROAD", "ROAD_VELOCITY"): v_road,
            ("ECU_STATUS", "F_VALVE"): f_valve,
-           ("ECU_STATUS", "F_PZT"): cfg["valve"]["force_limit"]}
+           ("ECU_STATUS", "F_PZT"): cfg.valve.force_limit}
     out = {key: (-v, v) for key, v in sym.items()}
-    gap = (dmp["gap_min"], dmp["gap_max"])
+    gap = (dmp.gap_min, dmp.gap_max)
     out.update({("GAP_CMD", "GAP_REF"): gap, ("ECU_STATUS", "GAP"): gap,
-                ("GAP_CMD", "C_OPT"): (dmp["c_min"], dmp["c_max"]),
-                ("PLANT_ROAD", "DISTANCE"): (0.0, speed * cfg["simulation"]["duration"])})
+                ("GAP_CMD", "C_OPT"): (dmp.c_min, dmp.c_max),
+                ("PLANT_ROAD", "DISTANCE"): (0.0, speed * cfg.simulation.duration)})
     out.update({(m, "TICK"): (0, ticks) for m in ("PLANT_STATE", "PLANT_ROAD", "GAP_CMD", "ECU_STATUS")})
     return out

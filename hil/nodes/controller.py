@@ -9,11 +9,20 @@ Kalman filter on the noisy sensor signals instead of the true state.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
-from hil.config import Config
+from hil.config_types import (
+    BenchConfig,
+    Cases,
+    Config,
+    DamperConfig,
+    LqrConfig,
+    StrategiesConfig,
+    SupervisorConfig,
+    VehicleConfig,
+)
 from hil.nodes.plant import scenario_case
 from hil.plant.damper import DamperParams, pack_inverse
 from hil.plant.direct import direct_bellows_force, load_direct_model
@@ -31,24 +40,42 @@ from hil.supervision.supervisor import (
 STATUS_RING = 64
 
 
+class ControllerParts(NamedTuple):
+    """What the supervisor reads of the configuration (the vehicle and damper: its models)."""
+
+    vehicle: VehicleConfig
+    damper: DamperConfig
+    lqr: LqrConfig
+    supervisor: SupervisorConfig
+    strategies: StrategiesConfig
+    cases: Cases
+    bench: BenchConfig
+
+    @classmethod
+    def of(cls, cfg: Config) -> ControllerParts:
+        return cls(cfg.vehicle, cfg.damper, cfg.lqr, cfg.supervisor, cfg.strategies, cfg.cases,
+                   cfg.bench)
+
+
 class ControllerNode(Node):
     name = "CONTROLLER"
     rx = ("PLANT_STATE", "ECU_STATUS", "BENCH_CONTROL")
     periodic = False     # every GAP_CMD answers a PLANT_STATE: all its work is in on_frame
 
-    def __init__(self, cfg: Config) -> None:
-        bench = cfg["bench"]
-        super().__init__(bench["tick"])
-        self.cfg = cfg
-        self.every = int(round(bench["controller_period"] / bench["tick"]))
-        self.k = lqr_from_config(cfg).k
-        self.kalman = (kalman_from_config(cfg, bench["controller_period"])
-                       if cfg["supervisor"]["estimator"] == "kalman" else None)
-        self.damper = load_direct_model(cfg).packed
-        d = DamperParams.from_config(cfg)
+    def __init__(self, parts: ControllerParts) -> None:
+        bench = parts.bench
+        super().__init__(bench.tick)
+        self.parts = parts
+        self.every = int(round(bench.controller_period / bench.tick))
+        self.k = lqr_from_config(parts.vehicle, parts.damper, parts.lqr).k
+        self.kalman = (kalman_from_config(parts.vehicle, parts.supervisor.kalman,
+                                          bench.controller_period)
+                       if parts.supervisor.estimator == "kalman" else None)
+        self.damper = load_direct_model(parts.damper).packed
+        d = DamperParams.from_config(parts.damper)
         self.inv = pack_inverse(d)
         self.gap_passive = d.gap_min
-        self.answer_ticks = bench["answer_ticks"]
+        self.answer_ticks = bench.answer_ticks
         self.status_gap = np.zeros(STATUS_RING)
         self.status_tick = np.full(STATUS_RING, -1, dtype=np.int64)
         self.state = READY
@@ -57,7 +84,7 @@ class ControllerNode(Node):
 
     def _warm_up(self) -> None:
         """Load the compiled kernels now, not in the first tick."""
-        laws = [n for n, c in self.cfg["cases"].items() if c["mode"] != "passive"]
+        laws = [n for n, c in self.parts.cases.items() if c.mode != "passive"]
         if laws:
             law = self._law(laws[0])
             law_step(law, np.zeros(4), 0.1, self.gap, initial_demand(law, self.gap),
@@ -67,14 +94,16 @@ class ControllerNode(Node):
                         direct_bellows_force(self.damper, self.gap, 0.1))
 
     def _law(self, case: str) -> Law:
-        return law_from_config(self.cfg, case, self.cfg["bench"]["controller_period"], self.k)
+        p = self.parts
+        return law_from_config(p.cases[case], p.supervisor, p.damper, p.strategies,
+                               p.bench.controller_period, self.k)
 
     def reset(self, scenario: int) -> None:
-        case = scenario_case(self.cfg, scenario)
-        self.law = None if self.cfg["cases"][case]["mode"] == "passive" else self._law(case)
-        d = self.cfg["damper"]
-        self.gap = d["gap_max"]
-        self.command = {"MODE": MODE_HOLD, "GAP_REF": self.gap_passive, "C_OPT": d["c_max"]}
+        case = scenario_case(self.parts.cases, scenario)
+        self.law = None if self.parts.cases[case].mode == "passive" else self._law(case)
+        d = self.parts.damper
+        self.gap = d.gap_max
+        self.command = {"MODE": MODE_HOLD, "GAP_REF": self.gap_passive, "C_OPT": d.c_max}
         self.demand = None if self.law is None else initial_demand(self.law, self.gap)
         self.xa = np.zeros(5)
         self.f_prev = 0.0

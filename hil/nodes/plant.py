@@ -23,11 +23,21 @@ The passive case is the car with C fixed: the reported GAP is then ignored.
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
-from hil.config import Config, sub_steps
+from hil.config import sub_steps
+from hil.config_types import (
+    BenchConfig,
+    Cases,
+    Config,
+    DamperConfig,
+    KalmanConfig,
+    RoadConfig,
+    SimulationConfig,
+    VehicleConfig,
+)
 from hil.contract.codec import load_database
 from hil.contract.enums import case_of
 from hil.plant.damper import DamperParams
@@ -38,36 +48,53 @@ from hil.runtime.node import READY, RUNNING, STOPPED, Node
 from hil.studies.simulate import sensor_noise
 
 
-def scenario_case(cfg: Config, scenario: int) -> str:
+def scenario_case(cases: Cases, scenario: int) -> str:
     """The case BENCH_CONTROL.SCENARIO names, by its DBC label; ``ValueError`` if it names none
-    of the configuration's cases."""
+    of the configuration's ``cases``."""
     case = case_of(scenario)
-    if case not in cfg["cases"]:
+    if case not in cases:
         raise ValueError(f"BENCH_CONTROL.SCENARIO {scenario} ({case}) is not a configured case")
     return case
+
+
+class PlantParts(NamedTuple):
+    """What the plant reads of the configuration."""
+
+    vehicle: VehicleConfig
+    damper: DamperConfig
+    road: RoadConfig
+    simulation: SimulationConfig
+    bench: BenchConfig
+    kalman: KalmanConfig | None   # the LQG's sensor noise; None: the supervisor reads the state
+    cases: Cases
+
+    @classmethod
+    def of(cls, cfg: Config) -> PlantParts:
+        kalman = cfg.supervisor.kalman if cfg.supervisor.estimator == "kalman" else None
+        return cls(cfg.vehicle, cfg.damper, cfg.road, cfg.simulation, cfg.bench, kalman, cfg.cases)
 
 
 class PlantNode(Node):
     name = "PLANT"
     rx = ("ECU_STATUS", "BENCH_CONTROL", "GAP_CMD")
 
-    def __init__(self, cfg: Config, duration: float | None = None) -> None:
-        bench = cfg["bench"]
-        super().__init__(bench["tick"])
-        self.cfg = cfg
-        self.n_sub = sub_steps(bench["tick"], cfg["simulation"]["dt"])
-        self.h = bench["tick"] / self.n_sub
-        self.n_ticks = int(round((duration or cfg["simulation"]["duration"]) / bench["tick"]))
-        self.answer_ticks = bench["answer_ticks"]
+    def __init__(self, parts: PlantParts, duration: float | None = None) -> None:
+        bench = parts.bench
+        super().__init__(bench.tick)
+        self.cases = parts.cases
+        self.n_sub = sub_steps(bench.tick, parts.simulation.dt)
+        self.h = bench.tick / self.n_sub
+        self.n_ticks = int(round((duration or parts.simulation.duration) / bench.tick))
+        self.answer_ticks = bench.answer_ticks
         road_cycle = load_database().get_message_by_name("PLANT_ROAD").cycle_time / 1000.0
-        self.road_every = max(1, round(road_cycle / bench["tick"]))
-        self.car = QuarterCar.from_config(cfg).packed()
-        self.road_model = road_from_config(cfg)
+        self.road_every = max(1, round(road_cycle / bench.tick))
+        self.car = QuarterCar.from_config(parts.vehicle).packed()
+        self.road_model = road_from_config(parts.road)
         self.road = self.road_model.half_steps(self.h, self.n_ticks * self.n_sub)
-        self.damper = load_direct_model(cfg).packed
-        self.gap0 = DamperParams.from_config(cfg).gap_max
-        self.noise = (sensor_noise(cfg, self.n_ticks)
-                      if cfg["supervisor"]["estimator"] == "kalman" else np.full((self.n_ticks, 3), 0.0))
+        self.damper = load_direct_model(parts.damper).packed
+        self.gap0 = DamperParams.from_config(parts.damper).gap_max
+        self.noise = (sensor_noise(parts.kalman, self.n_ticks)
+                      if parts.kalman is not None else np.full((self.n_ticks, 3), 0.0))
         self.state = READY
         self.stale_status = 0
         self.foreign_answers = 0
@@ -82,9 +109,9 @@ class PlantNode(Node):
         car_accel(self.car, x, self.damper, self.gap0, 0.0, 0.0, 0.0, acc)
 
     def reset(self, scenario: int) -> None:
-        self.case = scenario_case(self.cfg, scenario)
-        spec = self.cfg["cases"][self.case]
-        self.passive_c = spec["c"] if spec["mode"] == "passive" else None
+        self.case = scenario_case(self.cases, scenario)
+        spec = self.cases[self.case]
+        self.passive_c = spec.c if spec.mode == "passive" else None
         self.x = np.zeros(4)
         self.acc = np.zeros(2)
         self.tick = 0

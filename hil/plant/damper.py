@@ -31,10 +31,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit, vectorize
+
+from hil.config_types import DamperConfig
 
 
 @dataclass(frozen=True)
@@ -57,9 +59,8 @@ class DamperParams:
     c_max: float
 
     @classmethod
-    def from_config(cls, cfg: dict[str, Any]) -> DamperParams:
-        d = cfg["damper"]
-        return cls(**{name: float(d[name]) for name in cls.__dataclass_fields__})
+    def from_config(cls, d: DamperConfig) -> DamperParams:
+        return cls(**{name: float(getattr(d, name)) for name in cls.__dataclass_fields__})
 
     @property
     def bellows_area(self) -> float:

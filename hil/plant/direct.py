@@ -32,6 +32,7 @@ from typing import Any, NamedTuple
 import numpy as np
 from numba import njit
 
+from hil.config_types import DamperConfig
 from hil.plant import damper, fuzzy
 from hil.plant.fuzzy import TSArrays, TSModel, ts_eval, ts_eval_pair
 
@@ -182,10 +183,10 @@ def save(model: DirectModel, path: str | Path | None = None) -> Path:
 _CACHE: dict[str, DirectModel] = {}
 
 
-def load_direct_model(cfg: dict[str, Any]) -> DirectModel:
-    """The packaged fit if it matches ``cfg``'s damper; otherwise a fresh in-memory fit."""
-    p = damper.DamperParams.from_config(cfg)
-    n_mfs = int(cfg["damper"]["fuzzy_mfs"])
+def load_direct_model(d: DamperConfig) -> DirectModel:
+    """The packaged fit if it matches the damper ``d``; otherwise a fresh in-memory fit."""
+    p = damper.DamperParams.from_config(d)
+    n_mfs = d.fuzzy_mfs
     key = json.dumps(_geometry(p, n_mfs), sort_keys=True)
     if key not in _CACHE:
         stored = DirectModel.from_dict(json.loads(_packaged_path().read_text()))

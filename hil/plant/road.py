@@ -13,7 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.config import Config, ConfigError
+from hil.config import ConfigError
+from hil.config_types import BumpConfig, RoadConfig
 
 # ISO 8608 displacement PSD at n0 = 0.1 cycle/m, geometric mean of each class [m^3].
 ISO8608_GD0 = {c: 16e-6 * 4.0 ** i for i, c in enumerate("ABCDEFGH")}
@@ -48,18 +49,18 @@ class Road:
         return np.column_stack([yw, dyw])
 
 
-def hanning_bumps(bumps: list[dict], speed: float, resolution: float = 1e-3) -> Road:
+def hanning_bumps(bumps: tuple[BumpConfig, ...], speed: float, resolution: float = 1e-3) -> Road:
     """Raised-cosine (Hanning) obstacles: h = H/2 (1 - cos(2 pi (s - s0)/L)) on [s0, s0 + L].
 
     Sampled every ``resolution`` metres; the slope comes from central differences on that grid.
     """
-    end = max([b["position"] + b["length"] for b in bumps], default=0.0) + 1.0
+    end = max([b.position + b.length for b in bumps], default=0.0) + 1.0
     s = np.arange(0.0, end + resolution, resolution)
     h = np.zeros_like(s)
     for b in bumps:
-        inside = (s >= b["position"]) & (s <= b["position"] + b["length"])
-        phase = 2.0 * np.pi * (s[inside] - b["position"]) / b["length"]
-        h[inside] += 0.5 * b["height"] * (1.0 - np.cos(phase))
+        inside = (s >= b.position) & (s <= b.position + b.length)
+        phase = 2.0 * np.pi * (s[inside] - b.position) / b.length
+        h[inside] += 0.5 * b.height * (1.0 - np.cos(phase))
     return Road(s, h, speed, "bumps")
 
 
@@ -114,12 +115,10 @@ def from_csv(path: str | Path, speed: float) -> Road:
     return Road(data[:, 0], data[:, 1], speed, f"csv:{Path(path).name}")
 
 
-def from_config(cfg: Config) -> Road:
-    r = cfg["road"]
-    speed = r["speed_kmh"] / 3.6
-    if r["profile"] == "bumps":
-        return hanning_bumps(r["bumps"], speed)
-    if r["profile"] == "iso8608":
-        iso = r["iso8608"]
-        return iso8608(iso["road_class"], iso["length"], speed, iso["seed"])
-    return from_csv(r["csv"]["path"], speed)
+def from_config(r: RoadConfig) -> Road:
+    if r.profile == "bumps":
+        return hanning_bumps(r.bumps, r.speed)
+    if r.profile == "iso8608":
+        iso = r.iso8608
+        return iso8608(iso.road_class, iso.length, r.speed, iso.seed)
+    return from_csv(r.csv.path, r.speed)

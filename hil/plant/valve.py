@@ -20,7 +20,8 @@ from numba import njit
 from firmware_sim.autotune import resolve_gains
 from firmware_sim.hal import ValveLimits, ValveReading
 from firmware_sim.valve_loop import FORCE, GAP, ValveParams, initial_state, pack_valve_loop, valve_pid_step
-from hil.config import Config, sub_steps
+from hil.config import sub_steps
+from hil.config_types import DamperConfig, PidConfig, ValveConfig
 from hil.plant.damper import DamperParams
 from hil.plant.direct import direct_valve_force, load_direct_model
 
@@ -39,12 +40,14 @@ def valve_pid_run(state: np.ndarray, coeffs: np.ndarray, gap_ref: float, vx: flo
 class SimulatedValve:
     """A :class:`~firmware_sim.hal.ValveDriver`: the firmware's PID on the simulated valve."""
 
-    def __init__(self, cfg: Config, period: float) -> None:
-        self.n_sub = sub_steps(period, cfg["valve"]["dt"])
-        valve = dataclasses.replace(ValveParams.from_config(cfg), dt=period / self.n_sub)
-        self.coeffs = pack_valve_loop(valve, resolve_gains(cfg))
-        self.damper = load_direct_model(cfg).packed
-        d = DamperParams.from_config(cfg)
+    def __init__(self, valve_cfg: ValveConfig, pid: PidConfig, damper: DamperConfig,
+                 period: float) -> None:
+        self.n_sub = sub_steps(period, valve_cfg.dt)
+        tuned = ValveParams.from_config(valve_cfg)        # the gains are tuned at valve.dt
+        valve = dataclasses.replace(tuned, dt=period / self.n_sub)
+        self.coeffs = pack_valve_loop(valve, resolve_gains(tuned, pid))
+        self.damper = load_direct_model(damper).packed
+        d = DamperParams.from_config(damper)
         self.limits = ValveLimits(d.gap_min, d.gap_max, valve.force_limit)
         self.state = initial_state(self.coeffs, d.gap_max)
         # Load the compiled kernel at power-up, not in the first control period.

@@ -19,7 +19,7 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from hil.config import Config
+from hil.config_types import VehicleConfig
 from hil.plant.direct import DirectArrays, direct_bellows_force, direct_coefficient
 
 
@@ -42,9 +42,8 @@ class QuarterCar:
     cp: float
 
     @classmethod
-    def from_config(cls, cfg: Config) -> QuarterCar:
-        v = cfg["vehicle"]
-        return cls(v["ms"], v["mr"], v["ks"], v["kp"], v["cp"])
+    def from_config(cls, v: VehicleConfig) -> QuarterCar:
+        return cls(v.ms, v.mr, v.ks, v.kp, v.cp)
 
     def a(self, c: float) -> np.ndarray:
         """Dynamic matrix A(C) with a linear damper of coefficient ``c`` [Ns/m]."""

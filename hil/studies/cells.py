@@ -17,13 +17,13 @@ from hil.studies.simulate import run_case
 def run_cell(cfg: Config, overrides: dict[str, Any], case: str) -> dict[str, float]:
     """The ride metrics of ``case`` on ``cfg`` with dotted ``overrides`` applied."""
     c = override(cfg, overrides)
-    if case not in c["cases"]:
+    if case not in c.cases:
         raise ValueError(f"unknown case {case!r}")
     return ride_metrics(run_case(c, case).signals, c).as_dict()
 
 
 def warm_up(cfg: Config) -> None:
     """Compile (or load from numba's cache) the kernels once in this process."""
-    short = override(cfg, {"simulation.duration": 10 * cfg["simulation"]["dt"]})
-    for name in short["cases"]:
+    short = override(cfg, {"simulation.duration": 10 * cfg.simulation.dt})
+    for name in short.cases:
         run_case(short, name)

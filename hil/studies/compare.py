@@ -21,7 +21,7 @@ DEFAULT_ROADS = ("iso:B@60", "iso:B@100", "iso:C@60", "iso:C@100", "bumps")
 
 def strategy_cases(cfg: Config) -> Config:
     """``cfg`` with a case for every law that has none yet (named after the law)."""
-    have = {c["mode"] for c in cfg["cases"].values()}
+    have = {c.mode for c in cfg.cases.values()}
     return override(cfg, {f"cases.{m}.mode": m for m in OTHER_LAWS if m not in have})
 
 
@@ -36,7 +36,7 @@ def road_overrides(cfg: Config, spec: str) -> dict[str, Any]:
     except ValueError:
         raise ConfigError(f"road {spec!r}: expected iso:CLASS@KMH, csv:PATH@KMH or bumps") from None
     if kind == "iso" and where in "ABCDEFGH" and len(where) == 1:
-        length = cfg["road"]["iso8608"]["length"]
+        length = cfg.road.iso8608.length
         return {"road.profile": "iso8608", "road.iso8608.road_class": where,
                 "road.speed_kmh": kmh, "simulation.duration": length / (kmh / 3.6)}
     if kind == "csv" and where:
@@ -58,7 +58,7 @@ def compare(cfg: Config, roads: list[str], cases: list[str], progress=None) -> l
     for road in roads:
         over = road_overrides(cfg, road)
         for case in cases:
-            rows.append(Row(road, case, cfg["cases"][case]["mode"], run_cell(cfg, over, case)))
+            rows.append(Row(road, case, cfg.cases[case].mode, run_cell(cfg, over, case)))
             if progress is not None:
                 progress(rows[-1])
     return rows

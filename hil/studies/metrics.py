@@ -70,16 +70,16 @@ class RideMetrics:
 
 def ride_metrics(sig: dict[str, np.ndarray], cfg: Config) -> RideMetrics:
     """Metrics of the signals of a :class:`hil.studies.simulate.CaseResult`."""
-    dt = cfg["simulation"]["dt"]
-    v = cfg["vehicle"]
+    dt = cfg.simulation.dt
+    v = cfg.vehicle
     rms = lambda a: float(np.sqrt(np.mean(np.square(a))))  # noqa: E731
-    tyre = v["kp"] * (sig["yr"] - sig["yw"]) + v["cp"] * (sig["dyr"] - sig["dyw"])
+    tyre = v.kp * (sig["yr"] - sig["yw"]) + v.cp * (sig["dyr"] - sig["dyw"])
     travel = sig["ys"] - sig["yr"]
     duration = sig["t"].size * dt
     return RideMetrics(
         body_rms_m=rms(sig["ys"]),
         wk_acc_rms_ms2=rms(wk_filter(sig["acc_body"], dt)),
-        tyre_load_rms_rel=rms(tyre) / ((v["ms"] + v["mr"]) * G),
+        tyre_load_rms_rel=rms(tyre) / ((v.ms + v.mr) * G),
         travel_rms_m=rms(travel),
         travel_peak_m=float(np.max(np.abs(travel))),
         valve_active_pct=float(100.0 * np.mean(sig["mode"] == MODE_ACTIVE)),

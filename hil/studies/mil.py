@@ -24,9 +24,9 @@ from hil.bench.recorder import Recorder
 from hil.config import Config
 from hil.contract.codec import Codec, load_database
 from hil.contract.enums import scenario_of
-from hil.nodes.controller import ControllerNode
-from hil.nodes.ecu import emulated_ecu
-from hil.nodes.plant import PlantNode
+from hil.nodes.controller import ControllerNode, ControllerParts
+from hil.nodes.ecu import EcuParts, emulated_ecu
+from hil.nodes.plant import PlantNode, PlantParts
 from hil.nodes.runner import RunnerNode
 from hil.runtime.clock import VirtualClock
 from hil.runtime.node import Runtime
@@ -72,16 +72,17 @@ class SingleProcessBench:
     test injects stalls through :attr:`VirtualBench.before_instant`)."""
 
     def __init__(self, cfg: Config, case: str, duration: float | None = None) -> None:
-        codec_type = Codec if cfg["bench"]["quantize"] else ExactCodec
+        codec_type = Codec if cfg.bench.quantize else ExactCodec
         db = load_database()
         self.clock = VirtualClock()
-        self.plant = PlantNode(cfg, duration)
+        self.plant = PlantNode(PlantParts.of(cfg), duration)
         self.recorder = Recorder(self.plant.n_ticks, self.plant.period)
         runner = RunnerNode(codec_type(db), scenario_of(case), follow_heartbeats=True,
                             recorder=self.recorder)
-        nodes = [self.plant, ControllerNode(cfg), emulated_ecu(cfg, clock="lockstep"), runner]
+        nodes = [self.plant, ControllerNode(ControllerParts.of(cfg)),
+                 emulated_ecu(EcuParts.of(cfg), clock="lockstep"), runner]
         channel = f"mil-{id(self)}"
-        self.answer_wait = cfg["bench"]["lockstep_timeout"]
+        self.answer_wait = cfg.bench.lockstep_timeout
         self.runtimes = {node.name: Runtime(node, InProcessBus(channel), codec_type(db), self.clock,
                                             answer_wait=self.answer_wait,
                                             tick_gated=node is self.plant)

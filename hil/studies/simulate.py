@@ -10,7 +10,7 @@ The bench-shaped simulation (rates, one-tick delays, DBC quantization) is :mod:`
 
 from __future__ import annotations
 
-import json
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import NamedTuple
@@ -20,7 +20,7 @@ from numba import njit
 
 from firmware_sim.autotune import resolve_gains
 from firmware_sim.valve_loop import GAP, ValveParams, initial_state, pack_valve_loop, valve_pid_step
-from hil.config import Config
+from hil.config_types import BumpConfig, Config, KalmanConfig
 from hil.plant.damper import DamperParams, InverseParams, pack_inverse
 from hil.plant.direct import (
     DirectArrays,
@@ -165,14 +165,13 @@ def _passive_loop(car: Car, c: float, tr: Trace) -> None:
 
 
 def steps(cfg: Config) -> int:
-    return int(round(cfg["simulation"]["duration"] / cfg["simulation"]["dt"]))
+    return int(round(cfg.simulation.duration / cfg.simulation.dt))
 
 
-def sensor_noise(cfg: Config, n: int) -> np.ndarray:
+def sensor_noise(k: KalmanConfig, n: int) -> np.ndarray:
     """Seeded white noise of the LQG sensors [deflection, acc body, acc wheel], one row a sample."""
-    k = cfg["supervisor"]["kalman"]
-    std = np.array([k["deflection_noise"], k["acc_body_noise"], k["acc_wheel_noise"]])
-    return np.random.default_rng(k["seed"]).standard_normal((n, 3)) * std
+    std = np.array([k.deflection_noise, k.acc_body_noise, k.acc_wheel_noise])
+    return np.random.default_rng(k.seed).standard_normal((n, 3)) * std
 
 
 class _Designs(NamedTuple):
@@ -183,7 +182,7 @@ class _Designs(NamedTuple):
     kalman: KalmanDesign
 
 
-_DESIGNS: dict[str, _Designs] = {}
+_DESIGNS: dict[tuple[Config, float], _Designs] = {}
 
 
 def _designs(cfg: Config, dt: float) -> _Designs:
@@ -191,32 +190,35 @@ def _designs(cfg: Config, dt: float) -> _Designs:
     designed once per configuration in a process (like the direct model: setup, not per-run
     work; it also keeps the BLAS calls of the design, and their spinning worker threads, out
     of the timed loop)."""
-    key = json.dumps([cfg, dt], sort_keys=True, default=str)
+    key = (cfg, dt)
     if key not in _DESIGNS:
-        _DESIGNS[key] = _Designs(pack_valve_loop(ValveParams.from_config(cfg), resolve_gains(cfg)),
-                                 lqr_from_config(cfg).k, kalman_from_config(cfg, dt))
+        valve = ValveParams.from_config(cfg.valve)
+        _DESIGNS[key] = _Designs(pack_valve_loop(valve, resolve_gains(valve, cfg.pid)),
+                                 lqr_from_config(cfg.vehicle, cfg.damper, cfg.lqr).k,
+                                 kalman_from_config(cfg.vehicle, cfg.supervisor.kalman, dt))
     return _DESIGNS[key]
 
 
 def run_case(cfg: Config, name: str) -> CaseResult:
-    """One case of ``cfg['cases']`` at the paper's step."""
-    case = cfg["cases"][name]
-    dt, n = cfg["simulation"]["dt"], steps(cfg)
-    model = load_direct_model(cfg)
-    car = Car(QuarterCar.from_config(cfg).packed(), model.packed,
-              road_from_config(cfg).half_steps(dt, n), dt)
+    """One case of ``cfg.cases`` at the paper's step."""
+    case = cfg.cases[name]
+    dt, n = cfg.simulation.dt, steps(cfg)
+    model = load_direct_model(cfg.damper)
+    car = Car(QuarterCar.from_config(cfg.vehicle).packed(), model.packed,
+              road_from_config(cfg.road).half_steps(dt, n), dt)
     tr = Trace.zeros(n)
-    if case["mode"] == "passive":
-        _passive_loop(car, case["c"], tr)
+    if case.mode == "passive":
+        _passive_loop(car, case.c, tr)
     else:
-        d = DamperParams.from_config(cfg)
+        d = DamperParams.from_config(cfg.damper)
         design = _designs(cfg, dt)
         coeffs = design.valve_coeffs
         valve = Valve(coeffs, initial_state(coeffs, d.gap_max), pack_inverse(d))
-        law = law_from_config(cfg, name, dt, design.lqr_gain)
-        use_kalman = cfg["supervisor"]["estimator"] == "kalman"
+        law = law_from_config(case, cfg.supervisor, cfg.damper, cfg.strategies, dt,
+                              design.lqr_gain)
+        use_kalman = cfg.supervisor.estimator == "kalman"
         est = Estimator(use_kalman, design.kalman,
-                        sensor_noise(cfg, n) if use_kalman else np.zeros((0, 3)))
+                        sensor_noise(cfg.supervisor.kalman, n) if use_kalman else np.zeros((0, 3)))
         _active_loop(car, valve, law, est, tr)
     signals = tr._asdict()
     return CaseResult(name, signals, case_metrics(signals, dt))
@@ -237,10 +239,9 @@ def active_intervals(t: np.ndarray, active: np.ndarray, merge_gap: float = 0.05)
 
 def obstacle_times(cfg: Config) -> list[float]:
     """Time [s] at which the tyre reaches each bump of a ``bumps`` road (else [])."""
-    if cfg["road"]["profile"] != "bumps":
+    if cfg.road.profile != "bumps":
         return []
-    v = cfg["road"]["speed_kmh"] / 3.6
-    return sorted(b["position"] / v for b in cfg["road"]["bumps"])
+    return sorted(b.position / cfg.road.speed for b in cfg.road.bumps)
 
 
 def active_per_obstacle(cfg: Config, sig: dict[str, np.ndarray]) -> list[float]:
@@ -272,13 +273,13 @@ def run_all(cfg: Config, names: list[str] | None = None,
 
     ``run_one`` runs one case: :func:`run_case` (the paper's step) or
     :func:`hil.studies.mil.run_bench_case` (the bench in one process)."""
-    names = names or list(cfg["cases"])
+    names = names or list(cfg.cases)
     results = {name: run_one(cfg, name) for name in names}
     for r in results.values():
         r.metrics["valve_active_per_obstacle_s"] = active_per_obstacle(cfg, r.signals)
-    passive = next((r for r in results.values() if cfg["cases"][r.name]["mode"] == "passive"), None)
+    passive = next((r for r in results.values() if cfg.cases[r.name].mode == "passive"), None)
     for r in results.values():
-        is_passive = cfg["cases"][r.name]["mode"] == "passive"
+        is_passive = cfg.cases[r.name].mode == "passive"
         r.metrics["reduction_pct"] = (None if is_passive or passive is None else
                                       100.0 * (1.0 - r.metrics["rms_body_m"]
                                                / passive.metrics["rms_body_m"]))
@@ -294,15 +295,12 @@ def track(cfg: Config, length: float, spacing_s: float, tail_s: float, height: f
           lead_s: float = 0.225) -> Config:
     """``cfg`` with two Hanning bumps of ``length`` [m] and ``height`` [m], the first reached
     after ``lead_s``, the second ``spacing_s`` later, and the run ending ``tail_s`` after it."""
-    import copy
-    out = copy.deepcopy(cfg)
-    v = out["road"]["speed_kmh"] / 3.6
-    out["road"]["profile"] = "bumps"
-    out["road"]["bumps"] = [{"position": lead_s * v, "height": height, "length": length},
-                            {"position": (lead_s + spacing_s) * v, "height": height,
-                             "length": length}]
-    out["simulation"]["duration"] = lead_s + spacing_s + tail_s
-    return out
+    v = cfg.road.speed
+    bumps = (BumpConfig(lead_s * v, height, length),
+             BumpConfig((lead_s + spacing_s) * v, height, length))
+    return dataclasses.replace(
+        cfg, road=dataclasses.replace(cfg.road, profile="bumps", bumps=bumps),
+        simulation=dataclasses.replace(cfg.simulation, duration=lead_s + spacing_s + tail_s))
 
 
 def calibrate_height(cfg: Config, target: float = PASSIVE_TARGET_M) -> tuple[Config, float]:
@@ -311,11 +309,13 @@ def calibrate_height(cfg: Config, target: float = PASSIVE_TARGET_M) -> tuple[Con
     The passive car (C fixed, linear damper) is linear in the road, so one run gives the scale.
     Returns the scaled configuration and the scale factor.
     """
-    import copy
-    passive = next(n for n, c in cfg["cases"].items() if c["mode"] == "passive")
+    passive = next(n for n, c in cfg.cases.items() if c.mode == "passive")
     rms = run_case(cfg, passive).metrics["rms_body_m"]
     scale = target / rms
-    out = copy.deepcopy(cfg)
-    for b in out["road"]["bumps"]:
-        b["height"] *= scale
-    return out, scale
+    return with_bumps(cfg, tuple(dataclasses.replace(b, height=b.height * scale)
+                                 for b in cfg.road.bumps)), scale
+
+
+def with_bumps(cfg: Config, bumps: tuple[BumpConfig, ...]) -> Config:
+    """``cfg`` on a road with ``bumps`` instead of its own."""
+    return dataclasses.replace(cfg, road=dataclasses.replace(cfg.road, bumps=bumps))

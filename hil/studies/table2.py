@@ -10,17 +10,18 @@ and reports, per case, the band [min, max] of the reduction beside the chosen tr
 
 from __future__ import annotations
 
-import copy
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 
-from hil.config import Config
+from hil.config_types import Config
 from hil.studies.simulate import (
     MODE_ACTIVE,
     PASSIVE_TARGET_M,
     calibrate_height,
     run_case,
+    with_bumps,
 )
 
 DEFAULT_PHASES = (0.0, 0.2, 0.4, 0.6, 0.8)
@@ -45,24 +46,20 @@ class Band:
 
 def shifted(cfg: Config, phase: float) -> Config:
     """``cfg`` with every bump moved later by ``phase`` of one simulation step."""
-    out = copy.deepcopy(cfg)
-    ds = phase * cfg["simulation"]["dt"] * cfg["road"]["speed_kmh"] / 3.6
-    for b in out["road"]["bumps"]:
-        b["position"] += ds
-    return out
+    ds = phase * cfg.simulation.dt * cfg.road.speed_kmh / 3.6
+    return with_bumps(cfg, tuple(dataclasses.replace(b, position=b.position + ds)
+                                 for b in cfg.road.bumps))
 
 
 def with_length(cfg: Config, length: float) -> Config:
     """``cfg`` with every bump ``length`` long, the same start, height recalibrated."""
-    out = copy.deepcopy(cfg)
-    for b in out["road"]["bumps"]:
-        b["length"] = length
+    out = with_bumps(cfg, tuple(dataclasses.replace(b, length=length) for b in cfg.road.bumps))
     return calibrate_height(out, PASSIVE_TARGET_M)[0]
 
 
 def reductions(cfg: Config, cases: list[str]) -> dict[str, float]:
     """Reduction [%] of each active case against the passive case of the same road."""
-    passive = next(n for n, c in cfg["cases"].items() if c["mode"] == "passive")
+    passive = next(n for n, c in cfg.cases.items() if c.mode == "passive")
     ref = run_case(cfg, passive).metrics["rms_body_m"]
     return {n: 100.0 * (1.0 - run_case(cfg, n).metrics["rms_body_m"] / ref) for n in cases}
 
@@ -74,17 +71,17 @@ def rate_limit_share(cfg: Config, case: str) -> float:
     sig = run_case(cfg, case).signals
     active = sig["mode"] == MODE_ACTIVE
     c = sig["c_opt"][1:]
-    d = cfg["damper"]
-    inside = active[1:] & active[:-1] & (c > d["c_min"]) & (c < d["c_max"])
+    d = cfg.damper
+    inside = active[1:] & active[:-1] & (c > d.c_min) & (c < d.c_max)
     step = np.abs(np.diff(sig["c_opt"]))[inside]
-    dc = cfg["supervisor"]["rate_limit"] * cfg["simulation"]["dt"]
+    dc = cfg.supervisor.rate_limit * cfg.simulation.dt
     return float(100.0 * np.mean(step >= dc * (1.0 - 1e-9))) if step.size else 0.0
 
 
 def table2_bands(cfg: Config, phases: tuple[float, ...] = DEFAULT_PHASES,
                  lengths: tuple[float, ...] = DEFAULT_LENGTHS) -> list[Band]:
     """Bands of the paper-law cases of ``cfg`` (a ``bumps`` road) over phase and bump length."""
-    cases = [n for n, c in cfg["cases"].items() if c["mode"] == "active"]
+    cases = [n for n, c in cfg.cases.items() if c.mode == "active"]
     point = reductions(cfg, cases)
     by_phase = [reductions(shifted(cfg, ph), cases) for ph in phases]
     by_length = [reductions(with_length(cfg, ln), cases) for ln in lengths]

@@ -17,7 +17,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from hil.config import Config
+from hil.config_types import DamperConfig, KalmanConfig, LqrConfig, VehicleConfig
 from hil.plant.vehicle import QuarterCar
 
 # z = T x with z = [yS - yR, dyR, yR, dyS - dyR]: the ordering the paper's gains refer to.
@@ -64,14 +64,12 @@ def design_lqr(car: QuarterCar, c_design: float, q: np.ndarray, r: float, q_set:
     return LqrDesign(np.asarray(k).ravel(), q, r, np.asarray(poles), c_design, q_set)
 
 
-def lqr_from_config(cfg: Config) -> LqrDesign:
-    car = QuarterCar.from_config(cfg)
-    lq = cfg["lqr"]
-    if lq["q_set"] == "text":
-        q = np.diag(lq["q_text"])
+def lqr_from_config(vehicle: VehicleConfig, damper: DamperConfig, lq: LqrConfig) -> LqrDesign:
+    if lq.q_set == "text":
+        q = np.diag(lq.q_text)
     else:
-        q = PAPER_ORDER.T @ np.diag(lq["q_paper"]) @ PAPER_ORDER
-    return design_lqr(car, cfg["damper"]["c_min"], q, lq["r"], lq["q_set"])
+        q = PAPER_ORDER.T @ np.diag(lq.q_paper) @ PAPER_ORDER
+    return design_lqr(QuarterCar.from_config(vehicle), damper.c_min, q, lq.r, lq.q_set)
 
 
 class KalmanDesign(NamedTuple):
@@ -117,8 +115,7 @@ def design_kalman(car: QuarterCar, period: float, noise_std: np.ndarray,
     return KalmanDesign(ad, bd_all[:, 0].copy(), c, d, m, noise_std, period)
 
 
-def kalman_from_config(cfg: Config, period: float) -> KalmanDesign:
-    k = cfg["supervisor"]["kalman"]
-    std = np.array([k["deflection_noise"], k["acc_body_noise"], k["acc_wheel_noise"]])
-    return design_kalman(QuarterCar.from_config(cfg), period, std, k["road_velocity_psd"],
-                         k["road_correlation_time"])
+def kalman_from_config(vehicle: VehicleConfig, k: KalmanConfig, period: float) -> KalmanDesign:
+    std = np.array([k.deflection_noise, k.acc_body_noise, k.acc_wheel_noise])
+    return design_kalman(QuarterCar.from_config(vehicle), period, std, k.road_velocity_psd,
+                         k.road_correlation_time)

@@ -44,7 +44,7 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from hil.config import Config
+from hil.config_types import CaseConfig, DamperConfig, StrategiesConfig, SupervisorConfig
 from hil.contract.enums import Mode
 from hil.plant.damper import InverseParams, inverse_gap
 from hil.plant.direct import DirectArrays, direct_coefficient
@@ -100,20 +100,20 @@ class Demand(NamedTuple):
     vx: float
 
 
-def law_from_config(cfg: Config, case: str, period: float, k: np.ndarray) -> Law:
-    """The law of ``cfg['cases'][case]`` (not ``passive``) at supervisor period ``period``."""
-    spec, s, d, g = cfg["cases"][case], cfg["supervisor"], cfg["damper"], cfg["strategies"]
-    mode = spec["mode"]
-    c_sky, c_ground = {"skyhook": (g["skyhook"]["c_sky"], 0.0),
-                       "groundhook": (0.0, g["groundhook"]["c_ground"]),
-                       "hybrid": (g["hybrid"]["blend"] * g["hybrid"]["c_sky"],
-                                  (1.0 - g["hybrid"]["blend"]) * g["hybrid"]["c_ground"]),
+def law_from_config(case: CaseConfig, s: SupervisorConfig, d: DamperConfig, g: StrategiesConfig,
+                    period: float, k: np.ndarray) -> Law:
+    """The law of ``case`` (not ``passive``) at supervisor period ``period``, LQR gain ``k``."""
+    mode = case.mode
+    c_sky, c_ground = {"skyhook": (g.skyhook.c_sky, 0.0),
+                       "groundhook": (0.0, g.groundhook.c_ground),
+                       "hybrid": (g.hybrid.blend * g.hybrid.c_sky,
+                                  (1.0 - g.hybrid.blend) * g.hybrid.c_ground),
                        }.get(mode, (0.0, 0.0))
-    c_fixed = {"soft": d["c_min"], "hard": d["c_max"]}.get(mode, 0.0)
-    return Law(int(STRATEGY_OF_MODE[mode]), float(spec.get("index", 0.0)),
-               s["rate_limit"] * period, d["c_min"], d["c_max"],
-               s["c_update"] == "accumulate", s["open_mode"] == "instant",
-               s["rate_on"] == "command", s["gate"] == "crossing",
+    c_fixed = {"soft": d.c_min, "hard": d.c_max}.get(mode, 0.0)
+    return Law(int(STRATEGY_OF_MODE[mode]), float(case.index or 0.0),
+               s.rate_limit * period, d.c_min, d.c_max,
+               s.c_update == "accumulate", s.open_mode == "instant",
+               s.rate_on == "command", s.gate == "crossing",
                c_fixed, c_sky, c_ground, np.ascontiguousarray(k, dtype=np.float64))
 
 

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import errno
 import os
 import re
@@ -29,6 +30,7 @@ from typing import Any
 
 import can
 
+from hil.config_types import BusConfig
 from hil.transport.multicast import DEFAULT_GROUP, free_port, lock_path
 
 SOCKETCAN_NAME = re.compile(r"^v?can\d+$")
@@ -105,7 +107,7 @@ def embedded_bus() -> EmbeddedBus:
     return EmbeddedBus(f"udp_loopback:{DEFAULT_GROUP}:{port}", lock_path(DEFAULT_GROUP, port))
 
 
-def open_bus(spec: str | None, cfg_bus: dict[str, Any], receive_ids: list[int] | None = None) -> can.BusABC:
+def open_bus(spec: str | None, cfg_bus: BusConfig, receive_ids: list[int] | None = None) -> can.BusABC:
     """Open the bus named by ``spec`` (None: a fresh :func:`embedded_bus`, only useful alone).
 
     ``receive_ids`` (standard ids) become acceptance filters: in the kernel for SocketCAN, in the
@@ -116,16 +118,16 @@ def open_bus(spec: str | None, cfg_bus: dict[str, Any], receive_ids: list[int] |
     interface, channel = parse_spec(spec if spec is not None else embedded_bus().spec)
     if interface == "socketcan" and not socketcan_available():
         raise BusUnavailable(SOCKETCAN_HELP)
-    kwargs: dict[str, Any] = {"fd": bool(cfg_bus["fd"])}
+    kwargs: dict[str, Any] = {"fd": cfg_bus.fd}
     if interface in MULTICAST and (m := GROUP_PORT.match(channel)):
         channel, kwargs["port"] = m.group(1), int(m.group(2))
     if receive_ids is not None:
         kwargs["can_filters"] = [{"can_id": i, "can_mask": 0x7FF, "extended": False}
                                  for i in receive_ids]
     if interface != "socketcan":     # socketcan takes its bit rates from `ip link`
-        kwargs["bitrate"] = int(cfg_bus["bitrate"])
-        if cfg_bus["fd"]:
-            kwargs["data_bitrate"] = int(cfg_bus["data_bitrate"])
+        kwargs["bitrate"] = cfg_bus.bitrate
+        if cfg_bus.fd:
+            kwargs["data_bitrate"] = cfg_bus.data_bitrate
     try:
         return can.Bus(interface=interface, channel=channel, **kwargs)
     except (can.CanError, OSError, ImportError) as exc:
@@ -161,15 +163,13 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
                    help="CAN FD frames (default: bus.fd)")
 
 
-def bus_from_args(args: argparse.Namespace, cfg_bus: dict[str, Any]) -> tuple[str | None, dict[str, Any]]:
-    """``(spec, cfg_bus)`` after applying the options of :func:`add_bus_arguments`."""
+def bus_from_args(args: argparse.Namespace, cfg_bus: BusConfig) -> tuple[str | None, BusConfig]:
+    """``(spec, cfg_bus)`` after applying the options of :func:`add_bus_arguments` (a new
+    ``cfg_bus``)."""
     spec = args.bus
     if args.interface or args.channel:
         if spec or not (args.interface and args.channel):
             raise ValueError("give either --bus SPEC or both -i/--interface and -c/--channel")
         spec = f"{args.interface}:{args.channel}"
-    merged = dict(cfg_bus)
-    for key, value in (("bitrate", args.bitrate), ("data_bitrate", args.data_bitrate), ("fd", args.fd)):
-        if value is not None:
-            merged[key] = value
-    return spec, merged
+    given = {"bitrate": args.bitrate, "data_bitrate": args.data_bitrate, "fd": args.fd}
+    return spec, dataclasses.replace(cfg_bus, **{k: v for k, v in given.items() if v is not None})
