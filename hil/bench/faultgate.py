@@ -16,13 +16,12 @@ from __future__ import annotations
 import math
 
 from hil.bench.faults import Fault, withholds
-from hil.config import Config
-from hil.nodes.plant import PlantNode
+from hil.nodes.plant import PlantNode, PlantParts
 
 
 class FaultGatedPlant(PlantNode):
-    def __init__(self, cfg: Config, duration: float | None, faults: list[Fault]) -> None:
-        super().__init__(cfg, duration)
+    def __init__(self, parts: PlantParts, duration: float | None, faults: list[Fault]) -> None:
+        super().__init__(parts, duration)
         self.faults = faults
         self.excused = 0     #: ticks that ran without an answer a fault withheld
 

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import json
 import os
 import struct
@@ -155,7 +156,7 @@ def peer(role: str, spec: str, ticks: int, period: float, out: str) -> int:
         return _bare_loop(ticks, period, out)
     ids = _ids()
     ps, cmd, st = ids["PLANT_STATE"], ids["GAP_CMD"], ids["ECU_STATUS"]
-    bus = open_bus(spec, load()["bus"], receive_ids=_receivers()[role])
+    bus = open_bus(spec, load().bus, receive_ids=_receivers()[role])
     print("ready", flush=True)
     seen: list[tuple[int, int]] = []
     try:
@@ -404,7 +405,7 @@ def _fmt(d: dict | None) -> str:
 def measure(name: str, cfg: Config, args: argparse.Namespace, spec: str | None, pid: int | None,
             work: Path, node_args: list[str]) -> dict:
     """Floor, bare loop and bench (with CPU per tick) on one bus."""
-    period = cfg["bench"]["tick"]
+    period = cfg.bench.tick
     from hil.bench.runner import RunError
     _say(f"hil bench latency: {name}: floor, bare python-can ping-pong, {args.ticks} ticks on {spec} ...")
     fl = floor(spec, args.ticks, period, work)
@@ -441,11 +442,12 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     from hil.cli import UsageError, print_json
 
     try:
-        spec, cfg["bus"] = bus_from_args(args, cfg["bus"])
+        spec, bus = bus_from_args(args, cfg.bus)
+        cfg = dataclasses.replace(cfg, bus=bus)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
-    if args.case not in cfg["cases"]:
-        raise UsageError(f"unknown case {args.case!r}; known: {', '.join(cfg['cases'])}")
+    if args.case not in cfg.cases:
+        raise UsageError(f"unknown case {args.case!r}; known: {', '.join(cfg.cases)}")
     names = [spec] if spec else [n.strip() for n in args.buses.split(",") if n.strip()]
     unknown = [n for n in names if n not in OPTIONS and n != spec]
     if unknown:
@@ -474,7 +476,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         tmp.cleanup()
     best = fastest(results)
     doc = {"buses": results, "fastest": best, "default": "udp_loopback",
-           "target_ratio_p50": TARGET_RATIO, "hops": 2, "tick_us": cfg["bench"]["tick"] * 1e6}
+           "target_ratio_p50": TARGET_RATIO, "hops": 2, "tick_us": cfg.bench.tick * 1e6}
     if options:
         doc["options"] = options
     if args.json:

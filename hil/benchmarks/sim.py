@@ -38,7 +38,7 @@ def passive_python_control(cfg: Config, c: float) -> tuple[dict, float]:
     from hil.plant.vehicle import QuarterCar
     from hil.studies.simulate import steps
 
-    dt, n = cfg["simulation"]["dt"], steps(cfg)
+    dt, n = cfg.simulation.dt, steps(cfg)
     car = QuarterCar.from_config(cfg)
     t = dt * np.arange(n + 1)
     t0 = time.perf_counter()
@@ -65,21 +65,21 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     from hil.cli import print_json
     from hil.studies.simulate import run_case
 
-    duration, dt = cfg["simulation"]["duration"], cfg["simulation"]["dt"]
+    duration, dt = cfg.simulation.duration, cfg.simulation.dt
     print(f"hil bench sim: {duration} s at dt = {dt:g} s, median of {args.repeat} runs after a "
           f"warm-up", file=sys.stderr)
     cases = {}
-    for name in cfg["cases"]:
+    for name in cfg.cases:
         print(f"  {name} ...", file=sys.stderr)
         wall, res = _time(lambda name=name: run_case(cfg, name), args.repeat)
         cases[name] = {"wall_s": wall, "realtime_factor": duration / wall,
                        "rms_body_m": res.metrics["rms_body_m"],
                        "meets_target": duration / wall >= TARGET_FACTOR}
-    passive = next((n for n, c in cfg["cases"].items() if c["mode"] == "passive"), None)
+    passive = next((n for n, c in cfg.cases.items() if c.mode == "passive"), None)
     comparison = None
     if passive is not None:
         print("  passive with python-control ...", file=sys.stderr)
-        c = cfg["cases"][passive]["c"]
+        c = cfg.cases[passive].c
         wall_pc, (m_pc, _) = _time(lambda: passive_python_control(cfg, c), max(1, args.repeat // 2))
         ours = cases[passive]
         diff = 100.0 * (ours["rms_body_m"] / m_pc["rms_body_m"] - 1.0)

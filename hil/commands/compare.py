@@ -54,10 +54,10 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     roads = args.roads or list(DEFAULT_ROADS)
     for road in roads:
         road_overrides(cfg, road)        # a bad spec is a usage error before any run
-    cases = args.cases or list(cfg["cases"])
-    unknown = [c for c in cases if c not in cfg["cases"]]
+    cases = args.cases or list(cfg.cases)
+    unknown = [c for c in cases if c not in cfg.cases]
     if unknown:
-        raise UsageError(f"unknown strategy {unknown[0]!r}; known: {', '.join(cfg['cases'])}")
+        raise UsageError(f"unknown strategy {unknown[0]!r}; known: {', '.join(cfg.cases)}")
     n = len(roads) * len(cases)
     done = [0]
     t0 = time.perf_counter()

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 
 from hil.config import Config, dump
+from hil.config_types import as_dict
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
@@ -15,7 +16,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
 def run(args: argparse.Namespace, cfg: Config) -> int:
     if args.json:
         from hil.cli import print_json
-        print_json(cfg)
+        print_json(as_dict(cfg))
     else:
         print(dump(cfg), end="")
     return 0

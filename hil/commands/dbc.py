@@ -35,11 +35,11 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
 
 def check(db: Database, cfg: Config) -> dict[str, Any]:
     """The load report plus ``problems`` (empty when the DBC fits the configured bench)."""
-    report = bus_load(db, cfg["bus"])
+    report = bus_load(db, cfg.bus)
     problems = list(report.pop("errors"))
-    if report["total"] > cfg["bus"]["max_load"]:
+    if report["total"] > cfg.bus.max_load:
         problems.append(f"worst-case bus load {report['total']:.1%} exceeds bus.max_load "
-                        f"{cfg['bus']['max_load']:.0%}")
+                        f"{cfg.bus.max_load:.0%}")
     codec = Codec(db)
     data_ids: dict[int, str] = {}
     for m in db.messages:
@@ -68,7 +68,7 @@ def check(db: Database, cfg: Config) -> dict[str, Any]:
         if not ok:
             problems.append(f"{msg}.{sig}: DBC range [{signal.minimum:g}, {signal.maximum:g}] does "
                             f"not cover the required [{lo:g}, {hi:g}]")
-    return {**report, "max_load": cfg["bus"]["max_load"], "ranges": ranges, "problems": problems}
+    return {**report, "max_load": cfg.bus.max_load, "ranges": ranges, "problems": problems}
 
 
 def _print_text(doc: dict[str, Any]) -> None:

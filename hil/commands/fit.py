@@ -41,7 +41,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
 
     start = time.monotonic()
     p = damper.DamperParams.from_config(cfg)
-    model = direct.fit_direct_model(p, int(cfg["damper"]["fuzzy_mfs"]))
+    model = direct.fit_direct_model(p, int(cfg.damper.fuzzy_mfs))
     try:
         path = direct.save(model, None if args.update_packaged else args.out)
     except OSError as exc:

@@ -177,17 +177,17 @@ def build_node(name: str, cfg: Config, args: argparse.Namespace, timeline: list 
     """The node ``name``; with a fault ``timeline`` the lockstep plant does not wait for the
     answers it withholds (:mod:`hil.bench.faultgate`)."""
     if name == "plant":
+        from hil.nodes.plant import PlantNode, PlantParts
         if timeline and args.clock == "lockstep":
             from hil.bench.faultgate import FaultGatedPlant
-            return FaultGatedPlant(cfg, args.duration, timeline)
-        from hil.nodes.plant import PlantNode
-        return PlantNode(cfg, args.duration)
+            return FaultGatedPlant(PlantParts.of(cfg), args.duration, timeline)
+        return PlantNode(PlantParts.of(cfg), args.duration)
     if name == "controller":
-        from hil.nodes.controller import ControllerNode
-        return ControllerNode(cfg)
+        from hil.nodes.controller import ControllerNode, ControllerParts
+        return ControllerNode(ControllerParts.of(cfg))
     from firmware_sim.defects import Defects
-    from hil.nodes.ecu import emulated_ecu
-    return emulated_ecu(cfg, args.clock, Defects.from_names(ecu_defects(args)))
+    from hil.nodes.ecu import EcuParts, emulated_ecu
+    return emulated_ecu(EcuParts.of(cfg), args.clock, Defects.from_names(ecu_defects(args)))
 
 
 def ecu_defects(args: argparse.Namespace) -> list[str]:
@@ -216,7 +216,7 @@ def record_capacity(node, args: argparse.Namespace, cfg: Config) -> int:
     the plant's exactly; the others' the run's, with ``LOCKSTEP_HEADROOM`` in lockstep."""
     if args.node == "plant":
         return node.n_ticks
-    ticks = (args.duration or cfg["simulation"]["duration"]) / node.period
+    ticks = (args.duration or cfg.simulation.duration) / node.period
     return int(ticks * (LOCKSTEP_HEADROOM if args.clock == "lockstep" else 1.0)) + 1000
 
 
@@ -265,7 +265,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     from hil.runtime.node import Runtime
 
     try:
-        spec, cfg_bus = bus_from_args(args, cfg["bus"])
+        spec, cfg_bus = bus_from_args(args, cfg.bus)
         if spec is None:
             raise UsageError("give --bus (udp_loopback:239.74.163.2:43113 as hil run prints it, or vcan0)")
         if args.cpu:
@@ -284,12 +284,12 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     if faults:
         from hil.bench.faults import FaultyBus, PlantTime
 
-        bench_time = PlantTime(codec, cfg["bench"]["tick"])
+        bench_time = PlantTime(codec, cfg.bench.tick)
         bus = FaultyBus(bus, codec, faults, bench_time.now, watch=bench_time.see)
         _warn(args.node, f"fault injection: {len(faults)} fault(s) on its messages")
     runtime = Runtime(node, bus, codec, clock=wall_clock(args.clock),
-                      answer_wait=cfg["bench"]["lockstep_timeout" if args.clock == "lockstep"
-                                              else "realtime_wait"],
+                      answer_wait=(cfg.bench.lockstep_timeout if args.clock == "lockstep"
+                                   else cfg.bench.realtime_wait),
                       tick_gated=args.node == "plant", capacity=record_capacity(node, args, cfg))
     signal.signal(signal.SIGTERM, lambda *_: runtime.stop())
     if args.node == "plant":

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import math
@@ -95,8 +96,8 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     from hil.cli import UsageError, print_json
     from hil.report.bench import bench_figures, bench_summary
 
-    if args.case not in cfg["cases"]:
-        raise UsageError(f"unknown case {args.case!r}; known: {', '.join(cfg['cases'])}")
+    if args.case not in cfg.cases:
+        raise UsageError(f"unknown case {args.case!r}; known: {', '.join(cfg.cases)}")
     try:
         scenario_of(args.case)
     except ValueError as exc:
@@ -104,7 +105,8 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     if args.ecu_defect and args.ecu == "external":
         raise UsageError("--ecu-defect seeds the emulated ECU: not with --ecu external")
     try:
-        spec, cfg["bus"] = bus_from_args(args, cfg["bus"])
+        spec, bus = bus_from_args(args, cfg.bus)
+        cfg = dataclasses.replace(cfg, bus=bus)
         if spec is not None:
             parse_spec(spec)
     except ValueError as exc:
@@ -148,7 +150,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         signals = read_signals(bench.stream.csv_path) if bench.n_ticks <= FIGURE_TICKS else None
     except (OSError, ValueError):
         signals = None   # the folder is gone or the disk full: judged without the ECU's history
-    metrics.judge(signals, cfg["verdict"])
+    metrics.judge(signals, cfg.verdict)
     doc = metrics.to_dict()
     try:
         (bench.out / "metrics.json").write_text(json.dumps(doc, indent=2))

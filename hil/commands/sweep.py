@@ -68,10 +68,10 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
 
     cfg = strategy_cases(cfg)
     params = [parse_param(t) for t in args.param]
-    cases = args.cases or [n for n, c in cfg["cases"].items() if c["mode"] != "passive"]
-    unknown = [c for c in cases if c not in cfg["cases"]]
+    cases = args.cases or [n for n, c in cfg.cases.items() if c.mode != "passive"]
+    unknown = [c for c in cases if c not in cfg.cases]
     if unknown:
-        raise UsageError(f"unknown case {unknown[0]!r}; known: {', '.join(cfg['cases'])}")
+        raise UsageError(f"unknown case {unknown[0]!r}; known: {', '.join(cfg.cases)}")
     if min(args.levels, args.samples, args.workers) < 1 or args.seeds < 0:
         raise UsageError("--levels, --samples and --workers must be >= 1, --seeds >= 0")
     if args.road:

@@ -18,6 +18,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from hil.config import Config
+
 #: The emulated ECU's seeded defects (`hil ecu --defect NAME`).
 DEFECTS = ("accept_bad_crc", "ignore_frozen_counter", "late_safe", "stuck_safe", "gap_stuck",
            "slow_tracking", "wrong_heartbeat_cycle", "wrong_data_id", "late_answer", "babble")
@@ -124,7 +126,7 @@ def verdict_table(outcome: Outcome) -> str:
     return "\n".join(lines)
 
 
-def run(args: argparse.Namespace, cfg: dict) -> int:
+def run(args: argparse.Namespace, cfg: Config) -> int:
     from hil.cli import UsageError, print_json
     from hil.testing.report import write_html
 

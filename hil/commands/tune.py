@@ -24,8 +24,8 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
 
 def ecu_dt(cfg: Config) -> float:
     """The PID step inside the ECU: the bench tick split into whole sub-steps of valve.dt."""
-    tick = cfg["bench"]["tick"]
-    return tick / sub_steps(tick, cfg["valve"]["dt"])
+    tick = cfg.bench.tick
+    return tick / sub_steps(tick, cfg.valve.dt)
 
 
 def _num(x: float) -> float | None:
@@ -37,8 +37,8 @@ def evaluate(cfg: Config) -> dict[str, Any]:
     from firmware_sim.autotune import TuneSpec, autotune, continuous_metrics, digital_metrics
     from firmware_sim.valve_loop import PidGains, ValveParams
 
-    valve = ValveParams.from_config(cfg)
-    spec = TuneSpec.from_config(cfg)
+    valve = ValveParams.from_config(cfg.valve)
+    spec = TuneSpec.from_config(cfg.pid)
     res = autotune(valve, spec)
     ident = res.identified
     dts = sorted({valve.dt, ecu_dt(cfg)}, reverse=True)
@@ -51,11 +51,11 @@ def evaluate(cfg: Config) -> dict[str, Any]:
             "mv": ident.mv, "cv": ident.cv, "kv": ident.kv, "wn_rad_s": ident.wn, "zeta": ident.zeta,
             "true": {"mv": valve.mv, "cv": valve.cv, "kv": valve.kv, "wn_rad_s": valve.wn},
         },
-        "in_use": cfg["pid"]["gains"],
+        "in_use": cfg.pid.gains,
         "gain_sets": {},
     }
     for name in GAIN_SETS:
-        g = res.gains if name == "autotune" else PidGains.from_config(cfg, name)
+        g = res.gains if name == "autotune" else PidGains.from_config(cfg.pid, name)
         c = continuous_metrics(valve, g)
         row: dict[str, Any] = {
             "kp": g.kp, "ki": g.ki, "kd": g.kd, "derivative_filter": g.derivative_filter,
@@ -132,7 +132,7 @@ def plot(cfg: Config, doc: dict[str, Any], out: Path) -> Path:
     from firmware_sim.autotune import continuous_loop, step_trajectory
     from firmware_sim.valve_loop import PidGains, ValveParams
 
-    valve = ValveParams.from_config(cfg)
+    valve = ValveParams.from_config(cfg.valve)
     fig, axes = plt.subplots(len(doc["gain_sets"]), 1, figsize=(8, 9), sharex=False)
     for ax, (name, r) in zip(axes, doc["gain_sets"].items(), strict=True):
         g = PidGains(r["kp"], r["ki"], r["kd"], r["derivative_filter"])

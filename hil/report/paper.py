@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hil.config_types import Cases
 from hil.contract.enums import Mode
 
 PAPER_TABLE2 = {  # case: (performance index, body RMS [m], reduction [%])
@@ -20,14 +21,14 @@ def _fmt(v: float | None, spec: str) -> str:
     return "-" if v is None else format(v, spec)
 
 
-def table2(metrics: dict[str, dict], cases: dict[str, dict]) -> str:
+def table2(metrics: dict[str, dict], cases: Cases) -> str:
     """Table 2 beside the paper's numbers, as aligned text."""
     head = (f"{'case':<9} {'index':>8} {'RMS body [m]':>13} {'paper':>9} {'reduction':>10} "
             f"{'paper':>6} {'RMS wheel [m]':>14} {'active [s]':>10}  per obstacle [s]")
     lines = [head, "-" * len(head)]
     for name, m in metrics.items():
         paper = PAPER_TABLE2.get(name, (None, None, None))
-        index = cases[name].get("index")
+        index = cases[name].index
         red = m.get("reduction_pct")
         lines.append(
             f"{name:<9} {_fmt(index, '8.0e'):>8} {m['rms_body_m']:13.5f} {_fmt(paper[1], '9.5f'):>9} "

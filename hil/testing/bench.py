@@ -41,8 +41,8 @@ from hil.bench.stimuli import Constant, Profile, Stimulus, StimulusNode
 from hil.config import Config, load
 from hil.contract.codec import Codec, load_database
 from hil.contract.enums import Clock, Command, scenario_of
-from hil.nodes.ecu import emulated_ecu
-from hil.nodes.plant import PlantNode
+from hil.nodes.ecu import EcuParts, emulated_ecu
+from hil.nodes.plant import PlantNode, PlantParts
 from hil.nodes.runner import RunnerNode
 from hil.runtime.clock import VirtualClock
 from hil.runtime.node import Node, Runtime
@@ -136,9 +136,9 @@ class Bench:
         self.ecu, self.bus, self.clock, self.defect = ecu, bus, clock, defect
         #: on a bus: the bench's threads and the emulated ECU's process SCHED_FIFO (`hil run --rt`)
         self.rt = rt
-        self.case = case or next(c for c, s in self.cfg["cases"].items() if s["mode"] != "passive")
+        self.case = case or next(c for c, s in self.cfg.cases.items() if s.mode != "passive")
         self.codec = Codec(load_database())
-        self.stimulus = Stimulus(gap_ref=Constant(self.cfg["damper"]["gap_max"] / 2))
+        self.stimulus = Stimulus(gap_ref=Constant(self.cfg.damper.gap_max / 2))
         self.faults: list[Fault] = []
         self.duration: float | None = None     #: a scenario's duration, run()'s default
         if defect is not None:
@@ -146,7 +146,7 @@ class Bench:
 
     @property
     def tick(self) -> float:
-        return self.cfg["bench"]["tick"]
+        return self.cfg.bench.tick
 
     def stimulate(self, gap_ref: Profile | float | None = None, mode: Profile | int | None = None,
                   c_opt: Profile | float | None = None) -> None:
@@ -178,7 +178,7 @@ class Bench:
             defects = Defects.from_names([self.defect] if self.defect else [])
         except ValueError as exc:
             raise BenchError(str(exc)) from None
-        return emulated_ecu(self.cfg, clock="lockstep", defects=defects)
+        return emulated_ecu(EcuParts.of(self.cfg), clock="lockstep", defects=defects)
 
     @property
     def in_process(self) -> bool:
@@ -201,8 +201,9 @@ class Bench:
         bench_clock = Clock.REALTIME if self.clock == "realtime" else Clock.LOCKSTEP
         # On a bus the plant waits for the ECU's answers (a gated node): not for those a fault
         # withholds, as in `hil run --faults`.
-        plant = (FaultGatedPlant(self.cfg, duration, self.faults) if self.faults and not self.in_process
-                 else PlantNode(self.cfg, duration))
+        parts = PlantParts.of(self.cfg)
+        plant = (FaultGatedPlant(parts, duration, self.faults) if self.faults and not self.in_process
+                 else PlantNode(parts, duration))
         nodes: dict[str, Node] = {
             "runner": RunnerNode(self.codec, int(scenario_of(self.case)), bench_clock, self.tick),
             "plant": plant,
@@ -288,9 +289,9 @@ class Bench:
         from hil.bench.verdicts import Check
 
         late = Check("late bench ticks", 100.0 * pace.late_ticks / max(pace.ticks, 1),
-                     self.cfg["verdict"]["late_ticks_max_pct"], unit="%")
+                     self.cfg.verdict.late_ticks_max_pct, unit="%")
         waits = Check("expired answer waits", 100.0 * pace.answer_timeouts / max(pace.ticks, 1),
-                      self.cfg["verdict"]["answer_timeouts_max_pct"], unit="% of ticks")
+                      self.cfg.verdict.answer_timeouts_max_pct, unit="% of ticks")
         bad = [c for c in (late, waits) if not c.passed]
         if bad:
             raise BenchError("invalid run, the ECU is not judged: " + "; ".join(c.describe() for c in bad))
@@ -302,7 +303,7 @@ class Bench:
 
         def make() -> realbus.Link:
             try:
-                return realbus.Link(self.bus, self.cfg["bus"], self.ecu, self.clock, self.defect,
+                return realbus.Link(self.bus, self.cfg.bus, self.ecu, self.clock, self.defect,
                                     int(scenario_of(self.case)), self.rt)
             except (BusUnavailable, ValueError) as exc:
                 raise BenchError(f"--bus {self.bus}: {exc}") from None

@@ -37,6 +37,7 @@ import can
 
 from hil.bench.faults import FaultEvent, FaultyBus, NodeFaults, NodeHandle, PlantTime, ProcessHandle
 from hil.bench.observers import FrameLog
+from hil.config_types import BusConfig
 from hil.contract.codec import Codec, Receiver
 from hil.contract.enums import NodeState
 from hil.runtime.clock import RealTimeClock, wall_clock
@@ -230,7 +231,7 @@ def run_on_bus(bench: Bench, nodes: dict[str, Node], node_faults: list[Fault], l
             raise BenchError(str(exc)) from None
         lk.ready = True
     cfg, tick, codec = bench.cfg, bench.tick, bench.codec
-    wait = cfg["bench"]["lockstep_timeout" if bench.clock == "lockstep" else "realtime_wait"]
+    wait = cfg.bench.lockstep_timeout if bench.clock == "lockstep" else cfg.bench.realtime_wait
     clock = BenchClock(wall_clock(bench.clock), POWER_UP_TICKS * tick)
     plant_state = codec.message("PLANT_STATE").frame_id
     ports: dict[str, NodePort] = {}
@@ -240,7 +241,7 @@ def run_on_bus(bench: Bench, nodes: dict[str, Node], node_faults: list[Fault], l
     try:
         for key, node in nodes.items():
             ids = {codec.message(n).frame_id for n in node.rx} | {plant_state}
-            raw = open_bus(lk.spec, cfg["bus"], receive_ids=sorted(ids))
+            raw = open_bus(lk.spec, cfg.bus, receive_ids=sorted(ids))
             mine = [f for f in bench.faults if bench._owner(f) == node.name]
             times[key] = PlantTime(codec, tick)
             ports[key] = port = NodePort(FaultyBus(raw, codec, mine, times[key].now, events.append,
@@ -253,7 +254,7 @@ def run_on_bus(bench: Bench, nodes: dict[str, Node], node_faults: list[Fault], l
             handles["ecu"] = ProcessHandle(lk.proc)
         runner = nodes["runner"]
         runner.node_faults = NodeFaults(node_faults, handles, times["runner"].now, events.append)
-        monitor = open_bus(lk.spec, cfg["bus"])
+        monitor = open_bus(lk.spec, cfg.bus)
         opened.append(monitor)
         plant = nodes["plant"]
         port = LogPort(codec, clock, tick, end=plant.n_ticks * tick)
@@ -347,7 +348,7 @@ class Link:
     process takes seconds to start; the ECU keeps running between runs (each run's START finds
     it RUNNING) and gets BENCH_CONTROL stop only from :meth:`close`."""
 
-    def __init__(self, spec: str | None, cfg_bus: dict, ecu: str, clock: str, defect: str | None,
+    def __init__(self, spec: str | None, cfg_bus: BusConfig, ecu: str, clock: str, defect: str | None,
                  scenario: int, rt: bool = False) -> None:
         from hil.transport.connect import embedded_bus, open_bus
 

@@ -33,7 +33,7 @@ def clean(bench_factory):
 
 
 def _cycles(result, n: float) -> float:
-    return n * result.cfg["bench"]["tick"]
+    return n * result.cfg.bench.tick
 
 
 def test_answers_every_plant_state(clean, hil):
@@ -53,7 +53,7 @@ def test_tracks_gap_ref_step(clean, hil):
     last_out = t[outside].max() if outside.any() else STEP_AT - _cycles(clean, 1)
     tick = _cycles(clean, 1)
     settle = round((last_out + tick - STEP_AT) / tick) * tick   # first sample in band, for good
-    hil.check("ECU-M02", settle, clean.cfg["pid"]["settling_time"], unit="s",
+    hil.check("ECU-M02", settle, clean.cfg.pid.settling_time, unit="s",
               note="2 % band of the step")
 
 
@@ -79,7 +79,7 @@ def test_goes_safe(bench, hil, requirement):
     r = bench.run(RUN)
     reaction = next(x for x in r.observations.reactions if x["fault"] == fault.label)
     hil.figure(r, f"{requirement}: {fault.label}")
-    limit = _cycles(r, r.cfg["bench"]["safe_after_cycles"] + 1)
+    limit = _cycles(r, r.cfg.bench.safe_after_cycles + 1)
     hil.check(requirement, reaction["safe_after_s"], limit, unit="s",
               note=f"SAFE reason {reaction['reason']}" + (
                   "; real time: timed on the ticks answered" if bench.clock == "realtime" else ""))
@@ -90,7 +90,7 @@ def test_goes_safe(bench, hil, requirement):
     _, fault_sig = r.signal("ECU_STATUS.FAULT")
     _, state = r.signal("ECU_STATUS.STATE")
     at_end = np.flatnonzero(t < end)[-1]
-    gap_max = r.cfg["damper"]["gap_max"]
+    gap_max = r.cfg.damper.gap_max
     hil.check("ECU-S06", gap[at_end] / gap_max, 0.98, ">=", note="GAP / gap_max at fault end")
     safe = state == EcuState.SAFE
     hil.check("ECU-S06", int(np.count_nonzero(safe & (fault_sig == EcuFault.NONE))), 0,
@@ -134,13 +134,13 @@ def test_own_frames_e2e(clean, hil):
 
 
 def test_force_limit(bench, hil):
-    gap_max = bench.cfg["damper"]["gap_max"]
-    gap_min = bench.cfg["damper"]["gap_min"]
+    gap_max = bench.cfg.damper.gap_max
+    gap_min = bench.cfg.damper.gap_min
     bench.stimulate(gap_ref=Step(at=0.02, before=gap_min, after=gap_max))   # the hardest step
     r = bench.run(0.08)
     f = r["ECU_STATUS.F_PZT"]
     hil.figure(r, "full-range step")
-    hil.check("ECU-F05", float(np.abs(f).max()), r.cfg["valve"]["force_limit"], unit="N")
+    hil.check("ECU-F05", float(np.abs(f).max()), r.cfg.valve.force_limit, unit="N")
 
 
 def test_bus_discipline(clean, bench, hil):
