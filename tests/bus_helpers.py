@@ -50,7 +50,7 @@ def _values(codec: Codec, name: str, tick: int) -> dict[str, float]:
 def run_node(role: str, spec: str, ticks: int) -> dict:
     codec = Codec(load_database())
     rx = Receiver(codec, WATCHED)
-    bus = open_bus(spec, load()["bus"])
+    bus = open_bus(spec, load().bus)
     print("ready", flush=True)
     last_tick: dict[str, int] = {}
     out_of_order, frames = 0, Counter()

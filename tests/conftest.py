@@ -17,4 +17,4 @@ def cfg():
 @pytest.fixture(scope="module")
 def valve(cfg):
     """The valve of the default configuration."""
-    return ValveParams.from_config(cfg)
+    return ValveParams.from_config(cfg.valve)

@@ -27,6 +27,7 @@ from firmware_sim.autotune import (
 from firmware_sim.valve_loop import PidGains, ValveParams, initial_state, pack_valve_loop
 from hil.cli import main
 from hil.config import load
+from hil.config_types import Config
 
 DTS = (6.57e-5, 6.25e-5)
 
@@ -50,7 +51,7 @@ def test_autotune_deterministic_and_bounded(cfg, valve, monkeypatch):
     simulations of the gain search), not timed — its speed is ``hil bench``'s business."""
     import firmware_sim.autotune as at
 
-    spec = TuneSpec.from_config(cfg)
+    spec = TuneSpec.from_config(cfg.pid)
     first = autotune(valve, spec)
     runs = []
     trajectory = at._trajectory
@@ -69,7 +70,7 @@ def test_autotune_deterministic_and_bounded(cfg, valve, monkeypatch):
 
 @pytest.mark.parametrize("dt", DTS)
 def test_autotuned_gains_on_the_true_valve(cfg, valve, dt):
-    gains = autotune(valve, TuneSpec.from_config(cfg)).gains
+    gains = autotune(valve, TuneSpec.from_config(cfg.pid)).gains
     d = digital_metrics(dataclasses.replace(valve, dt=dt), gains)
     assert d.stable and d.max_abs_z < 0.9
     assert d.step.settling_time_s < 1.5e-3 and d.step.overshoot_pct < 3.0
@@ -104,7 +105,7 @@ def test_continuous_metrics_of_the_cancellation_design(valve):
 
 
 def test_paper_gains(cfg, valve):
-    g = PidGains.from_config(cfg, "paper")
+    g = PidGains.from_config(cfg.pid, "paper")
     for filtered in (False, True):
         c = continuous_metrics(valve, g, filtered)
         assert c.stable and c.zeta < 0.2 and c.settling_time_s > 20e-3
@@ -119,16 +120,20 @@ def test_paper_gains(cfg, valve):
         assert not d.stable and d.max_abs_z > 1.2 and math.isinf(d.step.settling_time_s)
 
 
+def _gains(cfg: Config) -> PidGains:
+    return resolve_gains(ValveParams.from_config(cfg.valve), cfg.pid)
+
+
 def test_resolve_gains_honours_the_gain_set():
-    paper = resolve_gains(load(sets=["pid.gains=paper"]))
+    paper = _gains(load(sets=["pid.gains=paper"]))
     assert (paper.kp, paper.ki, paper.kd) == (381.0, 2.18e9, 13130.0)
-    manual = resolve_gains(load(sets=["pid.gains=manual", "pid.manual.kp=2.0e6"]))
+    manual = _gains(load(sets=["pid.gains=manual", "pid.manual.kp=2.0e6"]))
     assert (manual.kp, manual.ki, manual.kd) == (2.0e6, 5.4e9, 1400.0)
     cfg = load(sets=["pid.gains=autotune"])
-    auto = resolve_gains(cfg)
-    assert auto == autotune(ValveParams.from_config(cfg), TuneSpec.from_config(cfg)).gains
+    auto = _gains(cfg)
+    assert auto == autotune(ValveParams.from_config(cfg.valve), TuneSpec.from_config(cfg.pid)).gains
     assert auto not in (paper, manual)
-    slower = resolve_gains(load(sets=["pid.settling_time=0.004"]))
+    slower = _gains(load(sets=["pid.settling_time=0.004"]))
     assert slower.kp < auto.kp
 
 

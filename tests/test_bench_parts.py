@@ -108,7 +108,7 @@ def test_verdict_follows_the_checks() -> None:
     t = np.arange(10) * 1e-3
     signals = {"t": t, "ecu_state": np.full(10, float(EcuState.ACTIVE)),
                "ecu_fault": np.full(10, float(EcuFault.NONE))}
-    limits = load()["verdict"]
+    limits = load().verdict
     # The plant watchdog's SAFE at the last tick (the plant has stopped) is listed, not judged;
     # the same SAFE one tick earlier is a SAFE entry of the run.
     for at, judged in ((9, 0), (8, 1)):

@@ -297,7 +297,7 @@ def test_a_foreign_bench_control_ends_the_run(tmp_path):
         proc, _ = _running(tmp_path, "--bus", spec, "--clock", "lockstep")
         try:
             codec = Codec(load_database())
-            with open_bus(spec, load()["bus"]) as bus:
+            with open_bus(spec, load().bus) as bus:
                 bus.send(codec.encode("BENCH_CONTROL", {"COMMAND": Command.STOP,
                                                         "SCENARIO": scenario_of("active2"),
                                                         "CLOCK": Clock.LOCKSTEP}))

@@ -32,7 +32,7 @@ def bus_args(request) -> list[str]:
     return []
 
 
-CFG_TICK = load()["bench"]["tick"]
+CFG_TICK = load().bench.tick
 BARE_TICKS = 2000
 # The bench against the machine: the bench is five processes (runner, hub, three nodes) on a
 # machine where the reference is one busy loop, so it may be this many times as late, plus a

@@ -37,7 +37,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from bus_helpers import run_bench  # noqa: E402
 
 DBC = Path(__file__).resolve().parents[1] / "hil" / "contract" / "active_damper.dbc"
-CFG_BUS = load()["bus"]
+CFG_BUS = load().bus
 # The entry point: `python -m hil.cli` would load hil.cli twice (__main__ and hil.cli).
 HIL = str(Path(sys.executable).parent / "hil")
 
@@ -315,10 +315,10 @@ def test_no_network_route_embedded_works_stock_fails_clearly():
              "from hil.transport.connect import BusUnavailable, embedded_bus, open_bus\n"
              "import can\n"
              "spec = embedded_bus().spec\n"
-             "a, b = open_bus(spec, load()['bus']), open_bus(spec, load()['bus'])\n"
+             "a, b = open_bus(spec, load().bus), open_bus(spec, load().bus)\n"
              "a.send(can.Message(arbitration_id=1, data=b'1', is_extended_id=False))\n"
              "print('embedded', b.recv(1.0) is not None)\n"
-             "try:\n    open_bus('udp_multicast:239.74.163.2', load()['bus'])\n"
+             "try:\n    open_bus('udp_multicast:239.74.163.2', load().bus)\n"
              "except BusUnavailable as e:\n    print('stock', e)\n")
     script = f"ip link set lo up && {sys.executable} -c \"{probe}\""
     out = subprocess.run([*_netns(), script], capture_output=True, text=True, timeout=60)

@@ -41,7 +41,7 @@ def test_road_specs() -> None:
     cfg = load()
     o = road_overrides(cfg, "iso:C@100")
     assert o["road.iso8608.road_class"] == "C" and o["road.speed_kmh"] == 100.0
-    assert o["simulation.duration"] == pytest.approx(cfg["road"]["iso8608"]["length"] / (100 / 3.6))
+    assert o["simulation.duration"] == pytest.approx(cfg.road.iso8608.length / (100 / 3.6))
     assert road_overrides(cfg, "bumps") == {"road.profile": "bumps"}
     for bad in ("iso:Z@100", "iso:C", "mud@3", "csv:@80"):
         with pytest.raises(ConfigError):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -11,7 +12,8 @@ import pytest
 import yaml
 
 from hil.cli import main
-from hil.config import ConfigError, defaults, dump, load
+from hil.config import ConfigError, defaults, dump, load, override
+from hil.config_types import CaseConfig, Config, SimulationConfig, as_dict, field_paths
 
 
 def _hil(*argv: str) -> subprocess.CompletedProcess:
@@ -21,13 +23,53 @@ def _hil(*argv: str) -> subprocess.CompletedProcess:
 
 def test_defaults_are_the_papers_table1() -> None:
     cfg = load()
-    v = cfg["vehicle"]
-    assert (v["ms"], v["mr"], v["ks"], v["kp"], v["cp"]) == (300.0, 25.0, 18000.0, 160000.0, 40.0)
-    assert (cfg["damper"]["c_min"], cfg["damper"]["c_max"]) == (450.0, 2000.0)
-    assert cfg["lqr"]["r"] == pytest.approx(1e-2)
-    assert cfg["supervisor"]["rate_limit"] == 30400.0
-    assert cfg["simulation"]["dt"] == pytest.approx(6.57e-5)
-    assert [c.get("index") for c in cfg["cases"].values()] == [None, 1e-2, 1e-4]
+    v = cfg.vehicle
+    assert (v.ms, v.mr, v.ks, v.kp, v.cp) == (300.0, 25.0, 18000.0, 160000.0, 40.0)
+    assert (cfg.damper.c_min, cfg.damper.c_max) == (450.0, 2000.0)
+    assert cfg.lqr.r == pytest.approx(1e-2)
+    assert cfg.supervisor.rate_limit == 30400.0
+    assert cfg.simulation.dt == pytest.approx(6.57e-5)
+    assert [c.index for c in cfg.cases.values()] == [None, 1e-2, 1e-4]
+
+
+def _leaf_keys(node, prefix: str = "", open_map: bool = False) -> set[str]:
+    """Dotted leaf keys of YAML data; list items and the entries of ``cases`` as ``*``."""
+    if isinstance(node, dict):
+        out: set[str] = set()
+        for key, value in node.items():
+            name = "*" if open_map else key
+            out |= _leaf_keys(value, f"{prefix}{name}.", key == "cases" and not prefix)
+        return out
+    if isinstance(node, list) and node and isinstance(node[0], dict):
+        return set().union(*(_leaf_keys(item, f"{prefix}*.") for item in node))
+    return {prefix.rstrip(".")}
+
+
+def test_every_default_key_has_a_typed_field_and_every_field_a_key() -> None:
+    yaml_keys, typed = _leaf_keys(defaults()), field_paths(Config)
+    assert yaml_keys - typed == set(), "keys of defaults.yaml without a field in hil.config_types"
+    assert typed - yaml_keys == set(), "fields of hil.config_types without a key in defaults.yaml"
+    assert "cases.*.index" in typed and "road.bumps.*.height" in typed    # the walk reaches leaves
+
+
+def test_the_typed_configuration_is_frozen_and_built_once() -> None:
+    cfg = load()
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cfg.damper.c_min = 1.0                                  # type: ignore[misc]
+    with pytest.raises(TypeError):
+        cfg.cases["passive"] = CaseConfig("hard")               # type: ignore[index]
+    assert isinstance(cfg.lqr.q_text, tuple) and isinstance(cfg.road.bumps, tuple)
+    assert isinstance(cfg.damper.fuzzy_mfs, int) and isinstance(cfg.bench.quantize, bool)
+    assert as_dict(cfg) == defaults()                           # nothing lost or added
+    assert hash(cfg) == hash(load())                            # usable as a cache key
+
+
+def test_override_builds_a_new_configuration() -> None:
+    base = load()
+    out = override(base, {"simulation.duration": 1.0, "cases.sky.mode": "skyhook"})
+    assert out.simulation == SimulationConfig(base.simulation.dt, 1.0)
+    assert out.cases["sky"] == CaseConfig("skyhook") and "sky" not in base.cases
+    assert base == load()
 
 
 def test_dump_round_trips(tmp_path) -> None:
@@ -60,8 +102,8 @@ def test_unknown_supervisor_readings_and_strategies_are_refused(item: str) -> No
 
 def test_a_new_case_may_name_any_strategy_and_the_paper_law_needs_an_index() -> None:
     cfg = load(None, ["cases.sky.mode=skyhook", "cases.sys3.mode=active", "cases.sys3.index=1e-3"])
-    assert cfg["cases"]["sky"] == {"mode": "skyhook"}
-    assert cfg["cases"]["sys3"]["index"] == 1e-3
+    assert cfg.cases["sky"] == CaseConfig("skyhook")
+    assert cfg.cases["sys3"].index == 1e-3
     with pytest.raises(ConfigError, match="cases.bad.index"):
         load(None, ["cases.bad.mode=active"])
 
@@ -89,17 +131,17 @@ def test_file_errors_give_the_file_name(tmp_path) -> None:
 def test_set_list_item_keeps_the_other_keys() -> None:
     base = load()
     cfg = load(None, ["road.bumps.0.height=0.02"])
-    b0, d0 = cfg["road"]["bumps"][0], base["road"]["bumps"][0]
-    assert b0["height"] == 0.02
-    assert b0["length"] == d0["length"] and b0["position"] == d0["position"]
-    assert cfg["road"]["bumps"][1] == base["road"]["bumps"][1]
+    b0, d0 = cfg.road.bumps[0], base.road.bumps[0]
+    assert b0.height == 0.02
+    assert b0.length == d0.length and b0.position == d0.position
+    assert cfg.road.bumps[1] == base.road.bumps[1]
 
 
 def test_partial_file_overrides_only_its_keys(tmp_path) -> None:
     f = tmp_path / "part.yaml"
     f.write_text("simulation:\n  duration: 1.5\n")
     cfg = load(f, ["simulation.dt=1e-4"])
-    assert cfg["simulation"] == {**defaults()["simulation"], "duration": 1.5, "dt": 1e-4}
+    assert as_dict(cfg.simulation) == {**defaults()["simulation"], "duration": 1.5, "dt": 1e-4}
 
 
 def test_hil_config_exit_codes(tmp_path, capsys) -> None:
@@ -161,4 +203,4 @@ def test_a_huge_file_is_refused_unread(tmp_path, capsys) -> None:
 def test_a_new_active_case_is_accepted(tmp_path) -> None:
     f = tmp_path / "c.yaml"
     f.write_text("cases: {mine: {mode: active, index: 1.0e-3}}\n")
-    assert load(f)["cases"]["mine"] == {"mode": "active", "index": 1e-3}
+    assert load(f).cases["mine"] == CaseConfig("active", index=1e-3)

@@ -46,23 +46,23 @@ def test_scenario_by_label_and_unknown_is_an_error():
     from hil.config import load
 
     cfg = load()
-    for case in cfg["cases"]:
-        assert case_of(scenario_of(case)) == case == scenario_case(cfg, scenario_of(case))
+    for case in cfg.cases:
+        assert case_of(scenario_of(case)) == case == scenario_case(cfg.cases, scenario_of(case))
     unknown = max(Scenario) + 1
     with pytest.raises(ValueError, match="no label"):
-        scenario_case(cfg, unknown)
+        scenario_case(cfg.cases, unknown)
     with pytest.raises(ValueError, match="no BENCH_CONTROL.SCENARIO label"):
         scenario_of("bumpy")
-    assert label(Scenario(0)) in cfg["cases"]
+    assert label(Scenario(0)) in cfg.cases
 
 
 def test_node_refuses_an_unknown_scenario():
     from hil.config import load
     from hil.contract.enums import Clock, Command
-    from hil.nodes.plant import PlantNode
+    from hil.nodes.plant import PlantNode, PlantParts
     from hil.runtime.node import FAULT, READY
 
-    plant = PlantNode(load(), 0.01)
+    plant = PlantNode(PlantParts.of(load()), 0.01)
     plant.state = READY
     plant.bench_control({"COMMAND": Command.START, "SCENARIO": max(Scenario) + 1, "CLOCK": Clock.LOCKSTEP})
     assert plant.state == FAULT and plant.finished()

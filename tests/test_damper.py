@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import copy
+import dataclasses
 import json
 import math
 
@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from hil.config import load
+from hil.config_types import Config, DamperConfig
 from hil.plant import damper, direct
 
 
@@ -19,23 +20,23 @@ def cfg() -> dict:
 
 
 @pytest.fixture(scope="module")
-def params(cfg: dict) -> damper.DamperParams:
-    return damper.DamperParams.from_config(cfg)
+def params(cfg: Config) -> damper.DamperParams:
+    return damper.DamperParams.from_config(cfg.damper)
 
 
 @pytest.fixture(scope="module")
-def model(cfg: dict) -> direct.DirectModel:
-    return direct.load_direct_model(cfg)
+def model(cfg: Config) -> direct.DirectModel:
+    return direct.load_direct_model(cfg.damper)
 
 
-def _coefficient_from_pressure_drops(d: dict, h: float, vx: float) -> float:
+def _coefficient_from_pressure_drops(d: DamperConfig, h: float, vx: float) -> float:
     """C from the raw flow laws (parallel-plate land + sharp orifice), not from a and b."""
-    area = math.pi * d["bellows_diameter"] ** 2 / 4
+    area = math.pi * d.bellows_diameter ** 2 / 4
     q = area * abs(vx)
-    width = math.pi * d["seat_diameter"]
-    dp_land = 12 * d["viscosity"] * d["land_length"] * q / (width * h**3)
-    dp_orifice = d["density"] / 2 * (q / (d["discharge_coefficient"] * width * h)) ** 2
-    return d["c0"] + area * (dp_land + dp_orifice) / abs(vx)
+    width = math.pi * d.seat_diameter
+    dp_land = 12 * d.viscosity * d.land_length * q / (width * h**3)
+    dp_orifice = d.density / 2 * (q / (d.discharge_coefficient * width * h)) ** 2
+    return d.c0 + area * (dp_land + dp_orifice) / abs(vx)
 
 
 def test_coefficients_scale_from_the_first_sizing(params: damper.DamperParams) -> None:
@@ -58,17 +59,17 @@ def test_fully_open_is_tables_c_min_over_the_working_vx(params: damper.DamperPar
 
 
 def test_sizing_still_spans_c_max_and_respects_the_valve_force_limit(
-        cfg: dict, params: damper.DamperParams) -> None:
+        cfg: Config, params: damper.DamperParams) -> None:
     v = np.linspace(-params.vx_max, params.vx_max, 81)
     assert np.all(damper.coefficient(params, params.gap_min, v) > params.c_max)
     h = np.geomspace(params.gap_min, params.gap_max, 60)[:, None]
-    assert np.abs(damper.valve_force(params, h, v[None, :])).max() < cfg["valve"]["force_limit"]
+    assert np.abs(damper.valve_force(params, h, v[None, :])).max() < cfg.valve.force_limit
 
 
 @pytest.mark.parametrize("h, vx", [(60e-6, 0.02), (300e-6, 0.02), (40e-6, -0.7), (150e-6, 1.0)])
-def test_reference_against_flow_laws(cfg: dict, params: damper.DamperParams, h: float,
+def test_reference_against_flow_laws(cfg: Config, params: damper.DamperParams, h: float,
                                      vx: float) -> None:
-    expected = _coefficient_from_pressure_drops(cfg["damper"], h, vx)
+    expected = _coefficient_from_pressure_drops(cfg.damper, h, vx)
     assert float(damper.coefficient(params, h, vx)) == pytest.approx(expected, rel=1e-12)
     assert float(damper.bellows_force(params, h, vx)) == pytest.approx(expected * vx, rel=1e-12)
 
@@ -183,13 +184,12 @@ def test_json_round_trip(model: direct.DirectModel, tmp_path) -> None:
     assert np.array_equal(again.bellows.theta, model.bellows.theta)
 
 
-def test_other_geometry_refits_with_warning(cfg: dict, capsys: pytest.CaptureFixture) -> None:
-    other = copy.deepcopy(cfg)
-    other["damper"]["land_length"] = 3e-4
-    m = direct.load_direct_model(other)
+def test_other_geometry_refits_with_warning(cfg: Config, capsys: pytest.CaptureFixture) -> None:
+    other = dataclasses.replace(cfg, damper=dataclasses.replace(cfg.damper, land_length=3e-4))
+    m = direct.load_direct_model(other.damper)
     err = capsys.readouterr().err
     assert "refitting" in err and len(err.strip().splitlines()) == 1
-    p = damper.DamperParams.from_config(other)
+    p = damper.DamperParams.from_config(other.damper)
     assert m.params == p
     assert float(m.coefficient(80e-6, 0.2)) == pytest.approx(
         float(damper.coefficient(p, 80e-6, 0.2)), rel=5e-3)

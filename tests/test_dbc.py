@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import copy
 import json
 
 import pytest
@@ -55,8 +54,8 @@ def test_frame_length_bounds():
 
 def test_default_load_under_limit():
     cfg = load()
-    report = bus_load(load_database(), cfg["bus"])
-    assert 0.2 < report["total"] < cfg["bus"]["max_load"]
+    report = bus_load(load_database(), cfg.bus)
+    assert 0.2 < report["total"] < cfg.bus.max_load
 
 
 def test_check_passes_on_defaults(capsys):
@@ -71,7 +70,6 @@ def test_check_fails_on_overload(capsys):
 
 
 def test_check_fails_when_range_not_covered():
-    cfg = copy.deepcopy(load())
-    cfg["road"]["bumps"][0]["height"] = 0.2
+    cfg = load(None, ["road.bumps.0.height=0.2"])
     problems = check(load_database(), cfg)["problems"]
     assert any(p.startswith("PLANT_STATE.YS") for p in problems)

@@ -11,21 +11,21 @@ from firmware_sim.hal import ValveLimits, ValveReading
 from hil.config import load
 from hil.contract.codec import load_database
 from hil.contract.enums import Clock, Command, EcuFault, EcuState, Mode, Scenario
-from hil.nodes.ecu import emulated_ecu
+from hil.nodes.ecu import EcuParts, emulated_ecu
 from hil.runtime.node import RUNNING, STOPPED
 
 START = {"COMMAND": Command.START, "SCENARIO": Scenario.ACTIVE2, "CLOCK": Clock.LOCKSTEP}
 CFG = load()
-SAFE_AFTER = CFG["bench"]["safe_after_cycles"]
-GAP_MIN, GAP_MAX = CFG["damper"]["gap_min"], CFG["damper"]["gap_max"]
-TICK = CFG["bench"]["tick"]
+SAFE_AFTER = CFG.bench.safe_after_cycles
+GAP_MIN, GAP_MAX = CFG.damper.gap_min, CFG.damper.gap_max
+TICK = CFG.bench.tick
 
 
 class RecordingValve:
     """A valve that is wherever it is told to be: the references the firmware applied, exactly."""
 
     def __init__(self, force: float = 0.0) -> None:
-        self.limits = ValveLimits(GAP_MIN, GAP_MAX, CFG["valve"]["force_limit"])
+        self.limits = ValveLimits(GAP_MIN, GAP_MAX, CFG.valve.force_limit)
         self.refs: list[float] = []
         self.force = force
 
@@ -86,14 +86,14 @@ def test_init_answers_nothing_then_ready():
 
 def test_answers_every_plant_state_echoing_its_tick_and_tracks_the_command():
     """ECU-T01, ECU-S03, ECU-M02 (on the simulated valve)."""
-    ecu, sent = started(emulated_ecu(CFG, "lockstep"))
+    ecu, sent = started(emulated_ecu(EcuParts.of(CFG), "lockstep"))
     target = 100e-6
     lockstep(ecu, range(40), lambda k: gap_cmd(k, target))
     st = status(sent)
     assert [s["TICK"] for s in st] == list(range(40))
     assert st[-1]["STATE"] == EcuState.ACTIVE and st[-1]["FAULT"] == EcuFault.NONE
     assert st[-1]["GAP"] == pytest.approx(target, rel=0.02)
-    assert abs(st[-1]["F_PZT"]) <= CFG["valve"]["force_limit"]
+    assert abs(st[-1]["F_PZT"]) <= CFG.valve.force_limit
 
 
 def test_applies_the_newest_valid_command():
@@ -180,7 +180,7 @@ def test_mode_hold_keeps_the_reference_it_entered_with():
 
 def test_goes_safe_without_commands_opens_the_valve_and_leaves_on_a_valid_one():
     """ECU-S05, ECU-S06, ECU-S07, ECU-F02 (on the simulated valve)."""
-    ecu, sent = started(emulated_ecu(CFG, "lockstep"))
+    ecu, sent = started(emulated_ecu(EcuParts.of(CFG), "lockstep"))
     lockstep(ecu, range(20), lambda k: gap_cmd(k, 60e-6))
     lockstep(ecu, range(20, 60), lambda k: None)
     st = status(sent)
@@ -218,11 +218,11 @@ def test_plant_silence_goes_safe_on_the_wall_clock_in_real_time():
 
 def test_force_limit_is_set_and_cleared_by_the_force_not_by_commands():
     """ECU-F01, ECU-F05."""
-    ecu, sent, valve = logic_ecu(force=CFG["valve"]["force_limit"])
+    ecu, sent, valve = logic_ecu(force=CFG.valve.force_limit)
     lockstep(ecu, range(5))
     assert [s["FAULT"] for s in status(sent)[1:]] == [EcuFault.FORCE_LIMIT] * 4
     assert status(sent)[-1]["STATE"] == EcuState.ACTIVE
-    valve.force = 0.5 * CFG["valve"]["force_limit"]
+    valve.force = 0.5 * CFG.valve.force_limit
     lockstep(ecu, [5])
     assert status(sent)[-1]["FAULT"] == EcuFault.NONE
 
@@ -241,7 +241,7 @@ def test_vx_at_its_dbc_limit_is_out_of_range():
 
 def test_safe_reason_wins_over_the_other_faults():
     """ECU-F01."""
-    ecu, sent, _ = logic_ecu(force=CFG["valve"]["force_limit"])
+    ecu, sent, _ = logic_ecu(force=CFG.valve.force_limit)
     lockstep(ecu, range(2))
     lockstep(ecu, range(2, 3 + SAFE_AFTER), lambda k: None)
     assert status(sent)[-1]["FAULT"] == EcuFault.COMMAND_TIMEOUT

@@ -77,14 +77,14 @@ def test_check_and_verdict():
 def test_judge_run_names_each_limit(cfg):
     metrics = {"exit_reason": "completed", "late_fraction": 0.465, "answer_timeouts": 190, "ticks": 8000,
                "frames_lost": 0, "e2e_errors": 0, "rms_body_diff_pct": 1.0, "ecu_safe_entries": 2}
-    v = judge_run(metrics, cfg["verdict"])
+    v = judge_run(metrics, cfg.verdict)
     assert [c.name for c in v.failures] == ["late ticks", "expired answer waits",
                                             "unexpected SAFE entries"]
     clean = {**metrics, "late_fraction": 0.0, "answer_timeouts": 0, "ecu_safe_entries": 0}
-    assert judge_run(clean, cfg["verdict"]).passed
+    assert judge_run(clean, cfg.verdict).passed
     # The budget of expired waits is a share of the ticks: 8 of 8000 is within 0.1 %, 9 is not.
-    assert judge_run({**clean, "answer_timeouts": 8}, cfg["verdict"]).passed
-    assert not judge_run({**clean, "answer_timeouts": 9}, cfg["verdict"]).passed
+    assert judge_run({**clean, "answer_timeouts": 8}, cfg.verdict).passed
+    assert not judge_run({**clean, "answer_timeouts": 9}, cfg.verdict).passed
 
 
 @pytest.fixture(scope="module")

@@ -16,9 +16,9 @@ PAPER_K = np.array([61.91, 72.95, 8355.97, 8075.16])
 @pytest.mark.parametrize("q_set", ["text", "paper"])
 def test_gain_equals_scipy_care(q_set: str) -> None:
     cfg = load(None, [f"lqr.q_set={q_set}"])
-    d = lqr_from_config(cfg)
-    car = QuarterCar.from_config(cfg)
-    a, b = car.a(cfg["damper"]["c_min"]), car.b()
+    d = lqr_from_config(cfg.vehicle, cfg.damper, cfg.lqr)
+    car = QuarterCar.from_config(cfg.vehicle)
+    a, b = car.a(cfg.damper.c_min), car.b()
     p = solve_continuous_are(a, b, d.q, np.array([[d.r]]))
     k = (b.T @ p / d.r).ravel()
     np.testing.assert_allclose(d.k, k, rtol=1e-6)
@@ -35,9 +35,9 @@ def test_paper_q_reproduces_the_papers_gain_magnitudes() -> None:
 
 def test_text_q_weights_body_velocity_most_and_acts_as_skyhook() -> None:
     cfg = load(None, ["lqr.q_set=text"])
-    q = np.array(cfg["lqr"]["q_text"])
+    q = np.array(cfg.lqr.q_text)
     assert np.argmax(q) == 2
-    d = lqr_from_config(cfg)
+    d = lqr_from_config(cfg.vehicle, cfg.damper, cfg.lqr)
     # u = -K x is an extra force in the F = C Vx sense (it pushes the body down for u > 0):
     # a body moving up (dyS > 0) must be answered by u > 0.
     assert -d.k[2] > 1000.0
@@ -62,9 +62,9 @@ def test_uncontrollable_pair_is_refused() -> None:
 
 def test_closed_loop_body_mode_is_slower_but_better_damped_than_open_loop() -> None:
     cfg = load()
-    car = QuarterCar.from_config(cfg)
-    d = lqr_from_config(cfg)
-    open_poles = np.linalg.eigvals(car.a(cfg["damper"]["c_min"]))
+    car = QuarterCar.from_config(cfg.vehicle)
+    d = lqr_from_config(cfg.vehicle, cfg.damper, cfg.lqr)
+    open_poles = np.linalg.eigvals(car.a(cfg.damper.c_min))
     body_open = min(open_poles, key=abs)
     body_closed = min(d.poles, key=abs)
     # the slowest closed-loop pole is slower (overdamped body) but better damped than open loop

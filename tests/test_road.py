@@ -6,11 +6,12 @@ import numpy as np
 import pytest
 
 from hil.config import ConfigError, load
+from hil.config_types import BumpConfig
 from hil.plant import road as rd
 
 
 def test_hanning_bump_height_and_length() -> None:
-    r = rd.hanning_bumps([{"position": 2.0, "height": 0.03, "length": 1.5}], 10.0)
+    r = rd.hanning_bumps((BumpConfig(2.0, 0.03, 1.5),), 10.0)
     assert r.height.max() == pytest.approx(0.03, rel=1e-6)
     above = r.distance[r.height > 1e-9]
     assert above.min() == pytest.approx(2.0, abs=2e-3) and above.max() == pytest.approx(3.5, abs=2e-3)
@@ -23,7 +24,7 @@ def test_hanning_bump_height_and_length() -> None:
 
 
 def test_half_steps_layout() -> None:
-    r = rd.hanning_bumps([{"position": 0.0, "height": 0.01, "length": 1.0}], 20.0)
+    r = rd.hanning_bumps((BumpConfig(0.0, 0.01, 1.0),), 20.0)
     rows = r.half_steps(1e-3, 10)
     assert rows.shape == (21, 2)
     np.testing.assert_allclose(rows[:, 0], r.at(0.5e-3 * np.arange(21))[0])
@@ -65,7 +66,7 @@ def test_csv_profile(tmp_path) -> None:
     assert r.at(0.1)[0] == pytest.approx(0.01)
     assert r.at(0.05)[0] == pytest.approx(0.005)
     cfg = load(None, ["road.profile=csv", f"road.csv.path={f}"])
-    assert rd.from_config(cfg).name == "csv:road.csv"
+    assert rd.from_config(cfg.road).name == "csv:road.csv"
 
 
 @pytest.mark.parametrize("text, msg", [
@@ -87,6 +88,6 @@ def test_csv_missing_file(tmp_path) -> None:
 
 def test_default_track_is_two_bumps() -> None:
     cfg = load()
-    r = rd.from_config(cfg)
-    assert len(cfg["road"]["bumps"]) == 2
-    assert r.height.max() == pytest.approx(max(b["height"] for b in cfg["road"]["bumps"]), rel=1e-3)
+    r = rd.from_config(cfg.road)
+    assert len(cfg.road.bumps) == 2
+    assert r.height.max() == pytest.approx(max(b.height for b in cfg.road.bumps), rel=1e-3)

@@ -160,19 +160,19 @@ def _metrics(codec, safe_entries: list[dict], fault=None) -> dict:
 def test_verdict_expects_the_safe_a_fault_causes_and_fails_when_it_does_not_come(cfg, codec) -> None:
     timeout = label(EcuFault.COMMAND_TIMEOUT)
     good = _metrics(codec, [{"t": 0.205, "fault": timeout, "left_t": 0.221}])
-    v = judge_run(good, cfg["verdict"])
+    v = judge_run(good, cfg.verdict)
     assert v.passed, v.reason()
     assert good["fault_reactions"][0]["safe_after_ms"] == pytest.approx(5.0)
     assert good["fault_reactions"][0]["left_safe_after_ms"] == pytest.approx(1.0)
     assert any("frames lost" in n for n in v.not_judged)
-    never = judge_run(_metrics(codec, []), cfg["verdict"])
+    never = judge_run(_metrics(codec, []), cfg.verdict)
     assert [c.name for c in never.failures] == ["SAFE after stop GAP_CMD", "left SAFE after stop GAP_CMD"]
-    late = judge_run(_metrics(codec, [{"t": 0.22, "fault": timeout, "left_t": 0.23}]), cfg["verdict"])
+    late = judge_run(_metrics(codec, [{"t": 0.22, "fault": timeout, "left_t": 0.23}]), cfg.verdict)
     assert [c.name for c in late.failures] == ["SAFE after stop GAP_CMD", "left SAFE after stop GAP_CMD"]
-    stuck = judge_run(_metrics(codec, [{"t": 0.205, "fault": timeout}]), cfg["verdict"])
+    stuck = judge_run(_metrics(codec, [{"t": 0.205, "fault": timeout}]), cfg.verdict)
     assert [c.name for c in stuck.failures] == ["left SAFE after stop GAP_CMD"]
     stray = judge_run(_metrics(codec, [{"t": 0.205, "fault": timeout, "left_t": 0.221},
-                                       {"t": 0.4, "fault": timeout, "left_t": 0.41}]), cfg["verdict"])
+                                       {"t": 0.4, "fault": timeout, "left_t": 0.41}]), cfg.verdict)
     assert [c.name for c in stray.failures] == ["unexpected SAFE entries"]
 
 
@@ -189,7 +189,7 @@ def test_lockstep_run_with_gap_cmd_stopped(tmp_path, cfg):
     assert doc is not None, err
     assert code == (0 if doc["verdict"]["verdict"] == "PASS" else 1), err
     assert doc["verdict"]["verdict"] == "PASS", doc["verdict"]["reason"]
-    tick, n = cfg["bench"]["tick"], cfg["bench"]["safe_after_cycles"]
+    tick, n = cfg.bench.tick, cfg.bench.safe_after_cycles
     [w] = doc["faults"]
     assert (w["target"], w["transmitter"], w["start_s"], w["ended"]) == ("GAP_CMD", "CONTROLLER", 0.2, True)
     assert w["end_s"] == pytest.approx(0.22)
@@ -244,7 +244,7 @@ def test_runner_faults_from_python(tmp_path):
     finally:
         for s, h in handlers.items():
             signal.signal(s, h)
-    m.judge(read_signals(bench.stream.csv_path), cfg["verdict"])
+    m.judge(read_signals(bench.stream.csv_path), cfg.verdict)
     assert m.exit_reason == "completed"
     babble, pause = m.faults
     assert (babble["transmitter"], babble["start_s"], babble["end_s"]) == ("RUNNER", 0.1, pytest.approx(0.11))

@@ -346,9 +346,9 @@ def test_stall_accounting_of_the_bench_stall_matches_the_scenario():
 # --- answers matched to the awaited tick (issue 12, item 4) -------------------------------------
 
 def test_plant_gate_ignores_absurd_ticks(cfg):
-    from hil.nodes.plant import PlantNode
+    from hil.nodes.plant import PlantNode, PlantParts
 
-    plant = PlantNode(cfg, 0.05)
+    plant = PlantNode(PlantParts.of(cfg), 0.05)
     plant.state, plant.tick = RUNNING, 5
     gaps = plant.gaps.copy()
     plant.on_frame("ECU_STATUS", {"TICK": 4_000_000_000, "GAP": 1e-4}, 0.0)
@@ -432,7 +432,7 @@ def test_runtimes_of_a_virtual_bench_share_its_clock():
 def test_inprocess_bus_is_a_bus_spec():
     from hil.transport.connect import open_bus
 
-    cfg_bus = load()["bus"]
+    cfg_bus = load().bus
     with open_bus("inprocess:spec-test", cfg_bus) as a, open_bus("inprocess:spec-test", cfg_bus) as b:
         codec = Codec(DB)
         a.send(codec.encode("GAP_CMD", codec.initial_values("GAP_CMD")))

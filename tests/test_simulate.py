@@ -31,7 +31,7 @@ def results(cfg) -> dict:
 
 
 def test_passive_agrees_with_python_control(cfg, results) -> None:
-    ref, _ = passive_python_control(cfg, cfg["cases"]["passive"]["c"])
+    ref, _ = passive_python_control(cfg, cfg.cases["passive"].c)
     m = results["passive"].metrics
     assert m["rms_body_m"] == pytest.approx(ref["rms_body_m"], rel=5e-3)
     assert m["rms_wheel_m"] == pytest.approx(ref["rms_wheel_m"], rel=5e-3)
@@ -46,7 +46,7 @@ def test_calibration_scales_the_height_linearly(cfg) -> None:
     geo = track(short, 2.0, 0.4, 0.375, height=0.004)
     scaled, factor = calibrate_height(geo, target=1e-3)
     assert run_case(scaled, "passive").metrics["rms_body_m"] == pytest.approx(1e-3, rel=1e-6)
-    assert scaled["road"]["bumps"][0]["height"] == pytest.approx(0.004 * factor)
+    assert scaled.road.bumps[0].height == pytest.approx(0.004 * factor)
 
 
 def test_table2_ordering_and_the_papers_findings(results) -> None:

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from hil.config import load
+from hil.config_types import BumpConfig
 from hil.plant.damper import DamperParams, gap_for_coefficient, pack_inverse
 from hil.plant.direct import load_direct_model
 from hil.plant.road import hanning_bumps
@@ -32,18 +33,19 @@ def cfg() -> dict:
 
 @pytest.fixture(scope="module")
 def model(cfg):
-    return load_direct_model(cfg)
+    return load_direct_model(cfg.damper)
 
 
 @pytest.fixture(scope="module")
 def inv(cfg):
-    return pack_inverse(DamperParams.from_config(cfg))
+    return pack_inverse(DamperParams.from_config(cfg.damper))
 
 
 def _law(index=1e-2, k=(0.0, 0.0, -1e4, 0.0), mode="active", **sets):
     c = load(None, [f"supervisor.{n}={v}" for n, v in sets.items()]
              + [f"cases.x.mode={mode}", f"cases.x.index={index}"])
-    return law_from_config(c, "x", PERIOD, np.array(k, dtype=float))
+    return law_from_config(c.cases["x"], c.supervisor, c.damper, c.strategies, PERIOD,
+                           np.array(k, dtype=float))
 
 
 def _step(law, model, inv, x, vx, gap, c_prev, active=True, vx_prev=None):
@@ -56,8 +58,8 @@ def test_gate_opens_the_valve(cfg, model, inv) -> None:
     law = _law(1e-2)
     for vx in (0.0, 0.01, -0.0099):
         d = _step(law, model, inv, [0, 0, 1.0, 1.0 - vx], vx, 1e-4, 1500.0)
-        assert d.mode == MODE_OPEN and d.c_opt == cfg["damper"]["c_min"]
-        assert d.gap_ref == cfg["damper"]["gap_max"]
+        assert d.mode == MODE_OPEN and d.c_opt == cfg.damper.c_min
+        assert d.gap_ref == cfg.damper.gap_max
     d = _step(_law(1e-2, open_mode="rate_limited"), model, inv, np.zeros(4), 0.0, 1e-4, 1500.0)
     assert d.mode == MODE_OPEN and d.c_opt == pytest.approx(1500.0 - DC)
 
@@ -99,25 +101,25 @@ def test_rate_limit_on_the_command(cfg, model, inv, c_update) -> None:
         d = _step(law, model, inv, x, vx, gap, c_prev)
         if d.mode == MODE_ACTIVE:
             assert abs(d.c_opt - c_prev) <= DC + 1e-9
-            assert cfg["damper"]["c_min"] <= d.c_opt <= cfg["damper"]["c_max"]
-            assert cfg["damper"]["gap_min"] <= d.gap_ref <= cfg["damper"]["gap_max"]
+            assert cfg.damper.c_min <= d.c_opt <= cfg.damper.c_max
+            assert cfg.damper.gap_min <= d.gap_ref <= cfg.damper.gap_max
         c_prev = d.c_opt
 
 
 def test_command_moves_at_the_full_rate_and_clips(cfg, model, inv) -> None:
     up, down = _law(1e-4, k=(0.0, 0.0, -1e6, 0.0)), _law(1e-4, k=(0.0, 0.0, 1e6, 0.0))
     x = [0.0, 0.0, 0.1, 0.0]
-    c, cs = cfg["damper"]["c_min"], []
+    c, cs = cfg.damper.c_min, []
     for _ in range(80):
         d = _step(up, model, inv, x, 0.1, 2e-4, c)
         c = d.c_opt
         cs.append(c)
     assert np.diff(cs)[:40] == pytest.approx(DC)
-    assert cs[-1] == cfg["damper"]["c_max"]
-    assert model.coefficient(d.gap_ref, 0.1) == pytest.approx(cfg["damper"]["c_max"], rel=0.02)
+    assert cs[-1] == cfg.damper.c_max
+    assert model.coefficient(d.gap_ref, 0.1) == pytest.approx(cfg.damper.c_max, rel=0.02)
     for _ in range(80):
         c = _step(down, model, inv, x, 0.1, 2e-4, c).c_opt
-    assert c == cfg["damper"]["c_min"]
+    assert c == cfg.damper.c_min
 
 
 def test_literal_reading_limits_only_the_increment_over_actual(model, inv) -> None:
@@ -137,14 +139,14 @@ def test_offset_reading_is_cmin_plus_u_over_vx(model, inv) -> None:
 def test_the_other_strategies(cfg, model, inv) -> None:
     """Each law's C from its textbook formula, clipped to the damper's range, C_min when the
     wanted force opposes Vx; GAP_ref is the inverse of the demanded C."""
-    c_min, c_max = cfg["damper"]["c_min"], cfg["damper"]["c_max"]
-    g = cfg["strategies"]
-    k = lqr_from_config(cfg).k
+    c_min, c_max = cfg.damper.c_min, cfg.damper.c_max
+    g = cfg.strategies
+    k = lqr_from_config(cfg.vehicle, cfg.damper, cfg.lqr).k
     rng = np.random.default_rng(3)
     laws = {m: _law(k=k, mode=m) for m in ("soft", "hard", "skyhook_onoff", "skyhook",
                                           "groundhook", "hybrid", "lqr_clipped")}
     blend = g["hybrid"]["blend"]
-    params = DamperParams.from_config(cfg)
+    params = DamperParams.from_config(cfg.damper)
     clip = lambda f, vx: float(np.clip(f / vx, c_min, c_max)) if f * vx > 0 else c_min  # noqa: E731
     for _ in range(200):
         x = rng.normal(0, [0.01, 0.01, 0.2, 0.3])
@@ -167,12 +169,12 @@ def test_the_other_strategies(cfg, model, inv) -> None:
 
 
 def test_kalman_estimator_converges(cfg) -> None:
-    car = QuarterCar.from_config(cfg)
-    kf = kalman_from_config(cfg, PERIOD)
-    model = load_direct_model(cfg)
+    car = QuarterCar.from_config(cfg.vehicle)
+    kf = kalman_from_config(cfg.vehicle, cfg.supervisor.kalman, PERIOD)
+    model = load_direct_model(cfg.damper)
     dt, sub = 1e-4, 10
     n = 3000
-    road = hanning_bumps([{"position": 4.0, "height": 0.03, "length": 2.0}], 80 / 3.6)
+    road = hanning_bumps((BumpConfig(4.0, 0.03, 2.0),), 80 / 3.6)
     rows = road.half_steps(dt, n * sub)
     rng = np.random.default_rng(2)
     x = np.array([0.02, 0.0, 0.0, 0.0])           # the estimate starts at 0: wrong by 2 cm

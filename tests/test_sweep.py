@@ -67,7 +67,7 @@ def test_a_cell_is_a_pure_function(cfg) -> None:
     b = run_cell(cfg, over, "active2")
     assert a == b
     assert run_cell(cfg, {**over, SEED_KEY: 5}, "active2") != a
-    assert cfg["cases"]["active2"]["index"] == 1e-4        # the base is not mutated
+    assert cfg.cases["active2"].index == 1e-4        # the base is not mutated
 
 
 def test_sweep_resumes_and_reports_failures(cfg, tmp_path) -> None:
@@ -95,7 +95,7 @@ def test_sweep_resumes_and_reports_failures(cfg, tmp_path) -> None:
 
 def test_local_pool_gives_the_same_numbers_as_one_process(cfg) -> None:
     jobs = cells([parse_param("supervisor.rate_limit=2e4,4e4")], ["active2", "skyhook"]
-                 if "skyhook" in cfg["cases"] else ["active2", "active1"], seeds=1)
+                 if "skyhook" in cfg.cases else ["active2", "active1"], seeds=1)
     one = dict(run_local(cfg, jobs, 1))
     two = dict(run_local(cfg, jobs, 2))
     assert one == two

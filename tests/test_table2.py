@@ -24,10 +24,10 @@ def bands(cfg) -> dict:
 
 def test_shift_moves_the_bumps_by_a_fraction_of_a_step(cfg) -> None:
     out = shifted(cfg, 0.5)
-    ds = 0.5 * cfg["simulation"]["dt"] * cfg["road"]["speed_kmh"] / 3.6
-    for a, b in zip(cfg["road"]["bumps"], out["road"]["bumps"], strict=True):
-        assert b["position"] - a["position"] == pytest.approx(ds)
-    assert cfg["road"]["bumps"][0]["position"] == 5.0          # not mutated
+    ds = 0.5 * cfg.simulation.dt * cfg.road.speed_kmh / 3.6
+    for a, b in zip(cfg.road.bumps, out.road.bumps, strict=True):
+        assert b.position - a.position == pytest.approx(ds)
+    assert cfg.road.bumps[0].position == 5.0          # not mutated
 
 
 def test_the_chosen_track_lies_inside_its_bands(bands) -> None:

@@ -25,7 +25,7 @@ DTS = (6.57e-5, 6.25e-5)        # single-process simulation, ECU (1 ms tick / 16
 
 @pytest.fixture(scope="module")
 def tuned(cfg, valve):
-    return autotune(valve, TuneSpec.from_config(cfg)).gains
+    return autotune(valve, TuneSpec.from_config(cfg.pid)).gains
 
 
 def test_zoh_step_equals_continuous_solution(valve):

@@ -7,6 +7,7 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from hil.config import load
+from hil.config_types import BumpConfig
 from hil.plant.direct import load_direct_model
 from hil.plant.road import hanning_bumps
 from hil.plant.vehicle import QuarterCar, car_accel, car_step, car_tick
@@ -21,12 +22,12 @@ def cfg() -> dict:
 
 @pytest.fixture(scope="module")
 def car(cfg) -> QuarterCar:
-    return QuarterCar.from_config(cfg)
+    return QuarterCar.from_config(cfg.vehicle)
 
 
 @pytest.fixture(scope="module")
 def damper(cfg) -> tuple:
-    return load_direct_model(cfg).packed
+    return load_direct_model(cfg.damper).packed
 
 
 def _run(car, damper, x0, road, n, c=2000.0, gap=0.0, dt=DT):
@@ -70,7 +71,7 @@ def test_passive_energy_decays_monotonically(car, damper) -> None:
 
 
 def test_rk4_matches_solve_ivp_on_a_bump(car, damper) -> None:
-    road = hanning_bumps([{"position": 2.0, "height": 0.02, "length": 1.5}], 80 / 3.6)
+    road = hanning_bumps((BumpConfig(2.0, 0.02, 1.5),), 80 / 3.6)
     n = int(0.6 / DT)
     xs = _run(car, damper, np.zeros(4), road.half_steps(DT, n), n)
     a, e = car.a(2000.0), car.e()
@@ -89,7 +90,7 @@ def test_rk4_matches_solve_ivp_on_a_bump(car, damper) -> None:
 
 
 def test_tick_equals_steps_and_accel_matches(car, damper) -> None:
-    road = hanning_bumps([{"position": 0.5, "height": 0.01, "length": 1.0}], 80 / 3.6)
+    road = hanning_bumps((BumpConfig(0.5, 0.01, 1.0),), 80 / 3.6)
     n = 400
     rows = road.half_steps(DT, n)
     xs = _run(car, damper, np.zeros(4), rows, n, c=0.0, gap=8e-5)
@@ -99,7 +100,7 @@ def test_tick_equals_steps_and_accel_matches(car, damper) -> None:
         car_tick(car.packed(), x, DT, 20, damper, 8e-5, 0.0, rows, 20 * k, acc)
     np.testing.assert_array_equal(x, xs[-1])
     f = car_accel(car.packed(), x, damper, 8e-5, 0.0, rows[2 * n, 0], rows[2 * n, 1], acc)
-    c = load_direct_model(load()).coefficient(8e-5, x[2] - x[3])
+    c = load_direct_model(load().damper).coefficient(8e-5, x[2] - x[3])
     assert f == pytest.approx(c * (x[2] - x[3]), rel=1e-9)
     ddr = (car.ks * (x[0] - x[1]) + f - car.kp * (x[1] - rows[2 * n, 0])
            - car.cp * (x[3] - rows[2 * n, 1])) / car.mr
@@ -109,7 +110,7 @@ def test_tick_equals_steps_and_accel_matches(car, damper) -> None:
 def test_direct_damper_step_converges_with_dt(car, damper) -> None:
     """Holding C over a step (one direct-model evaluation per step) is first order in the C
     variation but at the paper's step it is far below the model's fit error."""
-    road = hanning_bumps([{"position": 1.0, "height": 0.02, "length": 1.0}], 80 / 3.6)
+    road = hanning_bumps((BumpConfig(1.0, 0.02, 1.0),), 80 / 3.6)
     t_end = 0.3
     res = {}
     for dt in (DT, DT / 8):
