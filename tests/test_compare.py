@@ -46,7 +46,7 @@ def test_road_specs() -> None:
     for bad in ("iso:Z@100", "iso:C", "mud@3", "csv:@80"):
         with pytest.raises(ConfigError):
             road_overrides(cfg, bad)
-    assert {"skyhook", "lqr_clipped", "active1"} <= set(strategy_cases(cfg)["cases"])
+    assert {"skyhook", "lqr_clipped", "active1"} <= set(strategy_cases(cfg).cases)
 
 
 def test_compare_cli(tmp_path, capsys) -> None:

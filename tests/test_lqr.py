@@ -28,7 +28,8 @@ def test_gain_equals_scipy_care(q_set: str) -> None:
 
 
 def test_paper_q_reproduces_the_papers_gain_magnitudes() -> None:
-    d = lqr_from_config(load(None, ["lqr.q_set=paper"]))
+    cfg = load(None, ["lqr.q_set=paper"])
+    d = lqr_from_config(cfg.vehicle, cfg.damper, cfg.lqr)
     np.testing.assert_allclose(np.abs(d.k_paper_order), PAPER_K, rtol=2e-3)
     assert np.count_nonzero(d.k_paper_order < 0) == 2
 

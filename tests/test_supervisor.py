@@ -145,7 +145,7 @@ def test_the_other_strategies(cfg, model, inv) -> None:
     rng = np.random.default_rng(3)
     laws = {m: _law(k=k, mode=m) for m in ("soft", "hard", "skyhook_onoff", "skyhook",
                                           "groundhook", "hybrid", "lqr_clipped")}
-    blend = g["hybrid"]["blend"]
+    blend = g.hybrid.blend
     params = DamperParams.from_config(cfg.damper)
     clip = lambda f, vx: float(np.clip(f / vx, c_min, c_max)) if f * vx > 0 else c_min  # noqa: E731
     for _ in range(200):
@@ -153,10 +153,10 @@ def test_the_other_strategies(cfg, model, inv) -> None:
         vx = x[2] - x[3]
         want = {"soft": c_min, "hard": c_max,
                 "skyhook_onoff": c_max if x[2] * vx > 0 else c_min,
-                "skyhook": clip(g["skyhook"]["c_sky"] * x[2], vx),
-                "groundhook": clip(-g["groundhook"]["c_ground"] * x[3], vx),
-                "hybrid": clip(blend * g["hybrid"]["c_sky"] * x[2]
-                               - (1 - blend) * g["hybrid"]["c_ground"] * x[3], vx),
+                "skyhook": clip(g.skyhook.c_sky * x[2], vx),
+                "groundhook": clip(-g.groundhook.c_ground * x[3], vx),
+                "hybrid": clip(blend * g.hybrid.c_sky * x[2]
+                               - (1 - blend) * g.hybrid.c_ground * x[3], vx),
                 "lqr_clipped": clip(c_min * vx - k @ x, vx)}
         for name, law in laws.items():
             d = _step(law, model, inv, x, vx, 1e-4, 1000.0)

@@ -39,10 +39,10 @@ def passive_python_control(cfg: Config, c: float) -> tuple[dict, float]:
     from hil.studies.simulate import steps
 
     dt, n = cfg.simulation.dt, steps(cfg)
-    car = QuarterCar.from_config(cfg)
+    car = QuarterCar.from_config(cfg.vehicle)
     t = dt * np.arange(n + 1)
     t0 = time.perf_counter()
-    yw, dyw = road_from_config(cfg).at(t)
+    yw, dyw = road_from_config(cfg.road).at(t)
     sys_ = control.ss(car.a(c), car.e(), np.eye(4), np.zeros((4, 2)))
     resp = control.forced_response(sys_, T=t, U=np.vstack([yw, dyw]))
     wall = time.perf_counter() - t0

@@ -40,7 +40,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     from hil.plant import damper, direct
 
     start = time.monotonic()
-    p = damper.DamperParams.from_config(cfg)
+    p = damper.DamperParams.from_config(cfg.damper)
     model = direct.fit_direct_model(p, int(cfg.damper.fuzzy_mfs))
     try:
         path = direct.save(model, None if args.update_packaged else args.out)
