@@ -277,7 +277,8 @@ def _nest(key: str, value: Any, current: Tree) -> Any:
 
 
 def load(path: str | Path | None = None, sets: list[str] | None = None) -> Config:
-    """Resolve the configuration: defaults, then ``path`` (any subset of keys), then ``sets``."""
+    """Resolve the configuration: defaults, then ``path`` (any subset of keys), then ``sets``;
+    validated, then built into the frozen :class:`Config`."""
     schema = defaults()
     cfg = copy.deepcopy(schema)
     marks: dict[str, Where] = {}
