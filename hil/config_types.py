@@ -300,18 +300,3 @@ def as_dict(record: Any) -> Any:
         return [as_dict(item) for item in record]
     return record
 
-
-def field_paths(tp: Any, prefix: str = "") -> set[str]:
-    """Every dotted leaf key a record type holds (``cases.*.mode``, ``road.bumps.*.height``)."""
-    if dataclasses.is_dataclass(tp):
-        hints = typing.get_type_hints(tp)
-        out: set[str] = set()
-        for f in dataclasses.fields(tp):
-            out |= field_paths(hints[f.name], f"{prefix}{f.name}.")
-        return out
-    if tp is Cases:
-        return field_paths(CaseConfig, f"{prefix}*.")
-    args = typing.get_args(tp)
-    if typing.get_origin(tp) is tuple and dataclasses.is_dataclass(args[0]):
-        return field_paths(args[0], f"{prefix}*.")
-    return {prefix.rstrip(".")}

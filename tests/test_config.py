@@ -7,13 +7,14 @@ import json
 import subprocess
 import sys
 import time
+import typing
 
 import pytest
 import yaml
 
 from hil.cli import main
 from hil.config import ConfigError, defaults, dump, load, override
-from hil.config_types import CaseConfig, Config, SimulationConfig, as_dict, field_paths
+from hil.config_types import CaseConfig, Cases, Config, SimulationConfig, as_dict
 
 
 def _hil(*argv: str) -> subprocess.CompletedProcess:
@@ -45,8 +46,24 @@ def _leaf_keys(node, prefix: str = "", open_map: bool = False) -> set[str]:
     return {prefix.rstrip(".")}
 
 
+def _field_paths(tp: typing.Any, prefix: str = "") -> set[str]:
+    """Every dotted leaf key a record type holds (``cases.*.mode``, ``road.bumps.*.height``)."""
+    if dataclasses.is_dataclass(tp):
+        hints = typing.get_type_hints(tp)
+        out: set[str] = set()
+        for f in dataclasses.fields(tp):
+            out |= _field_paths(hints[f.name], f"{prefix}{f.name}.")
+        return out
+    if tp is Cases:
+        return _field_paths(CaseConfig, f"{prefix}*.")
+    args = typing.get_args(tp)
+    if typing.get_origin(tp) is tuple and dataclasses.is_dataclass(args[0]):
+        return _field_paths(args[0], f"{prefix}*.")
+    return {prefix.rstrip(".")}
+
+
 def test_every_default_key_has_a_typed_field_and_every_field_a_key() -> None:
-    yaml_keys, typed = _leaf_keys(defaults()), field_paths(Config)
+    yaml_keys, typed = _leaf_keys(defaults()), _field_paths(Config)
     assert yaml_keys - typed == set(), "keys of defaults.yaml without a field in hil.config_types"
     assert typed - yaml_keys == set(), "fields of hil.config_types without a key in defaults.yaml"
     assert "cases.*.index" in typed and "road.bumps.*.height" in typed    # the walk reaches leaves
