@@ -97,7 +97,7 @@ def rss_mb(pid: int) -> float:
 def hostile_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("replay")
     with embedded_bus() as hub:
-        stalled = open_bus(hub.spec, load()["bus"])     # joins, never reads during the run
+        stalled = open_bus(hub.spec, load().bus)     # joins, never reads during the run
         proc = subprocess.Popen([*HIL, "run", "--bus", hub.spec, "--clock", "lockstep", "--case",
                                  "active2", "--duration", f"{DURATION:g}", "--out", str(out),
                                  "--no-figures", "--no-mf4", "--no-compare", "--json"],
@@ -129,7 +129,7 @@ def hostile_run(tmp_path_factory):
         queued = 0
         while select.select([stalled], [], [], 0.0)[0]:   # what the kernel kept for it ...
             queued += stalled.recv(0.0) is not None       # (None: a refused datagram)
-        with open_bus(hub.spec, load()["bus"]) as poke:   # ... and, with the next frame, its drops
+        with open_bus(hub.spec, load().bus) as poke:   # ... and, with the next frame, its drops
             poke.send(can.Message(arbitration_id=1, data=b"end", is_extended_id=False))
         assert stalled.recv(1.0) is not None
         seen["stalled"] = {"queued": queued, "dropped": stalled.dropped}
