@@ -199,9 +199,11 @@ LAUGHS = "a: &a [x, x, x, x, x, x, x, x, x]\n" + "".join(
 def test_hostile_configuration_is_one_line_exit_2_at_once(tmp_path, capsys, content, says) -> None:
     f = tmp_path / "c.yaml"
     f.write_bytes(content if isinstance(content, bytes) else content.encode())
-    start = time.perf_counter()
+    # CPU time of this process: a hang (aliases expanded, a recursion) is work; a loaded machine
+    # stretches the wall clock but not the work.
+    start = time.process_time()
     code = main(["config", "--config", str(f)])
-    took = time.perf_counter() - start
+    took = time.process_time() - start
     err = capsys.readouterr().err.strip()
     assert code == 2 and took < 1.0
     assert says in err and len(err.splitlines()) == 1 and "Traceback" not in err
@@ -211,9 +213,9 @@ def test_a_huge_file_is_refused_unread(tmp_path, capsys) -> None:
     f = tmp_path / "big.yaml"
     with open(f, "wb") as fh:
         fh.truncate(50_000_000)
-    start = time.perf_counter()
+    start = time.process_time()
     assert main(["config", "--config", str(f)]) == 2
-    assert time.perf_counter() - start < 1.0
+    assert time.process_time() - start < 1.0
     assert "at most" in capsys.readouterr().err
 
 

@@ -253,6 +253,9 @@ def test_runner_faults_from_python(tmp_path):
     assert len(babbled) == pytest.approx(2000.0 * 0.01, abs=1)
     reaction = next(r for r in m.fault_reactions if r["fault"] == pause["label"])
     assert 0 < reaction["safe_after_ms"] <= pause["reaction_limit_s"] * 1e3
+    # The controller stops itself before it answers the start tick, whatever the machine's load:
+    # the ECU's watchdog then counts safe_after_cycles PLANT_STATE frames without a command.
+    assert reaction["safe_after_ms"] == pytest.approx(cfg.bench.safe_after_cycles * cfg.bench.tick * 1e3)
     assert m.passed, m.verdict["reason"]
 
 

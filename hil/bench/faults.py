@@ -688,16 +688,67 @@ def write_timeline(path: str | Path, faults: Iterable[Fault]) -> None:
                                          sort_keys=False))
 
 
+#: Bench time after a pause's end during which the runner makes sure the node runs [s]: past it
+#: the node has read the pause's start (the plant waits for its answers again).
+RESUME_WATCH = 1.0
+
+
 class _ChildHandle(ProcessHandle):
-    """A node process of ``hil run``: killed by a fault, its end is expected (``Child.killed_by_fault``)."""
+    """A node process of ``hil run``: killed by a fault, its end is expected (``Child.killed_by_fault``).
+
+    The node stops itself at a pause's exact start (:class:`OwnNodeFaults`); the runner resumes it
+    at the end and, should the node have stopped itself only after the runner's resume (it read
+    the start tick late), once more at every poll after the end (:meth:`keep_running`)."""
 
     def __init__(self, child: Any) -> None:
         super().__init__(child.proc)
         self.child = child
 
+    def pause(self) -> None:
+        """Nothing: the node has stopped itself at the start tick (:class:`OwnNodeFaults`)."""
+
     def kill(self) -> None:
         self.child.killed_by_fault = True
         super().kill()
+
+    def keep_running(self) -> None:
+        """SIGCONT if the process is stopped (``T`` in ``/proc/<pid>/stat``)."""
+        try:
+            with open(f"/proc/{self.proc.pid}/stat") as fh:
+                stopped = fh.read().rsplit(")", 1)[1].split()[0] == "T"
+        except (OSError, IndexError):
+            return
+        if stopped:
+            self.resume()
+
+
+class OwnNodeFaults:
+    """The ``node_pause`` / ``node_kill`` faults on the node running this code, applied by the
+    node itself at the exact bench time it reads (``now``: :class:`PlantTime`; call :meth:`poll`
+    with every frame): SIGSTOP / SIGKILL to its own pid, before it handles the start tick. A
+    runner signalling it lags the bench by what it has not read yet (in lockstep the plant goes
+    on meanwhile), so the pause would land a varying number of ticks late. A stopped process
+    cannot resume itself: the runner does (:class:`RunFaults`)."""
+
+    def __init__(self, faults: Iterable[Fault], node: str, now: Now) -> None:
+        self._due = sorted((f for f in faults if f.kind in NODE_KINDS and f.param("node") == node),
+                           key=lambda f: f.start)
+        self.now = now
+
+    def __bool__(self) -> bool:
+        return bool(self._due)
+
+    def poll(self) -> None:
+        import os
+        import signal
+
+        t = self.now() + EDGE_TOLERANCE
+        while self._due and t >= self._due[0].start:
+            f = self._due.pop(0)
+            if f.kind == "node_kill":
+                os.kill(os.getpid(), signal.SIGKILL)
+            elif f.duration is None or t < f.start + f.duration:
+                os.kill(os.getpid(), signal.SIGSTOP)
 
 
 class RunFaults:
@@ -725,6 +776,7 @@ class RunFaults:
         self.bus: FaultyBus | None = None
         self.nodes: NodeFaults | None = None
         self.marks: EdgeMarks | None = None
+        self._resumes_checked = -math.inf
 
     def check_started(self, nodes: Iterable[str]) -> None:
         """``FaultError`` for a fault on a node this run does not start (``--plant external``...):
@@ -762,6 +814,13 @@ class RunFaults:
     def poll(self) -> None:
         if self.nodes is not None:
             self.nodes.poll()
+            t = self.time.now()
+            if t > self._resumes_checked:      # once a bench tick, for a while after each pause
+                self._resumes_checked = t
+                for f in self.timeline:
+                    if (f.kind == "node_pause" and f.duration is not None
+                            and 0.0 <= t - (f.start + f.duration) <= RESUME_WATCH):
+                        self.nodes.handles[f.param("node")].keep_running()
         if self.marks is not None:
             self.marks.poll()
 

@@ -281,12 +281,18 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     except BusUnavailable as exc:
         print(f"hil {args.node}: {exc}", file=sys.stderr)
         return 1
-    if faults:
-        from hil.bench.faults import FaultyBus, PlantTime
+    from hil.bench.faults import FaultyBus, OwnNodeFaults, PlantTime
 
-        bench_time = PlantTime(codec, cfg.bench.tick)
-        bus = FaultyBus(bus, codec, faults, bench_time.now, watch=bench_time.see)
-        _warn(args.node, f"fault injection: {len(faults)} fault(s) on its messages")
+    bench_time = PlantTime(codec, cfg.bench.tick)
+    own = OwnNodeFaults(timeline, args.node, bench_time.now)
+    if faults or own:
+        def watch(msg: can.Message) -> None:
+            bench_time.see(msg)
+            own.poll()
+
+        bus = FaultyBus(bus, codec, faults, bench_time.now, watch=watch)
+        _warn(args.node, f"fault injection: {len(faults)} fault(s) on its messages"
+                         + (", paused / killed by itself at the bench time" if own else ""))
     runtime = Runtime(node, bus, codec, clock=wall_clock(args.clock),
                       answer_wait=(cfg.bench.lockstep_timeout if args.clock == "lockstep"
                                    else cfg.bench.realtime_wait),
@@ -333,7 +339,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         report["bus_failure"] = failure
     if getattr(node, "excused", 0):
         report["answers_withheld_by_faults"] = node.excused
-    if faults:
+    if faults or own:
         report["faults"] = {"events": [e.as_dict() for e in bus.events],
                             "frames_dropped": bus.dropped, "frames_injected": bus.injected}
     if args.report:
