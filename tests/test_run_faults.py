@@ -213,6 +213,25 @@ def test_lockstep_run_with_gap_cmd_stopped(tmp_path, cfg):
 
 
 @pytest.mark.slow
+def test_a_node_killed_by_a_fault_dies_at_its_tick(tmp_path, cfg):
+    """node_kill of the controller in lockstep: the node kills itself before it answers the start
+    tick, the run goes on as the fault wants (not "a node died"), the ECU's watchdog counts
+    safe_after_cycles ticks from there — the same whatever the machine's load."""
+    faults = _file(tmp_path, "faults:\n  - {kind: node_kill, start: 0.2, node: controller}\n")
+    code, doc, err = hil_json("run", "--clock", "lockstep", "--duration", "0.3", "--faults",
+                              str(faults), "--out", str(tmp_path / "run"), "--no-compare",
+                              "--no-figures", "--no-mf4")
+    assert doc is not None and code == 0, err
+    assert doc["exit_reason"] == "completed" and doc["verdict"]["verdict"] == "PASS"
+    [r] = doc["fault_reactions"]
+    assert r["safe_after_ms"] == pytest.approx(cfg.bench.safe_after_cycles * cfg.bench.tick * 1e3)
+    codec = Codec(load_database())
+    ticks = [int(codec.decode(m)[1]["TICK"]) for m in can.LogReader(str(tmp_path / "run" / "bus.asc"))
+             if codec.name_of(m) == "GAP_CMD"]
+    assert max(ticks) == 199
+
+
+@pytest.mark.slow
 def test_an_ecu_that_reacts_too_late_fails_the_run(tmp_path):
     code, doc, err = _run(tmp_path, "--ecu-defect", "late_safe")
     assert doc is not None, err

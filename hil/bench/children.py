@@ -23,6 +23,7 @@ class Child:
     log: Path
     report: Path
     killed_by_fault: bool = False    # a node_kill fault ended it: not a death of the run
+    kill_expected: bool = False      # a node_kill fault targets it (the node kills itself)
 
     def tail(self, lines: int = 5) -> str:
         try:
@@ -66,6 +67,8 @@ class Children:
         """A node that has ended, unless it ended cleanly after the run ``finished``."""
         for c in self.all:
             code = c.proc.poll()
+            if code == -signal.SIGKILL and c.kill_expected:
+                c.killed_by_fault = True
             if code is not None and not (code == 0 and finished) and not c.killed_by_fault:
                 return c
         return None

@@ -804,6 +804,9 @@ class RunFaults:
         """The nodes are up (``children``: :class:`hil.bench.children.Children`); ``buslog`` is
         the run's :class:`hil.bench.busrecorder.BusLog`, marked from here on."""
         handles = {c.name: _ChildHandle(c) for c in children.all}
+        for c in children.all:
+            c.kill_expected = any(f.kind == "node_kill" and f.param("node") == c.name
+                                  for f in self.timeline)
         self.nodes = NodeFaults(self.timeline, handles, self.time.now, self.events.append)
         mark = getattr(buslog.writer, "log_event", None)
         if mark is not None:
