@@ -347,14 +347,16 @@ def test_can_logger_and_cantools_decode_read_our_frames(tmp_path, spec):
     group, port = spec.split(":")[1:]
     codec = Codec(load_database())
     values = codec.initial_values("PLANT_STATE") | {"TICK": 42, "YS": 0.0123456, "VX": -0.5}
+    errors = (tmp_path / "logger.err").open("w")
     logger = subprocess.Popen([sys.executable, "-m", "can.logger", "-i", "udp_loopback", "-c", group,
                                "--bus-kwargs", f"port={port}", "--fd", "-f", str(log)],
-                              stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+                              stdout=subprocess.PIPE, stderr=errors, text=True)
     try:
         assert logger.stdout.readline().startswith("Connected to")
         with open_bus(spec, CFG_BUS) as bus:
             for _ in range(5):
                 bus.send(codec.encode("PLANT_STATE", values))
+            sent = udp_backlog(logger.pid)    # what waited for the logger right after sending
             # Ctrl-C once the logger has read them all (a loaded machine may not have run it yet;
             # a fixed sleep raced with that), then a moment to write the last one
             deadline = time.monotonic() + 60
@@ -362,12 +364,15 @@ def test_can_logger_and_cantools_decode_read_our_frames(tmp_path, spec):
                 time.sleep(0.02)
             time.sleep(0.2)
     finally:
-        stop(logger, signal.SIGINT)       # the logger flushes and closes its file on Ctrl-C
+        code = stop(logger, signal.SIGINT)       # the logger flushes and closes its file on Ctrl-C
         logger.stdout.close()
+        errors.close()
     out = subprocess.run([sys.executable, "-m", "cantools", "decode", "-s", str(DBC)],
                          stdin=log.open(), capture_output=True, text=True, check=True).stdout
     lines = [x for x in out.splitlines() if "PLANT_STATE(" in x]
-    assert lines, f"no PLANT_STATE decoded; the logger wrote {log.read_text()[:400]!r}"
+    assert lines, (f"no PLANT_STATE decoded; the logger wrote {log.read_text()[:400]!r}, exit "
+                   f"{code}, {sent} bytes queued for it after the sends; its stderr: "
+                   f"{(tmp_path / 'logger.err').read_text()[-600:]!r}")
     line = lines[0]
     assert "TICK: 42" in line and "YS: 0.0123456 m" in line and "VX: -0.5 m/s" in line
 
