@@ -348,9 +348,12 @@ def test_can_logger_and_cantools_decode_read_our_frames(tmp_path, spec):
     codec = Codec(load_database())
     values = codec.initial_values("PLANT_STATE") | {"TICK": 42, "YS": 0.0123456, "VX": -0.5}
     errors = (tmp_path / "logger.err").open("w")
+    # Ctrl-C reaches the logger even when this test runs in the background of a shell (which
+    # starts it with SIGINT ignored, inherited by every child: the logger would never flush).
     logger = subprocess.Popen([sys.executable, "-m", "can.logger", "-i", "udp_loopback", "-c", group,
                                "--bus-kwargs", f"port={port}", "--fd", "-f", str(log)],
-                              stdout=subprocess.PIPE, stderr=errors, text=True)
+                              stdout=subprocess.PIPE, stderr=errors, text=True,
+                              preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         assert logger.stdout.readline().startswith("Connected to")
         with open_bus(spec, CFG_BUS) as bus:
