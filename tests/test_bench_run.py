@@ -134,20 +134,6 @@ def test_missing_socketcan_is_a_clear_error(tmp_path):
     assert not any(tmp_path.iterdir())   # nothing written before the bus opens
 
 
-def _start_run(tmp_path):
-    proc = subprocess.Popen([*HIL, "run", "--clock", "realtime", "--duration", "30", "--out",
-                             str(tmp_path), "--no-figures"], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and proc.poll() is None:
-        log = tmp_path / "bus.asc"
-        if (tmp_path / "nodes.json").exists() and log.exists() and log.stat().st_size > 100_000:
-            return proc, json.loads((tmp_path / "nodes.json").read_text())
-        time.sleep(0.2)
-    end(proc)
-    raise AssertionError("the run did not get going")
-
-
 def _gone(pid: int) -> bool:
     try:
         with open(f"/proc/{pid}/stat") as fh:
@@ -157,7 +143,7 @@ def _gone(pid: int) -> bool:
 
 
 def test_ctrl_c_stops_every_process(tmp_path):
-    proc, pids = _start_run(tmp_path)
+    proc, pids = _running(tmp_path, "--clock", "realtime", mf4=True)
     try:
         proc.send_signal(signal.SIGINT)
         out, err = proc.communicate(timeout=30)
@@ -169,7 +155,7 @@ def test_ctrl_c_stops_every_process(tmp_path):
 
 
 def test_nodes_and_hub_end_when_the_runner_dies(tmp_path):
-    proc, pids = _start_run(tmp_path)
+    proc, pids = _running(tmp_path, "--clock", "realtime", mf4=True)
     try:
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(10)
@@ -273,9 +259,10 @@ def test_plant_and_controller_left_to_the_bus(tmp_path):
 
 # --- hostile peers and faults (issue 12) -------------------------------------------------------
 
-def _running(cmd_out, *extra, duration="30"):
-    proc = subprocess.Popen([*HIL, "run", "--duration", duration, "--out",
-                             str(cmd_out), "--no-figures", "--no-mf4", *extra],
+def _running(cmd_out, *extra, duration="30", mf4=False):
+    """A 30 s ``hil run`` (``extra`` its options), once its nodes run and its bus log grows."""
+    proc = subprocess.Popen([*HIL, "run", "--duration", duration, "--out", str(cmd_out),
+                             "--no-figures", *([] if mf4 else ["--no-mf4"]), *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and proc.poll() is None:

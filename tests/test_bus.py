@@ -20,6 +20,7 @@ import msgpack
 import psutil
 import pytest
 from can.interfaces.udp_multicast.utils import pack_message
+from datagrams import inject, record
 
 from hil.config import load
 from hil.contract.codec import Codec, load_database
@@ -65,15 +66,6 @@ def members(spec: str, n: int, **kwargs) -> list[can.BusABC]:
 
 def drain(bus: can.BusABC, timeout: float = 0.2) -> list[can.Message]:
     return list(iter(lambda: bus.recv(timeout), None))
-
-
-def inject(spec: str, payload: bytes) -> None:
-    """Send a raw datagram to the bus's group, as any local process could."""
-    group, port = spec.split(":")[1:]
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton(LOOPBACK))
-        s.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
-        s.sendto(payload, (group, int(port)))
 
 
 def test_parse_spec():
@@ -254,22 +246,15 @@ def test_a_sub_millisecond_receive_timeout_is_kept(spec):
     assert waits[len(waits) // 2] < 0.8 * ref[len(ref) // 2]
 
 
-def _record(**over) -> bytes:
-    fields = {"timestamp": 0.0, "arbitration_id": 3, "is_extended_id": False, "is_remote_frame": False,
-              "is_error_frame": False, "channel": None, "dlc": 8, "data": bytes(8), "is_fd": True,
-              "bitrate_switch": True, "error_state_indicator": False}
-    return msgpack.packb(fields | over, use_bin_type=True)
-
-
 @pytest.mark.parametrize("payload", [
     b"\xdd\xff\xff\xff\xff" + bytes(5),                 # a msgpack header claiming a 4 G array
     b"\xc6\xff\xff\xff\xff",                            # ... a 4 GB binary
     bytes(60000),                                       # a datagram far over MAX_DATAGRAM
-    _record(dlc=100, data=bytes(100)),                  # a CAN frame longer than 64 bytes
-    _record(dlc=8, data=bytes(4)),                      # DLC != length
-    _record(is_fd=False, dlc=12, data=bytes(12)),       # classic CAN over 8 bytes
-    _record(arbitration_id=0x800),                      # standard id out of range
-    _record(unknown_key=1),                             # not a python-can record
+    record(dlc=100, data=bytes(100)),                  # a CAN frame longer than 64 bytes
+    record(dlc=8, data=bytes(4)),                      # DLC != length
+    record(is_fd=False, dlc=12, data=bytes(12)),       # classic CAN over 8 bytes
+    record(arbitration_id=0x800),                      # standard id out of range
+    record(unknown_key=1),                             # not a python-can record
     msgpack.packb([1, 2, 3]),
 ])
 def test_hostile_datagrams_are_refused_and_counted(spec, payload):
@@ -278,7 +263,7 @@ def test_hostile_datagrams_are_refused_and_counted(spec, payload):
     rss = psutil.Process().memory_info().rss
     try:
         inject(spec, payload)
-        inject(spec, _record())                         # a good frame behind it still arrives
+        inject(spec, record())                         # a good frame behind it still arrives
         got = drain(b)
         rejected = b.rejected
     finally:

@@ -12,20 +12,18 @@ from __future__ import annotations
 
 import json
 import select
-import socket
 import subprocess
 import time
 from pathlib import Path
 
 import can
-import msgpack
 import pytest
 from bench_helpers import HIL, end
+from datagrams import inject, record
 
 from hil.config import load
 from hil.contract.codec import Codec, load_database
 from hil.transport.connect import embedded_bus, open_bus
-from hil.transport.multicast import LOOPBACK
 
 pytestmark = pytest.mark.slow
 
@@ -33,30 +31,14 @@ DURATION = 4.0
 TCP_LISTEN = "0A"      # st of a listening socket in /proc/net/tcp{,6}
 
 
-def _record(**over) -> bytes:
-    """A python-can udp_multicast record of a GAP_CMD (the ECU reads it), with fields overridden."""
-    fields = {"timestamp": 0.0, "arbitration_id": Codec(load_database()).message("GAP_CMD").frame_id,
-              "is_extended_id": False, "is_remote_frame": False, "is_error_frame": False,
-              "channel": None, "dlc": 8, "data": bytes(8), "is_fd": True, "bitrate_switch": True,
-              "error_state_indicator": False}
-    return msgpack.packb(fields | over, use_bin_type=True)
-
-
+GAP_CMD_ID = Codec(load_database()).message("GAP_CMD").frame_id   # the ECU reads it
 HOSTILE = [
     b"\xdd\xff\xff\xff\xff" + bytes(5),         # a header claiming a 4 G-element array
     b"\xc6\xff\xff\xff\xff",                    # ... a 4 GB binary
     bytes(60000),                               # a datagram far over any CAN frame
-    _record(dlc=100, data=bytes(100)),          # a CAN frame longer than 64 bytes
-    _record(dlc=8, data=bytes(4)),              # DLC != length
+    record(arbitration_id=GAP_CMD_ID, dlc=100, data=bytes(100)),   # a CAN frame over 64 bytes
+    record(arbitration_id=GAP_CMD_ID, dlc=8, data=bytes(4)),       # DLC != length
 ]
-
-
-def _inject(spec: str, payload: bytes) -> None:
-    group, port = spec.split(":")[1:]
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton(LOOPBACK))
-        s.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
-        s.sendto(payload, (group, int(port)))
 
 
 def socket_inodes(pid: int) -> set[str]:
@@ -119,7 +101,7 @@ def hostile_run(tmp_path_factory):
                     if "rss_before" not in seen and log.exists() and log.stat().st_size > 300_000:
                         seen["rss_before"] = {p: rss_mb(p) for p in pids}
                         for payload in HOSTILE:
-                            _inject(hub.spec, payload)
+                            inject(hub.spec, payload)
                         time.sleep(0.5)
                         seen["rss_after"] = {p: rss_mb(p) for p in pids}
                 time.sleep(0.05)
