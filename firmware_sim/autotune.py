@@ -56,7 +56,9 @@ from numba import njit
 from firmware_sim.valve_loop import (
     GAP,
     INTEGRATOR,
+    N_STATE,
     PidGains,
+    ValveLoop,
     ValveParams,
     initial_state,
     pack_valve_loop,
@@ -133,7 +135,7 @@ class TuneResult:
 
 
 @njit(cache=True)
-def _relay_run(coeffs: np.ndarray, u0: float, n_settle: int, bias: float, amp: float,
+def _relay_run(loop: ValveLoop, u0: float, n_settle: int, bias: float, amp: float,
                hyst: float, integrate: bool, dt: float, n: int
                ) -> tuple[np.ndarray, np.ndarray, float]:
     """Relay experiment on the open valve around the rest point of force ``u0``.
@@ -142,10 +144,10 @@ def _relay_run(coeffs: np.ndarray, u0: float, n_settle: int, bias: float, amp: f
     valve first settles under ``u0`` for ``n_settle`` samples; its GAP g0 is the relay's
     reference. Returns GAP and force deviations from (g0, u0) during the relay, and g0.
     """
-    state = np.zeros(6)
+    state = np.zeros(N_STATE)
     state[INTEGRATOR] = u0
     for _ in range(n_settle):
-        valve_pid_step(state, coeffs, 0.0, 0.0)
+        valve_pid_step(state, loop, 0.0, 0.0)
     g0 = state[GAP]
     gaps = np.empty(n)
     forces = np.empty(n)
@@ -162,7 +164,7 @@ def _relay_run(coeffs: np.ndarray, u0: float, n_settle: int, bias: float, amp: f
         else:
             du = bias + amp * out
         state[INTEGRATOR] = u0 + du
-        valve_pid_step(state, coeffs, 0.0, 0.0)
+        valve_pid_step(state, loop, 0.0, 0.0)
         forces[k] = du
         gaps[k] = state[GAP] - g0
     return gaps, forces, g0
@@ -181,20 +183,20 @@ def _whole_periods(x: np.ndarray, cycles: int) -> slice:
 
 def relay_identify(valve: ValveParams, spec: TuneSpec) -> tuple[float, complex, float]:
     """(DC gain, G(jw_u), w_u) from the two relay experiments on the valve model."""
-    coeffs = pack_valve_loop(valve, PidGains(0.0, 0.0, 0.0, spec.derivative_filter))
+    loop = pack_valve_loop(valve, PidGains(0.0, 0.0, 0.0, spec.derivative_filter))
     dt = valve.dt
     u0 = 0.2 * valve.force_limit                    # rest point near mid GAP
     n_settle = int(round(0.1 / dt))
     n = int(round(spec.relay_cycles * 4 * 2 * math.pi / valve.wn / dt)) + 2000
     amp = spec.relay_amplitude
-    g, u, g0 = _relay_run(coeffs, u0, n_settle, 0.0, 0.0, 0.0, False, dt, 1)
+    g, u, g0 = _relay_run(loop, u0, n_settle, 0.0, 0.0, 0.0, False, dt, 1)
     hyst = 0.05 * amp * g0 / u0                     # 5 % of the expected static swing
-    g, u, _ = _relay_run(coeffs, u0, n_settle, 0.3 * amp, amp, hyst, False, dt, n)
+    g, u, _ = _relay_run(loop, u0, n_settle, 0.3 * amp, amp, hyst, False, dt, n)
     w = _whole_periods(g, spec.relay_cycles)
     dc_gain = float(g[w].sum() / u[w].sum())
     # near resonance the valve amplifies ~1/(2 zeta): a 20x smaller force swing keeps the GAP
     # excursion of both tests alike (and away from the seat)
-    g, u, _ = _relay_run(coeffs, u0, n_settle, 0.0, 0.05 * amp * valve.wn, 0.0, True, dt, n)
+    g, u, _ = _relay_run(loop, u0, n_settle, 0.0, 0.05 * amp * valve.wn, 0.0, True, dt, n)
     w = _whole_periods(g, spec.relay_cycles)
     period = (w.stop - w.start) * dt / spec.relay_cycles
     omega = 2 * math.pi / period
@@ -220,19 +222,19 @@ def identified_model(valve: ValveParams, dc: float, g_u: complex, w_u: float) ->
 
 def _trajectory(valve: ValveParams, gains: PidGains, gap0: float, gap1: float, n: int,
                 f_valve: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-    coeffs = pack_valve_loop(valve, gains)
-    return _run_steps(initial_state(coeffs, gap0, f_valve), coeffs, gap1, f_valve, n)
+    loop = pack_valve_loop(valve, gains)
+    return _run_steps(initial_state(loop, gap0, f_valve), loop, gap1, f_valve, n)
 
 
 @njit(cache=True)
-def _run_steps(state: np.ndarray, coeffs: np.ndarray, gap_ref: float, f_valve: float,
+def _run_steps(state: np.ndarray, loop: ValveLoop, gap_ref: float, f_valve: float,
                n: int) -> tuple[np.ndarray, np.ndarray]:
     gaps = np.empty(n + 1)
     forces = np.empty(n + 1)
     gaps[0] = state[GAP]
     forces[0] = state[5]
     for k in range(n):
-        forces[k + 1] = valve_pid_step(state, coeffs, gap_ref, f_valve)
+        forces[k + 1] = valve_pid_step(state, loop, gap_ref, f_valve)
         gaps[k + 1] = state[GAP]
     return gaps, forces
 

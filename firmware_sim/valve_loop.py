@@ -4,9 +4,9 @@ The firmware's side of the position loop: the PID law, and the valve's linear mo
 auto-tune identifies and tunes on. The valve hardware the ECU drives on the bench (this model with
 the true parameters and the hydraulic force on the core) is :mod:`hil.plant.valve`.
 
-Written like firmware: all coefficients are computed once (:func:`pack_valve_loop`) into a flat
-float64 array, the loop state is a small float64 array updated in place, and the per-sample work
-is a handful of multiply-adds in an ``@njit`` kernel.
+Written like firmware: all coefficients are computed once (:func:`pack_valve_loop`) into a named
+record (:class:`ValveLoop`), the loop state is a small float64 vector updated in place (indexed
+by name: ``x[GAP]``), and the per-sample work is a handful of multiply-adds in an ``@njit`` kernel.
 
 Valve, eq. (5): ``MV g'' + CV g' + KV g = U_PZT - F_valve`` with g = GAP [m], F_valve positive
 closing (see :mod:`hil.plant.damper`). It is linear, so it is discretised exactly for a
@@ -32,18 +32,33 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from numba import njit
 from scipy.linalg import expm
 
-# coeffs layout
-_A00, _A01, _A10, _A11, _B0, _B1, _KP, _KI_DT, _KD_G, _D_POLE, _FMAX, _KV = range(12)
-N_COEFFS = 12
-# state layout
+# The loop's state vector x, updated in place by the kernel.
 GAP, RATE, INTEGRATOR, DERIVATIVE, PREV_GAP, FORCE = range(6)
 N_STATE = 6
+
+
+class ValveLoop(NamedTuple):
+    """What :func:`valve_pid_step` computes with, once per valve and gains
+    (:func:`pack_valve_loop`): the exact ZOH step of eq. (5) and the PID of eq. (6) at ``dt``."""
+
+    a00: float           # Ad, the valve's state transition over dt ([g, g'])
+    a01: float
+    a10: float
+    a11: float
+    b0: float            # Bd, the held force's effect over dt
+    b1: float
+    kp: float            # N/m
+    ki_dt: float         # ki * dt [N/m per sample]
+    kd_g: float          # kd / (Tf + dt): the filtered derivative's gain on a GAP change
+    d_pole: float        # Tf / (Tf + dt): the derivative filter's pole (backward Euler)
+    force_limit: float   # PZT force limit [N]
+    kv: float            # valve stiffness [N/m] (the force that holds a GAP)
 
 
 @dataclass(frozen=True)
@@ -97,25 +112,20 @@ class PidGains:
         return cls(float(g.kp), float(g.ki), float(g.kd), float(pid.derivative_filter))
 
 
-def pack_valve_loop(valve: ValveParams, gains: PidGains) -> np.ndarray:
-    """The coefficient array of :func:`valve_pid_step`."""
+def pack_valve_loop(valve: ValveParams, gains: PidGains) -> ValveLoop:
+    """The coefficients of :func:`valve_pid_step`."""
     ad, bd = valve.zoh()
     tf = 1.0 / (gains.derivative_filter * valve.wn)
-    c = np.empty(N_COEFFS)
-    c[_A00], c[_A01], c[_A10], c[_A11] = ad.ravel()
-    c[_B0], c[_B1] = bd
-    c[_KP] = gains.kp
-    c[_KI_DT] = gains.ki * valve.dt
-    c[_KD_G] = gains.kd / (tf + valve.dt)
-    c[_D_POLE] = tf / (tf + valve.dt)
-    c[_FMAX] = valve.force_limit
-    c[_KV] = valve.kv
-    return c
+    (a00, a01), (a10, a11) = ad
+    return ValveLoop(float(a00), float(a01), float(a10), float(a11), float(bd[0]), float(bd[1]),
+                     kp=float(gains.kp), ki_dt=gains.ki * valve.dt,
+                     kd_g=gains.kd / (tf + valve.dt), d_pole=tf / (tf + valve.dt),
+                     force_limit=valve.force_limit, kv=valve.kv)
 
 
-def initial_state(coeffs: np.ndarray, gap0: float, f_valve: float = 0.0) -> np.ndarray:
+def initial_state(c: ValveLoop, gap0: float, f_valve: float = 0.0) -> np.ndarray:
     """The valve at rest at ``gap0``, the integrator holding it there (KV·gap0 + F_valve)."""
-    hold = min(max(coeffs[_KV] * gap0 + f_valve, -coeffs[_FMAX]), coeffs[_FMAX])
+    hold = min(max(c.kv * gap0 + f_valve, -c.force_limit), c.force_limit)
     s = np.zeros(N_STATE)
     s[GAP] = gap0
     s[PREV_GAP] = gap0
@@ -125,22 +135,22 @@ def initial_state(coeffs: np.ndarray, gap0: float, f_valve: float = 0.0) -> np.n
 
 
 @njit(cache=True)
-def valve_pid_step(state: np.ndarray, coeffs: np.ndarray, gap_ref: float, f_valve: float) -> float:
+def valve_pid_step(state: np.ndarray, c: ValveLoop, gap_ref: float, f_valve: float) -> float:
     """One PID sample and one exact valve step of dt; returns the PZT force [N]."""
     g = state[GAP]
     e = gap_ref - g
-    d = coeffs[_D_POLE] * state[DERIVATIVE] - coeffs[_KD_G] * (g - state[PREV_GAP])
+    d = c.d_pole * state[DERIVATIVE] - c.kd_g * (g - state[PREV_GAP])
     state[DERIVATIVE] = d
     state[PREV_GAP] = g
-    fmax = coeffs[_FMAX]
-    v = coeffs[_KP] * e + state[INTEGRATOR] + d
+    fmax = c.force_limit
+    v = c.kp * e + state[INTEGRATOR] + d
     u = min(max(v, -fmax), fmax)
     if not ((v > fmax and e > 0.0) or (v < -fmax and e < 0.0)):
-        state[INTEGRATOR] = min(max(state[INTEGRATOR] + coeffs[_KI_DT] * e, -fmax), fmax)
+        state[INTEGRATOR] = min(max(state[INTEGRATOR] + c.ki_dt * e, -fmax), fmax)
     f = u - f_valve
     r = state[RATE]
-    g1 = coeffs[_A00] * g + coeffs[_A01] * r + coeffs[_B0] * f
-    r1 = coeffs[_A10] * g + coeffs[_A11] * r + coeffs[_B1] * f
+    g1 = c.a00 * g + c.a01 * r + c.b0 * f
+    r1 = c.a10 * g + c.a11 * r + c.b1 * f
     if g1 < 0.0:
         g1 = 0.0
         r1 = 0.0

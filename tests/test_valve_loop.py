@@ -10,9 +10,11 @@ from scipy.integrate import solve_ivp
 
 from firmware_sim.autotune import TuneSpec, autotune, digital_zeta, step_response, step_trajectory
 from firmware_sim.valve_loop import (
+    DERIVATIVE,
     FORCE,
     GAP,
     INTEGRATOR,
+    PREV_GAP,
     RATE,
     PidGains,
     initial_state,
@@ -85,8 +87,8 @@ def _naive_pid_run(valve, gains, state, gap_ref, n):
     """The same loop with the output clamped but the integrator never frozen (no anti-windup)."""
     c = pack_valve_loop(valve, gains)
     ad, bd = valve.zoh()
-    kp, ki_dt, kd_g, pole, fmax = c[6], c[7], c[8], c[9], c[10]
-    g, r, i, d, pg = state[GAP], state[RATE], state[INTEGRATOR], state[3], state[4]
+    kp, ki_dt, kd_g, pole, fmax = c.kp, c.ki_dt, c.kd_g, c.d_pole, c.force_limit
+    g, r, i, d, pg = state[GAP], state[RATE], state[INTEGRATOR], state[DERIVATIVE], state[PREV_GAP]
     gaps = np.empty(n)
     for k in range(n):
         e = gap_ref - g

@@ -19,21 +19,29 @@ from numba import njit
 
 from firmware_sim.autotune import resolve_gains
 from firmware_sim.hal import ValveLimits, ValveReading
-from firmware_sim.valve_loop import FORCE, GAP, ValveParams, initial_state, pack_valve_loop, valve_pid_step
+from firmware_sim.valve_loop import (
+    FORCE,
+    GAP,
+    ValveLoop,
+    ValveParams,
+    initial_state,
+    pack_valve_loop,
+    valve_pid_step,
+)
 from hil.config import sub_steps
 from hil.config_types import DamperConfig, PidConfig, ValveConfig
 from hil.plant.damper import DamperParams
-from hil.plant.direct import direct_valve_force, load_direct_model
+from hil.plant.direct import DirectArrays, direct_valve_force, load_direct_model
 
 
 @njit(cache=True)
-def valve_pid_run(state: np.ndarray, coeffs: np.ndarray, gap_ref: float, vx: float,
-                  n_steps: int, damper_packed: tuple) -> float:
+def valve_pid_run(state: np.ndarray, loop: ValveLoop, gap_ref: float, vx: float,
+                  n_steps: int, damper_packed: DirectArrays) -> float:
     """``n_steps`` PID samples with the core force of the direct model at the current GAP;
     returns the core force at the end."""
     for _ in range(n_steps):
         f_valve = direct_valve_force(damper_packed, state[GAP], vx)
-        valve_pid_step(state, coeffs, gap_ref, f_valve)
+        valve_pid_step(state, loop, gap_ref, f_valve)
     return direct_valve_force(damper_packed, state[GAP], vx)
 
 
@@ -45,14 +53,14 @@ class SimulatedValve:
         self.n_sub = sub_steps(period, valve_cfg.dt)
         tuned = ValveParams.from_config(valve_cfg)        # the gains are tuned at valve.dt
         valve = dataclasses.replace(tuned, dt=period / self.n_sub)
-        self.coeffs = pack_valve_loop(valve, resolve_gains(tuned, pid))
+        self.loop = pack_valve_loop(valve, resolve_gains(tuned, pid))
         self.damper = load_direct_model(damper).packed
         d = DamperParams.from_config(damper)
         self.limits = ValveLimits(d.gap_min, d.gap_max, valve.force_limit)
-        self.state = initial_state(self.coeffs, d.gap_max)
+        self.state = initial_state(self.loop, d.gap_max)
         # Load the compiled kernel at power-up, not in the first control period.
-        valve_pid_run(self.state.copy(), self.coeffs, d.gap_max, 0.0, 1, self.damper)
+        valve_pid_run(self.state.copy(), self.loop, d.gap_max, 0.0, 1, self.damper)
 
     def run_period(self, gap_ref: float, vx: float) -> ValveReading:
-        f_valve = valve_pid_run(self.state, self.coeffs, gap_ref, vx, self.n_sub, self.damper)
+        f_valve = valve_pid_run(self.state, self.loop, gap_ref, vx, self.n_sub, self.damper)
         return ValveReading(float(self.state[GAP]), float(self.state[FORCE]), f_valve)

@@ -19,7 +19,14 @@ import numpy as np
 from numba import njit
 
 from firmware_sim.autotune import resolve_gains
-from firmware_sim.valve_loop import GAP, ValveParams, initial_state, pack_valve_loop, valve_pid_step
+from firmware_sim.valve_loop import (
+    GAP,
+    ValveLoop,
+    ValveParams,
+    initial_state,
+    pack_valve_loop,
+    valve_pid_step,
+)
 from hil.config_types import BumpConfig, Config, KalmanConfig
 from hil.plant.damper import DamperParams, InverseParams, pack_inverse
 from hil.plant.direct import (
@@ -82,7 +89,7 @@ class Car(NamedTuple):
 class Valve(NamedTuple):
     """The ECU's valve loop (firmware_sim's coefficients and state) and the damper's inverse."""
 
-    coeffs: np.ndarray
+    loop: ValveLoop
     state: np.ndarray
     inverse: InverseParams
 
@@ -127,7 +134,7 @@ def _active_loop(car: Car, valve: Valve, law: Law, est: Estimator, tr: Trace) ->
     demand = initial_demand(law, valve.state[GAP])
     f_prev = 0.0
     params, damper, road, dt = car.params, car.damper, car.road, car.dt
-    state, coeffs, inverse = valve.state, valve.coeffs, valve.inverse
+    state, loop, inverse = valve.state, valve.loop, valve.inverse
     for i in range(tr.t.shape[0]):
         vx = x[2] - x[3]
         gap = state[GAP]
@@ -143,7 +150,7 @@ def _active_loop(car: Car, valve: Valve, law: Law, est: Estimator, tr: Trace) ->
             xs = x
         demand = law_step(law, xs, xs[2] - xs[3], gap, demand, damper, inverse)
         f_valve = direct_valve_force(damper, gap, vx)
-        tr.f_pzt[i] = valve_pid_step(state, coeffs, demand.gap_ref, f_valve)
+        tr.f_pzt[i] = valve_pid_step(state, loop, demand.gap_ref, f_valve)
         gap = state[GAP]
         f = car_step(params, x, dt, damper, gap, 0.0, road, i, acc)
         _record(tr, i, dt, x, car, f, acc)
@@ -177,7 +184,7 @@ def sensor_noise(k: KalmanConfig, n: int) -> np.ndarray:
 class _Designs(NamedTuple):
     """What a configuration's controllers are designed to, once."""
 
-    valve_coeffs: np.ndarray   # firmware_sim's valve loop, auto-tuned PID
+    valve_loop: ValveLoop      # firmware_sim's valve loop, auto-tuned PID
     lqr_gain: np.ndarray
     kalman: KalmanDesign
 
@@ -212,8 +219,8 @@ def run_case(cfg: Config, name: str) -> CaseResult:
     else:
         d = DamperParams.from_config(cfg.damper)
         design = _designs(cfg, dt)
-        coeffs = design.valve_coeffs
-        valve = Valve(coeffs, initial_state(coeffs, d.gap_max), pack_inverse(d))
+        loop = design.valve_loop
+        valve = Valve(loop, initial_state(loop, d.gap_max), pack_inverse(d))
         law = law_from_config(case, cfg.supervisor, cfg.damper, cfg.strategies, dt,
                               design.lqr_gain)
         use_kalman = cfg.supervisor.estimator == "kalman"
