@@ -152,8 +152,6 @@ def peer(role: str, spec: str, ticks: int, period: float, out: str) -> int:
     from hil.config import load
     from hil.transport.connect import open_bus
 
-    if role == "loop":
-        return _bare_loop(ticks, period, out)
     ids = _ids()
     ps, cmd, st = ids["PLANT_STATE"], ids["GAP_CMD"], ids["ECU_STATUS"]
     bus = open_bus(spec, load().bus, receive_ids=_receivers()[role])
@@ -179,19 +177,6 @@ def peer(role: str, spec: str, ticks: int, period: float, out: str) -> int:
     finally:
         Path(f"{out}.{role}.json").write_text(json.dumps(seen))
         bus.shutdown()
-
-
-def _bare_loop(ticks: int, period: float, out: str) -> int:
-    """A 1 kHz loop that only sleeps to its absolute deadlines: the machine's own late ticks."""
-    late = 0
-    deadline = time.perf_counter() + period
-    for _ in range(ticks):
-        time.sleep(max(deadline - time.perf_counter(), 0.0))
-        if time.perf_counter() - deadline > 0.5 * period:
-            late += 1
-        deadline += period
-    Path(f"{out}.loop.json").write_text(json.dumps({"ticks": ticks, "late": late}))
-    return 0
 
 
 def _ping(bus, ps: tuple[int, int], st: tuple[int, int], ticks: int, period: float,
@@ -298,13 +283,12 @@ def floor(spec: str, ticks: int, period: float, work: Path) -> dict:
             "late_ticks": doc["late_ticks"], "bus": spec}
 
 
-def bare_loop(seconds: float, period: float, work: Path) -> dict:
-    """Late ticks of a bare 1 kHz sleep loop in a process of its own, now."""
-    ticks = int(round(seconds / period))
-    p = _start(["loop", "-", str(ticks), repr(period), str(work / "bare")])
-    p.wait(timeout=seconds * 5 + 30)
-    doc = json.loads((work / "bare.loop.json").read_text())
-    return {"ticks": doc["ticks"], "late": doc["late"], "late_fraction": doc["late"] / doc["ticks"]}
+def bare_loop(seconds: float, period: float) -> dict:
+    """Late ticks of a bare 1 kHz sleep loop in a process of its own, now
+    (:func:`hil.testing.machine.probe`)."""
+    from hil.testing.machine import probe
+
+    return probe(seconds, period).as_dict()
 
 
 # --- CPU per tick from the OS ------------------------------------------------------------------
@@ -410,7 +394,7 @@ def measure(name: str, cfg: Config, args: argparse.Namespace, spec: str | None, 
     _say(f"hil bench latency: {name}: floor, bare python-can ping-pong, {args.ticks} ticks on {spec} ...")
     fl = floor(spec, args.ticks, period, work)
     _say(f"hil bench latency: {name}: bare 1 kHz loop, {args.loop:g} s ...")
-    loop = bare_loop(args.loop, period, work)
+    loop = bare_loop(args.loop, period)
     _say(f"hil bench latency: {name}: bench, hil run {args.case} realtime {args.duration:g} s "
          f"{' '.join(node_args) or '(default options)'} ...")
     with CpuSampler(work / "run", {"hub": pid} if pid else {}) as cpu:

@@ -8,6 +8,10 @@ Fixtures:
 
 * ``bench``: a fresh :class:`hil.Bench` configured from those options;
 * ``bench_factory``: makes more of them (``bench_factory()``), e.g. for a module-scoped run;
+* ``hil_machine``: in real time with the emulated ECU, what this machine gives the ECU's process
+  (:class:`hil.testing.machine.LoopLatency`, measured once, before its first use) — the bound of
+  the real-time timing requirements; None in lockstep/virtual time (exact limits) and for an
+  external ECU (its own machine);
 * ``hil``: the :class:`Checker` of this test: ``hil.check("ECU-SAFE-1", measured, limit, "<=",
   unit="s")`` records the requirement (measured, limit, verdict — in the JUnit XML as properties)
   and fails the test with "measured X, limit <= Y" when it is not met; ``hil.figure(result)``
@@ -26,6 +30,7 @@ import pytest
 
 from hil.bench.verdicts import Check
 from hil.testing.bench import Bench, BenchError
+from hil.testing.machine import LoopLatency
 
 RECORD_KEY = "hil_requirement"
 FIGURES_ATTR = "_hil_figures"
@@ -62,6 +67,23 @@ def bench_factory(request: pytest.FixtureRequest) -> Callable[..., Bench]:
         except BenchError as exc:
             pytest.skip(f"bench unavailable: {exc}")
     return make
+
+
+@pytest.fixture(scope="session")
+def hil_machine(request: pytest.FixtureRequest) -> LoopLatency | None:
+    """The machine's bare 1 kHz loop under the emulated ECU's scheduling (``--hil-rt``: its
+    SCHED_FIFO and CPU), for :data:`~hil.testing.machine.PROBE_SECONDS`, in real time with the
+    emulated ECU; None otherwise."""
+    from hil.config import load
+    from hil.testing.machine import PROBE_SECONDS, probe
+
+    opt = request.config.getoption
+    if opt("--hil-clock") != "realtime" or opt("--hil-ecu") != "emulated":
+        return None
+    try:
+        return probe(PROBE_SECONDS, load(opt("--hil-config")).bench.tick, rt=opt("--hil-rt"))
+    except RuntimeError as exc:
+        pytest.skip(str(exc))
 
 
 @pytest.fixture

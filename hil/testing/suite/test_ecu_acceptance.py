@@ -2,6 +2,12 @@
 
 Every test runs the ECU on the bench (plant + GAP_REF stimulus) and checks requirements of
 :mod:`hil.testing.requirements` through ``hil.check``: measured value, limit, verdict.
+
+In lockstep every limit is exact. In real time the emulated ECU is a process on this machine, and
+no process is on time more often than the machine lets a bare 1 kHz loop be: its timing
+requirements (answers within the tick, ECU_STATUS cycle, reaction times) allow what that loop,
+measured just before the first run under the ECU's scheduling (``hil_machine``), would have got
+in as many cycles (:func:`_allowance`); the notes say so.
 """
 
 from __future__ import annotations
@@ -25,8 +31,8 @@ BABBLE_RATE = {False: 10000.0, True: 2500.0}
 
 
 @pytest.fixture(scope="module")
-def clean(bench_factory):
-    """One run without faults: a GAP_REF step, then held."""
+def clean(bench_factory, hil_machine):
+    """One run without faults: a GAP_REF step, then held (the machine is measured first)."""
     bench = bench_factory()
     bench.stimulate(gap_ref=Step(at=STEP_AT, before=GAP_LOW, after=GAP_HIGH))
     return bench.run(CLEAN_RUN)
@@ -36,17 +42,47 @@ def _cycles(result, n: float) -> float:
     return n * result.cfg.bench.tick
 
 
-def test_answers_every_plant_state(clean, hil):
+def _allowance(machine, cfg, cycles: int, per_late: int = 1) -> tuple[int, str]:
+    """``(violations allowed, note)`` of a timing requirement over ``cycles`` cycles, each late
+    wake-up costing ``per_late`` violations: none in lockstep (``machine`` None); in real time
+    :meth:`~hil.testing.machine.LoopLatency.allowance`. A machine whose bare loop was late in
+    more than ``verdict.late_ticks_max_pct`` of its cycles (the limit of the bench's own late
+    ticks) judges no real-time timing: the test is skipped, saying so."""
+    if machine is None:
+        return 0, ""
+    if 100 * machine.late_fraction > cfg.verdict.late_ticks_max_pct:
+        pytest.skip(f"{machine.describe()}, over verdict.late_ticks_max_pct "
+                    f"{cfg.verdict.late_ticks_max_pct:g} %: real-time timing not judged")
+    n = machine.allowance(cycles, per_late)
+    return n, f"real time: <= {n}, {machine.describe()}"
+
+
+def _answered_at(result, message: str = "ECU_STATUS") -> np.ndarray:
+    """When each frame's period was, on the bench time base: its TICK x the tick. In lockstep
+    that is when it came; in real time it leaves each answer's latency out (judged by ECU-T02)."""
+    return result.signal(f"{message}.TICK")[1] * result.cfg.bench.tick
+
+
+def test_answers_every_plant_state(clean, hil, hil_machine):
     lat = clean.observations.latency
     hil.check("ECU-T01", lat["unanswered"], 0, unit="ticks unanswered")
     hil.check("ECU-T01", lat["extra"], 0, unit="extra answers")
-    hil.check("ECU-T02", lat["max_s"], _cycles(clean, 1), "<", unit="s",
-              note="latency PLANT_STATE k -> ECU_STATUS k")
+    tick = _cycles(clean, 1)
+    if hil_machine is None:
+        hil.check("ECU-T02", lat["max_s"], tick, "<", unit="s",
+                  note="latency PLANT_STATE k -> ECU_STATUS k")
+    else:
+        answers = np.array(list(lat["answers_s"].values()))
+        allowed, note = _allowance(hil_machine, clean.cfg, answers.size)
+        hil.check("ECU-T02", int(np.count_nonzero(answers >= tick)), allowed,
+                  unit="answers a tick or more after their PLANT_STATE",
+                  note=f"{note}; worst answer {1e3 * lat['max_s']:.2g} ms")
     hil.figure(clean, "clean run: GAP_REF step")
 
 
 def test_tracks_gap_ref_step(clean, hil):
-    t, gap = clean.signal("ECU_STATUS.GAP")
+    _, gap = clean.signal("ECU_STATUS.GAP")
+    t = _answered_at(clean)
     band = 0.02 * (GAP_HIGH - GAP_LOW)
     after = t >= STEP_AT
     outside = after & (np.abs(gap - GAP_HIGH) > band)
@@ -70,8 +106,21 @@ LOSSES = {
 }
 
 
+def _reaction_limit(result, machine, cycles: int) -> tuple[float, str]:
+    """``cycles`` ticks [s], plus in real time one tick per late wake-up allowed in them: the
+    ECU counts PLANT_STATE frames, and the bench's GAP_CMD k and PLANT_STATE k + 1 come from two
+    threads — one late wake-up puts the last valid command behind the next PLANT_STATE."""
+    extra, note = _allowance(machine, result.cfg, cycles)
+    return _cycles(result, cycles + extra), note and f"{note} (+{extra} ticks)"
+
+
+def _timed(bench, allowed: str) -> str:
+    return "".join(f"; {x}" for x in ("real time: timed on the ticks answered"
+                                       if bench.clock == "realtime" else "", allowed) if x)
+
+
 @pytest.mark.parametrize("requirement", list(LOSSES))
-def test_goes_safe(bench, hil, requirement):
+def test_goes_safe(bench, hil, hil_machine, requirement):
     spec, reason = LOSSES[requirement]
     spec = dict(spec)
     bench.stimulate(gap_ref=GAP_LOW)
@@ -79,10 +128,9 @@ def test_goes_safe(bench, hil, requirement):
     r = bench.run(RUN)
     reaction = next(x for x in r.observations.reactions if x["fault"] == fault.label)
     hil.figure(r, f"{requirement}: {fault.label}")
-    limit = _cycles(r, r.cfg.bench.safe_after_cycles + 1)
+    limit, allowed = _reaction_limit(r, hil_machine, r.cfg.bench.safe_after_cycles + 1)
     hil.check(requirement, reaction["safe_after_s"], limit, unit="s",
-              note=f"SAFE reason {reaction['reason']}" + (
-                  "; real time: timed on the ticks answered" if bench.clock == "realtime" else ""))
+              note=f"SAFE reason {reaction['reason']}" + _timed(bench, allowed))
     hil.check("ECU-S06", 1.0 if reaction["reason"] == reason else 0.0, 1.0, "==",
               note=f"FAULT {reaction['reason']}, expected {reason}")
     start, end = r.fault_window(fault.label)
@@ -97,16 +145,18 @@ def test_goes_safe(bench, hil, requirement):
               unit="SAFE frames with FAULT none")
 
 
-def test_leaves_safe(bench, hil):
+def test_leaves_safe(bench, hil, hil_machine):
     bench.stimulate(gap_ref=GAP_LOW)
     fault = bench.inject("stop", FAULT_AT, "GAP_CMD", duration=FAULT_FOR)
     r = bench.run(RUN)
     _, end = r.fault_window(fault.label)
-    t, state = r.signal("ECU_STATUS.STATE")
+    _, state = r.signal("ECU_STATUS.STATE")
+    t = _answered_at(r)
     back = t[(t >= end) & (state == EcuState.ACTIVE)]
     hil.figure(r, "recovery after silence")
-    hil.check("ECU-S07", back[0] - end if back.size else None, _cycles(r, 2), unit="s",
-              note="the first valid GAP_CMD after the fault, one pipeline tick")
+    limit, allowed = _reaction_limit(r, hil_machine, 2)
+    hil.check("ECU-S07", back[0] - end if back.size else None, limit, unit="s",
+              note="the first valid GAP_CMD after the fault, one pipeline tick" + _timed(bench, allowed))
 
 
 def test_heartbeat(clean, hil):
@@ -143,7 +193,7 @@ def test_force_limit(bench, hil):
     hil.check("ECU-F05", float(np.abs(f).max()), r.cfg.valve.force_limit, unit="N")
 
 
-def test_bus_discipline(clean, bench, hil):
+def test_bus_discipline(clean, bench, hil, hil_machine):
     unknown = clean.observations.nodes["unknown_ids"]["ids"]
     hil.check("ECU-T04", sum(v["frames"] for v in unknown.values()), 0, unit="frames of non-DBC ids")
     if bench.clock != "realtime":
@@ -151,10 +201,13 @@ def test_bus_discipline(clean, bench, hil):
         hil.check("ECU-T04", viol, 0, unit="ECU_STATUS cycle violations")
     else:
         # ECU_STATUS answers PLANT_STATE: in real time its cycle is the plant's jitter (the
-        # bench's, judged as late bench ticks) plus the ECU's own share, judged here
-        hil.check("ECU-T04", clean.observations.latency["cycle_violations"], 0,
-                  unit="ECU_STATUS cycle violations",
-                  note="real time: its period against the PLANT_STATE it answers")
+        # bench's, judged as late bench ticks) plus the ECU's own share, judged here; one late
+        # answer breaks two periods (to it and from it)
+        lat = clean.observations.latency
+        allowed, note = _allowance(hil_machine, clean.cfg, lat["answered"], per_late=2)
+        hil.check("ECU-T04", lat["cycle_violations"], allowed, unit="ECU_STATUS cycle violations",
+                  note="real time: its period against the PLANT_STATE it answers"
+                       + (f"; {note.removeprefix('real time: ')}" if note else ""))
 
 
 def test_survives_babbling_node(bench, hil):

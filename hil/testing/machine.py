@@ -1,0 +1,130 @@
+"""What the machine gives a real-time loop right now: a bare 1 kHz sleep loop, nothing else.
+
+A process that only sleeps to absolute deadlines is late when the machine is (other processes,
+the kernel, the hypervisor): no ECU process can do better than this loop did under the same
+scheduling. :func:`probe` runs it in a fresh process with the emulated ECU's policy (`hil ecu
+--rt`: SCHED_FIFO at the ECU's priority on the ECU's CPU, :func:`hil.testing.realbus.rt_cpus`;
+otherwise SCHED_OTHER), and :class:`LoopLatency` turns its late wake-ups into the number of
+timing violations an ECU may show in as many cycles (:meth:`LoopLatency.allowance`). The
+acceptance suite bounds its real-time timing requirements with it; ``hil bench latency`` prints
+its late fraction as "bare %".
+
+``python -m hil.testing.machine TICKS PERIOD [--rt] [--cpu N]`` is that process: it prints the
+result as one JSON document.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+#: A wake-up more than this fraction of a period past its deadline is late: the ECU's answer
+#: (some 0.3-0.5 ms of bus and work after its wake-up) then misses the tick, and it is what
+#: ``verdict.late_ticks_max_pct`` counts as a late bench tick.
+LATE_AFTER = 0.5
+#: The probe's late fraction, scaled by this, is what the ECU may get: a 2000-tick probe sees a
+#: handful of late wake-ups (a Poisson count of 8 has a relative spread of 35 %), and the ECU
+#: does more per tick than sleeping (socket wake-up, decode, valve loop, send).
+MARGIN = 3.0
+#: How long the suite's probe runs [s]: 2000 cycles of the 1 kHz tick.
+PROBE_SECONDS = 2.0
+#: Late wake-ups allowed on top: a probe that saw none does not show the machine has none.
+SPARE = 1
+
+
+@dataclass(frozen=True)
+class LoopLatency:
+    """Wake-ups of a bare sleep loop: how many, how many late (:data:`LATE_AFTER`), how late."""
+
+    ticks: int
+    late: int
+    period: float         #: [s]
+    p99_s: float          #: lateness past the deadline, 99th percentile [s]
+    worst_s: float        #: the worst lateness [s]
+    policy: str           #: SCHED_FIFO or SCHED_OTHER, as granted
+    cpus: tuple[int, ...]
+
+    @property
+    def late_fraction(self) -> float:
+        return self.late / self.ticks if self.ticks else 0.0
+
+    def allowance(self, cycles: int, per_late: int = 1) -> int:
+        """Violations a loop like this one may show in ``cycles`` cycles: the late wake-ups it
+        would have had in as many (:data:`MARGIN` times its late fraction, plus :data:`SPARE`),
+        each costing ``per_late`` violations."""
+        return per_late * (math.ceil(MARGIN * self.late_fraction * cycles) + SPARE)
+
+    def describe(self) -> str:
+        """One line: the machine's bare loop, as the verdict notes quote it."""
+        return (f"the machine's bare 1 kHz loop ({self.policy}) was late in "
+                f"{100 * self.late_fraction:.2g} % of {self.ticks} cycles, worst "
+                f"{self.worst_s * 1e3:.2g} ms")
+
+    def as_dict(self) -> dict:
+        return {**asdict(self), "cpus": list(self.cpus), "late_fraction": self.late_fraction}
+
+
+def bare_loop(ticks: int, period: float) -> LoopLatency:
+    """``ticks`` wake-ups of a loop in this process that only sleeps to its absolute deadlines."""
+    lateness = np.zeros(ticks)
+    deadline = time.perf_counter() + period
+    for k in range(ticks):
+        time.sleep(max(deadline - time.perf_counter(), 0.0))
+        lateness[k] = time.perf_counter() - deadline
+        deadline += period
+    policy = "SCHED_FIFO" if (hasattr(os, "sched_getscheduler")
+                              and os.sched_getscheduler(0) == os.SCHED_FIFO) else "SCHED_OTHER"
+    cpus = tuple(sorted(os.sched_getaffinity(0))) if hasattr(os, "sched_getaffinity") else ()
+    return LoopLatency(ticks, int(np.count_nonzero(lateness > LATE_AFTER * period)), period,
+                       float(np.percentile(lateness, 99)) if ticks else 0.0,
+                       float(lateness.max()) if ticks else 0.0, policy, cpus)
+
+
+def probe(seconds: float, period: float, rt: bool = False) -> LoopLatency:
+    """:func:`bare_loop` for ``seconds`` in a process of its own, scheduled as the emulated ECU
+    is (``rt``: as `hil ecu --rt --cpu` on the ECU's CPU of :func:`~hil.testing.realbus.rt_cpus`;
+    a refused SCHED_FIFO warns on stderr and the result says SCHED_OTHER).
+    ``RuntimeError`` if that process fails."""
+    from hil.testing.realbus import rt_cpus
+
+    ticks = max(int(round(seconds / period)), 1)
+    cpus = rt_cpus() if rt else None
+    cmd = [sys.executable, "-m", "hil.testing.machine", str(ticks), repr(period)]
+    cmd += (["--rt"] if rt else []) + (["--cpu", str(cpus[0])] if cpus else [])
+    try:
+        done = subprocess.run(cmd, stdout=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True,
+                              timeout=5 * seconds + 30, check=True)
+        doc = json.loads(done.stdout)
+    except (OSError, subprocess.SubprocessError, ValueError) as exc:
+        raise RuntimeError(f"the bare-loop probe failed: {exc}") from None
+    return LoopLatency(**{**{k: doc[k] for k in LoopLatency.__dataclass_fields__},
+                          "cpus": tuple(doc["cpus"])})
+
+
+def main(argv: list[str] | None = None) -> int:
+    from hil.commands.nodes import apply_realtime
+    from hil.testing.realbus import RT_BASE_PRIORITY
+
+    p = argparse.ArgumentParser(prog="python -m hil.testing.machine")
+    p.add_argument("ticks", type=int)
+    p.add_argument("period", type=float)
+    p.add_argument("--rt", action="store_true")
+    p.add_argument("--cpu")
+    a = p.parse_args(argv)
+    # the emulated ECU's policy, as `hil ecu --rt --cpu N` applies it
+    apply_realtime("ecu", argparse.Namespace(rt=a.rt, slow_tick_us=0, cpu=a.cpu,
+                                             rt_priority=RT_BASE_PRIORITY))
+    print(json.dumps(bare_loop(a.ticks, a.period).as_dict()))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
