@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import subprocess
 import sys
@@ -58,9 +57,9 @@ class LoopLatency:
 
     def allowance(self, cycles: int, per_late: int = 1) -> int:
         """Violations a loop like this one may show in ``cycles`` cycles: the late wake-ups it
-        would have had in as many (:data:`MARGIN` times its late fraction, plus :data:`SPARE`),
-        each costing ``per_late`` violations."""
-        return per_late * (math.ceil(MARGIN * self.late_fraction * cycles) + SPARE)
+        would have had in as many (:data:`MARGIN` times its late fraction, rounded down, plus
+        :data:`SPARE`), each costing ``per_late`` violations."""
+        return per_late * (int(MARGIN * self.late_fraction * cycles) + SPARE)
 
     def describe(self) -> str:
         """One line: the machine's bare loop, as the verdict notes quote it."""

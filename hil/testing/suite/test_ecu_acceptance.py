@@ -43,8 +43,9 @@ def _cycles(result, n: float) -> float:
 
 
 def _allowance(machine, cfg, cycles: int, per_late: int = 1) -> tuple[int, str]:
-    """``(violations allowed, note)`` of a timing requirement over ``cycles`` cycles, each late
-    wake-up costing ``per_late`` violations: none in lockstep (``machine`` None); in real time
+    """``(violations allowed, the machine's figures for the note)`` of a timing requirement over
+    ``cycles`` cycles, each late wake-up costing ``per_late`` violations: none in lockstep
+    (``machine`` None); in real time
     :meth:`~hil.testing.machine.LoopLatency.allowance`. A machine whose bare loop was late in
     more than ``verdict.late_ticks_max_pct`` of its cycles (the limit of the bench's own late
     ticks) judges no real-time timing: the test is skipped, saying so."""
@@ -53,8 +54,7 @@ def _allowance(machine, cfg, cycles: int, per_late: int = 1) -> tuple[int, str]:
     if 100 * machine.late_fraction > cfg.verdict.late_ticks_max_pct:
         pytest.skip(f"{machine.describe()}, over verdict.late_ticks_max_pct "
                     f"{cfg.verdict.late_ticks_max_pct:g} %: real-time timing not judged")
-    n = machine.allowance(cycles, per_late)
-    return n, f"real time: <= {n}, {machine.describe()}"
+    return machine.allowance(cycles, per_late), machine.describe()
 
 
 def _answered_at(result, message: str = "ECU_STATUS") -> np.ndarray:
@@ -73,10 +73,10 @@ def test_answers_every_plant_state(clean, hil, hil_machine):
                   note="latency PLANT_STATE k -> ECU_STATUS k")
     else:
         answers = np.array(list(lat["answers_s"].values()))
-        allowed, note = _allowance(hil_machine, clean.cfg, answers.size)
+        allowed, machine = _allowance(hil_machine, clean.cfg, answers.size)
         hil.check("ECU-T02", int(np.count_nonzero(answers >= tick)), allowed,
                   unit="answers a tick or more after their PLANT_STATE",
-                  note=f"{note}; worst answer {1e3 * lat['max_s']:.2g} ms")
+                  note=f"real time: <= {allowed}, {machine}; worst answer {1e3 * lat['max_s']:.2g} ms")
     hil.figure(clean, "clean run: GAP_REF step")
 
 
@@ -110,13 +110,14 @@ def _reaction_limit(result, machine, cycles: int) -> tuple[float, str]:
     """``cycles`` ticks [s], plus in real time one tick per late wake-up allowed in them: the
     ECU counts PLANT_STATE frames, and the bench's GAP_CMD k and PLANT_STATE k + 1 come from two
     threads — one late wake-up puts the last valid command behind the next PLANT_STATE."""
-    extra, note = _allowance(machine, result.cfg, cycles)
-    return _cycles(result, cycles + extra), note and f"{note} (+{extra} ticks)"
+    extra, figures = _allowance(machine, result.cfg, cycles)
+    return _cycles(result, cycles + extra), figures and f"+{extra} ticks, {figures}"
 
 
 def _timed(bench, allowed: str) -> str:
-    return "".join(f"; {x}" for x in ("real time: timed on the ticks answered"
-                                       if bench.clock == "realtime" else "", allowed) if x)
+    if bench.clock != "realtime":
+        return ""
+    return "; real time: timed on the ticks answered" + (f", {allowed}" if allowed else "")
 
 
 @pytest.mark.parametrize("requirement", list(LOSSES))
@@ -204,10 +205,10 @@ def test_bus_discipline(clean, bench, hil, hil_machine):
         # bench's, judged as late bench ticks) plus the ECU's own share, judged here; one late
         # answer breaks two periods (to it and from it)
         lat = clean.observations.latency
-        allowed, note = _allowance(hil_machine, clean.cfg, lat["answered"], per_late=2)
+        allowed, machine = _allowance(hil_machine, clean.cfg, lat["answered"], per_late=2)
         hil.check("ECU-T04", lat["cycle_violations"], allowed, unit="ECU_STATUS cycle violations",
                   note="real time: its period against the PLANT_STATE it answers"
-                       + (f"; {note.removeprefix('real time: ')}" if note else ""))
+                       + (f"; <= {allowed}, {machine}" if machine else ""))
 
 
 def test_survives_babbling_node(bench, hil):
