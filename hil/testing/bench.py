@@ -227,11 +227,11 @@ class Bench:
             from hil.testing.realbus import run_on_bus
 
             pace = run_on_bus(self, nodes, node_faults, log, events)
-            if not any(f.param("node") == "ecu" for f in node_faults):
-                self._check_pace(pace)     # (a paused or killed ECU makes the waits expire)
             realtime = self.clock == "realtime"
             obs = observe(log, events, end=duration, timer_wall=not realtime,
                           answer_ticks=self.tick if realtime else None)
+            if not any(f.param("node") == "ecu" for f in node_faults):
+                self._check_pace(pace, obs.latency)   # (a paused or killed ECU: waits expire)
             obs.pace = pace.as_dict()
             return Result(log, sorted(events, key=lambda e: e.t), obs, duration, self.cfg,
                           stopped=False)
@@ -283,14 +283,23 @@ class Bench:
             return Codec(self.codec.db, {"ECU_STATUS": self.codec.data_id("ECU_STATUS") ^ WRONG_DATA_ID_XOR})
         return Codec(self.codec.db)
 
-    def _check_pace(self, pace: Any) -> None:
+    def _check_pace(self, pace: Any, latency: dict[str, Any]) -> None:
         """A run whose bench side missed its own deadlines judges nothing about the ECU:
-        ``BenchError`` with the limit of ``verdict.late_ticks_max_pct`` it broke."""
+        ``BenchError`` with the limit of ``verdict.late_ticks_max_pct`` it broke. An answer a
+        tick or more late (or none) makes the plant wait for it, and so at most one expired wait
+        and one late tick: those are the ECU's, judged by its requirements (ECU-T01, ECU-T02),
+        not the bench's. An ECU late in more than ``late_ticks_max_pct`` of its answers is
+        judged whatever the bench's pace: each answer's latency is from its own PLANT_STATE,
+        which a late bench does not lengthen, and waiting for such an ECU makes the bench late."""
         from hil.bench.verdicts import Check
 
-        late = Check("late bench ticks", 100.0 * pace.late_ticks / max(pace.ticks, 1),
+        ecu_late = latency["unanswered"] + sum(1 for v in latency["answers_s"].values() if v >= self.tick)
+        if 100.0 * ecu_late / max(latency["plant_ticks"], 1) > self.cfg.verdict.late_ticks_max_pct:
+            return
+        n = max(pace.ticks, 1)
+        late = Check("late bench ticks", 100.0 * max(pace.late_ticks - ecu_late, 0) / n,
                      self.cfg.verdict.late_ticks_max_pct, unit="%")
-        waits = Check("expired answer waits", 100.0 * pace.answer_timeouts / max(pace.ticks, 1),
+        waits = Check("expired answer waits", 100.0 * max(pace.answer_timeouts - ecu_late, 0) / n,
                       self.cfg.verdict.answer_timeouts_max_pct, unit="% of ticks")
         bad = [c for c in (late, waits) if not c.passed]
         if bad:

@@ -64,9 +64,8 @@ def _answered_at(result, message: str = "ECU_STATUS") -> np.ndarray:
 
 
 def test_answers_every_plant_state(clean, hil, hil_machine):
+    hil.figure(clean, "clean run: GAP_REF step")
     lat = clean.observations.latency
-    hil.check("ECU-T01", lat["unanswered"], 0, unit="ticks unanswered")
-    hil.check("ECU-T01", lat["extra"], 0, unit="extra answers")
     tick = _cycles(clean, 1)
     if hil_machine is None:
         hil.check("ECU-T02", lat["max_s"], tick, "<", unit="s",
@@ -77,7 +76,9 @@ def test_answers_every_plant_state(clean, hil, hil_machine):
         hil.check("ECU-T02", int(np.count_nonzero(answers >= tick)), allowed,
                   unit="answers a tick or more after their PLANT_STATE",
                   note=f"real time: <= {allowed}, {machine}; worst answer {1e3 * lat['max_s']:.2g} ms")
-    hil.figure(clean, "clean run: GAP_REF step")
+    # (after ECU-T02: an answer later than the run's end is unanswered, and late, which says why)
+    hil.check("ECU-T01", lat["unanswered"], 0, unit="ticks unanswered")
+    hil.check("ECU-T01", lat["extra"], 0, unit="extra answers")
 
 
 def test_tracks_gap_ref_step(clean, hil):
