@@ -21,7 +21,7 @@ def _loop(late: int, ticks: int = 2000) -> LoopLatency:
 
 def test_allowance_grows_with_the_late_wakeups_of_the_bare_loop():
     assert _loop(0).allowance(350) == SPARE
-    # 8 late in 2000 (0.4 %): MARGIN x 1.4 expected in 350 cycles, rounded down, plus SPARE
+    # 8 late in 2000 (0.4 %): MARGIN x the 1.4 expected in 350 cycles, rounded down, plus SPARE
     assert _loop(8).allowance(350) == int(MARGIN * 8 / 2000 * 350) + SPARE
     assert _loop(8).allowance(350, per_late=2) == 2 * _loop(8).allowance(350)
     assert _loop(80).allowance(350) > _loop(8).allowance(350) > _loop(0).allowance(350)

@@ -31,8 +31,10 @@ import numpy as np
 LATE_AFTER = 0.5
 #: The probe's late fraction, scaled by this, is what the ECU may get: a 2000-tick probe sees a
 #: handful of late wake-ups (a Poisson count of 8 has a relative spread of 35 %), and the ECU
-#: does more per tick than sleeping (socket wake-up, decode, valve loop, send).
-MARGIN = 3.0
+#: does more per tick than sleeping (socket wake-up, decode, valve loop, send). Measured with
+#: `hil test --clock realtime --rt` at load 5.5: the ECU's late answers in 350 cycles were up to
+#: 4x what the probe's late fraction gave for as many (2 against 0.5).
+MARGIN = 4.0
 #: How long the suite's probe runs [s]: 2000 cycles of the 1 kHz tick.
 PROBE_SECONDS = 2.0
 #: Late wake-ups allowed on top: a probe that saw none does not show the machine has none.
