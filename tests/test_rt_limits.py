@@ -9,7 +9,8 @@ import sys
 
 import pytest
 
-from hil.testing.machine import LATE_AFTER, MARGIN, SPARE, LoopLatency, probe
+from hil.runtime.timing import LATE_FRACTION
+from hil.testing.machine import MARGIN, SPARE, LoopLatency, probe
 from hil.testing.realbus import rt_cpus
 
 TICK = 1e-3
@@ -33,8 +34,8 @@ def test_probe_runs_a_bare_loop_under_the_ecus_scheduling(rt):
     m = probe(0.2, TICK, rt=rt)
     assert m.ticks == 200 and 0 <= m.late <= m.ticks and m.period == TICK
     assert 0.0 <= m.p99_s <= m.worst_s
-    # a wake-up counted late was later than LATE_AFTER of a period: then so was the worst
-    assert m.late == 0 or m.worst_s > LATE_AFTER * TICK
+    # a wake-up counted late was later than LATE_FRACTION of a period: then so was the worst
+    assert m.late == 0 or m.worst_s > LATE_FRACTION * TICK
     if not rt:
         assert m.policy == "SCHED_OTHER"
     elif m.policy == "SCHED_FIFO" and rt_cpus() is not None:

@@ -23,12 +23,8 @@ import sys
 import time
 from dataclasses import asdict, dataclass
 
-import numpy as np
+from hil.runtime.timing import TimingStats
 
-#: A wake-up more than this fraction of a period past its deadline is late: the ECU's answer
-#: (some 0.3-0.5 ms of bus and work after its wake-up) then misses the tick, and it is what
-#: ``verdict.late_ticks_max_pct`` counts as a late bench tick.
-LATE_AFTER = 0.5
 #: The probe's late fraction, scaled by this, is what the ECU may get: a 2000-tick probe sees a
 #: handful of late wake-ups (a Poisson count of 8 has a relative spread of 35 %), and the ECU
 #: does more per tick than sleeping (socket wake-up, decode, valve loop, send). Measured with
@@ -43,7 +39,7 @@ SPARE = 1
 
 @dataclass(frozen=True)
 class LoopLatency:
-    """Wake-ups of a bare sleep loop: how many, how many late (:data:`LATE_AFTER`), how late."""
+    """Wake-ups of a bare sleep loop: how many, how many late, how late."""
 
     ticks: int
     late: int
@@ -74,19 +70,22 @@ class LoopLatency:
 
 
 def bare_loop(ticks: int, period: float) -> LoopLatency:
-    """``ticks`` wake-ups of a loop in this process that only sleeps to its absolute deadlines."""
-    lateness = np.zeros(ticks)
+    """``ticks`` wake-ups of a loop in this process that only sleeps to its absolute deadlines
+    (it blocks, as an ECU waiting for its next frame does; :func:`hil.runtime.timing.bare_tick_loop`
+    busy-waits), late by the runtime's rule (:data:`~hil.runtime.timing.LATE_FRACTION`: the ECU's
+    answer, some 0.3-0.5 ms of bus and work after its wake-up, then misses the tick)."""
+    stats = TimingStats(period, ticks)
     deadline = time.perf_counter() + period
-    for k in range(ticks):
+    for _ in range(ticks):
         time.sleep(max(deadline - time.perf_counter(), 0.0))
-        lateness[k] = time.perf_counter() - deadline
+        stats.record_tick(time.perf_counter() - deadline, 0.0)
         deadline += period
+    s = stats.summary()
     policy = "SCHED_FIFO" if (hasattr(os, "sched_getscheduler")
                               and os.sched_getscheduler(0) == os.SCHED_FIFO) else "SCHED_OTHER"
     cpus = tuple(sorted(os.sched_getaffinity(0))) if hasattr(os, "sched_getaffinity") else ()
-    return LoopLatency(ticks, int(np.count_nonzero(lateness > LATE_AFTER * period)), period,
-                       float(np.percentile(lateness, 99)) if ticks else 0.0,
-                       float(lateness.max()) if ticks else 0.0, policy, cpus)
+    return LoopLatency(s.ticks, s.late_ticks, period, (s.lateness_us["p99"] or 0.0) * 1e-6,
+                       (s.lateness_us["max"] or 0.0) * 1e-6, policy, cpus)
 
 
 def probe(seconds: float, period: float, rt: bool = False) -> LoopLatency:
