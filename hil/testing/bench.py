@@ -288,14 +288,16 @@ class Bench:
         ``BenchError`` with the limit of ``verdict.late_ticks_max_pct`` it broke. An answer a
         tick or more late (or none) makes the plant wait for it, and so at most one expired wait
         and one late tick: those are the ECU's, judged by its requirements (ECU-T01, ECU-T02),
-        not the bench's. An ECU late in more than ``late_ticks_max_pct`` of its answers is
-        judged whatever the bench's pace: each answer's latency is from its own PLANT_STATE,
-        which a late bench does not lengthen, and waiting for such an ECU makes the bench late."""
+        not the bench's. An ECU whose median answer is a tick or more late is judged whatever the
+        bench's pace: it is late by design, not by the machine's noise (a tail), and waiting for
+        it makes the bench late (each answer's latency is from its own PLANT_STATE, which a late
+        bench does not lengthen)."""
         from hil.bench.verdicts import Check
 
-        ecu_late = latency["unanswered"] + sum(1 for v in latency["answers_s"].values() if v >= self.tick)
-        if 100.0 * ecu_late / max(latency["plant_ticks"], 1) > self.cfg.verdict.late_ticks_max_pct:
+        answers = list(latency["answers_s"].values())
+        if answers and float(np.median(answers)) >= self.tick:
             return
+        ecu_late = latency["unanswered"] + sum(1 for v in answers if v >= self.tick)
         n = max(pace.ticks, 1)
         late = Check("late bench ticks", 100.0 * max(pace.late_ticks - ecu_late, 0) / n,
                      self.cfg.verdict.late_ticks_max_pct, unit="%")

@@ -136,9 +136,10 @@ def test_goes_safe(bench, hil, hil_machine, requirement):
     hil.check("ECU-S06", 1.0 if reaction["reason"] == reason else 0.0, 1.0, "==",
               note=f"FAULT {reaction['reason']}, expected {reason}")
     start, end = r.fault_window(fault.label)
-    t, gap = r.signal("ECU_STATUS.GAP")
+    _, gap = r.signal("ECU_STATUS.GAP")
     _, fault_sig = r.signal("ECU_STATUS.FAULT")
     _, state = r.signal("ECU_STATUS.STATE")
+    t = _answered_at(r)
     at_end = np.flatnonzero(t < end)[-1]
     gap_max = r.cfg.damper.gap_max
     hil.check("ECU-S06", gap[at_end] / gap_max, 0.98, ">=", note="GAP / gap_max at fault end")
