@@ -61,7 +61,7 @@ class LoopLatency:
 
     def describe(self) -> str:
         """One line: the machine's bare loop, as the verdict notes quote it."""
-        return (f"the machine's bare 1 kHz loop ({self.policy}) was late in "
+        return (f"the machine's bare {1e-3 / self.period:g} kHz loop ({self.policy}) was late in "
                 f"{100 * self.late_fraction:.2g} % of {self.ticks} cycles, worst "
                 f"{self.worst_s * 1e3:.2g} ms")
 
