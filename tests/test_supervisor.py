@@ -3,6 +3,8 @@ re-activation, the clip, both readings, the other strategies; the Kalman filter.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import pytest
 
@@ -41,9 +43,15 @@ def inv(cfg):
     return pack_inverse(DamperParams.from_config(cfg.damper))
 
 
+@functools.lru_cache
+def _law_config(index: float, mode: str, sets: tuple[tuple[str, str], ...]):
+    """The configuration of a law (frozen: one load per distinct set of overrides)."""
+    return load(None, [f"supervisor.{n}={v}" for n, v in sets]
+                + [f"cases.x.mode={mode}", f"cases.x.index={index}"])
+
+
 def _law(index=1e-2, k=(0.0, 0.0, -1e4, 0.0), mode="active", **sets):
-    c = load(None, [f"supervisor.{n}={v}" for n, v in sets.items()]
-             + [f"cases.x.mode={mode}", f"cases.x.index={index}"])
+    c = _law_config(index, mode, tuple(sorted(sets.items())))
     return law_from_config(c.cases["x"], c.supervisor, c.damper, c.strategies, PERIOD,
                            np.array(k, dtype=float))
 
