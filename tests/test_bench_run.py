@@ -15,11 +15,26 @@ from bench_helpers import HIL, end, hil_json, hub, node
 pytestmark = pytest.mark.slow
 
 
+@pytest.fixture(scope="module")
+def lockstep_run(tmp_path_factory):
+    """``lockstep_run(case)``: a 1 s lockstep ``hil run`` of ``case`` (its folder and metrics), run
+    once for the module: the equivalence, the artefact and the external-ECU tests read the same."""
+    runs = {}
+
+    def run(case: str = "active2"):
+        if case not in runs:
+            out = tmp_path_factory.mktemp(f"lockstep-{case}")
+            code, m, err = hil_json("run", "--clock", "lockstep", "--case", case, "--duration", "1.0",
+                                    "--out", str(out), "--no-figures")
+            assert code == 0, err[-2000:]
+            runs[case] = out, m
+        return runs[case]
+    return run
+
+
 @pytest.mark.parametrize("case", ["passive", "active1", "active2"])
-def test_lockstep_equals_single_process_simulation(case, tmp_path):
-    code, m, err = hil_json("run", "--clock", "lockstep", "--case", case, "--duration", "1.0",
-                            "--out", str(tmp_path), "--no-figures")
-    assert code == 0, err[-2000:]
+def test_lockstep_equals_single_process_simulation(case, lockstep_run):
+    _, m = lockstep_run(case)
     assert m["exit_reason"] == "completed"
     assert m["ticks"] == 1000 and m["ticks_recorded"] == 1000
     assert m["frames_lost"] == 0 and m["e2e_errors"] == 0
@@ -28,49 +43,13 @@ def test_lockstep_equals_single_process_simulation(case, tmp_path):
     assert m["rms_body_m"] == pytest.approx(m["mil_rms_body_m"], rel=1e-6)
 
 
-STALE_BUDGET = 0.05   # a run whose answers were stale for more ticks measured the machine
-
-
-def test_realtime_run_close_to_simulation(tmp_path):
-    """A 3 s real-time run within 5 % of the simulation. The run says itself whether the machine
-    let it keep real time (ticks run on a stale answer because the wait for it expired); one that
-    did not is run once more and the one with fewer stale ticks is judged, saying so."""
-    best = None
-    for attempt in range(2):
-        out = tmp_path / f"run{attempt}"
-        code, m, err = hil_json("run", "--clock", "realtime", "--case", "active2", "--duration", "3",
-                                "--out", str(out))
-        # a loaded machine may make the run invalid (late ticks): then exit 1, saying so
-        assert code == (0 if m["verdict"]["verdict"] == "PASS" else 1), err[-2000:]
-        if best is None or m["stale_status"] < best[0]["stale_status"]:
-            best = m, out
-        if m["stale_status"] <= STALE_BUDGET * m["ticks"]:
-            break
-        print(f"run {attempt + 1}: {m['stale_status']} of {m['ticks']} ticks on a stale answer "
-              f"(late {m['late_fraction']:.0%}): the machine did not give real time, measuring again")
-    m, out = best
-    assert m["ticks"] == 3000
-    assert m["frames_lost"] == 0 and m["e2e_errors"] == 0
-    assert abs(m["rms_body_diff_pct"]) < 5.0, (
-        f"{m['rms_body_diff_pct']:.2f} %: stale answers {m['stale_status']}, answer timeouts "
-        f"{m['answer_timeouts']}, late {m['late_fraction']:.0%}, stalls {m['tick_stalls']}")
-    assert m["loop_latency_us"]["p50"] is not None
-    for name in ("bus.asc", "signals.csv", "metrics.json", "config.yaml", "signals.png"):
-        assert (out / name).exists(), name
-    on_disk = json.loads((out / "metrics.json").read_text())
-    assert on_disk["rms_body_m"] == m["rms_body_m"]
-
-
-def test_external_ecu_gives_the_emulated_result(tmp_path):
-    emulated = tmp_path / "emulated"
-    code, ref, err = hil_json("run", "--clock", "lockstep", "--case", "active2", "--duration", "1.0",
-                              "--out", str(emulated), "--no-figures")
-    assert code == 0, err[-2000:]
+def test_external_ecu_gives_the_emulated_result(tmp_path, lockstep_run):
+    _, ref = lockstep_run("active2")
     with hub() as spec, node("ecu", "--bus", spec, "--clock", "lockstep",
                             log=tmp_path / "ecu.log") as ecu:
         code, m, err = hil_json("run", "--bus", spec, "--ecu", "external", "--clock",
                                 "lockstep", "--case", "active2", "--duration", "1.0",
-                                "--out", str(tmp_path / "external"), "--no-figures")
+                                "--out", str(tmp_path / "external"), "--no-figures", "--no-compare")
         assert code == 0, err[-2000:]
         ecu.wait(10)   # BENCH_CONTROL stop ends the ECU too
         assert ecu.returncode == 0
@@ -78,12 +57,23 @@ def test_external_ecu_gives_the_emulated_result(tmp_path):
     assert m["rms_body_m"] == pytest.approx(ref["rms_body_m"], rel=1e-6)
 
 
+# Long enough for the emulated plant and controller to report READY on a loaded machine (their
+# start-up is 1-3 s here, numba caches warm: the lockstep runs before compiled them), so that the
+# ECU alone is named; the run waits all of it.
+NO_ECU_TIMEOUT = "8"
+
+
 def test_external_ecu_that_never_answers_fails_clearly(tmp_path):
+    """No ECU on the bus: exit 1 naming it; and an old result in the reused folder is replaced by
+    this run's failure, not left to read as this run's."""
+    (tmp_path / "metrics.json").write_text(json.dumps({"exit_reason": "completed", "verdict": "PASS"}))
     code, m, err = hil_json("run", "--ecu", "external", "--duration", "1", "--out", str(tmp_path),
-                            "--startup-timeout", "20", "--no-figures")
+                            "--startup-timeout", NO_ECU_TIMEOUT, "--no-figures")
     assert code == 1
     assert m is None
     assert "no READY heartbeat from ecu" in err and "real ECU" in err
+    doc = json.loads((tmp_path / "metrics.json").read_text())
+    assert doc["verdict"]["verdict"] == "FAIL" and "no READY heartbeat" in doc["exit_reason"]
 
 
 def test_killed_node_ends_the_run(tmp_path):
@@ -179,19 +169,10 @@ def test_bad_bus_spec_is_a_usage_error(tmp_path):
 
 # --- artefacts (issue 11) ----------------------------------------------------------------------
 
-@pytest.fixture(scope="module")
-def lockstep_run(tmp_path_factory):
-    out = tmp_path_factory.mktemp("lockstep")
-    code, m, err = hil_json("run", "--clock", "lockstep", "--duration", "1.0", "--out", str(out),
-                            "--no-figures")
-    assert code == 0, err[-2000:]
-    return out, m
-
-
 def test_bus_log_is_in_order_with_tx_and_rx_from_the_runner(lockstep_run):
     from hil.contract.codec import Codec, load_database
 
-    out, m = lockstep_run
+    out, m = lockstep_run()
     frames = list(can.LogReader(str(out / "bus.asc")))
     assert len(frames) == m["frames_logged"]
     t = [f.timestamp for f in frames]
@@ -208,7 +189,7 @@ def test_mf4_bus_log_decodes_by_dbc_name_on_the_bench_time_base(lockstep_run):
 
     from asammdf import MDF
 
-    out, m = lockstep_run
+    out, m = lockstep_run()
     frames = [f for f in can.LogReader(str(out / "bus.asc")) if f.arbitration_id == 0x100]
     with resources.as_file(resources.files("hil.contract").joinpath("active_damper.dbc")) as dbc:
         decoded = MDF(str(out / "bus.mf4")).extract_bus_logging({"CAN": [(str(dbc), 0)]})
@@ -231,7 +212,7 @@ def test_mf4_bus_log_decodes_by_dbc_name_on_the_bench_time_base(lockstep_run):
 
 def test_blf_log_is_offered(tmp_path):
     code, m, err = hil_json("run", "--clock", "lockstep", "--duration", "0.3", "--out", str(tmp_path),
-                            "--no-figures", "--log-format", "blf", "--no-mf4")
+                            "--no-figures", "--log-format", "blf", "--no-mf4", "--no-compare")
     assert code == 0, err[-2000:]
     assert len(list(can.LogReader(str(tmp_path / "bus.blf")))) == m["frames_logged"]
     assert not (tmp_path / "bus.mf4").exists()
@@ -245,7 +226,8 @@ def test_plant_and_controller_left_to_the_bus(tmp_path):
                  log=tmp_path / "controller.log"):
         code, m, err = hil_json("run", "--bus", spec, "--plant", "external",
                                 "--controller", "external", "--clock", "lockstep",
-                                "--duration", "1.0", "--out", str(tmp_path / "run"), "--no-figures")
+                                "--duration", "1.0", "--out", str(tmp_path / "run"), "--no-figures",
+                                "--no-compare")
         # The plant's report stays with it: late ticks come from its heartbeat, the answer waits
         # are not judged (and say so), and a clean lockstep run passes.
         assert code == 0 and m["verdict"]["verdict"] == "PASS", err[-2000:]
@@ -358,15 +340,6 @@ def test_full_disk_ends_the_run_in_one_line(tmp_path):
         end(proc)
     assert proc.returncode == 1 and "Traceback" not in err
     assert "File too large" in out + err
-
-
-def test_reused_out_keeps_no_old_result(tmp_path):
-    (tmp_path / "metrics.json").write_text(json.dumps({"exit_reason": "completed", "verdict": "PASS"}))
-    code, m, err = hil_json("run", "--ecu", "external", "--duration", "1", "--out", str(tmp_path),
-                            "--startup-timeout", "5", "--no-figures")
-    assert code == 1
-    doc = json.loads((tmp_path / "metrics.json").read_text())
-    assert doc["verdict"]["verdict"] == "FAIL" and "no READY heartbeat" in doc["exit_reason"]
 
 
 def test_ctrl_c_during_start_up(tmp_path):

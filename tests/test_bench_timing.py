@@ -1,4 +1,5 @@
-"""The bench's own timing, in real time on the bus (embedded hub; vcan0 where SocketCAN exists).
+"""The bench's own timing, in real time on the bus (embedded hub; vcan0 where SocketCAN exists),
+and its result against the simulation, from the same 3 s real-time run.
 
 Every bound is relative to what the machine gave in the same run: a bare 1 kHz busy-wait loop
 measured just before and just after the bench (its late ticks, its cycle violations), the bare
@@ -7,6 +8,8 @@ No absolute time is asserted; the real figures are printed by ``hil bench latenc
 """
 
 from __future__ import annotations
+
+import json
 
 import numpy as np
 import pytest
@@ -50,18 +53,25 @@ def bare_reference() -> dict:
             "violations_pct": cycle_stats(starts, CFG_TICK)["violations"]["pct"]}
 
 
+def realtime_active2(bus_args: list[str], out) -> tuple[int, dict, str]:
+    """``hil run`` of the case active2 for 3 s in real time (figures and comparison included)."""
+    return hil_json("run", *bus_args, "--clock", "realtime", "--case", "active2", "--duration", "3",
+                    "--out", str(out))
+
+
 @pytest.fixture(scope="module")
 def realtime_run(bus_args, tmp_path_factory) -> dict:
-    """A 3 s realtime run between two bare loops; ``machine`` is the worse of the two."""
+    """A 3 s realtime run between two bare loops; ``machine`` is the worse of the two, ``out``
+    the run's folder."""
     before = bare_reference()
     out = tmp_path_factory.mktemp("rt")
-    code, m, err = hil_json("run", *bus_args, "--clock", "realtime", "--case", "active2",
-                            "--duration", "3", "--out", str(out), "--no-figures")
+    code, m, err = realtime_active2(bus_args, out)
     after = bare_reference()
     assert m["exit_reason"] == "completed", err[-3000:]
     # a loaded machine may make the run invalid (late ticks): then exit 1, saying so
     assert code == (0 if m["verdict"]["verdict"] == "PASS" else 1), err[-3000:]
     m["machine"] = {k: max(before[k], after[k]) for k in before}
+    m["out"] = out
     # The plant's own round trips (PLANT_STATE k from its tick to ECU_STATUS k back): a tick
     # whose answer takes more than half a period holds the next one back, whatever the machine.
     from_tick = np.load(out / "plant.npz")["loop_latency_from_tick_us"]
@@ -132,12 +142,41 @@ def test_no_frame_lost_and_late_ticks_relative_to_the_machine(realtime_run):
     assert plant["rt"]["policy"] == "SCHED_OTHER"      # no --rt given
 
 
+STALE_BUDGET = 0.05   # a run whose answers were stale for more ticks measured the machine
+
+
+def test_realtime_run_close_to_simulation(realtime_run, bus_args, tmp_path):
+    """The 3 s real-time run within 5 % of the simulation. The run says itself whether the machine
+    let it keep real time (ticks run on a stale answer because the wait for it expired); one that
+    did not is run once more and the one with fewer stale ticks is judged, saying so."""
+    m, out = realtime_run, realtime_run["out"]
+    if m["stale_status"] > STALE_BUDGET * m["ticks"]:
+        print(f"{m['stale_status']} of {m['ticks']} ticks on a stale answer (late "
+              f"{m['late_fraction']:.0%}): the machine did not give real time, measuring again")
+        code, again, err = realtime_active2(bus_args, tmp_path / "again")
+        assert code == (0 if again["verdict"]["verdict"] == "PASS" else 1), err[-2000:]
+        if again["stale_status"] < m["stale_status"]:
+            m, out = again, tmp_path / "again"
+    assert m["ticks"] == 3000
+    assert m["frames_lost"] == 0 and m["e2e_errors"] == 0
+    assert abs(m["rms_body_diff_pct"]) < 5.0, (
+        f"{m['rms_body_diff_pct']:.2f} %: stale answers {m['stale_status']}, answer timeouts "
+        f"{m['answer_timeouts']}, late {m['late_fraction']:.0%}, stalls {m['tick_stalls']}")
+    assert m["loop_latency_us"]["p50"] is not None
+    for name in ("bus.asc", "signals.csv", "metrics.json", "config.yaml", "signals.png"):
+        assert (out / name).exists(), name
+    on_disk = json.loads((out / "metrics.json").read_text())
+    assert on_disk["rms_body_m"] == m["rms_body_m"]
+
+
 @pytest.mark.parametrize("slow", ["plant", "ecu"])
 def test_a_slow_node_is_reported_not_hidden(slow, bus_args, tmp_path):
-    """Fault injection: every tick of one node takes 2 ms, twice the bench tick."""
+    """Fault injection: every tick of one node takes 2 ms, twice the bench tick. Each tick is
+    slow, so the shares asserted (late ticks, expired waits) do not grow with the run's length:
+    half a second gives the medians 500 ticks."""
     code, m, err = hil_json("run", *bus_args, "--clock", "realtime", "--case", "active2",
-                            "--duration", "1", "--out", str(tmp_path), "--no-figures",
-                            "--slow-tick-us", "2000", "--slow-node", slow)
+                            "--duration", "0.5", "--out", str(tmp_path), "--no-figures",
+                            "--no-compare", "--slow-tick-us", "2000", "--slow-node", slow)
     assert code == 1 and m["exit_reason"] == "completed", err[-3000:]   # completed, not valid
     assert "invalid:" in err and m["verdict"]["verdict"] == "FAIL"
     nodes = m["nodes"]

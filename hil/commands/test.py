@@ -93,7 +93,9 @@ def run_suite(args: argparse.Namespace, defect: str | None, junit: Path | None) 
     argv += [f"--hil-defect={defect}"] if defect else []
     argv += ["--hil-rt"] if args.rt else []
     argv += [f"--hil-config={args.config}"] if args.config else []
-    argv += [f"--junitxml={junit}", f"--hil-log-dir={junit.parent / 'logs'}"] if junit else []
+    # no report, no figures: --defects keeps only the verdicts (the PNGs were most of its time)
+    argv += [f"--junitxml={junit}", f"--hil-log-dir={junit.parent / 'logs'}"] if junit else [
+        "--hil-no-figures"]
     argv += ["-k", args.select] if args.select else []
     t0 = time.monotonic()
     with contextlib.redirect_stdout(sys.stderr):

@@ -2,7 +2,7 @@
 
 Options: ``--hil-ecu emulated|external``, ``--hil-bus SPEC``, ``--hil-clock lockstep|realtime``,
 ``--hil-defect NAME`` (the emulated ECU with a seeded defect), ``--hil-rt`` (SCHED_FIFO on a bus),
-``--hil-config FILE``.
+``--hil-config FILE``, ``--hil-no-figures``.
 
 Fixtures:
 
@@ -50,6 +50,8 @@ def pytest_addoption(parser: pytest.Parser) -> None:
     g.addoption("--hil-config", default=None, metavar="FILE", help="configuration YAML")
     g.addoption("--hil-log-dir", default=None, metavar="DIR",
                 help="write each figured run's bus log (ASC with fault events) here")
+    g.addoption("--hil-no-figures", action="store_true",
+                help="draw no figures (a run whose report nobody reads: `hil test --defects`)")
 
 
 @pytest.fixture(scope="session")
@@ -109,6 +111,8 @@ class Checker:
 
     def figure(self, result: Any, title: str = "") -> None:
         """Attach the figure of ``result`` (a :class:`hil.Result`) to this test's report."""
+        if self.item.config.getoption("--hil-no-figures"):
+            return
         from hil.testing.figures import result_png
 
         png = result_png(result, title or self.item.name)
