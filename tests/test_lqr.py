@@ -1,10 +1,10 @@
-"""LQR (STEP 1) against scipy's Riccati solver, stability, controllability; the Kalman design."""
+"""LQR (STEP 1) against python-control's, stability, controllability; the Kalman design."""
 
 from __future__ import annotations
 
+import control
 import numpy as np
 import pytest
-from scipy.linalg import solve_continuous_are
 
 from hil.config import load
 from hil.plant.vehicle import QuarterCar
@@ -14,17 +14,18 @@ PAPER_K = np.array([61.91, 72.95, 8355.97, 8075.16])
 
 
 @pytest.mark.parametrize("q_set", ["text", "paper"])
-def test_gain_equals_scipy_care(q_set: str) -> None:
+def test_gain_equals_python_controls_lqr(q_set: str) -> None:
     cfg = load(None, [f"lqr.q_set={q_set}"])
     d = lqr_from_config(cfg.vehicle, cfg.damper, cfg.lqr)
     car = QuarterCar.from_config(cfg.vehicle)
     a, b = car.a(cfg.damper.c_min), car.b()
-    p = solve_continuous_are(a, b, d.q, np.array([[d.r]]))
-    k = (b.T @ p / d.r).ravel()
-    np.testing.assert_allclose(d.k, k, rtol=1e-6)
-    cl = np.linalg.eigvals(a - b @ k[None, :])
+    k, _, poles = control.lqr(a, b, d.q, np.array([[d.r]]))
+    np.testing.assert_allclose(d.k, np.asarray(k).ravel(), rtol=1e-6)
+    cl = np.linalg.eigvals(a - b @ d.k[None, :])
     assert np.all(cl.real < 0)
     np.testing.assert_allclose(np.sort_complex(d.poles), np.sort_complex(cl), rtol=1e-6)
+    np.testing.assert_allclose(np.sort_complex(d.poles), np.sort_complex(np.asarray(poles)), rtol=1e-6)
+    assert np.linalg.matrix_rank(control.ctrb(a, b)) == a.shape[0]
 
 
 def test_paper_q_reproduces_the_papers_gain_magnitudes() -> None:

@@ -53,15 +53,22 @@ class LqrDesign:
 
 
 def design_lqr(car: QuarterCar, c_design: float, q: np.ndarray, r: float, q_set: str) -> LqrDesign:
-    """Solve the LQR on A(c_design); raises ValueError if (A, B) is not controllable."""
-    import control  # here, not at the top: python-control loads matplotlib, which the plant and
-    #                 the ECU processes (importing this module's types) do not need at start-up
+    """Solve the LQR on A(c_design): K = R^-1 B^T P, P from the continuous algebraic Riccati
+    equation; raises ValueError if (A, B) is not controllable.
+
+    scipy's Riccati solver, not python-control's ``lqr`` (tests/test_lqr.py checks the two agree):
+    the controller node designs this at every start, and importing python-control (scipy.signal,
+    matplotlib) was half of that start's CPU."""
+    from scipy.linalg import solve_continuous_are
+
     a, b = car.a(c_design), car.b()
-    rank = np.linalg.matrix_rank(control.ctrb(a, b))
-    if rank < a.shape[0]:
-        raise ValueError(f"(A, B) is not controllable: rank {rank} < {a.shape[0]}")
-    k, _, poles = control.lqr(a, b, q, np.array([[r]]))
-    return LqrDesign(np.asarray(k).ravel(), q, r, np.asarray(poles), c_design, q_set)
+    n = a.shape[0]
+    rank = np.linalg.matrix_rank(np.hstack([np.linalg.matrix_power(a, i) @ b for i in range(n)]))
+    if rank < n:
+        raise ValueError(f"(A, B) is not controllable: rank {rank} < {n}")
+    p = solve_continuous_are(a, b, q, np.array([[r]]))
+    k = (b.T @ p / r).ravel()
+    return LqrDesign(k, q, r, np.linalg.eigvals(a - np.outer(b, k)), c_design, q_set)
 
 
 def lqr_from_config(vehicle: VehicleConfig, damper: DamperConfig, lq: LqrConfig) -> LqrDesign:
