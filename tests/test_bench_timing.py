@@ -201,8 +201,10 @@ def test_a_slow_node_is_reported_not_hidden(slow, bus_args, tmp_path):
 
 
 def test_bench_latency_benchmark_json(bus_args):
+    """Only medians are bounded: 500 round trips each side give them (the report's shape and
+    ordering are the rest)."""
     code, doc, err = hil_json("bench", "latency", *(bus_args or ["--buses", "udp_loopback"]),
-                              "--ticks", "1000", "--duration", "1", "--loop", "1")
+                              "--ticks", "500", "--duration", "0.5", "--loop", "0.5")
     assert code == 0, err[-3000:]
     assert "floor" in err   # progress goes to stderr
     (name, r), = doc["buses"].items()

@@ -109,23 +109,25 @@ def test_a_node_whose_bus_fails_says_so_in_one_line_and_reports(op, error, tmp_p
     assert doc["node"] == "ECU" and doc["bus_failure"] in line
 
 
-RUN = ["run", "--clock", "lockstep", "--case", "active2", "--duration", "3", "--no-figures",
-       "--no-mf4", "--no-compare"]
+RUN = ["run", "--clock", "lockstep", "--case", "active2", "--no-figures", "--no-mf4", "--no-compare"]
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(("op", "error", "after"), [
-    ("recv", "OSError", 4000),       # mid-run: the start-up takes a few hundred frames
-    ("recv", "CanError", 4000),
-    ("send", "CanError", 5),         # the 6th BENCH_CONTROL: cyclic, during the run
-    ("send", "OSError", 5),
-    ("shutdown", "OSError", 0),      # after a run that completed
-    ("shutdown", "CanError", 0),
+@pytest.mark.parametrize(("op", "error", "after", "duration"), [
+    # mid-run: the start-up takes a few hundred frames, a tick four or more (the runner reads all)
+    ("recv", "OSError", 2000, 1.0),
+    ("recv", "CanError", 2000, 1.0),
+    # the 6th BENCH_CONTROL: cyclic on the wall clock, so the run must last longer than 0.5 s of
+    # wall time however fast lockstep goes
+    ("send", "CanError", 5, 3.0),
+    ("send", "OSError", 5, 3.0),
+    ("shutdown", "OSError", 0, 1.0),      # after a run that completed
+    ("shutdown", "CanError", 0, 1.0),
 ])
 def test_the_runner_whose_bus_fails_ends_the_run_in_one_line_and_keeps_its_results(
-        op, error, after, tmp_path, monkeypatch, capsys):
+        op, error, after, duration, tmp_path, monkeypatch, capsys, cfg):
     made = _wrapping(monkeypatch, "hil.bench.session", op, ERRORS[error], after)
-    code = cli.main([*RUN, "--out", str(tmp_path)])
+    code = cli.main([*RUN, "--duration", f"{duration:g}", "--out", str(tmp_path)])
     err = capsys.readouterr().err
     assert made and made[0].raised == 1           # failed once, never used again
     assert code == 1
@@ -134,8 +136,9 @@ def test_the_runner_whose_bus_fails_ends_the_run_in_one_line_and_keeps_its_resul
     m = json.loads((tmp_path / "metrics.json").read_text())
     assert m["verdict"]["verdict"] == "FAIL" and m["exit_reason"] in line
     if op == "shutdown":       # every tick ran; the bus failed as it was closed
-        assert m["exit_reason"].startswith("completed, but") and m["ticks_recorded"] == 3000
+        assert m["exit_reason"].startswith("completed, but")
+        assert m["ticks_recorded"] == round(duration / cfg.bench.tick)
     else:
-        assert 0 < m["simulated_s"] < 3.0
+        assert 0 < m["simulated_s"] < duration
     frames = list(can.ASCReader(str(tmp_path / "bus.asc")))
     assert len(frames) == m["frames_logged"] > after
