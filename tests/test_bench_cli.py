@@ -7,12 +7,7 @@ import sys
 
 import pytest
 
-from hil.cli import build_parser
-
-
-def _run(cwd, *args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "hil", "run", *args], cwd=cwd, capture_output=True,
-                          text=True, timeout=120)
+from hil.cli import build_parser, main
 
 
 @pytest.mark.parametrize("args, says", [
@@ -25,12 +20,20 @@ def _run(cwd, *args: str) -> subprocess.CompletedProcess:
     (["--out", "/proc/hil-run-test"], "cannot write"),
     (["--clock", "sometimes"], "invalid choice"),
 ])
-def test_bad_value_is_one_line_and_exit_2(tmp_path, args, says) -> None:
-    p = _run(tmp_path, *args)
-    assert p.returncode == 2, p.stderr
-    lines = p.stderr.strip().splitlines()
+def test_bad_value_is_one_line_and_exit_2(tmp_path, monkeypatch, capsys, args, says) -> None:
+    """In this process (`python -m hil` itself runs as a subprocess in the DBC test below and in
+    every bench test): what `hil run`
+    prints and returns, argparse's exit included."""
+    monkeypatch.chdir(tmp_path)
+    try:
+        code = main(["run", *args])
+    except SystemExit as exc:    # argparse's usage errors
+        code = exc.code
+    out, err = capsys.readouterr()
+    assert code == 2, err
+    lines = err.strip().splitlines()
     assert len(lines) == 1 and says in lines[0] and lines[0].startswith("hil run: error:")
-    assert "Traceback" not in p.stderr and p.stdout == ""
+    assert "Traceback" not in err and out == ""
     assert not (tmp_path / "runs").exists()
 
 
