@@ -37,6 +37,14 @@ COMMAND_MODULES = {
 }
 
 
+# A node process never reads or writes MF4, yet `import can` imports python-can's MF4 support and
+# with it asammdf and pandas, when installed: 0.35 s of CPU at each node's start, three starts per
+# `hil run`, all before its first tick. For a node, asammdf is marked absent before python-can
+# loads (``None`` in ``sys.modules``: its import raises ImportError), and python-can leaves MF4
+# out as it does where asammdf is not installed.
+NODE_COMMANDS = ("plant", "controller", "ecu")
+
+
 class UsageError(Exception):
     """Bad input detected by a command after parsing (exit code 2)."""
 
@@ -102,6 +110,8 @@ def setup_logging(args: argparse.Namespace) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    if argv and argv[0] in NODE_COMMANDS and "can" not in sys.modules:
+        sys.modules.setdefault("asammdf", None)
     parser = build_parser(argv[0] if argv else None)
     args = parser.parse_args(argv)
     setup_logging(args)

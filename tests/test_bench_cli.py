@@ -74,3 +74,15 @@ def test_fit_writes_where_asked_and_leaves_the_packaged_model(tmp_path) -> None:
     assert "fitting" in p.stderr and f"wrote {tmp_path / 'fit.json'}" in p.stderr
     assert (tmp_path / "fit.json").stat().st_size > 1000
     assert packaged.read_bytes() == before
+
+
+def test_a_node_loads_python_can_without_its_mf4_support() -> None:
+    """`hil ecu|plant|controller` (hil.cli.NODE_COMMANDS) start without asammdf and pandas."""
+    code = ("import atexit, sys\n"
+            "atexit.register(lambda: print(sorted(m for m in ('asammdf', 'pandas', 'can')"
+            " if sys.modules.get(m))))\n"
+            "from hil.cli import main\n"
+            "main(['ecu', '--help'])\n")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.strip().splitlines()[-1] == "['can']"
