@@ -36,11 +36,14 @@ import fcntl
 import ipaddress
 import os
 import select
+import signal
 import socket
 import struct
 import tempfile
+import threading
 import time
 from collections.abc import Iterable
+from types import FrameType
 from typing import Any
 
 import can
@@ -59,10 +62,8 @@ _OVFL = struct.Struct("@I")
 #: Longest wait for the bus's send lock before a frame goes out without it (counted): longer
 #: than a lock holder is descheduled on a loaded machine, short against a stalled member.
 LOCK_WAIT = 20e-3
+#: Poll interval of a waiter that cannot block on the lock (see ``LoopbackMulticastBus._lock``).
 LOCK_POLL = 50e-6
-#: How long a waiter for the send lock yields its CPU before it polls at LOCK_POLL.
-LOCK_SPIN = 300e-6
-_REALTIME = (getattr(os, "SCHED_FIFO", -1), getattr(os, "SCHED_RR", -1))
 _TRUNC = int(socket.MSG_TRUNC)
 SO_ATTACH_FILTER = getattr(socket, "SO_ATTACH_FILTER", 26)
 _MESSAGE_KEYS = frozenset(("timestamp", "arbitration_id", "is_extended_id", "is_remote_frame",
@@ -147,6 +148,64 @@ def attach_filter(sock: socket.socket, program: list[tuple[int, int, int, int]])
     buf = ctypes.create_string_buffer(rows)
     sock.setsockopt(socket.SOL_SOCKET, SO_ATTACH_FILTER,
                     struct.pack("HL", len(program), ctypes.addressof(buf)))
+
+
+# --- the send lock's bounded wait ---------------------------------------------------------------
+class _LockTimeout(Exception):
+    """Raised by the ``SIGALRM`` handler into a blocking ``flock`` that waited :data:`LOCK_WAIT`."""
+
+
+class _Alarm:
+    armed = False     # True only while a blocking flock waits: a late SIGALRM then does nothing
+
+
+def _on_alarm(signum: int, frame: FrameType | None) -> None:
+    if _Alarm.armed:
+        raise _LockTimeout
+
+
+def _alarm_usable() -> bool:
+    """True in the main thread of a process whose ``SIGALRM`` is ours or unused (installed then)
+    and whose real-time interval timer is not running."""
+    if threading.get_ident() != threading.main_thread().ident:
+        return False
+    handler = signal.getsignal(signal.SIGALRM)
+    if handler is not _on_alarm:
+        if handler is not signal.SIG_DFL or signal.getitimer(signal.ITIMER_REAL) != (0.0, 0.0):
+            return False
+        signal.signal(signal.SIGALRM, _on_alarm)
+    return True
+
+
+def _wait_blocking(fd: int) -> bool:
+    """A blocking ``flock`` of ``fd``, given up after :data:`LOCK_WAIT` (False: not held)."""
+    got = False
+    try:
+        _Alarm.armed = True
+        signal.setitimer(signal.ITIMER_REAL, LOCK_WAIT)
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        got = True
+    except _LockTimeout:
+        # The alarm may have come just after flock returned: do not keep a lock we gave up on.
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        got = False
+    finally:
+        _Alarm.armed = False
+        signal.setitimer(signal.ITIMER_REAL, 0.0)
+    return got
+
+
+def _wait_polling(fd: int) -> bool:
+    """Try the lock of ``fd`` every :data:`LOCK_POLL` for at most :data:`LOCK_WAIT`."""
+    end = time.perf_counter() + LOCK_WAIT
+    while time.perf_counter() < end:
+        time.sleep(LOCK_POLL)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            return True
+        except BlockingIOError:
+            continue
+    return False
 
 
 class LoopbackMulticastBus(can.BusABC):
@@ -310,35 +369,22 @@ class LoopbackMulticastBus(can.BusABC):
         """Take the bus's send lock, waiting at most :data:`LOCK_WAIT`: a member stopped while
         it holds the lock must not stall the others (the frame then goes out unordered).
 
-        A holder is inside one ``sendto`` (microseconds), but that ``sendto`` wakes the frame's
-        receivers, which may preempt it on its CPU: the waiter therefore yields its CPU (to the
-        holder, when they share one) for the first :data:`LOCK_SPIN`, and only then sleeps
-        :data:`LOCK_POLL` between tries. A fixed sleep from the first miss made every answer
-        sent while the lock was held wait 50-100 µs more. A real-time (``--rt``) waiter only sleeps.
+        The wait sleeps in the kernel: a blocking ``flock``, woken the moment the holder unlocks,
+        with a one-shot ``ITIMER_REAL`` armed for :data:`LOCK_WAIT` only while it blocks (its
+        ``SIGALRM`` ends the wait). A waiter the timer cannot reach (another thread than the main
+        one, e.g. ``send_periodic``'s, or a process that uses ``SIGALRM`` itself) polls every
+        :data:`LOCK_POLL` instead. Spinning on the lock (``sched_yield``) cost the controller and
+        the ECU a third of their CPU while the plant's ``sendto`` held it.
         """
         try:
             fcntl.flock(self._lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             return True
         except BlockingIOError:
             pass
-        start = time.perf_counter()
-        # A SCHED_FIFO task's yield gives way to no lower priority: it would spin over the holder.
-        realtime = hasattr(os, "sched_getscheduler") and os.sched_getscheduler(0) in _REALTIME
-        spin = 0.0 if realtime else LOCK_SPIN
-        while True:
-            waited = time.perf_counter() - start
-            if waited >= LOCK_WAIT:
-                self.unordered += 1
-                return False
-            if waited < spin:
-                os.sched_yield()
-            else:
-                time.sleep(LOCK_POLL)
-            try:
-                fcntl.flock(self._lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-                return True
-            except BlockingIOError:
-                continue
+        got = _wait_blocking(self._lock_fd) if _alarm_usable() else _wait_polling(self._lock_fd)
+        if not got:
+            self.unordered += 1
+        return got
 
     def shutdown(self) -> None:
         super().shutdown()
