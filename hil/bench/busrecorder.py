@@ -2,7 +2,9 @@
 
 * :class:`BusLog`: every frame the runner sends (Tx) or receives (Rx), stamped on one monotonic
   bench time base (``perf_counter`` from the run's start; the log's absolute time is the wall
-  clock at that start plus it), so the log is in timestamp order whatever the senders' clocks.
+  clock at that start plus it), so the log is in timestamp order whatever the senders' clocks. A
+  received frame is logged at the time its bus received it when the bus stamps it on this
+  machine's clock (udp_loopback, SocketCAN: the kernel), else at the time the runner read it.
   ASC or BLF by the file's suffix (python-can's ``can.Logger``), flushed every cyclic control
   period. Observers (``observe(fn)``) see each frame with its bench time.
 * :class:`SignalStream`: the decoded signals per plant tick, held in a short window only (frames
@@ -31,6 +33,9 @@ from hil.contract.codec import DBC_FILE, Codec
 from hil.supervision.supervisor import MODE_ACTIVE
 
 Observer = Callable[[can.Message, float], None]
+#: How far back a received frame's own timestamp may lie to be logged at it [s] (the runner reads
+#: in batches, :data:`hil.bench.session.RX_BATCH`, and falls behind on a loaded machine).
+RX_STAMP_WINDOW = 1.0
 #: Recorded columns that are whole numbers (written as integers, missing = empty cell).
 INTEGER_COLUMNS = ("tick", "mode", "ecu_state", "ecu_fault")
 
@@ -57,7 +62,13 @@ class BusLog:
         self.observers.append(fn)
 
     def log(self, msg: can.Message, is_rx: bool) -> float:
-        t = max(self.now(), self.last)
+        """Log ``msg`` now; a received frame at the time its bus received it (``msg.timestamp``)
+        if that lies within :data:`RX_STAMP_WINDOW` before now on this time base (a bus whose
+        timestamps are on another clock is logged at the time it is read). Returns its bench time."""
+        t = self.now()
+        if is_rx and t - RX_STAMP_WINDOW <= msg.timestamp - self.epoch <= t:
+            t = msg.timestamp - self.epoch
+        t = max(t, self.last)
         self.last = t
         if self.first is None:
             self.first = t

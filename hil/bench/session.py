@@ -52,6 +52,12 @@ log = logging.getLogger("hil.run")
 FAILED_RUN_POSTPROCESS_FRAMES = 20_000
 #: Longest time one pass of the runner's loop spends on frames before its checks [s].
 PUMP_BUDGET = 0.05
+#: The runner reads the bus in batches this far apart [s]: it logs and watches and answers
+#: nothing, so it need not wake for every frame (3 a tick); each frame keeps the time the bus
+#: received it (``msg.timestamp``, the kernel's on udp_loopback), so the log's times stay the
+#: frames'. Its BENCH_CONTROL (100 ms) and its checks keep their timing. A run with runner faults
+#: (babble, delayed frames, node pauses) reads as frames come, for the faults' timing.
+RX_BATCH = 5e-3
 #: Heartbeat cycles (DBC) a running node may stay silent while the others' frames come before
 #: the run ends: it hangs, is stopped or has lost the bus (issue 12: the old bench ran on for
 #: thousands of ticks with its ECU in SAFE and ended "completed").
@@ -357,9 +363,12 @@ class BenchRun:
         limit = 5.0 * self.duration + 30.0
         bar = tqdm(total=self.n_ticks, unit="tick", unit_scale=True, leave=False, mininterval=0.5,
                    disable=not self.opts.progress, desc="hil run", dynamic_ncols=True)
+        batch = RX_BATCH if self.faults is None else 0.0
         try:
             while True:
-                reason = self._pump(0.02)
+                if batch:
+                    time.sleep(batch)
+                reason = self._pump(0.0 if batch else 0.02)
                 if reason is not None:
                     return reason
                 if self.faults is not None:

@@ -26,7 +26,9 @@ python-can-remote's hub (removed since; its figures are in the README's timing s
 ticks of the floor are not counted (connections, caches).
 
 ``--options`` also runs the bench once per real-time variant (default, ``--gc disable``, ``--rt``,
-``--rt --gc disable``; interleaved over ``--repeat`` rounds) on the first bus option.
+``--rt --gc disable``, ``--rt --cpu LAST``; interleaved over ``--repeat`` rounds) on the first bus
+option. A bench run that fails (on a bus option or in a variant) is reported in the table with
+its reason and the benchmark goes on; it exits 1 only when no bus option was measured.
 """
 
 from __future__ import annotations
@@ -453,7 +455,10 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
             except BusUnavailable as exc:
                 _say(f"hil bench latency: {name}: not measured: {exc}")
                 results[name] = {"error": str(exc)}
-    except (RunError, RuntimeError, subprocess.TimeoutExpired, OSError) as exc:
+            except RunError as exc:     # this option's bench failed: the others still run
+                _say(f"hil bench latency: {name}: {exc}")
+                results[name] = {"error": str(exc), "failed": True}
+    except (RuntimeError, subprocess.TimeoutExpired, OSError) as exc:
         _say(f"hil bench latency: {exc}")
         return 1
     finally:
@@ -463,14 +468,19 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
            "target_ratio_p50": TARGET_RATIO, "hops": 2, "tick_us": cfg.bench.tick * 1e6}
     if options:
         doc["options"] = options
+    # Exit 1 when a bench failed and none was measured on any option.
+    measured = any("error" not in r for r in results.values())
+    code = 1 if not measured and any(r.get("failed") for r in results.values()) else 0
     if args.json:
         print_json(doc)
-        return 0
+        return code
     _print(doc, args)
-    return 0
+    return code
 
 
 def _options(name: str, cfg: Config, args: argparse.Namespace, spec: str, work: Path) -> dict:
+    """Each variant's summary per round, or ``{"error": why}`` for a run that did not complete:
+    one failed variant is reported, the others still run."""
     from hil.bench.runner import RunError
     table = variants()
     runs: dict[str, list[dict]] = {v: [] for v in table}
@@ -478,9 +488,14 @@ def _options(name: str, cfg: Config, args: argparse.Namespace, spec: str, work: 
         for v, node_args in table.items():
             _say(f"hil bench latency: {name}: bench with {' '.join(node_args) or 'default options'} "
                  f"(round {r + 1}) ...")
-            m = bench_run(cfg, spec, args.case, args.duration, work / f"run-{v}-{r}", node_args)
+            try:
+                m = bench_run(cfg, spec, args.case, args.duration, work / f"run-{v}-{r}", node_args)
+            except RunError as exc:    # a variant that cannot start is a result too
+                m = {"exit_reason": str(exc)}
             if m["exit_reason"] != "completed":
-                raise RunError(f"bench run {v}: {m['exit_reason']}")
+                _say(f"hil bench latency: {name}: bench with {v} failed: {m['exit_reason']}")
+                runs[v].append({"error": m["exit_reason"]})
+                continue
             runs[v].append(_summary(m))
     return runs
 
@@ -510,6 +525,9 @@ def _print(doc: dict, args: argparse.Namespace) -> None:
               f"{'loop latency p50/p99/max':>26}   {'gc':>3}  granted")
         for v, rounds in doc["options"].items():
             for s in rounds:
+                if "error" in s:
+                    print(f"  {v:16}failed: {s['error']}")
+                    continue
                 rt = s.get("rt") or {}
                 granted = rt.get("policy", "?") + (f" prio {rt['priority']}" if rt.get("priority") else "") \
                     + (f" cpu {','.join(map(str, rt.get('cpus', [])))}")

@@ -25,8 +25,9 @@ Received datagrams are bounded before anything is allocated (a fixed receive buf
 :data:`MAX_DATAGRAM` bytes); a datagram that does not unpack into a valid CAN frame (longer than
 64 bytes, DLC ≠ length, bad flags, bad id) is refused and counted in :attr:`~LoopbackMulticastBus.
 rejected`, never raised to the reader. Acceptance filters of simple ``(id, mask)`` form are applied
-to the unpacked record before a :class:`can.Message` is built. ``send_periodic`` is python-can's
-own (a thread per task).
+to the unpacked record before a :class:`can.Message` is built. A received frame's ``timestamp``
+is the kernel's receive time (``SO_TIMESTAMPNS``, epoch seconds), not the time it was read: a
+reader may take its frames in batches. ``send_periodic`` is python-can's own (a thread per task).
 """
 
 from __future__ import annotations
@@ -59,6 +60,10 @@ MAX_DATAGRAM = 1024
 RCVBUF = 1 << 20
 SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40)
 _OVFL = struct.Struct("@I")
+#: The kernel's receive time of each datagram (``struct timespec``, CLOCK_REALTIME): a reader
+#: that takes its frames in batches keeps each frame's own time in ``msg.timestamp``.
+SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
+_TIMESPEC = struct.Struct("@qq")
 #: Longest wait for the bus's send lock before a frame goes out without it (counted): longer
 #: than a lock holder is descheduled on a loaded machine, short against a stalled member.
 LOCK_WAIT = 20e-3
@@ -246,7 +251,7 @@ class LoopbackMulticastBus(can.BusABC):
         self.unordered = 0
         self._buf = bytearray(MAX_DATAGRAM)
         self._view = memoryview(self._buf)
-        self._ancillary = socket.CMSG_SPACE(_OVFL.size)
+        self._ancillary = socket.CMSG_SPACE(_OVFL.size) + socket.CMSG_SPACE(_TIMESPEC.size)
         self._ids: frozenset[int] | None = None
         self._kernel_drops = 0
         self._sent = 0
@@ -261,6 +266,7 @@ class LoopbackMulticastBus(can.BusABC):
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF)
             sock.setsockopt(socket.SOL_SOCKET, SO_RXQ_OVFL, 1)
+            sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
             sock.setblocking(False)
             loop = socket.inet_aton(LOOPBACK)
             sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, loop)
@@ -321,15 +327,21 @@ class LoopbackMulticastBus(can.BusABC):
             return None, False
         except OSError as exc:
             raise can.CanOperationError(f"udp_loopback: receive failed: {exc}") from exc
+        stamp = None
         for level, kind, data in ancdata:
-            if level == socket.SOL_SOCKET and kind == SO_RXQ_OVFL and len(data) >= _OVFL.size:
+            if level != socket.SOL_SOCKET:
+                continue
+            if kind == SO_TIMESTAMPNS and len(data) >= _TIMESPEC.size:
+                sec, nsec = _TIMESPEC.unpack_from(data)
+                stamp = sec + nsec * 1e-9
+            elif kind == SO_RXQ_OVFL and len(data) >= _OVFL.size:
                 self._kernel_drops = _OVFL.unpack_from(data)[0]
         if sender == self._own:
             return None, True
         # Filtered here when the filters are a set of ids; otherwise python-can filters the Message.
-        return self._unpack(nbytes, flags), self._ids is not None
+        return self._unpack(nbytes, flags, stamp or time.time()), self._ids is not None
 
-    def _unpack(self, nbytes: int, flags: int) -> can.Message | None:
+    def _unpack(self, nbytes: int, flags: int, stamp: float) -> can.Message | None:
         """The frame in the receive buffer, or None (counted) if it is not one we accept."""
         if flags & _TRUNC or nbytes >= MAX_DATAGRAM:
             self.rejected += 1
@@ -341,7 +353,7 @@ class LoopbackMulticastBus(can.BusABC):
             if self._ids is not None and (record.get("is_extended_id")
                                           or record.get("arbitration_id") not in self._ids):
                 return None
-            record["timestamp"] = time.time()
+            record["timestamp"] = stamp
             msg = can.Message(check=True, **record)
         except (ValueError, TypeError, msgpack.UnpackException):
             self.rejected += 1

@@ -1,5 +1,6 @@
-"""The embedded bus's send lock (one global frame order): a wait for it sleeps in the kernel, ends
-the moment the holder unlocks, and is bounded by LOCK_WAIT against a holder that stopped."""
+"""The embedded bus's send lock and receive times: a wait for the lock (one global frame order)
+sleeps in the kernel, ends the moment the holder unlocks and is bounded by LOCK_WAIT against a
+holder that stopped; a received frame keeps the kernel's receive time, and the bus log uses it."""
 
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ from contextlib import contextmanager
 import can
 import pytest
 
+from hil.bench.busrecorder import BusLog
 from hil.config import load
 from hil.transport.connect import embedded_bus, open_bus
 from hil.transport.multicast import LOCK_WAIT, lock_path
@@ -112,3 +114,34 @@ def test_a_sigalrm_handler_of_the_application_is_left_alone(pair):
     finally:
         signal.signal(signal.SIGALRM, previous)
     assert a.unordered == 1 and wall < 0.5
+
+
+def test_a_frame_read_late_keeps_its_receive_time(pair):
+    """The kernel's receive time (SO_TIMESTAMPNS), not the read's: a batch keeps each frame's time."""
+    _, a, b = pair
+    sent = []
+    for i in range(3):
+        sent.append(time.time())
+        a.send(can.Message(arbitration_id=i, data=b"\x01", is_extended_id=False))
+        time.sleep(0.02)
+    read = time.time()
+    got = drain(b)
+    assert [m.arbitration_id for m in got] == [0, 1, 2]
+    for m, t in zip(got, sent, strict=True):
+        assert t <= m.timestamp < t + 0.01 < read     # 20 ms apart, read after all of them
+
+
+def test_the_bus_log_puts_a_received_frame_at_its_receive_time(tmp_path):
+    log = BusLog(tmp_path / "bus.asc")
+    try:
+        time.sleep(0.05)
+        early = can.Message(timestamp=log.epoch + 0.01, arbitration_id=1, is_extended_id=False)
+        assert log.log(early, is_rx=True) == pytest.approx(0.01)
+        # On another clock (an adapter's uptime): the time it was read.
+        other = can.Message(timestamp=12.5, arbitration_id=1, is_extended_id=False)
+        assert log.log(other, is_rx=True) >= 0.05
+        # Sent frames are logged now; the log never goes back in time.
+        tx = log.log(can.Message(timestamp=log.epoch, arbitration_id=2, is_extended_id=False), False)
+        assert tx >= 0.05 and log.log(early, is_rx=True) == tx
+    finally:
+        log.close()
