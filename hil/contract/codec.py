@@ -22,6 +22,7 @@ signals, multiplexing) is encoded and decoded by cantools itself.
 from __future__ import annotations
 
 import functools
+import math
 from collections import Counter
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -39,6 +40,9 @@ from hil.contract import e2e
 DBC_FILE = "active_damper.dbc"
 E2E_SIGNALS = ("E2E_CRC", "E2E_COUNTER")
 DATA_ID_ATTRIBUTE = "E2EDataID"
+#: How much earlier than its deadline a receiver looks at a message's timeout [s]: the skip test
+#: and the timeout test are two float expressions that may round apart at the boundary.
+_EXPIRY_MARGIN = 1e-9
 
 
 def load_database(path: str | Path | None = None) -> Database:
@@ -147,10 +151,31 @@ class _Spec:
     given: frozenset[str] = field(init=False)     # the signals a sender gives (not E2E's)
     layout: Layout | None = field(init=False)
 
+    _bounds: dict[float, tuple[_Bound, ...]] = field(init=False)
+
     def __post_init__(self) -> None:
         self.signals = frozenset(s.name for s in self.message.signals)
         self.given = self.signals - set(E2E_SIGNALS)
         self.layout = Layout(self.message) if Layout.fits(self.message) else None
+        self._bounds = {}
+
+    def bounds(self, tolerance_steps: float) -> tuple[_Bound, ...]:
+        """The range rule's bounds with ``tolerance_steps`` half steps, computed once."""
+        found = self._bounds.get(tolerance_steps)
+        if found is None:
+            found = self._bounds[tolerance_steps] = tuple(
+                _Bound(sig, lim.lo - lim.half * tolerance_steps, lim.hi + lim.half * tolerance_steps,
+                       lim, f"{self.message.name}.{sig}")
+                for sig, lim in self.limits.items())
+        return found
+
+
+class _Bound(NamedTuple):
+    signal: str
+    low: float            # a value below is outside (the limit less the tolerance)
+    high: float
+    limit: _Limit
+    key: str              # "MESSAGE.SIGNAL", the count's name
 
 
 class Codec:
@@ -197,15 +222,12 @@ class Codec:
 
     def _clamp_in_place(self, name: str, values: dict[str, Any], counts: Counter[str],
                         tolerance_steps: float) -> dict[str, Any]:
-        for sig, (lo, hi, half, enum) in self._specs[name].limits.items():
+        for sig, low, high, limit, key in self._specs[name].bounds(tolerance_steps):
             v = values.get(sig)
-            if v is None:
-                continue
-            tol = half * tolerance_steps
-            if v < lo - tol or v > hi + tol:
-                counts[f"{name}.{sig}"] += 1
-                if not enum:
-                    values[sig] = lo if v < lo else hi
+            if v is not None and (v < low or v > high):
+                counts[key] += 1
+                if not limit.enum:
+                    values[sig] = limit.lo if v < limit.lo else limit.hi
         return values
 
     def initial_values(self, name: str) -> dict[str, float]:
@@ -228,7 +250,9 @@ class Codec:
             if value != value:        # NaN, the one value unequal to itself
                 raise ValueError(f"{name}.{sig} is NaN")
         payload = self._clamp_in_place(name, payload, self.out_of_range, 0.0)
-        payload.update(dict.fromkeys(E2E_SIGNALS, 0) if spec.data_id is not None else {})
+        if spec.data_id is not None:
+            for sig in E2E_SIGNALS:
+                payload[sig] = 0
         data = (spec.layout.encode(payload) if spec.layout is not None else
                 bytearray(spec.message.encode(payload, scaling=True, padding=False, strict=False)))
         if spec.data_id is not None:
@@ -243,15 +267,19 @@ class Codec:
         """Raw decode, no E2E or range check: ``(name, values)``, or None if the id is unknown or
         the frame does not fit the message (wrong length, error/remote frame)."""
         name = self.name_of(msg)
-        if name is None or msg.is_error_frame or msg.is_remote_frame:
+        if name is None:
             return None
-        spec = self._specs[name]
-        if len(msg.data) != spec.message.length:
+        values = self._decode(self._specs[name], msg)
+        return None if values is None else (name, values)
+
+    @staticmethod
+    def _decode(spec: _Spec, msg: can.Message) -> dict[str, Any] | None:
+        if msg.is_error_frame or msg.is_remote_frame or len(msg.data) != spec.message.length:
             return None
         if spec.layout is not None:
-            return name, spec.layout.decode(msg.data)
+            return spec.layout.decode(msg.data)
         try:
-            return name, spec.message.decode(bytes(msg.data), decode_choices=False, scaling=True)
+            return spec.message.decode(bytes(msg.data), decode_choices=False, scaling=True)
         except (cantools.database.DecodeError, ValueError):
             return None
 
@@ -306,11 +334,16 @@ class Receiver:
         self.unknown = 0
         self.ignored = 0
         self.out_of_range: Counter[str] = Counter()
+        # No message can time out before this (a little early, never late): an update skips the
+        # loop over every message until then.
+        self._next_expiry = math.inf
 
     def update(self, msg: can.Message, now: float) -> str | None:
         """Offer one received frame; returns its message name if it was accepted."""
-        self.check_timeouts(now)
-        name = self.codec.name_of(msg)
+        if now >= self._next_expiry:
+            self.check_timeouts(now)
+        codec = self.codec
+        name = codec.name_of(msg)
         if name is None:
             self.unknown += 1
             return None
@@ -318,11 +351,12 @@ class Receiver:
         if st is None:
             self.ignored += 1
             return None
-        decoded = self.codec.decode(msg)
+        spec = codec._specs[name]
+        decoded = codec._decode(spec, msg)
         if decoded is None:
             st.stats["malformed"] += 1
             return None
-        data_id = self.codec.data_id(name)
+        data_id = spec.data_id
         if data_id is not None:
             if not e2e.check(msg.data, data_id):
                 st.stats["crc_errors"] += 1
@@ -338,20 +372,29 @@ class Receiver:
                 if not st.resync:
                     st.stats["lost"] += max(step - 1, 0)
             st.counter, st.resync = count, False
-        st.values = self.codec._clamp_in_place(name, decoded[1], self.out_of_range, 1.0)
+        st.values = codec._clamp_in_place(name, decoded, self.out_of_range, 1.0)
         st.valid, st.last_time = True, now
         st.stats["received"] += 1
+        limit = self._timeout[name]
+        if limit is not None:
+            self._next_expiry = min(self._next_expiry, now + limit - _EXPIRY_MARGIN)
         return name
 
     def check_timeouts(self, now: float) -> list[str]:
         """Mark messages invalid that are overdue at ``now``; returns the ones that just timed out."""
         expired = []
+        next_expiry = math.inf
         for name, st in self._state.items():
             limit = self._timeout[name]
-            if st.valid and limit is not None and now - st.last_time > limit:
+            if not st.valid or limit is None:
+                continue
+            if now - st.last_time > limit:
                 st.valid, st.resync = False, True
                 st.stats["timeouts"] += 1
                 expired.append(name)
+            else:
+                next_expiry = min(next_expiry, st.last_time + limit - _EXPIRY_MARGIN)
+        self._next_expiry = next_expiry
         return expired
 
     def valid(self, name: str) -> bool:
