@@ -267,19 +267,15 @@ class Codec:
         """Raw decode, no E2E or range check: ``(name, values)``, or None if the id is unknown or
         the frame does not fit the message (wrong length, error/remote frame)."""
         name = self.name_of(msg)
-        if name is None:
+        if name is None or msg.is_error_frame or msg.is_remote_frame:
             return None
-        values = self._decode(self._specs[name], msg)
-        return None if values is None else (name, values)
-
-    @staticmethod
-    def _decode(spec: _Spec, msg: can.Message) -> dict[str, Any] | None:
-        if msg.is_error_frame or msg.is_remote_frame or len(msg.data) != spec.message.length:
+        spec = self._specs[name]
+        if len(msg.data) != spec.message.length:
             return None
         if spec.layout is not None:
-            return spec.layout.decode(msg.data)
+            return name, spec.layout.decode(msg.data)
         try:
-            return spec.message.decode(bytes(msg.data), decode_choices=False, scaling=True)
+            return name, spec.message.decode(bytes(msg.data), decode_choices=False, scaling=True)
         except (cantools.database.DecodeError, ValueError):
             return None
 
@@ -351,12 +347,11 @@ class Receiver:
         if st is None:
             self.ignored += 1
             return None
-        spec = codec._specs[name]
-        decoded = codec._decode(spec, msg)
+        decoded = codec.decode(msg)      # (a codec may extend it: hil.studies.mil's exact one)
         if decoded is None:
             st.stats["malformed"] += 1
             return None
-        data_id = spec.data_id
+        data_id = codec.data_id(name)
         if data_id is not None:
             if not e2e.check(msg.data, data_id):
                 st.stats["crc_errors"] += 1
@@ -372,7 +367,7 @@ class Receiver:
                 if not st.resync:
                     st.stats["lost"] += max(step - 1, 0)
             st.counter, st.resync = count, False
-        st.values = codec._clamp_in_place(name, decoded, self.out_of_range, 1.0)
+        st.values = codec._clamp_in_place(name, decoded[1], self.out_of_range, 1.0)
         st.valid, st.last_time = True, now
         st.stats["received"] += 1
         limit = self._timeout[name]
