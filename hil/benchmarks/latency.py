@@ -17,7 +17,9 @@ In one run, for every bus option (:data:`OPTIONS`; ``--bus SPEC`` measures that 
   (PLANT_STATE k handed to the bus -> ECU_STATUS k received by the plant), with the codec, E2E,
   the scheduler, the ECU's valve loop and the controller's traffic in between. CPU per tick of
   every process of the bench (runner, nodes, a bus process if the option has one) comes from the OS
-  (``/proc/PID/stat``, user + system), over the middle of the run.
+  (``/proc/PID/stat``, user + system), over the middle of the run, divided by the plant ticks run
+  meanwhile (``cpu_us_per_tick``; a bench that falls behind runs fewer ticks per millisecond) and
+  by its wall time (``cpu_us_per_ms``).
 
 ``ratio_p50`` = bench p50 / floor p50 (target: <= 1.2). ``fastest`` is the option with the lowest
 floor p50 among those that lost no frame and kept one global order: the embedded bus
@@ -44,7 +46,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -306,12 +308,15 @@ def cpu_seconds(pid: int) -> float | None:
 
 
 class CpuSampler:
-    """Samples the CPU time of the runner (this process), the pids the run lists in
-    ``nodes.json`` and ``extra`` (a hub) five times a second, in a thread."""
+    """Samples, five times a second in a thread, the CPU time of the runner (this process), of
+    the pids the run lists in ``nodes.json`` and of ``extra`` (a bus process), and the plant ticks
+    run so far (``ticks()``, None before the run)."""
 
-    def __init__(self, out: Path, extra: dict[str, int]) -> None:
-        self.out, self.extra = out, extra
+    def __init__(self, out: Path, extra: dict[str, int],
+                 ticks: Callable[[], int | None] = lambda: None) -> None:
+        self.out, self.extra, self.ticks = out, extra, ticks
         self.samples: dict[str, list[tuple[float, float]]] = {}
+        self.tick_samples: list[tuple[float, int]] = []
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
 
@@ -335,21 +340,41 @@ class CpuSampler:
                 cpu = cpu_seconds(pid)
                 if cpu is not None:
                     self.samples.setdefault(name, []).append((now, cpu))
+            ticks = self.ticks()
+            if ticks is not None and ticks >= 0:
+                self.tick_samples.append((now, ticks))
 
-    def per_tick(self, duration: float, period: float) -> dict[str, float]:
-        """µs of CPU per tick for each process over the middle 70 % of the run (which ends when
-        the last node does)."""
+    def _window(self, duration: float) -> tuple[float, float] | None:
+        """The middle 70 % of the run (which ends when the last node does)."""
         nodes = [s for n, s in self.samples.items() if n != "runner" and s]
         if not nodes:
-            return {}
+            return None
         end = max(s[-1][0] for s in nodes)
-        lo, hi = end - 0.85 * duration, end - 0.15 * duration
+        return end - 0.85 * duration, end - 0.15 * duration
+
+    def per_tick(self, duration: float) -> dict[str, float]:
+        """µs of CPU per plant tick run, for each process, over the middle of the run: a bench
+        that falls behind runs fewer ticks per millisecond, so per millisecond of wall time
+        (:meth:`per_ms`) it would look cheaper than it is. Empty without tick samples."""
+        window = self._window(duration)
+        inside = [x for x in self.tick_samples if window and window[0] <= x[0] <= window[1]]
+        if len(inside) < 2 or inside[-1][1] <= inside[0][1]:
+            return {}
+        (t0, k0), (t1, k1) = inside[0], inside[-1]
+        return self._rates(t0, t1, 1e6 / (k1 - k0))
+
+    def per_ms(self, duration: float) -> dict[str, float]:
+        """µs of CPU per millisecond of wall time, for each process, over the middle of the run."""
+        window = self._window(duration)
+        return self._rates(*window, None) if window else {}
+
+    def _rates(self, lo: float, hi: float, per_tick: float | None) -> dict[str, float]:
         out = {}
         for name, s in self.samples.items():
             inside = [x for x in s if lo <= x[0] <= hi]
             if len(inside) >= 2 and inside[-1][0] > inside[0][0]:
                 (t0, c0), (t1, c1) = inside[0], inside[-1]
-                out[name] = (c1 - c0) / (t1 - t0) * period * 1e6
+                out[name] = (c1 - c0) * per_tick if per_tick is not None else (c1 - c0) / (t1 - t0) * 1e3
         out["total"] = sum(out.values())
         return out
 
@@ -357,14 +382,18 @@ class CpuSampler:
 # --- the bench -------------------------------------------------------------------------------
 
 def bench_run(cfg: Config, spec: str | None, case: str, duration: float, out: Path,
-              node_args: list[str]) -> dict:
+              node_args: list[str], cpu: CpuSampler | None = None) -> dict:
+    """A real-time ``hil run``'s metrics; ``cpu`` is given the plant ticks the runner has read."""
     from hil.bench.runner import BenchRun, RunOptions
 
     # No bus.mf4: python-can's MF4Writer takes ~0.5 ms per frame after the run, for a file
     # nobody reads here.
     opts = RunOptions(case=case, clock="realtime", duration=duration, bus=spec, out=out,
                       progress=False, extra_node_args=node_args, mf4=False)
-    return BenchRun(cfg, opts).execute().to_dict()
+    run = BenchRun(cfg, opts)
+    if cpu is not None:
+        cpu.ticks = lambda: run.stream.last_plant_tick if run.stream is not None else None
+    return run.execute().to_dict()
 
 
 def _summary(m: dict) -> dict:
@@ -400,7 +429,7 @@ def measure(name: str, cfg: Config, args: argparse.Namespace, spec: str | None, 
     _say(f"hil bench latency: {name}: bench, hil run {args.case} realtime {args.duration:g} s "
          f"{' '.join(node_args) or '(default options)'} ...")
     with CpuSampler(work / "run", {"hub": pid} if pid else {}) as cpu:
-        m = bench_run(cfg, spec, args.case, args.duration, work / "run", node_args)
+        m = bench_run(cfg, spec, args.case, args.duration, work / "run", node_args, cpu)
     if m["exit_reason"] != "completed":
         raise RunError(f"bench run on {name}: {m['exit_reason']}")
     bench = _summary(m)
@@ -411,7 +440,8 @@ def measure(name: str, cfg: Config, args: argparse.Namespace, spec: str | None, 
             "ratio_p50": p50 / fl["p50"] if p50 and fl.get("p50") else None,
             "late_vs_bare": (late / loop["late_fraction"] if late is not None and loop["late_fraction"]
                              else None),
-            "cpu_us_per_tick": cpu.per_tick(args.duration, period)}
+            "cpu_us_per_tick": cpu.per_tick(args.duration),
+            "cpu_us_per_ms": cpu.per_ms(args.duration)}
 
 
 def fastest(results: dict[str, dict]) -> str | None:
@@ -503,7 +533,7 @@ def _options(name: str, cfg: Config, args: argparse.Namespace, spec: str, work: 
 def _print(doc: dict, args: argparse.Namespace) -> None:
     print("control loop latency (plant -> ECU -> plant, 2 hops), µs, per bus option, one session")
     print(f"  {'bus':14}{'':9}{'p50':>7} {'p99':>8} {'max':>9}  {'ratio':>5}  lost order  late %  "
-          f"bare %  CPU µs/tick per process")
+          f"bare %  CPU µs per plant tick run, per process")
     for name, r in doc["buses"].items():
         if "error" in r:
             print(f"  {name:14}not measured: {r['error']}")
@@ -511,12 +541,13 @@ def _print(doc: dict, args: argparse.Namespace) -> None:
         fl, b, cpu = r["floor"], r["bench"], r["cpu_us_per_tick"]
         lost = fl["lost"] + (b["frames_lost"] or 0)
         parts = ", ".join(f"{k} {v:.0f}" for k, v in cpu.items() if k != "total")
+        per_ms = r["cpu_us_per_ms"].get("total", float("nan"))
         print(f"  {name:14}{'floor':9}{_fmt(fl)}")
         ratio = f"{r['ratio_p50']:5.2f}" if r["ratio_p50"] else "    -"
         order = fl["order_violations"]
         print(f"  {'':14}{'bench':9}{_fmt(b['loop_latency_us'])}  {ratio}  {lost:4d} {order:5d}"
               f"  {100 * (b['late_fraction'] or 0):6.1f}  {100 * r['bare_loop']['late_fraction']:6.1f}"
-              f"  total {cpu.get('total', float('nan')):.0f} ({parts})")
+              f"  total {cpu.get('total', float('nan')):.0f} ({parts}); {per_ms:.0f} per ms of wall")
     print(f"  fastest that lost nothing, one order: {doc['fastest'] or '-'}; default: {doc['default']}"
           f"; target ratio p50 <= {doc['target_ratio_p50']}")
     if doc.get("options"):
