@@ -214,6 +214,10 @@ def test_bench_latency_benchmark_json(bus_args):
         assert 0 < d["p50"] <= d["p99"] <= d["max"]
     assert r["ratio_p50"] == pytest.approx(r["bench_us"]["p50"] / r["floor_us"]["p50"])
     assert r["floor"]["lost"] == 0
+    # CPU from the OS for every process of the bench, per plant tick run and per ms of wall.
+    processes = {"runner", "plant", "controller", "ecu", "total"}
+    assert set(r["cpu_us_per_tick"]) == processes and set(r["cpu_us_per_ms"]) == processes
+    assert all(v > 0 for v in r["cpu_us_per_tick"].values())
     # The bench's loop against the bare ping-pong of the same bus, in the same run: its two hops
     # plus the ECU's valve loop and the codec, within three floors and half a tick.
     assert r["bench_us"]["p50"] <= 3.0 * r["floor_us"]["p50"] + 0.5 * CFG_TICK * 1e6, (name, r)
