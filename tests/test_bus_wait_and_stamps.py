@@ -145,3 +145,15 @@ def test_the_bus_log_puts_a_received_frame_at_its_receive_time(tmp_path):
         assert tx >= 0.05 and log.log(early, is_rx=True) == tx
     finally:
         log.close()
+
+
+def test_a_blocked_sigalrm_falls_back_to_polling(pair):
+    """The timer's signal could not end a blocking wait: the wait polls, still bounded."""
+    spec, a, _ = pair
+    signal.pthread_sigmask(signal.SIG_BLOCK, [signal.SIGALRM])
+    try:
+        with held(spec, 10.0):
+            wall, _ = timed_send(a)
+    finally:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, [signal.SIGALRM])
+    assert a.unordered == 1 and LOCK_WAIT * 0.9 <= wall < 0.5

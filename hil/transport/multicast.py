@@ -170,9 +170,11 @@ def _on_alarm(signum: int, frame: FrameType | None) -> None:
 
 
 def _alarm_usable() -> bool:
-    """True in the main thread of a process whose ``SIGALRM`` is ours or unused (installed then)
-    and whose real-time interval timer is not running."""
+    """True in the main thread of a process whose ``SIGALRM`` is ours or unused (installed then),
+    not blocked, and whose real-time interval timer is not running."""
     if threading.get_ident() != threading.main_thread().ident:
+        return False
+    if signal.SIGALRM in signal.pthread_sigmask(signal.SIG_BLOCK, []):
         return False
     handler = signal.getsignal(signal.SIGALRM)
     if handler is not _on_alarm:
@@ -384,7 +386,7 @@ class LoopbackMulticastBus(can.BusABC):
         The wait sleeps in the kernel: a blocking ``flock``, woken the moment the holder unlocks,
         with a one-shot ``ITIMER_REAL`` armed for :data:`LOCK_WAIT` only while it blocks (its
         ``SIGALRM`` ends the wait). A waiter the timer cannot reach (another thread than the main
-        one, e.g. ``send_periodic``'s, or a process that uses ``SIGALRM`` itself) polls every
+        one, e.g. ``send_periodic``'s, or a process that uses or blocks ``SIGALRM``) polls every
         :data:`LOCK_POLL` instead. Spinning on the lock (``sched_yield``) cost the controller and
         the ECU a third of their CPU while the plant's ``sendto`` held it.
         """
