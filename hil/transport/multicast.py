@@ -63,7 +63,7 @@ _OVFL = struct.Struct("@I")
 #: The kernel's receive time of each datagram (``struct timespec``, CLOCK_REALTIME): a reader
 #: that takes its frames in batches keeps each frame's own time in ``msg.timestamp``.
 SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
-_TIMESPEC = struct.Struct("@qq")
+_TIMESPEC = struct.Struct("@ll")
 #: Longest wait for the bus's send lock before a frame goes out without it (counted): longer
 #: than a lock holder is descheduled on a loaded machine, short against a stalled member.
 LOCK_WAIT = 20e-3
@@ -387,8 +387,9 @@ class LoopbackMulticastBus(can.BusABC):
         with a one-shot ``ITIMER_REAL`` armed for :data:`LOCK_WAIT` only while it blocks (its
         ``SIGALRM`` ends the wait). A waiter the timer cannot reach (another thread than the main
         one, e.g. ``send_periodic``'s, or a process that uses or blocks ``SIGALRM``) polls every
-        :data:`LOCK_POLL` instead. Spinning on the lock (``sched_yield``) cost the controller and
-        the ECU a third of their CPU while the plant's ``sendto`` held it.
+        :data:`LOCK_POLL` instead. It used to spin on ``sched_yield`` for up to 300 µs first:
+        py-spy found the controller there in 30 % of its samples and the ECU in 20 %, waiting
+        for the plant's ``sendto``.
         """
         try:
             fcntl.flock(self._lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
