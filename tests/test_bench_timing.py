@@ -194,10 +194,14 @@ def test_a_slow_node_is_reported_not_hidden(slow, bus_args, tmp_path):
         assert ps["period_ms"]["p50"] > 1.5
         assert ps["violations"]["slow"] > 0.5 * ps["n"]
     else:
-        # The ECU answers late: the plant's wait for the answer expires, stale answers counted.
+        # The ECU answers late: the plant's wait for the answer expires, stale answers counted,
+        # and a PLANT_STATE that arrives in the first half of one of the ECU's 2 ms ticks waits
+        # more than a tick for its answer. (Not the median: where in the ECU's tick the frames
+        # arrive is the phase of the plant's sends, which the machine's load sets — measured
+        # p50 0.6-2.5 ticks, p99 7-17 ticks.)
         assert m["answer_timeouts"] > 0.1 * m["ticks"]
         assert m["stale_status"] > 0
-        assert m["loop_latency_ticks"]["p50"] > 1.0
+        assert m["loop_latency_ticks"]["p99"] > 1.0
 
 
 def test_bench_latency_benchmark_json(bus_args):
