@@ -1,18 +1,14 @@
-"""The parts of the test bench on a real bus that decide its time base: the frame log's stamps
-and the node ports that node faults pause and kill (deterministic, no bus)."""
+"""The part of the test bench on a real bus that decides its time base: the frame log's stamps
+(deterministic, no bus)."""
 
 from __future__ import annotations
 
-import threading
-
-import can
 import pytest
 
 from hil.bench.observers import FrameLog
 from hil.contract.codec import Codec, load_database
 from hil.runtime.clock import LockstepClock, RealTimeClock
-from hil.testing.realbus import BenchClock, LogPort, NodePort
-from hil.transport.inprocess import InProcessBus
+from hil.testing.realbus import BenchClock, LogPort
 
 TICK = 1e-3
 
@@ -29,6 +25,11 @@ def _frame(codec, name, k, sent):
     return msg
 
 
+def _tap(port, msg):
+    """``msg`` to the log as the bench's tap gives it: with the timestamp it came with."""
+    port(msg, msg.timestamp)
+
+
 def _state(codec, k, sent):
     return _frame(codec, "PLANT_STATE", k, sent)
 
@@ -36,13 +37,13 @@ def _state(codec, k, sent):
 def test_real_time_log_is_on_the_plant_schedule_and_ends_with_the_run(codec):
     clock = BenchClock(RealTimeClock(), 0.0)
     port = LogPort(codec, clock, TICK, end=4 * TICK)
-    port.on_message_received(_state(codec, 0, 50.0))        # before start(): not the run's
+    _tap(port, _state(codec, 0, 50.0))        # before start(): not the run's
     clock.start()
     epoch = 1000.0
     # tick 1 is the least late: it defines the schedule; tick 0 came 0.3 ms late
     for k, late in ((0, 3e-4), (1, 0.0), (2, 1e-4), (3, 2e-4)):
-        port.on_message_received(_state(codec, k, epoch + k * TICK + late))
-    port.on_message_received(_state(codec, 5, epoch + 5 * TICK))   # after the run's end: cut
+        _tap(port, _state(codec, k, epoch + k * TICK + late))
+    _tap(port, _state(codec, 5, epoch + 5 * TICK))   # after the run's end: cut
     log = FrameLog(codec)
     port.flush(log)
     t = [f.t for f in log.frames]
@@ -54,32 +55,9 @@ def test_lockstep_log_stamps_each_frame_with_the_plant_time_it_came_at(codec):
     clock = BenchClock(LockstepClock(), 0.0)
     clock.start()
     port = LogPort(codec, clock, TICK, end=1.0)
-    port.on_message_received(_state(codec, 7, 0.0))
+    _tap(port, _state(codec, 7, 0.0))
     status = _frame(codec, "ECU_STATUS", 7, 123.0)         # a wall stamp: not the bench's time
-    port.on_message_received(status)
+    _tap(port, status)
     log = FrameLog(codec)
     port.flush(log)
     assert [f.t for f in log.frames] == [7 * TICK, 7 * TICK]
-
-
-def test_node_port_pause_blocks_its_node_and_drops_what_came_and_kill_silences_it():
-    bus, peer = InProcessBus("realbus-port"), InProcessBus("realbus-port")
-    port = NodePort(bus)
-    got = []
-    try:
-        port.pause()
-        reader = threading.Thread(target=lambda: got.append(port.recv(1.0)))
-        reader.start()
-        peer.send(can.Message(arbitration_id=1, data=b"\x01"))     # arrives while paused
-        reader.join(0.2)
-        assert reader.is_alive()                                  # the paused node does not run
-        port.resume()
-        peer.send(can.Message(arbitration_id=2, data=b"\x02"))
-        reader.join(1.0)
-        assert [m.arbitration_id for m in got] == [2]            # what came while paused is lost
-        port.kill()
-        port.send(can.Message(arbitration_id=3, data=b"\x03"))
-        assert peer.recv(0.05) is None                            # a killed node sends nothing
-    finally:
-        port.shutdown()
-        peer.shutdown()

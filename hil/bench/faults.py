@@ -296,6 +296,10 @@ class FaultyBus(can.BusABC):
     def state(self) -> can.BusState:
         return self.bus.state
 
+    def fileno(self) -> int:
+        """The wrapped bus's: a driver waiting in ``select()`` wakes for its frames."""
+        return self.bus.fileno()
+
     # --- the timeline ------------------------------------------------------------------------
     def poll(self) -> float:
         """Advance the timeline to ``now()``: fault edges, due delayed frames, babble; returns now."""

@@ -1,37 +1,40 @@
 """The test bench on a real bus: the bench-side nodes in this process, the ECU elsewhere.
 
 The runner, the plant and the stimulus run each under its own :class:`~hil.runtime.node.Runtime`
-on the wall clock of the run (:class:`~hil.runtime.clock.RealTimeClock` for ``realtime``,
-:class:`~hil.runtime.clock.LockstepClock` for ``lockstep``), each in a thread of its own and on
-a port of its own on the bus (``--bus``, or the embedded bus), as the nodes of ``hil run`` run
-each in a process: :meth:`Runtime.run` is the only loop, and the plant is the gated node of that
+on a port of its own on the bus (``--bus``, or the embedded bus), as the nodes of ``hil run`` run
+each in a process, all of them stepped in the calling thread by one
+:class:`~hil.runtime.driver.RuntimeGroup` on the wall clock of the run
+(:class:`~hil.runtime.clock.RealTimeClock` for ``realtime``,
+:class:`~hil.runtime.clock.LockstepClock` for ``lockstep``): the loop, the pause / resume / kill
+of node faults and the frame log's tap are those of the virtual bench, and between deadlines the
+group sleeps in one ``select()`` on every port's socket. The plant is the gated node of that
 scheduler — in lockstep it ticks as soon as the ECU_STATUS answering the previous tick is in
 (bounded by ``bench.lockstep_timeout``), in real time at its deadline, waiting at most
 ``bench.realtime_wait`` for that answer. The ECU is a separate process — `hil ecu` started here
 for ``--ecu emulated``, or whatever answers on the bus for ``--ecu external``.
 
 Bench time is the plant's: every port's faults run on the TICK of the newest PLANT_STATE it saw
-(:class:`~hil.bench.faults.PlantTime`, as in ``hil run``). The frame log is one more port, read
-by python-can's :class:`can.Notifier`; in lockstep a frame is stamped with that plant time (the
-answers of tick k at k * tick, whatever the machine's speed), in real time with the time its
-sender stamped on it, since bench time 0.
+(:class:`~hil.bench.faults.PlantTime`, as in ``hil run``). That time moves only when a
+PLANT_STATE is sent or received, so a delayed or babbled frame falls due only at a frame — which
+wakes the group and steps the port — and the group needs no timer for the faults. The frame log
+is a tap of the group on one more port; in lockstep a frame is stamped with that plant time (the
+answers of tick k at k * tick, whatever the machine's speed), in real time with the time it came
+with, since bench time 0.
 """
 
 from __future__ import annotations
 
 import atexit
 import contextlib
-import gc
 import math
 import os
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import can
 
@@ -41,24 +44,19 @@ from hil.config_types import BusConfig
 from hil.contract.codec import Codec, Receiver
 from hil.contract.enums import NodeState
 from hil.runtime.clock import RealTimeClock, wall_clock
+from hil.runtime.driver import RuntimeGroup, RunTimeout
 from hil.runtime.node import Node, Runtime
 from hil.runtime.process import terminate
+from hil.testing.runner import RuntimeHandle
 
 if TYPE_CHECKING:
     from hil.bench.faults import Fault
     from hil.testing.bench import Bench
 
 
-#: `hil ecu --rt`'s default ``--rt-priority``: the bench's threads get the plant's priority above
+#: `hil ecu --rt`'s default ``--rt-priority``: the bench's thread gets the plant's priority above
 #: it, the ECU process its own (higher) one.
 RT_BASE_PRIORITY = 10
-
-
-#: The GIL switch interval during a run [s]: the threads that read and send frames release the
-#: GIL at every socket call and take it straight back, so a waiter (the plant at its deadline)
-#: gets it only once it asks the holder to drop it — after 5 ms by default, five ticks. Measured
-#: (6 runs each, load 9): the plant's worst lateness 0.3-2.1 ms at 5 ms, 0.15-0.6 ms at 100 µs.
-SWITCH_INTERVAL = 100e-6
 
 
 @dataclass
@@ -133,68 +131,23 @@ class BenchClock:
         return self.wall.timestamp()
 
 
-class NodePort(can.BusABC):
-    """A bench node's port, which the runner's node faults pause (its thread blocks at the next
-    read or send, as a stopped process would; what reached it meanwhile is lost) and kill (it
-    sends nothing more)."""
-
-    def __init__(self, bus: can.BusABC, **kwargs: Any) -> None:
-        self.bus = bus
-        self.runtime: Runtime | None = None
-        self._running = threading.Event()
-        self._running.set()
-        self.killed = False
-        super().__init__(channel=getattr(bus, "channel_info", "port"), **kwargs)
-
-    def _hold(self) -> None:
-        self._running.wait()
-
-    def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        self._hold()
-        if not self.killed:
-            self.bus.send(msg, timeout)
-
-    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
-        self._hold()
-        return self.bus.recv(timeout), False
-
-    def shutdown(self) -> None:
-        super().shutdown()
-        self.bus.shutdown()
-
-    def pause(self) -> None:
-        self._running.clear()
-
-    def resume(self) -> None:
-        """Run again; what reached the port while paused is dropped first (the node, held in
-        :meth:`_hold`, reads nothing meanwhile)."""
-        while self.bus.recv(0.0) is not None:
-            pass
-        self._running.set()
-
-    def kill(self) -> None:
-        self.killed = True
-        if self.runtime is not None:
-            self.runtime.stop()
-        self._running.set()
-
-
-class LogPort(can.Listener):
-    """The bench's frame log on a port of its own: every frame of the run, from the runner's
-    first START to the end of the plant's last tick, stamped with the bench time of the plant
-    (PLANT_STATE TICK k is at k * tick): in lockstep the plant's time when it came, in real time
-    the time its sender stamped on it, counted from the plant's schedule — the earliest of the
-    PLANT_STATE k stamps less k ticks (a tick runs at its deadline or later, never before).
-    :meth:`flush` gives them to the log once the run is over."""
+class LogPort:
+    """The bench's frame log, a tap of the bench's group on a port of its own: every frame of
+    the run, from the runner's first START to the end of the plant's last tick, stamped with the
+    bench time of the plant (PLANT_STATE TICK k is at k * tick): in lockstep the plant's time
+    when it came, in real time the time it came with, counted from the plant's schedule — the
+    earliest of the PLANT_STATE k stamps less k ticks (a tick runs at its deadline or later,
+    never before). :meth:`flush` gives them to the log once the run is over."""
 
     def __init__(self, codec: Codec, clock: BenchClock, tick: float, end: float) -> None:
         self.codec, self.clock, self.tick, self.end = codec, clock, tick, end
         self.plant_time = PlantTime(codec, tick)
         self._state_id = codec.message("PLANT_STATE").frame_id
-        self._kept: list[tuple[can.Message, float]] = []    # (frame, plant time when it came)
+        self._kept: list[tuple[can.Message, float, float]] = []    # (frame, its stamp, plant time)
         self._origin = math.inf          # real time: the earliest PLANT_STATE stamp less its ticks
 
-    def on_message_received(self, msg: can.Message) -> None:
+    def __call__(self, msg: can.Message, sent: float) -> None:
+        """One frame from the tap, with the timestamp it came with (epoch seconds)."""
         if self.clock.now() < -0.5 * self.tick:
             return                      # powering up: the log starts with the run
         if self.clock.lockstep:
@@ -202,13 +155,12 @@ class LogPort(can.Listener):
         elif msg.arbitration_id == self._state_id:
             decoded = self.codec.decode(msg)
             if decoded is not None:
-                self._origin = min(self._origin, msg.timestamp - int(decoded[1]["TICK"]) * self.tick)
-        self._kept.append((msg, self.plant_time.now()))
+                self._origin = min(self._origin, sent - int(decoded[1]["TICK"]) * self.tick)
+        self._kept.append((msg, sent, self.plant_time.now()))
 
     def flush(self, log: FrameLog) -> None:
         origin = self._origin if math.isfinite(self._origin) else self.clock.epoch
-        for msg, plant_t in self._kept:
-            sent = msg.timestamp
+        for msg, sent, plant_t in self._kept:
             t = plant_t if self.clock.lockstep else sent - origin
             if -0.5 * self.tick <= t <= self.end:
                 msg.timestamp = t
@@ -234,7 +186,6 @@ def run_on_bus(bench: Bench, nodes: dict[str, Node], node_faults: list[Fault], l
     wait = cfg.bench.lockstep_timeout if bench.clock == "lockstep" else cfg.bench.realtime_wait
     clock = BenchClock(wall_clock(bench.clock), POWER_UP_TICKS * tick)
     plant_state = codec.message("PLANT_STATE").frame_id
-    ports: dict[str, NodePort] = {}
     runtimes: dict[str, Runtime] = {}
     times: dict[str, PlantTime] = {}     # each port's bench time
     opened: list[can.BusABC] = []
@@ -244,24 +195,38 @@ def run_on_bus(bench: Bench, nodes: dict[str, Node], node_faults: list[Fault], l
             raw = open_bus(lk.spec, cfg.bus, receive_ids=sorted(ids))
             mine = [f for f in bench.faults if bench._owner(f) == node.name]
             times[key] = PlantTime(codec, tick)
-            ports[key] = port = NodePort(FaultyBus(raw, codec, mine, times[key].now, events.append,
-                                                   watch=times[key].see))
+            port = FaultyBus(raw, codec, mine, times[key].now, events.append, watch=times[key].see)
             opened.append(port)
-            port.runtime = runtimes[key] = Runtime(node, port, Codec(codec.db), clock,
-                                                   answer_wait=wait, tick_gated=key == "plant")
-        handles: dict[str, NodeHandle] = {k: p for k, p in ports.items() if k != "runner"}
+            runtimes[key] = Runtime(node, port, Codec(codec.db), clock, answer_wait=wait,
+                                    tick_gated=key == "plant")
+        group = RuntimeGroup(clock, list(runtimes.values()))
+        handles: dict[str, NodeHandle] = {k: RuntimeHandle(group, rt) for k, rt in runtimes.items()
+                                          if k != "runner"}
         if lk.proc is not None:
             handles["ecu"] = ProcessHandle(lk.proc)
-        runner = nodes["runner"]
-        runner.node_faults = NodeFaults(node_faults, handles, times["runner"].now, events.append)
+        # Node faults on the time of the plant's next tick, applied before each instant: the
+        # plant's tick k finds the nodes as the timeline has them at k * tick, as in virtual time.
+        plant = nodes["plant"]
+        nodes["runner"].node_faults = faults = NodeFaults(
+            node_faults, handles, lambda: plant.tick * tick, events.append)
+        group.before_instant = lambda now: faults.poll()
         monitor = open_bus(lk.spec, cfg.bus)
         opened.append(monitor)
-        plant = nodes["plant"]
         port = LogPort(codec, clock, tick, end=plant.n_ticks * tick)
-        with fifo(bench.rt):     # the threads started here inherit the policy
-            _run_threads(runtimes, clock, can.Notifier(monitor, [port], timeout=0.05),
-                         limit=1.0 + POWER_UP_TICKS * tick + plant.n_ticks * (tick + wait),
-                         grace=wait + 2 * tick)
+        group.tap(monitor, port)
+        limit = 1.0 + plant.n_ticks * (tick + wait)
+        with fifo(bench.rt):
+            clock.start()
+            try:
+                group.run(until=runtimes["plant"].done, max_time=limit)
+                # the last answers, for the log
+                end = clock.now() + wait + 2 * tick
+                group.run(until=lambda: clock.now() >= end, max_time=end + 1.0)
+            except RunTimeout:
+                raise BenchError(f"the plant did not finish its {plant.n_ticks} ticks within "
+                                 f"{limit:g} s") from None
+            finally:
+                group.stop()
         port.flush(log)
     finally:
         for bus in opened:
@@ -272,12 +237,11 @@ def run_on_bus(bench: Bench, nodes: dict[str, Node], node_faults: list[Fault], l
 
 @contextlib.contextmanager
 def fifo(requested: bool) -> Iterator[None]:
-    """With ``requested``, this thread — and every thread it starts meanwhile (they inherit the
-    policy and the CPU set) — runs SCHED_FIFO at the priority `hil run --rt` gives the plant, on
-    the bench's CPU of :func:`rt_cpus` (measured at load 5.5 on 2 CPUs: the plant's worst
-    lateness over 6 runs 0.3-3 ms sharing both CPUs with the ECU, 0.1-1 ms apart from it), then
-    goes back to SCHED_OTHER on every CPU; refused (no root or CAP_SYS_NICE), a warning on
-    stderr and SCHED_OTHER."""
+    """With ``requested``, this thread — the bench's group runs in it — runs SCHED_FIFO at the
+    priority `hil run --rt` gives the plant, on the bench's CPU of :func:`rt_cpus` (measured at
+    load 5.5 on 2 CPUs: the plant's worst lateness over 6 runs 0.3-3 ms sharing both CPUs with
+    the ECU, 0.1-1 ms apart from it), then goes back to SCHED_OTHER on every CPU; refused (no
+    root or CAP_SYS_NICE), a warning on stderr and SCHED_OTHER."""
     granted = False
     cpus = rt_cpus() if requested else None
     every = os.sched_getaffinity(0) if cpus else None
@@ -300,46 +264,6 @@ def fifo(requested: bool) -> Iterator[None]:
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         if every:
             os.sched_setaffinity(0, every)
-
-
-def _run_threads(runtimes: dict[str, Runtime], clock: BenchClock, notifier: can.Notifier,
-                 limit: float, grace: float) -> None:
-    """Every runtime's :meth:`Runtime.run` in a thread of its own until the plant has finished,
-    then the others are stopped; the log keeps reading ``grace`` seconds more (the last answers).
-    What exists at the start is frozen for the garbage collector (a collection then has only the
-    run's own objects to walk, not the whole process's), and a thread waiting for the GIL asks
-    for it after :data:`SWITCH_INTERVAL`, not Python's 5 ms."""
-    errors: list[BaseException] = []
-
-    def run(rt: Runtime) -> None:
-        try:
-            rt.run(max_seconds=limit)
-        except BaseException as exc:     # re-raised in the caller's thread
-            errors.append(exc)
-            for other in runtimes.values():
-                other.stop()
-
-    threads = {k: threading.Thread(target=run, args=(rt,), name=f"hil-bench-{k}", daemon=True)
-               for k, rt in runtimes.items()}
-    gc.freeze()
-    switch = sys.getswitchinterval()
-    sys.setswitchinterval(SWITCH_INTERVAL)
-    clock.start()
-    try:
-        for t in threads.values():
-            t.start()
-        threads["plant"].join()
-        time.sleep(grace)
-    finally:
-        for rt in runtimes.values():
-            rt.stop()
-        for t in threads.values():
-            t.join()
-        notifier.stop()
-        sys.setswitchinterval(switch)
-        gc.unfreeze()
-    if errors:
-        raise errors[0]
 
 
 class Link:

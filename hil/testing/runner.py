@@ -1,23 +1,24 @@
-"""A node of a virtual test bench as the runner's node faults pause, resume and kill it (the
-runner itself is :class:`hil.nodes.runner.RunnerNode`)."""
+"""A node of the test bench as the runner's node faults pause, resume and kill it: a runtime of
+the bench's :class:`~hil.runtime.driver.RuntimeGroup`, in virtual time or on a bus (the runner
+itself is :class:`hil.nodes.runner.RunnerNode`)."""
 
 from __future__ import annotations
 
+from hil.runtime.driver import RuntimeGroup
 from hil.runtime.node import Runtime
-from hil.runtime.virtual import VirtualBench
 
 
 class RuntimeHandle:
-    """A node of a virtual bench as :class:`~hil.bench.faults.NodeFaults` handles it."""
+    """A runtime of ``group`` as :class:`~hil.bench.faults.NodeFaults` handles it."""
 
-    def __init__(self, bench: VirtualBench, runtime: Runtime) -> None:
-        self.bench, self.runtime = bench, runtime
+    def __init__(self, group: RuntimeGroup, runtime: Runtime) -> None:
+        self.group, self.runtime = group, runtime
 
     def pause(self) -> None:
-        self.bench.pause(self.runtime)
+        self.group.pause(self.runtime)
 
     def resume(self) -> None:
-        self.bench.resume(self.runtime)
+        self.group.resume(self.runtime)
 
     def kill(self) -> None:
-        self.bench.kill(self.runtime)
+        self.group.kill(self.runtime)
