@@ -174,6 +174,9 @@ def run_on_bus(bench: Bench, nodes: dict[str, Node], node_faults: list[Fault], l
     from hil.testing.bench import POWER_UP_TICKS, BenchError
     from hil.transport.connect import open_bus
 
+    if any(f.kind == "node_pause" and f.param("node") == "plant" for f in node_faults):
+        raise BenchError("node_pause: not the plant on a bus: it is the bench's clock there (paused, "
+                         "no bench time passes to resume it); kill it, or pause the controller or ECU")
     lk = bench._link()
     lk.drain()
     if not lk.ready:
