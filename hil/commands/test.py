@@ -31,7 +31,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument("--bus", metavar="SPEC", help="bus spec as in `hil run --bus`")
     p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
     p.add_argument("--rt", action="store_true",
-                   help="on a bus (--clock realtime, --bus, --ecu external): the bench's threads and "
+                   help="on a bus (--clock realtime, --bus, --ecu external): the bench's thread and "
                         "the emulated ECU SCHED_FIFO, as `hil run --rt` (warns if refused)")
     p.add_argument("--defect", choices=DEFECTS, help="run against the emulated ECU with this defect")
     p.add_argument("--defects", action="store_true",

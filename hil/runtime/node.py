@@ -6,7 +6,7 @@ the codec and the receiver, and schedules everything cyclic of one node — its 
 heartbeat — against absolute deadlines (no thread per message). It advances by
 :meth:`Runtime.step` ``(now) -> next deadline`` and takes the time from the clock it is given
 (:mod:`hil.runtime.clock`), never from the wall: :meth:`Runtime.run` drives it in real time (one
-process, one node), :class:`hil.runtime.virtual.VirtualBench` drives several in virtual time.
+process, one node), :class:`hil.runtime.driver.RuntimeGroup` drives several in one thread on any clock.
 
 * Real-time deadlines: tick k is due at t0 + k * period. A late tick runs as soon as possible and
   the following ones run back-to-back until the node has caught up (the frames received meanwhile

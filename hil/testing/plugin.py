@@ -46,7 +46,7 @@ def pytest_addoption(parser: pytest.Parser) -> None:
     g.addoption("--hil-defect", default=None, metavar="NAME",
                 help="seeded defect of the emulated ECU (proof that the tests can fail)")
     g.addoption("--hil-rt", action="store_true",
-                help="on a bus: the bench's threads and the emulated ECU SCHED_FIFO (as hil run --rt)")
+                help="on a bus: the bench's thread and the emulated ECU SCHED_FIFO (as hil run --rt)")
     g.addoption("--hil-config", default=None, metavar="FILE", help="configuration YAML")
     g.addoption("--hil-log-dir", default=None, metavar="DIR",
                 help="write each figured run's bus log (ASC with fault events) here")
