@@ -148,6 +148,7 @@ class StimulusNode(Node):
 
     name = "CONTROLLER"
     rx = ("PLANT_STATE", "BENCH_CONTROL")
+    periodic = False     # every GAP_CMD answers a PLANT_STATE: all its work is in on_frame
 
     def __init__(self, stimulus: Stimulus, period: float) -> None:
         super().__init__(period)

@@ -24,6 +24,7 @@ stop stepping a runtime, as a stopped or killed process stops running.
 
 from __future__ import annotations
 
+import math
 import select
 import time
 from collections.abc import Callable, Sequence
@@ -66,6 +67,7 @@ class RuntimeGroup:
         self.paused: set[Runtime] = set()
         self._taps: list[tuple[can.BusABC, Tap]] = []
         self._fds: dict[int, int | None] = {id(rt.bus): _fileno(rt.bus) for rt in self.runtimes}
+        self._due: dict[Runtime, float] = {}      # the deadline each runtime last asked for
         #: Called with the time before each instant is settled (tests: inject a stall here).
         self.before_instant: Callable[[float], None] | None = None
 
@@ -104,10 +106,20 @@ class RuntimeGroup:
     def _sent(self) -> int:
         return sum(rt.tx_frames for rt in self.runtimes)
 
-    def _observe(self) -> bool:
+    def _readable(self) -> set[int | None] | None:
+        """The descriptors with frames waiting, or None when every bus must be read to know
+        (the virtual clock, or a bus without a descriptor)."""
+        fds = list(self._fds.values())
+        if isinstance(self.clock, VirtualClock) or None in fds:
+            return None
+        return set(select.select(fds, [], [], 0)[0])
+
+    def _observe(self, ready: set[int | None] | None) -> bool:
         """The frames the taps' buses received, to their observers; True if there was any."""
         seen = False
         for bus, observer in self._taps:
+            if ready is not None and self._fds[id(bus)] not in ready:
+                continue
             msg = bus.recv(0.0)
             while msg is not None:
                 seen = True
@@ -117,19 +129,26 @@ class RuntimeGroup:
         return seen
 
     def _settle(self) -> float:
-        """Step the runtimes at the current time until nothing more happens; the next deadline."""
+        """Step the runtimes at the current time until nothing more happens; the next deadline.
+
+        A runtime is stepped when its deadline has come or a frame waits on its bus (every
+        runtime, when that cannot be told: see :meth:`_readable`)."""
         while True:
             sent = self._sent()
+            ready = self._readable()
             deadlines = []
             for rt in self.runtimes:
                 if rt in self.paused:
                     continue
                 if not rt.done():
-                    deadlines.append(rt.step(self.clock.now()))
+                    if (ready is None or self._fds[id(rt.bus)] in ready
+                            or self._due.get(rt, -math.inf) <= self.clock.now()):
+                        self._due[rt] = rt.step(self.clock.now())
+                    deadlines.append(self._due[rt])
                 elif rt not in self._ended:       # its last heartbeat, as Runtime.run ends
                     self._ended.add(rt)
                     rt.heartbeat()
-            seen = self._observe()
+            seen = self._observe(ready)
             now = self.clock.now()
             later = min(deadlines, default=now)
             if self._sent() == sent and not seen and (later > now or not deadlines):
