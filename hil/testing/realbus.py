@@ -202,7 +202,10 @@ def run_on_bus(bench: Bench, nodes: dict[str, Node], node_faults: list[Fault], l
             opened.append(port)
             runtimes[key] = Runtime(node, port, Codec(codec.db), clock, answer_wait=wait,
                                     tick_gated=key == "plant")
-        group = RuntimeGroup(clock, list(runtimes.values()))
+        # The stimulus before the plant in every round: GAP_CMD k leaves before PLANT_STATE k + 1
+        # even when the plant need not wait for it (a fault withholds it) and ECU_STATUS k is in.
+        group = RuntimeGroup(clock, [rt for k, rt in runtimes.items() if k != "plant"]
+                             + [runtimes["plant"]])
         handles: dict[str, NodeHandle] = {k: RuntimeHandle(group, rt) for k, rt in runtimes.items()
                                           if k != "runner"}
         if lk.proc is not None:
