@@ -210,11 +210,19 @@ def run_on_bus(bench: Bench, nodes: dict[str, Node], node_faults: list[Fault], l
                                           if k != "runner"}
         if lk.proc is not None:
             handles["ecu"] = ProcessHandle(lk.proc)
-        # Node faults on the time of the plant's next tick, applied before each instant: the
-        # plant's tick k finds the nodes as the timeline has them at k * tick, as in virtual time.
+        # Node faults on the time of the plant's next tick, applied before each instant — once
+        # every other running bench node has had the plant's last PLANT_STATE (its port's time):
+        # the plant's tick k finds the nodes as the timeline has them at k * tick, and each node
+        # has answered tick k - 1 before it is paused or killed, as in virtual time.
         plant = nodes["plant"]
-        nodes["runner"].node_faults = faults = NodeFaults(
-            node_faults, handles, lambda: plant.tick * tick, events.append)
+
+        def fault_time() -> float:
+            return min([plant.tick * tick] + [times[k].now() + tick for k, rt in runtimes.items()
+                                               if k != "plant" and rt not in group.paused
+                                               and not rt.done()])
+
+        nodes["runner"].node_faults = faults = NodeFaults(node_faults, handles, fault_time,
+                                                          events.append)
         group.before_instant = lambda now: faults.poll()
         monitor = open_bus(lk.spec, cfg.bus)
         opened.append(monitor)
