@@ -16,6 +16,8 @@ from hil.transport.connect import embedded_bus
 START, LENGTH, END = 0.03, 0.02, 0.08
 #: The ECU goes SAFE after its command timeout; the README's acceptance limit for it.
 SAFE_WITHIN = 6e-3
+#: Bench times are k * tick in floating point (36 * 1e-3 = 0.036000000000000004): compare with it.
+EPS = 1e-9
 
 
 @pytest.fixture(scope="module")
@@ -41,12 +43,14 @@ def test_paused_stimulus_on_a_bus_takes_the_ecu_safe_and_the_run_resumes(cfg, bu
     start, end = r.fault_window(fault.label)
     assert (start, end) == (START, START + LENGTH)                  # both edges marked
     assert r.observations.pace["answer_timeouts"] == 0              # the plant was not held up
-    assert r.observations.reactions[0]["safe_after_s"] <= SAFE_WITHIN
+    assert r.observations.reactions[0]["safe_after_s"] <= SAFE_WITHIN + EPS
     t, _ = r.signal("GAP_CMD.GAP_REF")
-    assert not np.any((t >= start + cfg.bench.tick) & (t < end))   # the paused node sent nothing
-    assert np.any(t >= end)                                         # ... and sends again
+    k = np.rint(t / cfg.bench.tick)
+    # Paused at tick 30, it answers no PLANT_STATE from 30 on; resumed at 50, it answers 50.
+    assert not np.any((k >= START / cfg.bench.tick) & (k < (START + LENGTH) / cfg.bench.tick))
+    assert np.any(k == round((START + LENGTH) / cfg.bench.tick))   # ... and at once again
     entry = r.observations.ecu["safe_entries"][0]
-    assert start < entry["t"] <= start + SAFE_WITHIN
+    assert start < entry["t"] <= start + SAFE_WITHIN + EPS
     assert entry["left_t"] <= end + 2 * cfg.bench.tick
 
 
@@ -59,9 +63,10 @@ def test_killed_stimulus_on_a_bus_leaves_the_ecu_safe_to_the_end(cfg, bus_spec):
     assert start == START and end == END                              # it never ends
     assert r.observations.pace["answer_timeouts"] == 0
     t, _ = r.signal("GAP_CMD.GAP_REF")
-    assert t.size and not np.any(t >= start + cfg.bench.tick)         # nothing after the kill
+    k = np.rint(t / cfg.bench.tick)
+    assert t.size and not np.any(k >= START / cfg.bench.tick)       # killed at tick 30: no answer
     entry = r.observations.ecu["safe_entries"][0]
-    assert start < entry["t"] <= start + SAFE_WITHIN
+    assert start < entry["t"] <= start + SAFE_WITHIN + EPS
     assert "left_t" not in entry                                      # no command came back
 
 

@@ -130,6 +130,10 @@ class Runtime:
         #: Fault injection (``--slow-tick-us``): each tick takes at least this long (on the wall
         #: clock a busy wait; on the virtual clock the time it takes).
         self.slow_tick = 0.0
+        #: Called with the node's time just before each of its ticks: a bench on a bus applies the
+        #: node faults there, so that they take effect exactly at a tick (not at whatever round
+        #: of its driver an answer from outside happened to come in).
+        self.before_tick: Callable[[float], None] | None = None
         self._sent: dict[str, tuple[Series, Series]] = {}
         self._next_tick: float | None = None    # None: not started (the first step starts it)
         self._next_hb = 0.0
@@ -249,6 +253,10 @@ class Runtime:
         lateness = now - deadline
         if running and lateness > LATE_FRACTION * self.node.period:
             self.node.late_ticks += 1
+        if self.before_tick is not None:
+            self.before_tick(now)
+            if not self._running:      # killed at this tick: it does not run
+                return
         start = self.clock.now()
         self.node.on_tick(now)
         if self.slow_tick:

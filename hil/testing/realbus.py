@@ -210,20 +210,12 @@ def run_on_bus(bench: Bench, nodes: dict[str, Node], node_faults: list[Fault], l
                                           if k != "runner"}
         if lk.proc is not None:
             handles["ecu"] = ProcessHandle(lk.proc)
-        # Node faults on the time of the plant's next tick, applied before each instant — once
-        # every other running bench node has had the plant's last PLANT_STATE (its port's time):
-        # the plant's tick k finds the nodes as the timeline has them at k * tick, and each node
-        # has answered tick k - 1 before it is paused or killed, as in virtual time.
+        # Node faults at the plant's ticks, just before each one runs: tick k finds the nodes as
+        # the timeline has them at k * tick — a node paused at k never sees PLANT_STATE k, one
+        # resumed at k answers it — whichever round of the group the ECU's answer came in.
         plant = nodes["plant"]
-
-        def fault_time() -> float:
-            return min([plant.tick * tick] + [times[k].now() + tick for k, rt in runtimes.items()
-                                               if k != "plant" and rt not in group.paused
-                                               and not rt.done()])
-
-        nodes["runner"].node_faults = faults = NodeFaults(node_faults, handles, fault_time,
-                                                          events.append)
-        group.before_instant = lambda now: faults.poll()
+        faults = NodeFaults(node_faults, handles, lambda: plant.tick * tick, events.append)
+        runtimes["plant"].before_tick = lambda now: faults.poll()
         monitor = open_bus(lk.spec, cfg.bus)
         opened.append(monitor)
         port = LogPort(codec, clock, tick, end=plant.n_ticks * tick)
@@ -233,6 +225,7 @@ def run_on_bus(bench: Bench, nodes: dict[str, Node], node_faults: list[Fault], l
             clock.start()
             try:
                 group.run(until=runtimes["plant"].done, max_time=limit)
+                faults.poll()         # the edges due at the end of the last tick
                 # the last answers, for the log
                 end = clock.now() + wait + 2 * tick
                 group.run(until=lambda: clock.now() >= end, max_time=end + 1.0)
