@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import atexit
 import contextlib
+import gc
 import math
 import os
 import subprocess
@@ -221,7 +222,7 @@ def run_on_bus(bench: Bench, nodes: dict[str, Node], node_faults: list[Fault], l
         port = LogPort(codec, clock, tick, end=plant.n_ticks * tick)
         group.tap(monitor, port)
         limit = 1.0 + plant.n_ticks * (tick + wait)
-        with fifo(bench.rt):
+        with fifo(bench.rt), frozen_heap():
             clock.start()
             try:
                 group.run(until=runtimes["plant"].done, max_time=limit)
@@ -240,6 +241,20 @@ def run_on_bus(bench: Bench, nodes: dict[str, Node], node_faults: list[Fault], l
             bus.shutdown()
     rt = runtimes["plant"]
     return PaceStats(answer_timeouts=rt.answer_timeouts, late_ticks=plant.late_ticks, ticks=plant.tick)
+
+
+@contextlib.contextmanager
+def frozen_heap() -> Iterator[None]:
+    """The objects that exist before a run are left out of the garbage collector's walks during
+    it (``gc.freeze``): after the figures of earlier tests (matplotlib's objects), a full
+    collection in a run walked them all and stopped the bench for long enough that 68-77 % of a
+    real-time run's ticks were late (ECU-C04, in every full `hil test --rt` at load 0.5)."""
+    gc.collect()
+    gc.freeze()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
 
 
 @contextlib.contextmanager
