@@ -206,9 +206,11 @@ def test_a_slow_node_is_reported_not_hidden(slow, bus_args, tmp_path):
 
 def test_bench_latency_benchmark_json(bus_args):
     """Only medians are bounded: 500 round trips each side give them (the report's shape and
-    ordering are the rest)."""
+    ordering are the rest). The bench runs 2 s: its CPU is sampled five times a second over the
+    middle 70 % of the run, which a 0.5 s run gave one sample or none (an empty CPU report, 1 of
+    2 suite runs beside a CPU hog)."""
     code, doc, err = hil_json("bench", "latency", *(bus_args or ["--buses", "udp_loopback"]),
-                              "--ticks", "500", "--duration", "0.5", "--loop", "0.5")
+                              "--ticks", "500", "--duration", "2", "--loop", "0.5")
     assert code == 0, err[-3000:]
     assert "floor" in err   # progress goes to stderr
     (name, r), = doc["buses"].items()
