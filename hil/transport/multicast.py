@@ -43,7 +43,7 @@ import struct
 import tempfile
 import threading
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from types import FrameType
 from typing import Any
 
@@ -205,33 +205,34 @@ def _wait_blocking(fd: int) -> bool:
     return got
 
 
+def _try_lock(fd: int) -> bool:
+    """Take the lock of ``fd`` if it is free now."""
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        return True
+    except BlockingIOError:
+        return False
+
+
+def _retry(fd: int, seconds: float, pause: Callable[[], None]) -> bool:
+    """Try the lock of ``fd`` after each ``pause()`` for at most ``seconds``: True if taken."""
+    end = time.perf_counter() + seconds
+    while time.perf_counter() < end:
+        pause()
+        if _try_lock(fd):
+            return True
+    return False
+
+
 def _yield_briefly(fd: int) -> bool:
     """Try the lock of ``fd`` while yielding the CPU for at most :data:`LOCK_SPIN` (not as a
     real-time task, whose yield gives way to no lower priority): True if taken."""
-    if os.sched_getscheduler(0) in _REALTIME:
-        return False
-    end = time.perf_counter() + LOCK_SPIN
-    while time.perf_counter() < end:
-        os.sched_yield()
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            return True
-        except BlockingIOError:
-            continue
-    return False
+    return os.sched_getscheduler(0) not in _REALTIME and _retry(fd, LOCK_SPIN, os.sched_yield)
 
 
 def _wait_polling(fd: int) -> bool:
     """Try the lock of ``fd`` every :data:`LOCK_POLL` for at most :data:`LOCK_WAIT`."""
-    end = time.perf_counter() + LOCK_WAIT
-    while time.perf_counter() < end:
-        time.sleep(LOCK_POLL)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            return True
-        except BlockingIOError:
-            continue
-    return False
+    return _retry(fd, LOCK_WAIT, lambda: time.sleep(LOCK_POLL))
 
 
 class LoopbackMulticastBus(can.BusABC):
@@ -413,12 +414,7 @@ class LoopbackMulticastBus(can.BusABC):
         plant's ``sendto``; blocking at once made the bench's ticks later on an idle machine
         (14-20 % against 5-11 %, two rounds each), the short yield first does not.
         """
-        try:
-            fcntl.flock(self._lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            return True
-        except BlockingIOError:
-            pass
-        if _yield_briefly(self._lock_fd):
+        if _try_lock(self._lock_fd) or _yield_briefly(self._lock_fd):
             return True
         got = _wait_blocking(self._lock_fd) if _alarm_usable() else _wait_polling(self._lock_fd)
         if not got:
