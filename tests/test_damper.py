@@ -20,8 +20,8 @@ def cfg() -> dict:
 
 
 @pytest.fixture(scope="module")
-def params(cfg: Config) -> damper.DamperParams:
-    return damper.DamperParams.from_config(cfg.damper)
+def params(cfg: Config) -> DamperConfig:
+    return cfg.damper
 
 
 @pytest.fixture(scope="module")
@@ -39,18 +39,19 @@ def _coefficient_from_pressure_drops(d: DamperConfig, h: float, vx: float) -> fl
     return d.c0 + area * (dp_land + dp_orifice) / abs(vx)
 
 
-def test_coefficients_scale_from_the_first_sizing(params: damper.DamperParams) -> None:
+def test_coefficients_scale_from_the_first_sizing(params: DamperConfig) -> None:
     # DESIGN.md's first sizing (seat 20 mm): a = 2.76e-10, b = 2.66e-5; the land term goes as
     # 1/D (flow width pi D), the orifice term as 1/D^2 (orifice area pi D h).
     ratio = 0.020 / params.seat_diameter
-    assert params.a == pytest.approx(2.76e-10 * ratio, rel=2e-3)
-    assert params.b == pytest.approx(2.66e-5 * ratio**2, rel=2e-3)
+    k = damper.hydraulics(params)
+    assert k.a == pytest.approx(2.76e-10 * ratio, rel=2e-3)
+    assert k.b == pytest.approx(2.66e-5 * ratio**2, rel=2e-3)
 
 
 WORKING_VX = 0.45   # largest |Vx| of the default track's runs is ~0.42 m/s (README)
 
 
-def test_fully_open_is_tables_c_min_over_the_working_vx(params: damper.DamperParams) -> None:
+def test_fully_open_is_tables_c_min_over_the_working_vx(params: DamperConfig) -> None:
     """The sizing decision: the open valve gives Table 1's 450 Ns/m within a few % (was +48 %)."""
     v = np.linspace(-WORKING_VX, WORKING_VX, 91)
     c_open = damper.coefficient(params, params.gap_max, v)
@@ -59,7 +60,7 @@ def test_fully_open_is_tables_c_min_over_the_working_vx(params: damper.DamperPar
 
 
 def test_sizing_still_spans_c_max_and_respects_the_valve_force_limit(
-        cfg: Config, params: damper.DamperParams) -> None:
+        cfg: Config, params: DamperConfig) -> None:
     v = np.linspace(-params.vx_max, params.vx_max, 81)
     assert np.all(damper.coefficient(params, params.gap_min, v) > params.c_max)
     h = np.geomspace(params.gap_min, params.gap_max, 60)[:, None]
@@ -67,17 +68,17 @@ def test_sizing_still_spans_c_max_and_respects_the_valve_force_limit(
 
 
 @pytest.mark.parametrize("h, vx", [(60e-6, 0.02), (300e-6, 0.02), (40e-6, -0.7), (150e-6, 1.0)])
-def test_reference_against_flow_laws(cfg: Config, params: damper.DamperParams, h: float,
+def test_reference_against_flow_laws(cfg: Config, params: DamperConfig, h: float,
                                      vx: float) -> None:
     expected = _coefficient_from_pressure_drops(cfg.damper, h, vx)
     assert float(damper.coefficient(params, h, vx)) == pytest.approx(expected, rel=1e-12)
     assert float(damper.bellows_force(params, h, vx)) == pytest.approx(expected * vx, rel=1e-12)
 
 
-def test_valve_force_stem_and_flow(params: damper.DamperParams) -> None:
+def test_valve_force_stem_and_flow(params: DamperConfig) -> None:
     # At C = 2000 and 0.5 m/s the valve drop is ~16 bar, ~20 N on a 4 mm stem (DESIGN.md).
     h = float(damper.gap_for_coefficient(params, 2000.0, 0.5))
-    dp = (2000.0 - params.c0) * 0.5 / params.bellows_area
+    dp = (2000.0 - params.c0) * 0.5 / damper.hydraulics(params).bellows_area
     assert dp == pytest.approx(16e5, rel=0.02)
     f_pos = float(damper.valve_force(params, h, 0.5))
     f_neg = float(damper.valve_force(params, h, -0.5))
@@ -87,7 +88,7 @@ def test_valve_force_stem_and_flow(params: damper.DamperParams) -> None:
     assert float(damper.valve_force(params, h, 0.0)) == 0.0
 
 
-def test_inverse_round_trip_exact(params: damper.DamperParams) -> None:
+def test_inverse_round_trip_exact(params: DamperConfig) -> None:
     h, v = np.meshgrid(np.geomspace(params.gap_min, params.gap_max, 60),
                        np.linspace(-params.vx_max, params.vx_max, 61))
     c = damper.coefficient(params, h, v)
@@ -95,16 +96,17 @@ def test_inverse_round_trip_exact(params: damper.DamperParams) -> None:
     # the cubic's residual is zero at the root, not only at the clip bounds
     g = damper.gap_for_coefficient(params, 1200.0, 0.3)
     assert params.gap_min < g < params.gap_max
-    assert (1200.0 - params.c0) * g**3 - params.b * 0.3 * g - params.a == pytest.approx(0, abs=1e-22)
+    k = damper.hydraulics(params)
+    assert (1200.0 - params.c0) * g**3 - k.b * 0.3 * g - k.a == pytest.approx(0, abs=1e-22)
 
 
-def test_inverse_clipping(params: damper.DamperParams) -> None:
+def test_inverse_clipping(params: DamperConfig) -> None:
     assert damper.gap_for_coefficient(params, params.c0, 0.1) == params.gap_max
     assert damper.gap_for_coefficient(params, params.c0 - 10, 0.1) == params.gap_max
     assert damper.gap_for_coefficient(params, 1e7, 0.1) == params.gap_min
 
 
-def test_inverse_kernel_equals_vectorized(params: damper.DamperParams) -> None:
+def test_inverse_kernel_equals_vectorized(params: DamperConfig) -> None:
     inv = damper.pack_inverse(params)
     rng = np.random.default_rng(3)
     cs = rng.uniform(300, 2500, 200)
@@ -115,7 +117,7 @@ def test_inverse_kernel_equals_vectorized(params: damper.DamperParams) -> None:
     assert np.array_equal(vec, ker)
 
 
-def test_direct_fit_error_bounds(model: direct.DirectModel, params: damper.DamperParams) -> None:
+def test_direct_fit_error_bounds(model: direct.DirectModel, params: DamperConfig) -> None:
     rng = np.random.default_rng(7)
     h = np.exp(rng.uniform(math.log(params.gap_min), math.log(params.gap_max), 3000))
     v = rng.uniform(-params.vx_max, params.vx_max, 3000)
@@ -131,7 +133,7 @@ def test_direct_fit_error_bounds(model: direct.DirectModel, params: damper.Dampe
 
 
 def test_inverse_then_direct_within_one_percent(model: direct.DirectModel,
-                                                params: damper.DamperParams) -> None:
+                                                params: DamperConfig) -> None:
     rng = np.random.default_rng(11)
     c = rng.uniform(params.c_min, params.c_max, 4000)
     v = rng.uniform(-params.vx_max, params.vx_max, 4000)
@@ -172,7 +174,7 @@ def test_direct_kernels_equal_vectorized_in_the_simulations_order(
 
 
 def test_gap_outside_domain_is_clipped(model: direct.DirectModel,
-                                       params: damper.DamperParams) -> None:
+                                       params: DamperConfig) -> None:
     assert model.coefficient(1e-6, 0.3) == model.coefficient(params.gap_min, 0.3)
     assert model.coefficient(1e-2, 0.3) == model.coefficient(params.gap_max, 0.3)
 
@@ -189,7 +191,7 @@ def test_other_geometry_refits_with_warning(cfg: Config, capsys: pytest.CaptureF
     m = direct.load_direct_model(other.damper)
     err = capsys.readouterr().err
     assert "refitting" in err and len(err.strip().splitlines()) == 1
-    p = damper.DamperParams.from_config(other.damper)
+    p = other.damper
     assert m.params == p
     assert float(m.coefficient(80e-6, 0.2)) == pytest.approx(
         float(damper.coefficient(p, 80e-6, 0.2)), rel=5e-3)

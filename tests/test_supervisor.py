@@ -10,7 +10,7 @@ import pytest
 
 from hil.config import load
 from hil.config_types import BumpConfig
-from hil.plant.damper import DamperParams, gap_for_coefficient, pack_inverse
+from hil.plant.damper import gap_for_coefficient, pack_inverse
 from hil.plant.direct import load_direct_model
 from hil.plant.road import hanning_bumps
 from hil.plant.vehicle import QuarterCar, car_step
@@ -40,7 +40,7 @@ def model(cfg):
 
 @pytest.fixture(scope="module")
 def inv(cfg):
-    return pack_inverse(DamperParams.from_config(cfg.damper))
+    return pack_inverse(cfg.damper)
 
 
 @functools.lru_cache
@@ -154,7 +154,7 @@ def test_the_other_strategies(cfg, model, inv) -> None:
     laws = {m: _law(k=k, mode=m) for m in ("soft", "hard", "skyhook_onoff", "skyhook",
                                           "groundhook", "hybrid", "lqr_clipped")}
     blend = g.hybrid.blend
-    params = DamperParams.from_config(cfg.damper)
+    params = cfg.damper
     clip = lambda f, vx: float(np.clip(f / vx, c_min, c_max)) if f * vx > 0 else c_min  # noqa: E731
     for _ in range(200):
         x = rng.normal(0, [0.01, 0.01, 0.2, 0.3])

@@ -37,11 +37,10 @@ def _print_report(report: dict) -> None:
 def run(args: argparse.Namespace, cfg: Config) -> int:
     log = logging.getLogger("hil.fit")
     log.info("hil fit: fitting the direct model to the hydrodynamic reference (takes ~10 s) ...")
-    from hil.plant import damper, direct
+    from hil.plant import direct
 
     start = time.monotonic()
-    p = damper.DamperParams.from_config(cfg.damper)
-    model = direct.fit_direct_model(p, int(cfg.damper.fuzzy_mfs))
+    model = direct.fit_direct_model(cfg.damper)
     try:
         path = direct.save(model, None if args.update_packaged else args.out)
     except OSError as exc:

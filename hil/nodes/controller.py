@@ -24,7 +24,7 @@ from hil.config_types import (
     VehicleConfig,
 )
 from hil.nodes.plant import scenario_case
-from hil.plant.damper import DamperParams, pack_inverse
+from hil.plant.damper import pack_inverse
 from hil.plant.direct import direct_bellows_force, load_direct_model
 from hil.runtime.node import READY, RUNNING, Node
 from hil.supervision.lqr import kalman_from_config, lqr_from_config
@@ -72,9 +72,8 @@ class ControllerNode(Node):
                                           bench.controller_period)
                        if parts.supervisor.estimator == "kalman" else None)
         self.damper = load_direct_model(parts.damper).packed
-        d = DamperParams.from_config(parts.damper)
-        self.inv = pack_inverse(d)
-        self.gap_passive = d.gap_min
+        self.inv = pack_inverse(parts.damper)
+        self.gap_passive = parts.damper.gap_min
         self.answer_ticks = bench.answer_ticks
         self.status_gap = np.zeros(STATUS_RING)
         self.status_tick = np.full(STATUS_RING, -1, dtype=np.int64)

@@ -40,7 +40,6 @@ from hil.config_types import (
 )
 from hil.contract.codec import load_database
 from hil.contract.enums import case_of
-from hil.plant.damper import DamperParams
 from hil.plant.direct import load_direct_model
 from hil.plant.road import from_config as road_from_config
 from hil.plant.vehicle import QuarterCar, car_accel, car_tick
@@ -92,7 +91,7 @@ class PlantNode(Node):
         self.road_model = road_from_config(parts.road)
         self.road = self.road_model.half_steps(self.h, self.n_ticks * self.n_sub)
         self.damper = load_direct_model(parts.damper).packed
-        self.gap0 = DamperParams.from_config(parts.damper).gap_max
+        self.gap0 = parts.damper.gap_max
         self.noise = (sensor_noise(parts.kalman, self.n_ticks)
                       if parts.kalman is not None else np.full((self.n_ticks, 3), 0.0))
         self.state = READY

@@ -30,7 +30,7 @@ Q/(Cd pi D h), closes the valve in both flow directions::
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from functools import lru_cache
 from typing import NamedTuple
 
 import numpy as np
@@ -39,73 +39,49 @@ from numba import njit, vectorize
 from hil.config_types import DamperConfig
 
 
-@dataclass(frozen=True)
-class DamperParams:
-    """Damper geometry, fluid and working domain (SI units), from the ``damper`` config section."""
+class Hydraulics(NamedTuple):
+    """The coefficients the damper's sizing gives (module doc): SI units."""
 
-    c0: float
-    density: float
-    viscosity: float
-    bellows_diameter: float
-    seat_diameter: float
-    land_length: float
-    discharge_coefficient: float
-    stem_diameter: float
-    jet_angle: float
-    gap_min: float
-    gap_max: float
-    vx_max: float
-    c_min: float
-    c_max: float
-
-    @classmethod
-    def from_config(cls, d: DamperConfig) -> DamperParams:
-        return cls(**{name: float(getattr(d, name)) for name in cls.__dataclass_fields__})
-
-    @property
-    def bellows_area(self) -> float:
-        return math.pi * self.bellows_diameter**2 / 4.0
-
-    @property
-    def stem_area(self) -> float:
-        return math.pi * self.stem_diameter**2 / 4.0
-
-    @property
-    def a(self) -> float:
-        """Laminar land coefficient [N s m^2]: C_land = a / h^3."""
-        return 12.0 * self.viscosity * self.land_length * self.bellows_area**2 / (
-            math.pi * self.seat_diameter)
-
-    @property
-    def b(self) -> float:
-        """Turbulent orifice coefficient [N s^2]: C_orifice = b |Vx| / h^2."""
-        return self.density * self.bellows_area**3 / (
-            2.0 * self.discharge_coefficient**2 * math.pi**2 * self.seat_diameter**2)
-
-    @property
-    def flow_force_coefficient(self) -> float:
-        """k [N s^2 / m]: the jet-reaction force is k Vx^2 / h."""
-        return self.density * self.bellows_area**2 * math.cos(self.jet_angle) / (
-            self.discharge_coefficient * math.pi * self.seat_diameter)
+    bellows_area: float      # A_b [m^2]
+    stem_area: float         # A_s [m^2]
+    a: float                 # laminar land: C_land = a / h^3 [N s m^2]
+    b: float                 # turbulent orifice: C_orifice = b |Vx| / h^2 [N s^2]
+    flow_force: float        # jet reaction: k Vx^2 / h, k [N s^2 / m]
 
 
-def coefficient(p: DamperParams, gap: np.ndarray | float, vx: np.ndarray | float) -> np.ndarray:
+@lru_cache(maxsize=16)
+def hydraulics(d: DamperConfig) -> Hydraulics:
+    """The coefficients of the sizing ``d`` (the ``damper`` section of the configuration)."""
+    area = math.pi * d.bellows_diameter**2 / 4.0
+    return Hydraulics(
+        bellows_area=area,
+        stem_area=math.pi * d.stem_diameter**2 / 4.0,
+        a=12.0 * d.viscosity * d.land_length * area**2 / (math.pi * d.seat_diameter),
+        b=d.density * area**3 / (2.0 * d.discharge_coefficient**2 * math.pi**2
+                                 * d.seat_diameter**2),
+        flow_force=d.density * area**2 * math.cos(d.jet_angle) / (
+            d.discharge_coefficient * math.pi * d.seat_diameter))
+
+
+def coefficient(d: DamperConfig, gap: np.ndarray | float, vx: np.ndarray | float) -> np.ndarray:
     """Reference damping coefficient C(GAP, Vx) [Ns/m] (vectorized)."""
-    h = np.asarray(gap, dtype=float)
-    return p.c0 + p.a / h**3 + p.b * np.abs(vx) / h**2
+    h, k = np.asarray(gap, dtype=float), hydraulics(d)
+    return d.c0 + k.a / h**3 + k.b * np.abs(vx) / h**2
 
 
-def bellows_force(p: DamperParams, gap: np.ndarray | float, vx: np.ndarray | float) -> np.ndarray:
+def bellows_force(d: DamperConfig, gap: np.ndarray | float, vx: np.ndarray | float
+                  ) -> np.ndarray:
     """Reference bellows force F = C·Vx [N]; positive in compression (Vx > 0)."""
-    return coefficient(p, gap, vx) * np.asarray(vx, dtype=float)
+    return coefficient(d, gap, vx) * np.asarray(vx, dtype=float)
 
 
-def valve_force(p: DamperParams, gap: np.ndarray | float, vx: np.ndarray | float) -> np.ndarray:
+def valve_force(d: DamperConfig, gap: np.ndarray | float, vx: np.ndarray | float) -> np.ndarray:
     """Reference valve-core force F_valve [N] of eq. (5), positive closing (see module doc)."""
     v = np.asarray(vx, dtype=float)
     h = np.asarray(gap, dtype=float)
-    dp_valve = (coefficient(p, h, v) - p.c0) * v / p.bellows_area
-    return p.stem_area * dp_valve + p.flow_force_coefficient * v**2 / h
+    k = hydraulics(d)
+    dp_valve = (coefficient(d, h, v) - d.c0) * v / k.bellows_area
+    return k.stem_area * dp_valve + k.flow_force * v**2 / h
 
 
 @njit(cache=True)
@@ -148,9 +124,10 @@ class InverseParams(NamedTuple):
     gap_max: float
 
 
-def pack_inverse(p: DamperParams) -> InverseParams:
+def pack_inverse(d: DamperConfig) -> InverseParams:
     """The record used by :func:`inverse_gap`."""
-    return InverseParams(p.c0, p.a, p.b, p.gap_min, p.gap_max)
+    k = hydraulics(d)
+    return InverseParams(d.c0, k.a, k.b, d.gap_min, d.gap_max)
 
 
 @njit(cache=True)
@@ -159,8 +136,9 @@ def inverse_gap(inv: InverseParams, c: float, vx: float) -> float:
     return _gap_root(inv.c0, inv.a, inv.b, inv.gap_min, inv.gap_max, c, vx)
 
 
-def gap_for_coefficient(p: DamperParams, c: np.ndarray | float,
+def gap_for_coefficient(d: DamperConfig, c: np.ndarray | float,
                         vx: np.ndarray | float) -> np.ndarray:
     """Vectorized analytical inverse GAP(C, Vx) [m], clipped to [gap_min, gap_max]."""
-    return _gap_root_ufunc(p.c0, p.a, p.b, p.gap_min, p.gap_max,
+    inv = pack_inverse(d)
+    return _gap_root_ufunc(inv.c0, inv.a, inv.b, inv.gap_min, inv.gap_max,
                            np.asarray(c, dtype=float), np.asarray(vx, dtype=float))

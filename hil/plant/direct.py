@@ -56,8 +56,7 @@ class DirectArrays(NamedTuple):
 class DirectModel:
     """Fitted direct model; ``packed`` feeds the njit kernels of this module."""
 
-    params: damper.DamperParams
-    n_mfs: int
+    params: DamperConfig
     bellows: TSModel
     valve: TSModel
     report: dict[str, Any]
@@ -87,27 +86,26 @@ class DirectModel:
         return dict(self.report)
 
     @property
+    def n_mfs(self) -> int:
+        """Gaussian membership functions per input."""
+        return self.params.fuzzy_mfs
+
+    @property
     def packed(self) -> DirectArrays:
         p = self.params
         return DirectArrays(p.gap_min, p.gap_max, p.vx_max, self.bellows.packed, self.valve.packed)
 
     def to_dict(self) -> dict[str, Any]:
-        return {"geometry": _geometry(self.params, self.n_mfs), "bellows": self.bellows.to_dict(),
+        return {"geometry": asdict(self.params), "bellows": self.bellows.to_dict(),
                 "valve": self.valve.to_dict(), "report": self.report}
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> DirectModel:
-        geo = dict(d["geometry"])
-        n_mfs = int(geo.pop("fuzzy_mfs"))
-        return cls(damper.DamperParams(**geo), n_mfs, TSModel.from_dict(d["bellows"]),
+        return cls(DamperConfig(**d["geometry"]), TSModel.from_dict(d["bellows"]),
                    TSModel.from_dict(d["valve"]), d["report"])
 
 
-def _geometry(p: damper.DamperParams, n_mfs: int) -> dict[str, Any]:
-    return {**asdict(p), "fuzzy_mfs": n_mfs}
-
-
-def _training_set(p: damper.DamperParams, n: int) -> tuple[np.ndarray, ...]:
+def _training_set(p: DamperConfig, n: int) -> tuple[np.ndarray, ...]:
     """Inputs and transformed targets: ln C on |Vx| in [0, vx_max], valve parts on |Vx| > 0."""
     lh = np.linspace(math.log(p.gap_min), math.log(p.gap_max), n)
     h, v = np.meshgrid(np.exp(lh), np.linspace(0.0, p.vx_max, n), indexing="ij")
@@ -121,17 +119,19 @@ def _training_set(p: damper.DamperParams, n: int) -> tuple[np.ndarray, ...]:
     return np.log(h), v, y_c, vv, np.stack([np.log(odd), np.log(even)], axis=-1).reshape(-1, 2)
 
 
-def fit_direct_model(p: damper.DamperParams, n_mfs: int = 6) -> DirectModel:
-    """Fit both TS models to the reference and measure the error report."""
+def fit_direct_model(p: DamperConfig) -> DirectModel:
+    """Fit both TS models (``p.fuzzy_mfs`` membership functions per input) to the reference and
+    measure the error report."""
+    n_mfs = p.fuzzy_mfs
     t0 = time.perf_counter()
     lh, v, y_c, vv, y_v = _training_set(p, _FIT_GRID)
     ranges = (math.log(p.gap_min), math.log(p.gap_max), 0.0, p.vx_max)
     bellows = fuzzy.fit(lh, v, y_c.ravel(), (n_mfs, n_mfs), ranges, refine=_REFINE_EVALS)
     valve = fuzzy.fit(lh, vv, y_v, (n_mfs, n_mfs), ranges, refine=_REFINE_EVALS)
-    model = DirectModel(p, n_mfs, bellows, valve, {})
+    model = DirectModel(p, bellows, valve, {})
     report = error_report(model)
     report["fit_seconds"] = time.perf_counter() - t0
-    return DirectModel(p, n_mfs, bellows, valve, report)
+    return DirectModel(p, bellows, valve, report)
 
 
 def _error(model_value: np.ndarray, ref: np.ndarray) -> dict[str, float]:
@@ -166,7 +166,7 @@ def error_report(model: DirectModel) -> dict[str, Any]:
             "coefficient_max_rel_pct": float(100 * c_rel.max()),
             "coefficient_max_rel_pct_in_c_range": float(100 * c_rel[in_range].max()),
             "inverse_round_trip_max_rel_pct": float(100 * trip.max()),
-            "a": p.a, "b": p.b, "rules_per_model": model.n_mfs**2,
+            "a": damper.hydraulics(p).a, "b": damper.hydraulics(p).b, "rules_per_model": model.n_mfs**2,
             "grid": f"{n} x {n}"}
 
 
@@ -185,17 +185,15 @@ _CACHE: dict[str, DirectModel] = {}
 
 def load_direct_model(d: DamperConfig) -> DirectModel:
     """The packaged fit if it matches the damper ``d``; otherwise a fresh in-memory fit."""
-    p = damper.DamperParams.from_config(d)
-    n_mfs = d.fuzzy_mfs
-    key = json.dumps(_geometry(p, n_mfs), sort_keys=True)
+    key = json.dumps(asdict(d), sort_keys=True)
     if key not in _CACHE:
         stored = DirectModel.from_dict(json.loads(_packaged_path().read_text()))
-        if json.dumps(_geometry(stored.params, stored.n_mfs), sort_keys=True) == key:
+        if stored.params == d:
             _CACHE[key] = stored
         else:
             print("hil: damper geometry differs from damper_fit.json, refitting the direct "
                   "model in memory", file=sys.stderr)
-            _CACHE[key] = fit_direct_model(p, n_mfs)
+            _CACHE[key] = fit_direct_model(d)
     return _CACHE[key]
 
 

@@ -30,7 +30,6 @@ from firmware_sim.valve_loop import (
 )
 from hil.config import sub_steps
 from hil.config_types import DamperConfig, PidConfig, ValveConfig
-from hil.plant.damper import DamperParams
 from hil.plant.direct import DirectArrays, direct_valve_force, load_direct_model
 
 
@@ -55,11 +54,10 @@ class SimulatedValve:
         valve = dataclasses.replace(tuned, dt=period / self.n_sub)
         self.loop = pack_valve_loop(valve, resolve_gains(tuned, pid))
         self.damper = load_direct_model(damper).packed
-        d = DamperParams.from_config(damper)
-        self.limits = ValveLimits(d.gap_min, d.gap_max, valve.force_limit)
-        self.state = initial_state(self.loop, d.gap_max)
+        self.limits = ValveLimits(damper.gap_min, damper.gap_max, valve.force_limit)
+        self.state = initial_state(self.loop, damper.gap_max)
         # Load the compiled kernel at power-up, not in the first control period.
-        valve_pid_run(self.state.copy(), self.loop, d.gap_max, 0.0, 1, self.damper)
+        valve_pid_run(self.state.copy(), self.loop, damper.gap_max, 0.0, 1, self.damper)
 
     def run_period(self, gap_ref: float, vx: float) -> ValveReading:
         f_valve = valve_pid_run(self.state, self.loop, gap_ref, vx, self.n_sub, self.damper)

@@ -28,7 +28,7 @@ from firmware_sim.valve_loop import (
     valve_pid_step,
 )
 from hil.config_types import BumpConfig, Config, KalmanConfig
-from hil.plant.damper import DamperParams, InverseParams, pack_inverse
+from hil.plant.damper import InverseParams, pack_inverse
 from hil.plant.direct import (
     DirectArrays,
     direct_bellows_force,
@@ -217,7 +217,7 @@ def run_case(cfg: Config, name: str) -> CaseResult:
     if case.mode == "passive":
         _passive_loop(car, case.c, tr)
     else:
-        d = DamperParams.from_config(cfg.damper)
+        d = cfg.damper
         design = _designs(cfg, dt)
         loop = design.valve_loop
         valve = Valve(loop, initial_state(loop, d.gap_max), pack_inverse(d))
