@@ -103,11 +103,14 @@ class Observations:
     ecu: dict[str, Any] = field(default_factory=dict)
     reactions: list[dict] = field(default_factory=list)
     pace: dict[str, int] = field(default_factory=dict)   # real bus: expired waits, late ticks
+    #: real time with the emulated ECU: the machine's watch during the run (its stalls, the
+    #: answers they make late: :meth:`hil.testing.bench.Bench.run`)
+    machine: dict[str, Any] = field(default_factory=dict)
 
     def as_dict(self) -> dict[str, Any]:
         return {"cycles": self.cycles, "nodes": self.nodes, "e2e": self.e2e,
                 "out_of_range": self.out_of_range, "latency": self.latency, "ecu": self.ecu,
-                "reactions": self.reactions, "pace": self.pace}
+                "reactions": self.reactions, "pace": self.pace, "machine": self.machine}
 
 
 def observe(log: FrameLog, events: Iterable[FaultEvent] = (), dead_cycles: float = 3.0,
@@ -236,15 +239,21 @@ def _latency(by_name: dict[str, list[Frame]], cycle: float | None) -> dict[str, 
         elif k in sent:
             answered[k] = round(f.t - sent[k], NS)
     lat = np.array(list(answered.values()))
-    ticks = sorted(answered)
-    steps = [abs(answered[b] - answered[a]) for a, b in zip(ticks, ticks[1:], strict=False) if b == a + 1]
-    tolerance = (SLOW - 1.0) * cycle if cycle else math.inf
     return {"answered": len(answered), "plant_ticks": len(sent),
             "unanswered": len(set(sent) - set(answered)), "extra": extra,
-            "cycle_violations": sum(1 for d in steps if d > tolerance),
+            "cycle_violations": answer_cycle_violations(answered, cycle),
             "max_s": float(lat.max()) if lat.size else None,
             "p99_s": float(np.percentile(lat, 99)) if lat.size else None,
             "answers_s": {int(k): float(v) for k, v in answered.items()}}
+
+
+def answer_cycle_violations(latency: dict[int, float], cycle: float | None) -> int:
+    """Answers of consecutive ticks whose latencies (tick -> seconds) differ by more than the
+    cycle rule's tolerance: their period is off against that of the frames they answer."""
+    ticks = sorted(latency)
+    tolerance = (SLOW - 1.0) * cycle if cycle else math.inf
+    return sum(1 for a, b in zip(ticks, ticks[1:], strict=False)
+               if b == a + 1 and abs(latency[b] - latency[a]) > tolerance)
 
 
 def ecu_history(status: list[Frame], end: float, tick: float | None = None) -> dict[str, Any]:

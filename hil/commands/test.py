@@ -33,6 +33,9 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument("--rt", action="store_true",
                    help="on a bus (--clock realtime, --bus, --ecu external): the bench's thread and "
                         "the emulated ECU SCHED_FIFO, as `hil run --rt` (warns if refused)")
+    p.add_argument("--attempts", type=int, default=None, metavar="N",
+                   help="real time: a run the bench could not judge (its own late ticks, the machine "
+                        "stalled) is run again, up to N runs in all (default 3); a FAIL never is")
     p.add_argument("--defect", choices=DEFECTS, help="run against the emulated ECU with this defect")
     p.add_argument("--defects", action="store_true",
                    help="run once per seeded defect: the defect -> requirement table")
@@ -66,7 +69,7 @@ class _Collector:
         self.outcome = Outcome()
 
     def pytest_runtest_logreport(self, report: Any) -> None:
-        from hil.testing.plugin import records
+        from hil.testing.plugin import attempts, records
 
         if report.when == "call" or (report.when == "setup" and report.outcome != "passed"):
             checks, figures = records(report)
@@ -77,7 +80,8 @@ class _Collector:
                 reason = report.longrepr[2] if isinstance(report.longrepr, tuple) else (
                     lines[-1] if lines else "")
             self.outcome.tests.append({"test": report.nodeid.split("::")[-1], "outcome": report.outcome,
-                                       "reason": reason, "figures": figures})
+                                       "reason": reason, "attempts": attempts(report),
+                                       "figures": figures})
 
 
 def run_suite(args: argparse.Namespace, defect: str | None, junit: Path | None) -> Outcome:
@@ -92,6 +96,7 @@ def run_suite(args: argparse.Namespace, defect: str | None, junit: Path | None) 
     argv += [f"--hil-bus={args.bus}"] if args.bus else []
     argv += [f"--hil-defect={defect}"] if defect else []
     argv += ["--hil-rt"] if args.rt else []
+    argv += [f"--hil-attempts={args.attempts}"] if args.attempts is not None else []
     argv += [f"--hil-config={args.config}"] if args.config else []
     # no report, no figures: --defects keeps only the verdicts (the PNGs were most of its time)
     argv += [f"--junitxml={junit}", f"--hil-log-dir={junit.parent / 'logs'}"] if junit else [
@@ -104,27 +109,37 @@ def run_suite(args: argparse.Namespace, defect: str | None, junit: Path | None) 
     return collector.outcome
 
 
+def _tries(test: dict) -> str:
+    """The attempts of a test's runs, e.g. ``1`` or ``2+1`` (blank: it made no run of its own)."""
+    return "+".join(map(str, test.get("attempts", [])))
+
+
 def verdict_table(outcome: Outcome) -> str:
     from hil.testing.requirements import REQUIREMENTS
 
-    rows = [("requirement", "test", "measured", "limit", "verdict", "note")]
+    tries = {t["test"]: _tries(t) for t in outcome.tests}
+    rows = [("requirement", "test", "measured", "limit", "verdict", "attempts", "note")]
     for c in outcome.checks:
         m = "—" if c["measured"] is None else f"{c['measured']:.4g}"
         unit = f" {c['unit']}" if c["unit"] else ""
         rows.append((c["name"], c["test"], m + unit, f"{c['op']} {c['limit']:.4g}{unit}", c["verdict"],
-                     c.get("note") or ""))
+                     tries.get(c["test"], ""), c.get("note") or ""))
     checked = {c["test"] for c in outcome.checks}
     for t in outcome.tests:
         if t["outcome"] == "skipped":
-            rows.append(("—", t["test"], "skipped", t["reason"][:70], "SKIP", ""))
+            rows.append(("—", t["test"], "skipped", t["reason"][:70], "SKIP", _tries(t), ""))
         elif t["outcome"] == "failed" and t["test"] not in checked:
-            rows.append(("—", t["test"], "not judged", t["reason"][:70], "ERROR", ""))
-    widths = [max(len(r[i]) for r in rows) for i in range(6)]
+            rows.append(("—", t["test"], "not judged", t["reason"][:70], "ERROR", _tries(t), ""))
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     lines = ["  ".join(v.ljust(w) for v, w in zip(r, widths, strict=True)).rstrip() for r in rows]
     lines.insert(1, "  ".join("-" * w for w in widths))
     missing = sorted(set(REQUIREMENTS) - {c["name"] for c in outcome.checks})
     if missing:
         lines.append(f"not measured: {', '.join(missing)}")
+    again = sum(n - 1 for t in outcome.tests for n in t.get("attempts", []))
+    if again:
+        lines.append(f"{again} runs not judged (the bench's late ticks or the machine's stalls) "
+                     "were run again: the attempts column")
     return "\n".join(lines)
 
 
@@ -132,6 +147,8 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     from hil.cli import UsageError, print_json
     from hil.testing.report import write_html
 
+    if args.attempts is not None and args.attempts < 1:
+        raise UsageError(f"--attempts {args.attempts}: at least 1")
     if args.defect and args.ecu != "emulated":
         raise UsageError("--defect needs --ecu emulated (the defects are seeded in the emulated ECU)")
     if args.ecu == "external" and args.bus is None:
@@ -152,6 +169,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     write_html(out / "report.html", title, outcome)
     doc = {"passed": outcome.passed, "failed_requirements": outcome.failed_requirements,
            "wall_s": outcome.wall_s, "checks": outcome.checks,
+           "tests": [{k: v for k, v in t.items() if k != "figures"} for t in outcome.tests],
            "junit": str(out / "junit.xml"), "html": str(out / "report.html")}
     (out / "verdicts.json").write_text(json.dumps(doc, indent=2))
     if args.json:

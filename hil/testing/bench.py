@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import contextlib
 import itertools
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -47,6 +48,7 @@ from hil.nodes.runner import RunnerNode
 from hil.runtime.clock import VirtualClock
 from hil.runtime.node import Node, Runtime
 from hil.runtime.virtual import VirtualBench
+from hil.testing.machine import RunMachine, machine_share
 from hil.testing.runner import RuntimeHandle
 from hil.transport.inprocess import InProcessBus
 
@@ -58,8 +60,17 @@ POWER_UP_TICKS = 2
 _RUNS = itertools.count()
 
 
+#: Attempts at a real-time run the bench itself could not judge (:class:`NotJudged`) before
+#: giving up: each one is a fresh run; a run that was judged is never run again.
+RT_ATTEMPTS = 3
+
+
 class BenchError(RuntimeError):
     """The bench cannot run as asked; the message says why."""
+
+
+class NotJudged(BenchError):
+    """The bench side missed its own deadlines in a run: it judges nothing about the ECU."""
 
 
 @dataclass
@@ -72,6 +83,9 @@ class Result:
     duration: float
     cfg: Config
     stopped: bool = True     #: the run ended with BENCH_CONTROL stop (on a bus the ECU runs on)
+    #: real time with the emulated ECU: the machine during the run, as its watch saw it
+    machine: RunMachine | None = None
+    attempts: int = 1        #: runs it took (real time: the ones not judged run again)
 
     def signal(self, name: str, valid_only: bool = True) -> tuple[np.ndarray, np.ndarray]:
         """``(t, values)`` of ``"MESSAGE.SIGNAL"`` as numpy arrays on the bench time base [s]."""
@@ -127,7 +141,7 @@ class Bench:
 
     def __init__(self, cfg: Config | None = None, ecu: str = "emulated", bus: str | None = None,
                  clock: str = "lockstep", case: str | None = None, defect: str | None = None,
-                 rt: bool = False) -> None:
+                 rt: bool = False, attempts: int = RT_ATTEMPTS) -> None:
         if ecu not in ECUS:
             raise BenchError(f"unknown ecu {ecu!r}; known: {', '.join(ECUS)}")
         if clock not in CLOCKS:
@@ -136,6 +150,14 @@ class Bench:
         self.ecu, self.bus, self.clock, self.defect = ecu, bus, clock, defect
         #: on a bus: the bench's threads and the emulated ECU's process SCHED_FIFO (`hil run --rt`)
         self.rt = rt
+        if attempts < 1:
+            raise BenchError(f"attempts {attempts}: at least 1")
+        #: real time: runs tried until one is judged (:class:`NotJudged`); lockstep and virtual
+        #: time are exact, one run each
+        self.attempts = attempts
+        #: called after each :meth:`run` with the runs it took (judged or not): the plugin
+        #: reports them per test
+        self.on_run: Callable[[int], None] | None = None
         self.case = case or next(c for c, s in self.cfg.cases.items() if s.mode != "passive")
         self.codec = Codec(load_database())
         self.stimulus = Stimulus(gap_ref=Constant(self.cfg.damper.gap_max / 2))
@@ -191,8 +213,27 @@ class Bench:
         duration = duration if duration is not None else self.duration
         if duration is None:
             raise BenchError("give run() a duration (or load a scenario that has one)")
-        with contextlib.ExitStack() as stack:
-            return self._run(duration, stack)
+        tries = self.attempts if self.clock == "realtime" else 1
+        attempt = 1
+        while True:
+            try:
+                with contextlib.ExitStack() as stack:
+                    result = self._run(duration, stack)
+                break
+            except NotJudged as exc:
+                if attempt == tries:
+                    self._ran(attempt)
+                    raise NotJudged(f"{exc} (in each of {tries} attempts)") from None
+                print(f"hil bench: attempt {attempt} of {tries} not judged ({exc}); running it "
+                      "again", file=sys.stderr)
+                attempt += 1
+        result.attempts = attempt
+        self._ran(attempt)
+        return result
+
+    def _ran(self, attempts: int) -> None:
+        if self.on_run is not None:
+            self.on_run(attempts)
 
     def _nodes(self, duration: float) -> dict[str, Node]:
         """The nodes of a run by handle name, in the order a virtual bench steps them: the runner
@@ -226,15 +267,18 @@ class Bench:
         if not self.in_process:
             from hil.testing.realbus import run_on_bus
 
-            pace = run_on_bus(self, nodes, node_faults, log, events)
+            pace, machine = run_on_bus(self, nodes, node_faults, log, events)
             realtime = self.clock == "realtime"
             obs = observe(log, events, end=duration, timer_wall=not realtime,
                           answer_ticks=self.tick if realtime else None)
+            if machine is not None:
+                obs.machine = self._machine_view(log, obs.latency, machine)
+                self._check_machine(machine)
             if not any(f.param("node") == "ecu" for f in node_faults):
                 self._check_pace(pace, obs.latency)   # (a paused or killed ECU: waits expire)
             obs.pace = pace.as_dict()
             return Result(log, sorted(events, key=lambda e: e.t), obs, duration, self.cfg,
-                          stopped=False)
+                          stopped=False, machine=machine)
         driver, runtimes, channel = self._bench_side(nodes, node_faults, events, stack)
         self._start(driver, channel, log, stack)
         plant, runner, clock = nodes["plant"], nodes["runner"], driver.clock
@@ -283,6 +327,26 @@ class Bench:
             return Codec(self.codec.db, {"ECU_STATUS": self.codec.data_id("ECU_STATUS") ^ WRONG_DATA_ID_XOR})
         return Codec(self.codec.db)
 
+    def _machine_view(self, log: FrameLog, latency: dict[str, Any], machine: RunMachine) -> dict:
+        """The watch's view of the run and each answer's latency less the machine's stalls
+        during it (``own_s``, :func:`~hil.testing.machine.machine_share`)."""
+        t, ticks = log.signal("PLANT_STATE", "TICK")
+        asked = {int(k): float(v) for k, v in zip(ticks, t, strict=True)}
+        own = machine_share(asked, {k: v for k, v in latency["answers_s"].items() if k in asked},
+                            machine)
+        return {**machine.as_dict(), "own_s": own}
+
+    def _check_machine(self, machine: RunMachine) -> None:
+        """A run during which the machine's watch was late more often than the bench may be
+        (``verdict.late_ticks_max_pct``) judges no real-time timing: :class:`NotJudged`."""
+        from hil.bench.verdicts import Check
+
+        watch = Check("late wake-ups of the machine's watch", 100.0 * machine.loop.late_fraction,
+                      self.cfg.verdict.late_ticks_max_pct, unit="%")
+        if not watch.passed:
+            raise NotJudged(f"the machine stalled during the run, the ECU is not judged: "
+                            f"{watch.describe()}")
+
     def _check_pace(self, pace: Any, latency: dict[str, Any]) -> None:
         """A run whose bench side missed its own deadlines judges nothing about the ECU:
         ``BenchError`` with the limit of ``verdict.late_ticks_max_pct`` it broke. An answer a
@@ -305,7 +369,7 @@ class Bench:
                       self.cfg.verdict.answer_timeouts_max_pct, unit="% of ticks")
         bad = [c for c in (late, waits) if not c.passed]
         if bad:
-            raise BenchError("invalid run, the ECU is not judged: " + "; ".join(c.describe() for c in bad))
+            raise NotJudged("invalid run, the ECU is not judged: " + "; ".join(c.describe() for c in bad))
 
     def _link(self) -> Any:
         """The session's bus to the ECU (see :class:`hil.testing.realbus.Link`)."""
@@ -315,7 +379,7 @@ class Bench:
         def make() -> realbus.Link:
             try:
                 return realbus.Link(self.bus, self.cfg.bus, self.ecu, self.clock, self.defect,
-                                    int(scenario_of(self.case)), self.rt)
+                                    int(scenario_of(self.case)), self.rt, self.tick)
             except (BusUnavailable, ValueError) as exc:
                 raise BenchError(f"--bus {self.bus}: {exc}") from None
 
@@ -344,4 +408,4 @@ def scenario_bench(path: str | Path, **kw: Any) -> Bench:
     return bench
 
 
-__all__ = ["Bench", "BenchError", "Result", "scenario_bench"]
+__all__ = ["Bench", "BenchError", "NotJudged", "Result", "scenario_bench"]

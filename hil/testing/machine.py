@@ -11,6 +11,14 @@ its late fraction as "bare %".
 
 ``python -m hil.testing.machine TICKS PERIOD [--rt] [--cpu N]`` is that process: it prints the
 result as one JSON document.
+
+:class:`MachineWatch` is the same loop kept running beside the runs of a session
+(``python -m hil.testing.machine 0 PERIOD --watch ...``), one SCHED_FIFO priority above the ECU on
+the ECU's CPU, so that the ECU's own work never delays it: it records every wake-up later than
+:data:`STALL_MIN` as a stall of the machine (from its deadline to when it woke, epoch seconds)
+and, asked for a report between two runs, gives the stalls and late wake-ups since the last one
+(:class:`RunMachine`). :func:`machine_share` takes from each ECU answer's latency the time the
+machine was stalled while the answer was due: what is left is the ECU's.
 """
 
 from __future__ import annotations
@@ -18,9 +26,11 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import select
 import subprocess
 import sys
 import time
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 
 from hil.runtime.timing import TimingStats
@@ -35,6 +45,12 @@ MARGIN = 4.0
 PROBE_SECONDS = 2.0
 #: Late wake-ups allowed on top: a probe that saw none does not show the machine has none.
 SPARE = 1
+#: The watch beside the runs wakes twice per tick: a stall long enough to make an answer late
+#: (0.8 ms or more beside its ~0.2 ms of work) then always holds one of its deadlines.
+WATCH_PER_TICK = 2
+#: A wake-up of the watch later than this [s] is recorded as a stall (its normal wake-up latency
+#: on the 2-core VM is 30-80 µs).
+STALL_MIN = 150e-6
 
 
 @dataclass(frozen=True)
@@ -69,6 +85,13 @@ class LoopLatency:
         return {**asdict(self), "cpus": list(self.cpus), "late_fraction": self.late_fraction}
 
 
+def _granted() -> tuple[str, tuple[int, ...]]:
+    policy = "SCHED_FIFO" if (hasattr(os, "sched_getscheduler")
+                              and os.sched_getscheduler(0) == os.SCHED_FIFO) else "SCHED_OTHER"
+    cpus = tuple(sorted(os.sched_getaffinity(0))) if hasattr(os, "sched_getaffinity") else ()
+    return policy, cpus
+
+
 def bare_loop(ticks: int, period: float) -> LoopLatency:
     """``ticks`` wake-ups of a loop in this process that only sleeps to its absolute deadlines
     (it blocks, as an ECU waiting for its next frame does; :func:`hil.runtime.timing.bare_tick_loop`
@@ -80,12 +103,109 @@ def bare_loop(ticks: int, period: float) -> LoopLatency:
         time.sleep(max(deadline - time.perf_counter(), 0.0))
         stats.record_tick(time.perf_counter() - deadline, 0.0)
         deadline += period
+    return _latency(stats, period)
+
+
+def _latency(stats: TimingStats, period: float) -> LoopLatency:
     s = stats.summary()
-    policy = "SCHED_FIFO" if (hasattr(os, "sched_getscheduler")
-                              and os.sched_getscheduler(0) == os.SCHED_FIFO) else "SCHED_OTHER"
-    cpus = tuple(sorted(os.sched_getaffinity(0))) if hasattr(os, "sched_getaffinity") else ()
     return LoopLatency(s.ticks, s.late_ticks, period, (s.lateness_us["p99"] or 0.0) * 1e-6,
-                       (s.lateness_us["max"] or 0.0) * 1e-6, policy, cpus)
+                       (s.lateness_us["max"] or 0.0) * 1e-6, *_granted())
+
+
+def watch_loop(period: float) -> None:
+    """The watch's loop in this process: a sleep to each absolute deadline, in a ``select()`` on
+    stdin (as the ECU sleeps in one on its socket); each line on stdin prints the report of the
+    wake-ups since the previous one (JSON: a :class:`LoopLatency` and ``stalls``), end of file
+    ends it."""
+    stats, stalls = TimingStats(period, 1 << 16), []
+    epoch = time.time() - time.perf_counter()
+    deadline = time.perf_counter() + period
+    while True:
+        ready, _, _ = select.select([sys.stdin], [], [], max(deadline - time.perf_counter(), 0.0))
+        if ready:
+            if not sys.stdin.readline():
+                return
+            print(json.dumps({**_latency(stats, period).as_dict(), "stalls": stalls}), flush=True)
+            stats, stalls = TimingStats(period, 1 << 16), []
+            deadline = time.perf_counter() + period
+            continue
+        now = time.perf_counter()
+        if now < deadline:
+            continue
+        late = now - deadline
+        stats.record_tick(late, 0.0)
+        if late > STALL_MIN:
+            stalls.append((epoch + deadline, epoch + now))
+        deadline += period * (1 + int(late / period))   # a stall's missed deadlines are one wake-up
+
+
+@dataclass(frozen=True)
+class RunMachine:
+    """The machine during one run, as the watch beside it saw it: its wake-ups and the stalls
+    (from, to) [s] on the run's bench time."""
+
+    loop: LoopLatency
+    stalls: tuple[tuple[float, float], ...]
+
+    def stalled(self, start: float, end: float) -> float:
+        """Seconds of ``[start, end]`` the machine was stalled."""
+        return sum(max(0.0, min(end, b) - max(start, a)) for a, b in self.stalls)
+
+    def describe(self) -> str:
+        """One line: the watch during the run, as the verdict notes quote it."""
+        worst = max((b - a for a, b in self.stalls), default=0.0)
+        return (f"the machine during the run: its {1e-3 / self.loop.period:g} kHz watch "
+                f"({self.loop.policy}) late in {100 * self.loop.late_fraction:.2g} % of "
+                f"{self.loop.ticks} wake-ups, {len(self.stalls)} stalls, worst {worst * 1e3:.2g} ms")
+
+    def as_dict(self) -> dict:
+        return {"loop": self.loop.as_dict(), "stalls_s": [list(s) for s in self.stalls]}
+
+
+def machine_share(asked: Mapping[int, float], answers: Mapping[int, float],
+                  machine: RunMachine) -> dict[int, float]:
+    """Each answer's latency [s] (``answers``: tick -> latency after its question at
+    ``asked[tick]``) less the time the machine was stalled between the question and the answer:
+    the ECU's own share of it."""
+    return {k: max(0.0, v - machine.stalled(asked[k], asked[k] + v)) for k, v in answers.items()}
+
+
+class MachineWatch:
+    """The watch process (:func:`watch_loop`) of a session, beside the emulated ECU: scheduled
+    as ``hil ecu --rt --cpu`` is, one priority above it (``rt``), or as a plain process."""
+
+    def __init__(self, period: float, rt: bool = False) -> None:
+        from hil.commands.nodes import RT_PRIORITY_OFFSET
+        from hil.testing.realbus import RT_BASE_PRIORITY, rt_cpus
+
+        cpus = rt_cpus() if rt else None
+        cmd = [sys.executable, "-m", "hil.testing.machine", "0", repr(period), "--watch",
+               "--priority", str(RT_BASE_PRIORITY + RT_PRIORITY_OFFSET["ecu"] + 1)]
+        cmd += (["--rt"] if rt else []) + (["--cpu", str(cpus[0])] if cpus else [])
+        self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+                                     start_new_session=True)
+
+    def report(self, epoch: float = 0.0) -> RunMachine:
+        """The wake-ups and stalls since the last report, the stalls on a time base whose 0 is
+        ``epoch`` (epoch seconds); ``RuntimeError`` if the watch is gone."""
+        try:
+            self.proc.stdin.write("\n")
+            self.proc.stdin.flush()
+            doc = json.loads(self.proc.stdout.readline())
+        except (OSError, ValueError) as exc:
+            raise RuntimeError(f"the machine watch failed: {exc}") from None
+        loop = LoopLatency(**{**{k: doc[k] for k in LoopLatency.__dataclass_fields__},
+                              "cpus": tuple(doc["cpus"])})
+        return RunMachine(loop, tuple((a - epoch, b - epoch) for a, b in doc["stalls"]))
+
+    def close(self) -> None:
+        from hil.runtime.process import terminate
+
+        try:
+            self.proc.stdin.close()
+            self.proc.wait(2.0)
+        except (OSError, subprocess.TimeoutExpired):
+            terminate(self.proc, 2.0)
 
 
 def probe(seconds: float, period: float, rt: bool = False) -> LoopLatency:
@@ -110,7 +230,7 @@ def probe(seconds: float, period: float, rt: bool = False) -> LoopLatency:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from hil.commands.nodes import apply_realtime
+    from hil.commands.nodes import RT_PRIORITY_OFFSET, apply_realtime
     from hil.testing.realbus import RT_BASE_PRIORITY
 
     p = argparse.ArgumentParser(prog="python -m hil.testing.machine")
@@ -118,11 +238,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("period", type=float)
     p.add_argument("--rt", action="store_true")
     p.add_argument("--cpu")
+    p.add_argument("--watch", action="store_true", help="run until stdin ends, report per line")
+    p.add_argument("--priority", type=int, help="SCHED_FIFO priority with --rt (default: the ECU's)")
     a = p.parse_args(argv)
     # the emulated ECU's policy, as `hil ecu --rt --cpu N` applies it
-    apply_realtime("ecu", argparse.Namespace(rt=a.rt, slow_tick_us=0, cpu=a.cpu,
-                                             rt_priority=RT_BASE_PRIORITY))
-    print(json.dumps(bare_loop(a.ticks, a.period).as_dict()))
+    offset = RT_PRIORITY_OFFSET["ecu"]
+    base = RT_BASE_PRIORITY if a.priority is None else a.priority - offset
+    apply_realtime("ecu", argparse.Namespace(rt=a.rt, slow_tick_us=0, cpu=a.cpu, rt_priority=base))
+    if a.watch:
+        watch_loop(a.period)
+    else:
+        print(json.dumps(bare_loop(a.ticks, a.period).as_dict()))
     return 0
 
 

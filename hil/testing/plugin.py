@@ -2,16 +2,15 @@
 
 Options: ``--hil-ecu emulated|external``, ``--hil-bus SPEC``, ``--hil-clock lockstep|realtime``,
 ``--hil-defect NAME`` (the emulated ECU with a seeded defect), ``--hil-rt`` (SCHED_FIFO on a bus),
-``--hil-config FILE``, ``--hil-no-figures``.
+``--hil-attempts N`` (real time: runs tried until one the bench can judge), ``--hil-config FILE``,
+``--hil-no-figures``.
 
 Fixtures:
 
 * ``bench``: a fresh :class:`hil.Bench` configured from those options;
 * ``bench_factory``: makes more of them (``bench_factory()``), e.g. for a module-scoped run;
-* ``hil_machine``: in real time with the emulated ECU, what this machine gives the ECU's process
-  (:class:`hil.testing.machine.LoopLatency`, measured once, before its first use) — the bound of
-  the real-time timing requirements; None in lockstep/virtual time (exact limits) and for an
-  external ECU (its own machine);
+  every run a bench makes records the attempts it took in the test that runs it (the user
+  property ``hil_attempts``: a module-scoped run in the first test that uses it);
 * ``hil``: the :class:`Checker` of this test: ``hil.check("ECU-SAFE-1", measured, limit, "<=",
   unit="s")`` records the requirement (measured, limit, verdict — in the JUnit XML as properties)
   and fails the test with "measured X, limit <= Y" when it is not met; ``hil.figure(result)``
@@ -29,11 +28,12 @@ from typing import Any
 import pytest
 
 from hil.bench.verdicts import Check
-from hil.testing.bench import Bench, BenchError
-from hil.testing.machine import LoopLatency
+from hil.testing.bench import RT_ATTEMPTS, Bench, BenchError
 
 RECORD_KEY = "hil_requirement"
+ATTEMPTS_KEY = "hil_attempts"
 FIGURES_ATTR = "_hil_figures"
+_CURRENT: list[pytest.Item] = []     # the test running now (its setup, call and teardown)
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:
@@ -47,6 +47,9 @@ def pytest_addoption(parser: pytest.Parser) -> None:
                 help="seeded defect of the emulated ECU (proof that the tests can fail)")
     g.addoption("--hil-rt", action="store_true",
                 help="on a bus: the bench's thread and the emulated ECU SCHED_FIFO (as hil run --rt)")
+    g.addoption("--hil-attempts", type=int, default=RT_ATTEMPTS, metavar="N",
+                help="real time: a run the bench could not judge (its own late ticks, the machine "
+                     f"stalled) is run again, up to N runs (default {RT_ATTEMPTS}); a FAIL never is")
     g.addoption("--hil-config", default=None, metavar="FILE", help="configuration YAML")
     g.addoption("--hil-log-dir", default=None, metavar="DIR",
                 help="write each figured run's bus log (ASC with fault events) here")
@@ -63,29 +66,29 @@ def bench_factory(request: pytest.FixtureRequest) -> Callable[..., Bench]:
 
     def make(**kw: Any) -> Bench:
         args = {"ecu": opt("--hil-ecu"), "bus": opt("--hil-bus"), "clock": opt("--hil-clock"),
-                "defect": opt("--hil-defect"), "rt": opt("--hil-rt"), **kw}
+                "defect": opt("--hil-defect"), "rt": opt("--hil-rt"),
+                "attempts": opt("--hil-attempts"), **kw}
         try:
-            return Bench(cfg, **args)
+            bench = Bench(cfg, **args)
         except BenchError as exc:
             pytest.skip(f"bench unavailable: {exc}")
+        bench.on_run = _record_attempts
+        return bench
     return make
 
 
-@pytest.fixture(scope="session")
-def hil_machine(request: pytest.FixtureRequest) -> LoopLatency | None:
-    """The machine's bare 1 kHz loop under the emulated ECU's scheduling (``--hil-rt``: its
-    SCHED_FIFO and CPU), for :data:`~hil.testing.machine.PROBE_SECONDS`, in real time with the
-    emulated ECU; None otherwise."""
-    from hil.config import load
-    from hil.testing.machine import PROBE_SECONDS, probe
+def _record_attempts(attempts: int) -> None:
+    if _CURRENT:
+        _CURRENT[-1].user_properties.append((ATTEMPTS_KEY, attempts))
 
-    opt = request.config.getoption
-    if opt("--hil-clock") != "realtime" or opt("--hil-ecu") != "emulated":
-        return None
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None) -> Any:
+    _CURRENT.append(item)
     try:
-        return probe(PROBE_SECONDS, load(opt("--hil-config")).bench.tick, rt=opt("--hil-rt"))
-    except RuntimeError as exc:
-        pytest.skip(str(exc))
+        yield
+    finally:
+        _CURRENT.remove(item)
 
 
 @pytest.fixture
@@ -135,6 +138,11 @@ def records(report: pytest.TestReport) -> tuple[list[dict], list[str]]:
     """The requirement checks and figures (base64 PNG) a test report carries."""
     reqs = [json.loads(v) for k, v in report.user_properties if k == RECORD_KEY]
     return reqs, list(getattr(report, "hil_figures", []))
+
+
+def attempts(report: pytest.TestReport) -> list[int]:
+    """The attempts each run of the test took (its setup's runs included), in order."""
+    return [int(v) for k, v in report.user_properties if k == ATTEMPTS_KEY]
 
 
 @pytest.hookimpl(hookwrapper=True)

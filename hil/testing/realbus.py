@@ -35,7 +35,7 @@ import tempfile
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NamedTuple
 
 import can
 
@@ -48,6 +48,7 @@ from hil.runtime.clock import RealTimeClock, wall_clock
 from hil.runtime.driver import RuntimeGroup, RunTimeout
 from hil.runtime.node import Node, Runtime
 from hil.runtime.process import terminate
+from hil.testing.machine import WATCH_PER_TICK, MachineWatch, RunMachine
 from hil.testing.runner import RuntimeHandle
 
 if TYPE_CHECKING:
@@ -68,6 +69,14 @@ class PaceStats:
 
     def as_dict(self) -> dict[str, int]:
         return asdict(self)
+
+
+class BusRun(NamedTuple):
+    """How well the plant kept its pace, and the machine beside the run (real time with the
+    emulated ECU: :class:`~hil.testing.machine.MachineWatch`; None otherwise)."""
+
+    pace: PaceStats
+    machine: RunMachine | None
 
 
 def rt_cpus() -> tuple[int, int] | None:
@@ -159,8 +168,13 @@ class LogPort:
                 self._origin = min(self._origin, sent - int(decoded[1]["TICK"]) * self.tick)
         self._kept.append((msg, sent, self.plant_time.now()))
 
+    @property
+    def origin(self) -> float:
+        """Bench time 0 on the epoch scale of the frames' timestamps."""
+        return self._origin if math.isfinite(self._origin) else self.clock.epoch
+
     def flush(self, log: FrameLog) -> None:
-        origin = self._origin if math.isfinite(self._origin) else self.clock.epoch
+        origin = self.origin
         for msg, sent, plant_t in self._kept:
             t = plant_t if self.clock.lockstep else sent - origin
             if -0.5 * self.tick <= t <= self.end:
@@ -169,9 +183,9 @@ class LogPort:
 
 
 def run_on_bus(bench: Bench, nodes: dict[str, Node], node_faults: list[Fault], log: FrameLog,
-               events: list[FaultEvent]) -> PaceStats:
+               events: list[FaultEvent]) -> BusRun:
     """One run of ``bench`` against the ECU on its bus (see the module doc); fills ``log`` and
-    ``events``, returns how well the plant kept its pace."""
+    ``events``, returns how well the plant kept its pace and what the machine did meanwhile."""
     from hil.testing.bench import POWER_UP_TICKS, BenchError
     from hil.transport.connect import open_bus
 
@@ -223,6 +237,7 @@ def run_on_bus(bench: Bench, nodes: dict[str, Node], node_faults: list[Fault], l
         group.tap(monitor, port)
         limit = 1.0 + plant.n_ticks * (tick + wait)
         with fifo(bench.rt), frozen_heap():
+            _watched(lk.watch)      # what it saw before the run is no business of the run
             clock.start()
             try:
                 group.run(until=runtimes["plant"].done, max_time=limit)
@@ -235,12 +250,25 @@ def run_on_bus(bench: Bench, nodes: dict[str, Node], node_faults: list[Fault], l
                                  f"{limit:g} s") from None
             finally:
                 group.stop()
+        machine = _watched(lk.watch, port.origin)
         port.flush(log)
     finally:
         for bus in opened:
             bus.shutdown()
     rt = runtimes["plant"]
-    return PaceStats(answer_timeouts=rt.answer_timeouts, late_ticks=plant.late_ticks, ticks=plant.tick)
+    return BusRun(PaceStats(answer_timeouts=rt.answer_timeouts, late_ticks=plant.late_ticks,
+                            ticks=plant.tick), machine)
+
+
+def _watched(watch: MachineWatch | None, epoch: float = 0.0) -> RunMachine | None:
+    """The watch's report since the last one (:meth:`MachineWatch.report`); ``BenchError`` if the
+    watch is gone."""
+    from hil.testing.bench import BenchError
+
+    try:
+        return None if watch is None else watch.report(epoch)
+    except RuntimeError as exc:
+        raise BenchError(str(exc)) from None
 
 
 @contextlib.contextmanager
@@ -292,10 +320,11 @@ class Link:
     """The bus to the ECU, kept for every run of a session: a fresh embedded bus (without ``spec``),
     the uplink and, for the emulated ECU, its `hil ecu` process — started once, since an ECU
     process takes seconds to start; the ECU keeps running between runs (each run's START finds
-    it RUNNING) and gets BENCH_CONTROL stop only from :meth:`close`."""
+    it RUNNING) and gets BENCH_CONTROL stop only from :meth:`close`. In real time the emulated
+    ECU has a :class:`~hil.testing.machine.MachineWatch` beside it (``watch``) for the session."""
 
     def __init__(self, spec: str | None, cfg_bus: BusConfig, ecu: str, clock: str, defect: str | None,
-                 scenario: int, rt: bool = False) -> None:
+                 scenario: int, rt: bool = False, tick: float = 1e-3) -> None:
         from hil.transport.connect import embedded_bus, open_bus
 
         self.embedded = embedded_bus() if spec is None else None
@@ -307,10 +336,13 @@ class Link:
                 self.embedded.stop()
             raise
         self.proc = None
+        self.watch: MachineWatch | None = None
         if ecu == "emulated":
             self.log = tempfile.NamedTemporaryFile(prefix="hil-ecu-", suffix=".log", delete=False).name
             self.proc = spawn_ecu(self.spec, "realtime" if clock == "realtime" else "lockstep",
                                   defect, self.log, rt)
+            if clock == "realtime":
+                self.watch = MachineWatch(tick / WATCH_PER_TICK, rt)
         self.ready = False
         self.scenario = scenario     # BENCH_CONTROL.SCENARIO of the session's stop
 
@@ -332,6 +364,8 @@ class Link:
                 self.proc.wait(3.0)
             except subprocess.TimeoutExpired:
                 terminate(self.proc, 2.0)
+        if self.watch is not None:
+            self.watch.close()
         self.uplink.shutdown()
         if self.embedded is not None:
             self.embedded.stop()

@@ -28,7 +28,10 @@ def write_html(path: Path, title: str, outcome: Any) -> None:
     for t in outcome.tests:
         imgs = "".join(f'<img alt="{e(t["test"])}" src="data:image/png;base64,{f}">' for f in t["figures"])
         why = f"<p>{e(t['reason'])}</p>" if t["reason"] else ""
-        sections.append(f"<h3>{e(t['test'])} — {e(t['outcome'])}</h3>{why}{imgs}")
+        runs = t.get("attempts", [])
+        tries = (f"<p>runs: {len(runs)}, attempts {'+'.join(map(str, runs))} (a run the bench could "
+                 "not judge is run again)</p>") if any(n > 1 for n in runs) else ""
+        sections.append(f"<h3>{e(t['test'])} — {e(t['outcome'])}</h3>{why}{tries}{imgs}")
     verdict = "PASS" if outcome.passed else "FAIL"
     path.write_text(
         f"<!doctype html><html><head><meta charset=utf-8><title>{e(title)}</title>"

@@ -4,10 +4,11 @@ Every test runs the ECU on the bench (plant + GAP_REF stimulus) and checks requi
 :mod:`hil.testing.requirements` through ``hil.check``: measured value, limit, verdict.
 
 In lockstep every limit is exact. In real time the emulated ECU is a process on this machine, and
-no process is on time more often than the machine lets a bare 1 kHz loop be: its timing
-requirements (answers within the tick, ECU_STATUS cycle, reaction times) allow what that loop,
-measured just before the first run under the ECU's scheduling (``hil_machine``), would have got
-in as many cycles (:func:`_allowance`); the notes say so.
+no process is on time when the machine is not: a watch beside each run
+(:class:`hil.testing.machine.MachineWatch`, ``result.machine``) records the machine's stalls on
+the ECU's CPU. The time an answer spent inside them is the machine's, not counted against the ECU
+(ECU-T02, ECU-T04); the timing requirements then allow what the watch's late wake-ups during the
+run would give in as many cycles (:func:`_allowance`); the notes say both.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import numpy as np
 import pytest
 
 from hil import Step
+from hil.bench.observers import answer_cycle_violations
 from hil.contract.enums import EcuFault, EcuState, NodeState, label_of
 
 GAP_LOW, GAP_HIGH = 150e-6, 200e-6    # a 50 µm step inside the valve's range (ECU-M02)
@@ -31,8 +33,8 @@ BABBLE_RATE = {False: 10000.0, True: 2500.0}
 
 
 @pytest.fixture(scope="module")
-def clean(bench_factory, hil_machine):
-    """One run without faults: a GAP_REF step, then held (the machine is measured first)."""
+def clean(bench_factory):
+    """One run without faults: a GAP_REF step, then held."""
     bench = bench_factory()
     bench.stimulate(gap_ref=Step(at=STEP_AT, before=GAP_LOW, after=GAP_HIGH))
     return bench.run(CLEAN_RUN)
@@ -42,19 +44,14 @@ def _cycles(result, n: float) -> float:
     return n * result.cfg.bench.tick
 
 
-def _allowance(machine, cfg, cycles: int, per_late: int = 1) -> tuple[int, str]:
+def _allowance(result, cycles: int, per_late: int = 1) -> tuple[int, str]:
     """``(violations allowed, the machine's figures for the note)`` of a timing requirement over
-    ``cycles`` cycles, each late wake-up costing ``per_late`` violations: none in lockstep
-    (``machine`` None); in real time
-    :meth:`~hil.testing.machine.LoopLatency.allowance`. A machine whose bare loop was late in
-    more than ``verdict.late_ticks_max_pct`` of its cycles (the limit of the bench's own late
-    ticks) judges no real-time timing: the test is skipped, saying so."""
-    if machine is None:
+    ``cycles`` cycles, each late wake-up costing ``per_late`` violations: none without a watch
+    of the machine (lockstep, an external ECU); in real time what the watch's late wake-ups
+    during ``result`` give (:meth:`~hil.testing.machine.LoopLatency.allowance`)."""
+    if result.machine is None:
         return 0, ""
-    if 100 * machine.late_fraction > cfg.verdict.late_ticks_max_pct:
-        pytest.skip(f"{machine.describe()}, over verdict.late_ticks_max_pct "
-                    f"{cfg.verdict.late_ticks_max_pct:g} %: real-time timing not judged")
-    return machine.allowance(cycles, per_late), machine.describe()
+    return result.machine.loop.allowance(cycles, per_late), result.machine.describe()
 
 
 def _answered_at(result, message: str = "ECU_STATUS") -> np.ndarray:
@@ -63,19 +60,23 @@ def _answered_at(result, message: str = "ECU_STATUS") -> np.ndarray:
     return result.signal(f"{message}.TICK")[1] * result.cfg.bench.tick
 
 
-def test_answers_every_plant_state(clean, hil, hil_machine):
+def test_answers_every_plant_state(clean, hil):
     hil.figure(clean, "clean run: GAP_REF step")
     lat = clean.observations.latency
     tick = _cycles(clean, 1)
-    if hil_machine is None:
+    if clean.machine is None:
         hil.check("ECU-T02", lat["max_s"], tick, "<", unit="s",
                   note="latency PLANT_STATE k -> ECU_STATUS k")
     else:
-        answers = np.array(list(lat["answers_s"].values()))
-        allowed, machine = _allowance(hil_machine, clean.cfg, answers.size)
-        hil.check("ECU-T02", int(np.count_nonzero(answers >= tick)), allowed,
+        own = clean.observations.machine["own_s"]
+        late = [k for k, v in lat["answers_s"].items() if v >= tick]
+        mine = [k for k in late if own.get(k, lat["answers_s"][k]) >= tick]
+        allowed, machine = _allowance(clean, len(lat["answers_s"]))
+        hil.check("ECU-T02", len(mine), allowed,
                   unit="answers a tick or more after their PLANT_STATE",
-                  note=f"real time: <= {allowed}, {machine}; worst answer {1e3 * lat['max_s']:.2g} ms")
+                  note=f"real time: {len(late) - len(mine)} of {len(late)} late answers attributed "
+                       f"to the machine (late by its stalls alone, not counted); <= {allowed}, "
+                       f"{machine}; worst answer {1e3 * lat['max_s']:.2g} ms")
     # (after ECU-T02: an answer later than the run's end is unanswered, and late, which says why)
     hil.check("ECU-T01", lat["unanswered"], 0, unit="ticks unanswered")
     hil.check("ECU-T01", lat["extra"], 0, unit="extra answers")
@@ -107,11 +108,11 @@ LOSSES = {
 }
 
 
-def _reaction_limit(result, machine, cycles: int) -> tuple[float, str]:
+def _reaction_limit(result, cycles: int) -> tuple[float, str]:
     """``cycles`` ticks [s], plus in real time one tick per late wake-up allowed in them: the
-    ECU counts PLANT_STATE frames, and the bench's GAP_CMD k and PLANT_STATE k + 1 come from two
-    threads — one late wake-up puts the last valid command behind the next PLANT_STATE."""
-    extra, figures = _allowance(machine, result.cfg, cycles)
+    ECU counts PLANT_STATE frames as they come, and one late wake-up of the ECU puts the last
+    valid GAP_CMD behind the next PLANT_STATE."""
+    extra, figures = _allowance(result, cycles)
     return _cycles(result, cycles + extra), figures and f"+{extra} ticks, {figures}"
 
 
@@ -122,7 +123,7 @@ def _timed(bench, allowed: str) -> str:
 
 
 @pytest.mark.parametrize("requirement", list(LOSSES))
-def test_goes_safe(bench, hil, hil_machine, requirement):
+def test_goes_safe(bench, hil, requirement):
     spec, reason = LOSSES[requirement]
     spec = dict(spec)
     bench.stimulate(gap_ref=GAP_LOW)
@@ -130,7 +131,7 @@ def test_goes_safe(bench, hil, hil_machine, requirement):
     r = bench.run(RUN)
     reaction = next(x for x in r.observations.reactions if x["fault"] == fault.label)
     hil.figure(r, f"{requirement}: {fault.label}")
-    limit, allowed = _reaction_limit(r, hil_machine, r.cfg.bench.safe_after_cycles + 1)
+    limit, allowed = _reaction_limit(r, r.cfg.bench.safe_after_cycles + 1)
     hil.check(requirement, reaction["safe_after_s"], limit, unit="s",
               note=f"SAFE reason {reaction['reason']}" + _timed(bench, allowed))
     hil.check("ECU-S06", 1.0 if reaction["reason"] == reason else 0.0, 1.0, "==",
@@ -148,7 +149,7 @@ def test_goes_safe(bench, hil, hil_machine, requirement):
               unit="SAFE frames with FAULT none")
 
 
-def test_leaves_safe(bench, hil, hil_machine):
+def test_leaves_safe(bench, hil):
     bench.stimulate(gap_ref=GAP_LOW)
     fault = bench.inject("stop", FAULT_AT, "GAP_CMD", duration=FAULT_FOR)
     r = bench.run(RUN)
@@ -157,7 +158,7 @@ def test_leaves_safe(bench, hil, hil_machine):
     t = _answered_at(r)
     back = t[(t >= end) & (state == EcuState.ACTIVE)]
     hil.figure(r, "recovery after silence")
-    limit, allowed = _reaction_limit(r, hil_machine, 2)
+    limit, allowed = _reaction_limit(r, 2)
     hil.check("ECU-S07", back[0] - end if back.size else None, limit, unit="s",
               note="the first valid GAP_CMD after the fault, one pipeline tick" + _timed(bench, allowed))
 
@@ -196,21 +197,26 @@ def test_force_limit(bench, hil):
     hil.check("ECU-F05", float(np.abs(f).max()), r.cfg.valve.force_limit, unit="N")
 
 
-def test_bus_discipline(clean, bench, hil, hil_machine):
+def test_bus_discipline(clean, bench, hil):
     unknown = clean.observations.nodes["unknown_ids"]["ids"]
     hil.check("ECU-T04", sum(v["frames"] for v in unknown.values()), 0, unit="frames of non-DBC ids")
     if bench.clock != "realtime":
         viol = clean.observations.cycles["ECU_STATUS"].get("violations", {}).get("total")
         hil.check("ECU-T04", viol, 0, unit="ECU_STATUS cycle violations")
-    else:
-        # ECU_STATUS answers PLANT_STATE: in real time its cycle is the plant's jitter (the
-        # bench's, judged as late bench ticks) plus the ECU's own share, judged here; one late
-        # answer breaks two periods (to it and from it)
-        lat = clean.observations.latency
-        allowed, machine = _allowance(hil_machine, clean.cfg, lat["answered"], per_late=2)
-        hil.check("ECU-T04", lat["cycle_violations"], allowed, unit="ECU_STATUS cycle violations",
-                  note="real time: its period against the PLANT_STATE it answers"
-                       + (f"; <= {allowed}, {machine}" if machine else ""))
+        return
+    # ECU_STATUS answers PLANT_STATE: in real time its cycle is the plant's jitter (the bench's,
+    # judged as late bench ticks) plus the ECU's own share, judged here; one late answer breaks
+    # two periods (to it and from it)
+    lat = clean.observations.latency
+    allowed, machine = _allowance(clean, lat["answered"], per_late=2)
+    viol, note = lat["cycle_violations"], ""
+    if clean.machine is not None:
+        total, viol = viol, answer_cycle_violations(clean.observations.machine["own_s"],
+                                                    clean.log.codec.cycle_time("ECU_STATUS"))
+        note = (f"; {total - viol} of {total} attributed to the machine (its stalls alone, not "
+                f"counted); <= {allowed}, {machine}")
+    hil.check("ECU-T04", viol, allowed, unit="ECU_STATUS cycle violations",
+              note="real time: its period against the PLANT_STATE it answers" + note)
 
 
 def test_survives_babbling_node(bench, hil):
