@@ -142,8 +142,11 @@ def test_plugin_user_test(pytester, limit, outcome):
     result.assert_outcomes(**{outcome: 1})
     if outcome == "failed":
         result.stdout.fnmatch_lines(["*MY-1: measured 0.00025 m, limit >= 0.00026 m*"])
-    props = ET.parse(pytester.path / "j.xml").getroot().iter("property")
-    assert any(json.loads(p.get("value"))["name"] == "MY-1" for p in props)
+    props = list(ET.parse(pytester.path / "j.xml").getroot().iter("property"))
+    assert any(p.get("name") == "hil_requirement" and json.loads(p.get("value"))["name"] == "MY-1"
+               for p in props)
+    # its one run, judged at the first attempt (lockstep: there is no other)
+    assert [p.get("value") for p in props if p.get("name") == "hil_attempts"] == ["1"]
 
 
 pytest_plugins = ["pytester"]
@@ -214,6 +217,7 @@ def test_paused_controller_takes_the_ecu_safe_and_resumes(cfg):
     (["--bus", "nonsense::"], "unknown python-can interface"),
     (["--ecu", "external"], "needs --bus"),
     (["--ecu", "external", "--bus", "vcan0", "--defect", "late_safe"], "needs --ecu emulated"),
+    (["--clock", "realtime", "--attempts", "0"], "--attempts 0: at least 1"),
 ])
 def test_hil_test_bad_input_exits_2(args, why):
     proc = subprocess.run([sys.executable, "-m", "hil", "test", *args], capture_output=True,

@@ -1,16 +1,31 @@
-"""The machine probe (hil.testing.machine) and the real-time limits of the acceptance suite: exact
-in lockstep, bounded by the machine in real time, and still failing the seeded timing defects."""
+"""The machine probe and watch (hil.testing.machine) and the real-time limits of the acceptance
+suite: exact in lockstep, the machine's stalls during each run taken out in real time, runs the
+bench could not judge run again, and the seeded timing defects still failing."""
 
 from __future__ import annotations
 
 import json
+import os
+import re
+import signal
 import subprocess
 import sys
+import time
 
 import pytest
 
+from hil.bench.observers import answer_cycle_violations
 from hil.runtime.timing import LATE_FRACTION
-from hil.testing.machine import MARGIN, SPARE, LoopLatency, probe
+from hil.testing.bench import BenchError, NotJudged, until_judged
+from hil.testing.machine import (
+    MARGIN,
+    SPARE,
+    LoopLatency,
+    MachineWatch,
+    RunMachine,
+    machine_share,
+    probe,
+)
 from hil.testing.realbus import rt_cpus
 
 TICK = 1e-3
@@ -40,6 +55,71 @@ def test_probe_runs_a_bare_loop_under_the_ecus_scheduling(rt):
         assert m.policy == "SCHED_OTHER"
     elif m.policy == "SCHED_FIFO" and rt_cpus() is not None:
         assert m.cpus == (rt_cpus()[0],)     # the emulated ECU's CPU
+
+
+def test_an_answer_keeps_only_its_time_outside_the_machines_stalls():
+    # stalls at 0.1002-0.1022 s and 0.2000-0.2001 s
+    m = RunMachine(_loop(0), ((0.1002, 0.1022), (0.2, 0.2001)))
+    asked = {100: 0.100, 101: 0.101, 200: 0.200}
+    answers = {100: 0.0025, 101: 0.0015, 200: 0.0003}
+    own = machine_share(asked, answers, m)
+    assert own[100] == pytest.approx(0.0025 - 0.0020)    # the whole stall inside its window
+    assert own[101] == pytest.approx(0.0015 - 0.0012)    # the part after its question
+    assert own[200] == pytest.approx(0.0002)
+    assert machine_share(asked, answers, RunMachine(_loop(0), ())) == answers
+    # the late answer breaks two periods; without the stall none
+    assert answer_cycle_violations(answers | {99: 0.0003, 102: 0.0003}, TICK) == 3
+    assert answer_cycle_violations(own | {99: 0.0003, 102: 0.0003}, TICK) == 0
+
+
+def test_the_watch_sees_a_stall_of_its_cpu_where_it_was():
+    """A stopped watch process is a stall of the machine as it sees it: reported between the
+    reports around it, at the time it happened, as long as it lasted."""
+    watch = MachineWatch(TICK / 2)
+    try:
+        watch.report()
+        t0 = time.time()
+        time.sleep(0.05)
+        stop = time.time()
+        os.kill(watch.proc.pid, signal.SIGSTOP)
+        time.sleep(0.03)
+        os.kill(watch.proc.pid, signal.SIGCONT)
+        cont = time.time()
+        time.sleep(0.05)
+        m = watch.report(t0)
+        after = watch.report()
+    finally:
+        watch.close()
+    assert watch.proc.returncode == 0
+    assert m.loop.ticks > 100 and m.loop.late >= 1
+    worst = max(m.stalls, key=lambda s: s[1] - s[0])
+    assert worst[1] - worst[0] >= 0.025
+    assert stop - t0 - TICK <= worst[0] and worst[1] <= cont - t0 + 0.01
+    assert m.stalled(worst[0], worst[1]) >= worst[1] - worst[0]
+    assert all(b - a < 0.025 for a, b in after.stalls)    # each report starts afresh
+
+
+def test_only_a_run_not_judged_is_run_again():
+    calls = []
+
+    def run(outcomes):
+        def once():
+            calls.append(1)
+            outcome = outcomes[len(calls) - 1]
+            if isinstance(outcome, Exception):
+                raise outcome
+            return outcome
+        return once
+
+    assert until_judged(run([NotJudged("late"), "result"]), 3) == ("result", 2)
+    calls.clear()
+    with pytest.raises(NotJudged, match="in each of 2 attempts"):
+        until_judged(run([NotJudged("late")] * 3), 2)
+    assert len(calls) == 2
+    calls.clear()
+    with pytest.raises(BenchError, match="no READY"):      # not a pace miss: not run again
+        until_judged(run([BenchError("no READY"), "result"]), 3)
+    assert len(calls) == 1
 
 
 def _hil_test(*args: str, timeout: float = 300) -> dict:
@@ -74,16 +154,19 @@ TIMING_DEFECTS = {
 def test_timing_defects_fail_in_real_time(tmp_path, defect):
     """The allowance the machine gives is no excuse for an ECU that is late by design: each timing
     defect FAILs its requirement in real time on the embedded bus (a run the bench itself could
-    not keep the pace of is not judged: tried again, up to three times)."""
+    not keep the pace of is not judged: `hil test` runs it again, up to three attempts)."""
     select, requirement = TIMING_DEFECTS[defect]
-    for attempt in range(3):
-        doc = _hil_test("--clock", "realtime", "--rt", "--defect", defect, "-k", select,
-                        "--out", str(tmp_path / str(attempt)))
-        if doc["checks"]:
-            break
-    else:
-        pytest.skip(f"{defect}: no real-time run the bench kept the pace of, in 3 tries")
+    doc = _hil_test("--clock", "realtime", "--rt", "--defect", defect, "-k", select,
+                    "--out", str(tmp_path))
+    if not doc["checks"]:
+        pytest.skip(f"{defect}: no real-time run the bench kept the pace of, in 3 attempts: "
+                    f"{[t['reason'] for t in doc['tests']]}")
     assert requirement in doc["failed_requirements"], doc["checks"]
     relaxed = [c for c in doc["checks"] if c["name"] == requirement and "real time" in (c["note"] or "")]
     if requirement in ("ECU-T02", "ECU-S05"):       # failed against the machine's allowance
-        assert relaxed and all("bare 1 kHz loop" in c["note"] for c in relaxed)
+        assert relaxed and all("the machine during the run" in c["note"] for c in relaxed)
+    if requirement == "ECU-T02":                    # late by design, not by the machine
+        late = re.search(r"(\d+) of (\d+) late answers attributed", relaxed[0]["note"])
+        assert int(late.group(2)) - int(late.group(1)) == relaxed[0]["measured"] > relaxed[0]["limit"]
+    # a FAIL is never run again: each test's runs took the attempts the table says, the last judged
+    assert all(t["attempts"] for t in doc["tests"] if t["outcome"] != "skipped")

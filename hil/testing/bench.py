@@ -214,21 +214,18 @@ class Bench:
         if duration is None:
             raise BenchError("give run() a duration (or load a scenario that has one)")
         tries = self.attempts if self.clock == "realtime" else 1
-        attempt = 1
-        while True:
-            try:
-                with contextlib.ExitStack() as stack:
-                    result = self._run(duration, stack)
-                break
-            except NotJudged as exc:
-                if attempt == tries:
-                    self._ran(attempt)
-                    raise NotJudged(f"{exc} (in each of {tries} attempts)") from None
-                print(f"hil bench: attempt {attempt} of {tries} not judged ({exc}); running it "
-                      "again", file=sys.stderr)
-                attempt += 1
-        result.attempts = attempt
-        self._ran(attempt)
+
+        def once() -> Result:
+            with contextlib.ExitStack() as stack:
+                return self._run(duration, stack)
+
+        try:
+            result, attempts = until_judged(once, tries)
+        except NotJudged:
+            self._ran(tries)
+            raise
+        result.attempts = attempts
+        self._ran(attempts)
         return result
 
     def _ran(self, attempts: int) -> None:
@@ -389,6 +386,21 @@ class Bench:
         if fault.message is None:
             return "RUNNER"
         return _sender(self.codec, fault.message)
+
+
+def until_judged(run: Callable[[], Result], tries: int) -> tuple[Result, int]:
+    """``run()`` until it returns a run the bench could judge, at most ``tries`` times: ``(the
+    result, the attempts it took)``. Only :class:`NotJudged` is tried again (said on stderr);
+    the last one is raised with the number of attempts, any other error at once."""
+    for attempt in range(1, tries + 1):
+        try:
+            return run(), attempt
+        except NotJudged as exc:
+            if attempt == tries:
+                raise NotJudged(f"{exc} (in each of {tries} attempts)") from None
+            print(f"hil bench: attempt {attempt} of {tries} not judged ({exc}); running it again",
+                  file=sys.stderr)
+    raise ValueError(f"tries {tries}: at least 1")
 
 
 def _sender(codec: Codec, message: str) -> str:

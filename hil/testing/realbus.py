@@ -238,6 +238,11 @@ def run_on_bus(bench: Bench, nodes: dict[str, Node], node_faults: list[Fault], l
         limit = 1.0 + plant.n_ticks * (tick + wait)
         with fifo(bench.rt), frozen_heap():
             _watched(lk.watch)      # what it saw before the run is no business of the run
+            # Nor what the ECU sent while the ports opened: its 1 kHz answers in SAFE between
+            # runs, some 10-50 frames, read all at once at the start made the first ticks late.
+            for bus in opened:
+                while bus.recv(0.0) is not None:
+                    pass
             clock.start()
             try:
                 group.run(until=runtimes["plant"].done, max_time=limit)
@@ -273,15 +278,22 @@ def _watched(watch: MachineWatch | None, epoch: float = 0.0) -> RunMachine | Non
 
 @contextlib.contextmanager
 def frozen_heap() -> Iterator[None]:
-    """The objects that exist before a run are left out of the garbage collector's walks during
-    it (``gc.freeze``): after the figures of earlier tests (matplotlib's objects), a full
-    collection in a run walked them all and stopped the bench for long enough that 68-77 % of a
-    real-time run's ticks were late (ECU-C04, in every full `hil test --rt` at load 0.5)."""
+    """No garbage collection during a run: the objects that exist before it are left out of the
+    collector's walks (``gc.freeze``) — after the figures of earlier tests (matplotlib's objects),
+    a full collection in a run stopped the bench for long enough that 68-77 % of a real-time
+    run's ticks were late (ECU-C04, in every full `hil test --rt` at load 0.5) — and the collector
+    is off until the run ends (its young collections took 70-80 µs, its middle ones 0.65-1.1 ms,
+    about three per 0.35 s run: measured in a full `hil test --rt`); what the run leaves is
+    collected after it."""
     gc.collect()
     gc.freeze()
+    enabled = gc.isenabled()
+    gc.disable()
     try:
         yield
     finally:
+        if enabled:
+            gc.enable()
         gc.unfreeze()
 
 
