@@ -41,7 +41,7 @@ def test_allowance_grows_with_the_late_wakeups_of_the_bare_loop():
     assert _loop(8).allowance(350) == int(MARGIN * 8 / 2000 * 350) + SPARE
     assert _loop(8).allowance(350, per_late=2) == 2 * _loop(8).allowance(350)
     assert _loop(80).allowance(350) > _loop(8).allowance(350) > _loop(0).allowance(350)
-    assert "0.4 % of 2000 cycles" in _loop(8).describe()
+    assert "0.4 % of 2000 wake-ups" in RunMachine(_loop(8), ()).describe()
 
 
 @pytest.mark.parametrize("rt", [False, True])

@@ -70,7 +70,8 @@ class BenchError(RuntimeError):
 
 
 class NotJudged(BenchError):
-    """The bench side missed its own deadlines in a run: it judges nothing about the ECU."""
+    """A run that judges nothing about the ECU: the bench side missed its own deadlines, or the
+    machine stalled (its watch was late) too often. In real time :meth:`Bench.run` runs it again."""
 
 
 @dataclass
@@ -346,7 +347,7 @@ class Bench:
 
     def _check_pace(self, pace: Any, latency: dict[str, Any]) -> None:
         """A run whose bench side missed its own deadlines judges nothing about the ECU:
-        ``BenchError`` with the limit of ``verdict.late_ticks_max_pct`` it broke. An answer a
+        :class:`NotJudged` with the limit of ``verdict.late_ticks_max_pct`` it broke. An answer a
         tick or more late (or none) makes the plant wait for it, and so at most one expired wait
         and one late tick: those are the ECU's, judged by its requirements (ECU-T01, ECU-T02),
         not the bench's. An ECU whose median answer is a tick or more late is judged whatever the

@@ -5,9 +5,8 @@ the kernel, the hypervisor): no ECU process can do better than this loop did und
 scheduling. :func:`probe` runs it in a fresh process with the emulated ECU's policy (`hil ecu
 --rt`: SCHED_FIFO at the ECU's priority on the ECU's CPU, :func:`hil.testing.realbus.rt_cpus`;
 otherwise SCHED_OTHER), and :class:`LoopLatency` turns its late wake-ups into the number of
-timing violations an ECU may show in as many cycles (:meth:`LoopLatency.allowance`). The
-acceptance suite bounds its real-time timing requirements with it; ``hil bench latency`` prints
-its late fraction as "bare %".
+timing violations an ECU may show in as many cycles (:meth:`LoopLatency.allowance`);
+``hil bench latency`` prints its late fraction as "bare %".
 
 ``python -m hil.testing.machine TICKS PERIOD [--rt] [--cpu N]`` is that process: it prints the
 result as one JSON document.
@@ -18,7 +17,9 @@ the ECU's CPU, so that the ECU's own work never delays it: it records every wake
 :data:`STALL_MIN` as a stall of the machine (from its deadline to when it woke, epoch seconds)
 and, asked for a report between two runs, gives the stalls and late wake-ups since the last one
 (:class:`RunMachine`). :func:`machine_share` takes from each ECU answer's latency the time the
-machine was stalled while the answer was due: what is left is the ECU's.
+machine was stalled while the answer was due: what is left is the ECU's. The acceptance suite
+judges its real-time timing requirements with that, and allows what the watch's late wake-ups
+during the same run give.
 """
 
 from __future__ import annotations
@@ -41,15 +42,15 @@ from hil.runtime.timing import TimingStats
 #: `hil test --clock realtime --rt` at load 5.5: the ECU's late answers in 350 cycles were up to
 #: 4x what the probe's late fraction gave for as many (2 against 0.5).
 MARGIN = 4.0
-#: How long the suite's probe runs [s]: 2000 cycles of the 1 kHz tick.
-PROBE_SECONDS = 2.0
 #: Late wake-ups allowed on top: a probe that saw none does not show the machine has none.
 SPARE = 1
 #: The watch beside the runs wakes twice per tick: a stall long enough to make an answer late
 #: (0.8 ms or more beside its ~0.2 ms of work) then always holds one of its deadlines.
 WATCH_PER_TICK = 2
-#: A wake-up of the watch later than this [s] is recorded as a stall (its normal wake-up latency
-#: on the 2-core VM is 30-80 µs).
+#: A wake-up of the watch later than this [s] is recorded as a stall. Near its own noise (the
+#: 99th percentile of its lateness, SCHED_FIFO on the 2-core VM at load 1.5: 0.17 ms), so short
+#: stalls are kept; one of them inside a normal answer takes out far less than the tick that
+#: makes an answer late.
 STALL_MIN = 150e-6
 
 
@@ -74,12 +75,6 @@ class LoopLatency:
         would have had in as many (:data:`MARGIN` times its late fraction, rounded down, plus
         :data:`SPARE`), each costing ``per_late`` violations."""
         return per_late * (int(MARGIN * self.late_fraction * cycles) + SPARE)
-
-    def describe(self) -> str:
-        """One line: the machine's bare loop, as the verdict notes quote it."""
-        return (f"the machine's bare {1e-3 / self.period:g} kHz loop ({self.policy}) was late in "
-                f"{100 * self.late_fraction:.2g} % of {self.ticks} cycles, worst "
-                f"{self.worst_s * 1e3:.2g} ms")
 
     def as_dict(self) -> dict:
         return {**asdict(self), "cpus": list(self.cpus), "late_fraction": self.late_fraction}
