@@ -139,23 +139,26 @@ def test_lockstep_timing_limits_stay_exact(tmp_path):
 
 
 #: The seeded defects about timing -> the tests that judge them and the requirement that must FAIL
-#: (in real time a repeated ECU_STATUS is an extra answer to its PLANT_STATE: ECU-T01).
-TIMING_DEFECTS = {
+#: (in real time a repeated ECU_STATUS is an extra answer to its PLANT_STATE: ECU-T01), and one
+#: whose every answer the plant refuses (its E2E), so that the plant waits at every tick: the
+#: ECU's doing, judged, not a run the bench could not judge.
+RT_DEFECTS = {
     "late_answer": ("answers_every", "ECU-T02"),
     "wrong_heartbeat_cycle": ("heartbeat", "ECU-T03"),
     "late_safe": ("goes_safe and S05", "ECU-S05"),
     "slow_tracking": ("tracks_gap_ref", "ECU-M02"),
     "babble": ("answers_every", "ECU-T01"),
+    "wrong_data_id": ("own_frames", "ECU-E01"),
 }
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("defect", list(TIMING_DEFECTS))
+@pytest.mark.parametrize("defect", list(RT_DEFECTS))
 def test_timing_defects_fail_in_real_time(tmp_path, defect):
     """The allowance the machine gives is no excuse for an ECU that is late by design: each timing
     defect FAILs its requirement in real time on the embedded bus (a run the bench itself could
     not keep the pace of is not judged: `hil test` runs it again, up to three attempts)."""
-    select, requirement = TIMING_DEFECTS[defect]
+    select, requirement = RT_DEFECTS[defect]
     doc = _hil_test("--clock", "realtime", "--rt", "--defect", defect, "-k", select,
                     "--out", str(tmp_path))
     if not doc["checks"]:

@@ -359,7 +359,10 @@ class Bench:
         answers = list(latency["answers_s"].values())
         if answers and float(np.median(answers)) >= self.tick:
             return
-        ecu_late = latency["unanswered"] + sum(1 for v in answers if v >= self.tick)
+        # unanswered as the log saw it, or as the plant did: answers its receiver refused are
+        # none to it, and the log ends with the run's time while a plant that waited ran beyond
+        ecu_late = (max(latency["unanswered"], pace.unanswered)
+                    + sum(1 for v in answers if v >= self.tick))
         n = max(pace.ticks, 1)
         late = Check("late bench ticks", 100.0 * max(pace.late_ticks - ecu_late, 0) / n,
                      self.cfg.verdict.late_ticks_max_pct, unit="%")

@@ -38,6 +38,7 @@ from dataclasses import asdict, dataclass
 from typing import TYPE_CHECKING, NamedTuple
 
 import can
+import numpy as np
 
 from hil.bench.faults import FaultEvent, FaultyBus, NodeFaults, NodeHandle, PlantTime, ProcessHandle
 from hil.bench.observers import FrameLog
@@ -66,6 +67,9 @@ class PaceStats:
     answer_timeouts: int = 0
     late_ticks: int = 0
     ticks: int = 0
+    #: the plant's ticks it never had an ECU_STATUS for (a frame its receiver refused, e.g. with
+    #: a wrong E2E DataID, is none): each one made it wait
+    unanswered: int = 0
 
     def as_dict(self) -> dict[str, int]:
         return asdict(self)
@@ -261,8 +265,9 @@ def run_on_bus(bench: Bench, nodes: dict[str, Node], node_faults: list[Fault], l
         for bus in opened:
             bus.shutdown()
     rt = runtimes["plant"]
+    unanswered = int(np.count_nonzero(np.isnan(plant.status_times[:plant.tick])))
     return BusRun(PaceStats(answer_timeouts=rt.answer_timeouts, late_ticks=plant.late_ticks,
-                            ticks=plant.tick), machine)
+                            ticks=plant.tick, unanswered=unanswered), machine)
 
 
 def _watched(watch: MachineWatch | None, epoch: float = 0.0) -> RunMachine | None:

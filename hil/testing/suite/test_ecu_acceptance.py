@@ -72,11 +72,12 @@ def test_answers_every_plant_state(clean, hil):
         late = [k for k, v in lat["answers_s"].items() if v >= tick]
         mine = [k for k in late if own.get(k, lat["answers_s"][k]) >= tick]
         allowed, machine = _allowance(clean, len(lat["answers_s"]))
+        worst = "none answered" if lat["max_s"] is None else f"worst answer {1e3 * lat['max_s']:.2g} ms"
         hil.check("ECU-T02", len(mine), allowed,
                   unit="answers a tick or more after their PLANT_STATE",
                   note=f"real time: {len(late) - len(mine)} of {len(late)} late answers attributed "
                        f"to the machine (late by its stalls alone, not counted); <= {allowed}, "
-                       f"{machine}; worst answer {1e3 * lat['max_s']:.2g} ms")
+                       f"{machine}; {worst}")
     # (after ECU-T02: an answer later than the run's end is unanswered, and late, which says why)
     hil.check("ECU-T01", lat["unanswered"], 0, unit="ticks unanswered")
     hil.check("ECU-T01", lat["extra"], 0, unit="extra answers")
