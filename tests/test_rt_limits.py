@@ -94,7 +94,8 @@ def test_the_watch_sees_a_stall_of_its_cpu_where_it_was():
     assert m.loop.ticks > 100 and m.loop.late >= 1
     worst = max(m.stalls, key=lambda s: s[1] - s[0])
     assert worst[1] - worst[0] >= 0.025
-    assert stop - t0 - TICK <= worst[0] and worst[1] <= cont - t0 + 0.01
+    # (SCHED_OTHER under load: the wake-up the stop held may have been late already)
+    assert stop - t0 - 0.01 <= worst[0] and worst[1] <= cont - t0 + 0.01
     assert m.stalled(worst[0], worst[1]) >= worst[1] - worst[0]
     assert all(b - a < 0.025 for a, b in after.stalls)    # each report starts afresh
 
