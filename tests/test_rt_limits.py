@@ -123,6 +123,20 @@ def test_only_a_run_not_judged_is_run_again():
     assert len(calls) == 1
 
 
+def test_the_pace_gate_counts_the_answers_the_plant_never_had_against_the_ecu():
+    from hil.testing.bench import Bench
+    from hil.testing.realbus import PaceStats
+
+    bench = Bench(clock="realtime")
+    # wrong_data_id: every answer refused by the plant, every wait expired; the log (ending with
+    # the run's time) saw 151 of the 200 ticks the waiting plant ran
+    refused = PaceStats(answer_timeouts=199, late_ticks=199, ticks=200, unanswered=200)
+    bench._check_pace(refused, {"answers_s": {}, "unanswered": 151})
+    # the same waits with every answer in: the bench's own
+    with pytest.raises(NotJudged, match="expired answer waits"):
+        bench._check_pace(PaceStats(199, 199, 200, 0), {"answers_s": {0: 3e-4}, "unanswered": 0})
+
+
 def _hil_test(*args: str, timeout: float = 300) -> dict:
     proc = subprocess.run([sys.executable, "-m", "hil", "test", "--json", *args],
                           capture_output=True, text=True, timeout=timeout)
