@@ -380,7 +380,7 @@ class Bench:
         def make() -> realbus.Link:
             try:
                 return realbus.Link(self.bus, self.cfg.bus, self.ecu, self.clock, self.defect,
-                                    int(scenario_of(self.case)), self.rt, self.tick)
+                                    int(scenario_of(self.case)), self.tick, self.rt)
             except (BusUnavailable, ValueError) as exc:
                 raise BenchError(f"--bus {self.bus}: {exc}") from None
 

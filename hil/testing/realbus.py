@@ -341,7 +341,7 @@ class Link:
     ECU has a :class:`~hil.testing.machine.MachineWatch` beside it (``watch``) for the session."""
 
     def __init__(self, spec: str | None, cfg_bus: BusConfig, ecu: str, clock: str, defect: str | None,
-                 scenario: int, rt: bool = False, tick: float = 1e-3) -> None:
+                 scenario: int, tick: float, rt: bool = False) -> None:
         from hil.transport.connect import embedded_bus, open_bus
 
         self.embedded = embedded_bus() if spec is None else None
