@@ -18,8 +18,9 @@
 from __future__ import annotations
 
 import csv
+import struct
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from datetime import datetime
 from importlib import resources
 from pathlib import Path
@@ -40,12 +41,37 @@ RX_STAMP_WINDOW = 1.0
 INTEGER_COLUMNS = ("tick", "mode", "ecu_state", "ecu_fault")
 
 
+#: One record of the live frame record (:class:`BusLog`): bench time [s], arbitration id,
+#: flags (``FLAGS``), length of what follows (the frame's data, or an event's UTF-8 text), DLC
+#: (a remote frame has one and no data).
+RECORD = struct.Struct("<dIHHB")
+#: The flag bits of a record, in this order: can.Message's booleans, and a text event.
+FLAGS = ("is_rx", "is_extended_id", "is_fd", "bitrate_switch", "error_state_indicator",
+         "is_remote_frame", "is_error_frame")
+EVENT = 1 << len(FLAGS)
+#: The live frame record beside the bus log, while the run goes (removed once converted).
+RECORD_SUFFIX = ".frames"
+
+
+def record_path(log: Path) -> Path:
+    """The live frame record of the bus log ``log`` (``bus.asc`` -> ``bus.asc.frames``)."""
+    return log.with_name(log.name + RECORD_SUFFIX)
+
+
 class BusLog:
-    """The bus log on the bench time base; every frame logged from the runner's point of view."""
+    """The bus log on the bench time base; every frame logged from the runner's point of view.
+
+    While the run goes each frame is one fixed binary record (:data:`RECORD`, a few hundred
+    nanoseconds, against several microseconds to format an ASC line) in ``bus.asc.frames``,
+    flushed at every :meth:`flush` (each cyclic control period), so a node that dies loses
+    nothing; :meth:`close` writes the log (ASC or BLF by the suffix, python-can's ``can.Logger``)
+    from it and removes it. Should the runner itself be killed, the record stays and
+    :func:`convert_record` turns it into the log."""
 
     def __init__(self, path: Path) -> None:
         self.path = path
-        self.writer = can.Logger(str(path))
+        self.record = record_path(path)
+        self.file = open(self.record, "wb")  # noqa: SIM115  (closed in close())
         self.t0 = time.perf_counter()
         self.epoch = time.time()          # wall clock at bench time 0
         self.frames = 0
@@ -73,17 +99,73 @@ class BusLog:
         if self.first is None:
             self.first = t
         msg.timestamp, msg.is_rx = self.epoch + t, is_rx
-        self.writer.on_message_received(msg)
+        data = msg.data
+        self.file.write(RECORD.pack(t, msg.arbitration_id, _flags(msg), len(data), msg.dlc))
+        self.file.write(data)
         self.frames += 1
         for fn in self.observers:
             fn(msg, t)
         return t
 
+    def mark(self, text: str) -> None:
+        """An event line in the log (a fault's edge), now on the bench time base."""
+        raw = text.encode()
+        self.file.write(RECORD.pack(max(self.now(), self.last), 0, EVENT, len(raw), 0))
+        self.file.write(raw)
+
     def flush(self) -> None:
-        self.writer.file.flush()
+        self.file.flush()
 
     def close(self) -> None:
-        self.writer.stop()
+        """Write the bus log from the record, then remove the record."""
+        self.file.close()
+        convert_record(self.record, self.path, self.epoch)
+        self.record.unlink()
+
+
+def _flags(msg: can.Message) -> int:
+    return (msg.is_rx | msg.is_extended_id << 1 | msg.is_fd << 2 | msg.bitrate_switch << 3
+            | msg.error_state_indicator << 4 | msg.is_remote_frame << 5 | msg.is_error_frame << 6)
+
+
+def read_record(path: Path, epoch: float) -> Iterator[can.Message | tuple[str, float]]:
+    """The frames (``can.Message``, timestamps ``epoch`` + bench time) and events (text,
+    timestamp) of a frame record, in the order they were logged; a record cut short (the
+    runner killed mid-write) ends at its last whole entry."""
+    with open(path, "rb") as fh:
+        blob = fh.read()
+    at, end = 0, len(blob)
+    while at + RECORD.size <= end:
+        t, arb_id, flags, n, dlc = RECORD.unpack_from(blob, at)
+        at += RECORD.size
+        if at + n > end:
+            return
+        body = blob[at:at + n]
+        at += n
+        if flags & EVENT:
+            yield body.decode(errors="replace"), epoch + t
+            continue
+        yield can.Message(timestamp=epoch + t, arbitration_id=arb_id, data=body, dlc=dlc,
+                          check=False, **{f: bool(flags >> i & 1) for i, f in enumerate(FLAGS)})
+
+
+def convert_record(record: Path, log: Path, epoch: float) -> int:
+    """Write the bus log ``log`` (any format ``can.Logger`` writes) from the frame ``record``;
+    returns the frames written. ``epoch``: the wall clock at bench time 0 (:attr:`BusLog.epoch`)."""
+    n = 0
+    with can.Logger(str(log)) as writer:
+        event = getattr(writer, "log_event", None)
+        for item in read_record(record, epoch):
+            if isinstance(item, can.Message):
+                writer.on_message_received(item)
+                n += 1
+            elif event is not None:
+                event(*item)
+    return n
+
+
+def _integer_cell(v: float) -> str:
+    return str(int(v))
 
 
 def _units(codec: Codec) -> dict[str, str]:
@@ -158,11 +240,13 @@ class SignalStream:
         self._sum_ys2 += float(np.sum(rows[got, c["ys"]] ** 2))
         self._sum_yr2 += float(np.sum(rows[got, c["yr"]] ** 2))
         self._active += int(np.count_nonzero(rows[:, c["mode"]] == MODE_ACTIVE))
-        integer = [col in INTEGER_COLUMNS for col in self.columns]
-        for k, row in zip(ticks.tolist(), rows.tolist(), strict=True):
-            self._rows.writerow([repr(k * self.tick), k, *(
-                "" if v != v else (int(v) if is_int else repr(v))
-                for v, is_int in zip(row, integer, strict=True))])
+        # column by column (one comprehension per column, not a generator per cell), in the
+        # cells csv would write: repr of a float, str of an integer, "" for a missing value
+        cells = [[repr(k * self.tick) for k in ticks.tolist()], [str(k) for k in ticks.tolist()]]
+        for col, values in zip(self.columns, rows.T.tolist(), strict=True):
+            fmt = _integer_cell if col in INTEGER_COLUMNS else repr
+            cells.append(["" if v != v else fmt(v) for v in values])
+        self._rows.writerows(zip(*cells, strict=True))
         self._append_mf4(ticks * self.tick, rows)
         self.window = np.roll(self.window, -n, axis=0)
         self.window[-n:] = np.nan

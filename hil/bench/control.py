@@ -41,12 +41,14 @@ class _Chains:
         The chain the previous frame continued is tried first: one sender's counter, resumed
         after a gap (a burst of lost frames), passes the old chain's next value within one
         counter cycle and must not be taken for that chain's sender."""
-        for i in sorted(range(len(self.last)), key=lambda i: i != self.recent):
+        order = (self.recent, 1 - self.recent) if len(self.last) == 2 else range(len(self.last))
+        for i in order:
             if e2e.counter_delta(self.last[i], counter) == 1:
                 self.last[i] = counter
                 self.growth[i] += 1
-                self.switches += i != self.recent
-                self.recent = i
+                if i != self.recent:
+                    self.switches += 1
+                    self.recent = i
                 return (len(self.last) == 2 and min(self.growth) >= CHAINED
                         and self.switches >= CHAINED)
         if len(self.last) == 2:   # a third start: keep the chain that grew (the other broke)
@@ -65,13 +67,15 @@ class SenderWatch:
 
     def __init__(self, codec: Codec) -> None:
         self.codec = codec
-        self._chains: dict[str, _Chains] = {}
+        #: the chains of every E2E-protected message (the others are not watched: no counter)
+        self._chains = {m.name: _Chains() for m in codec.db.messages
+                        if codec.data_id(m.name) is not None}
 
     def offer(self, name: str, msg: can.Message) -> str | None:
         """The reason to end the run, if ``msg`` shows a second sender of ``name``."""
-        if self.codec.data_id(name) is None or len(msg.data) < 2:
+        chains = self._chains.get(name)
+        if chains is None or len(msg.data) < 2:
             return None
-        chains = self._chains.setdefault(name, _Chains())
         if chains.offer(e2e.counter(msg.data)):
             return f"two senders of {name} on the bus (interleaved E2E counters)"
         return None
@@ -87,7 +91,6 @@ class Control:
         self.receiver = Receiver(codec, ["PLANT_STATE", "GAP_CMD", "ECU_STATUS", "PLANT_ROAD",
                                          *HEARTBEATS.values()])
         self.heartbeat_ids = {codec.message(n).frame_id for n in HEARTBEATS.values()}
-        self.control_id = codec.message("BENCH_CONTROL").frame_id
         self.heartbeat: dict[str, dict] = {}
         self.senders = SenderWatch(codec)
         self._sent: list[bytes] = []    # the runner's own recent frames, should the bus echo them
@@ -101,14 +104,16 @@ class Control:
             self.started = True
         return msg
 
-    def check(self, msg: can.Message) -> str | None:
-        """The reason to end the run if ``msg`` is not acceptable on the bench's bus."""
-        if msg.arbitration_id == self.control_id and not msg.is_extended_id:
+    def check(self, msg: can.Message, name: str | None) -> str | None:
+        """The reason to end the run if ``msg`` (``name``: its DBC message, or None) is not
+        acceptable on the bench's bus."""
+        if name is None:
+            return None
+        if name == "BENCH_CONTROL":
             if bytes(msg.data) not in self._sent:
                 return "a BENCH_CONTROL the runner did not send was seen on the bus"
             return None
-        name = self.codec.name_of(msg)
-        return None if name is None else self.senders.offer(name, msg)
+        return self.senders.offer(name, msg)
 
     def accept(self, msg: can.Message, now: float) -> tuple[str, dict] | None:
         """Decode a frame through the receiver (E2E, counters); heartbeats are kept here."""

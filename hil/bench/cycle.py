@@ -92,7 +92,7 @@ class CycleMeter:
         self.cycle = cycle
         self.n = 0
         self.first = self.last = 0.0
-        self.hist = np.zeros(self.BINS * self.SPAN + 1, dtype=np.int64)
+        self.hist = [0] * (self.BINS * self.SPAN + 1)   # a list: one frame's count is a C add
         self.sum = self.sumsq = 0.0
         self.lo, self.hi = math.inf, 0.0
         self.slow = self.fast = 0
@@ -107,7 +107,7 @@ class CycleMeter:
         if not self.cycle:
             return
         # clipped: a period out of order (another clock) lands in the first bin, not elsewhere
-        self.hist[min(max(int(period / self.cycle * self.BINS), 0), self.hist.size - 1)] += 1
+        self.hist[min(max(int(period / self.cycle * self.BINS), 0), len(self.hist) - 1)] += 1
         self.sum += period
         self.sumsq += period * period
         self.lo, self.hi = min(self.lo, period), max(self.hi, period)
@@ -125,17 +125,18 @@ class CycleMeter:
         m = self.n - 1
         if not self.cycle or m < 1:
             return doc
-        centres = (np.arange(self.hist.size) + 0.5) * self.cycle / self.BINS
+        hist = np.array(self.hist, dtype=np.int64)
+        centres = (np.arange(hist.size) + 0.5) * self.cycle / self.BINS
         centres[-1] = self.hi   # the overflow bin: longer than SPAN cycles
         mean = self.sum / m
         total = self.slow + self.fast
         dev = np.abs(centres - self.cycle)
         doc.update(
-            period_ms={"p50": self._quantile(centres, self.hist, 0.5) * 1e3,
-                       "p99": self._quantile(centres, self.hist, 0.99) * 1e3,
+            period_ms={"p50": self._quantile(centres, hist, 0.5) * 1e3,
+                       "p99": self._quantile(centres, hist, 0.99) * 1e3,
                        "min": self.lo * 1e3, "max": self.hi * 1e3},
             jitter_ms={"std": math.sqrt(max(self.sumsq / m - mean * mean, 0.0)) * 1e3,
-                       "p99": self._quantile(dev, self.hist, 0.99) * 1e3,
+                       "p99": self._quantile(dev, hist, 0.99) * 1e3,
                        "max": self.dev_max * 1e3},
             rate_error_pct=100.0 * ((self.last - self.first) / m / self.cycle - 1.0),
             violations={"slow": int(self.slow), "fast": int(self.fast), "total": int(total),

@@ -812,11 +812,8 @@ class RunFaults:
             c.kill_expected = any(f.kind == "node_kill" and f.param("node") == c.name
                                   for f in self.timeline)
         self.nodes = NodeFaults(self.timeline, handles, self.time.now, self.events.append)
-        mark = getattr(buslog.writer, "log_event", None)
-        if mark is not None:
-            self.marks = EdgeMarks(self.timeline, self.time.now, lambda ev: mark(
-                f"hil fault {ev.edge}: {ev.label} (bench time {ev.t:.6f} s)",
-                buslog.epoch + max(buslog.now(), buslog.last)))
+        self.marks = EdgeMarks(self.timeline, self.time.now, lambda ev: buslog.mark(
+            f"hil fault {ev.edge}: {ev.label} (bench time {ev.t:.6f} s)"))
 
     def poll(self) -> None:
         if self.nodes is not None:

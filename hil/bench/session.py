@@ -34,7 +34,7 @@ from types import FrameType
 
 import can
 
-from hil.bench.busrecorder import BusLog, Observer, SignalStream, write_bus_mf4
+from hil.bench.busrecorder import BusLog, Observer, SignalStream, record_path, write_bus_mf4
 from hil.bench.children import Children
 from hil.bench.control import HEARTBEATS, Control
 from hil.bench.cycle import RULE, CycleTimes
@@ -65,6 +65,7 @@ HEARTBEAT_SILENCE_CYCLES = 10
 HEARTBEAT_NAMES = frozenset(HEARTBEATS.values())
 #: Files a run writes: removed from a reused --out first, so nothing of an older run survives.
 ARTEFACTS = ("metrics.json", "config.yaml", "nodes.json", "bus.asc", "bus.blf", "bus.mf4",
+             *(str(record_path(Path(f"bus.{ext}"))) for ext in ("asc", "blf")),
              "faults.yaml", "bus.faults.json", "ecu_state.png",
              "signals.csv", "signals.mf4", "signals.png", "timing_histogram.png", "cycle_times.png",
              *(f"{n}.{ext}" for n in HEARTBEATS for ext in ("log", "json", "npz")))
@@ -261,7 +262,7 @@ class BenchRun:
             self.last_heard = t
             if name in HEARTBEAT_NAMES:
                 self.heard[name] = t
-            reason = self.control.check(msg)
+            reason = self.control.check(msg, name)
             if reason is not None:
                 return reason
             got = self.control.accept(msg, t)
@@ -458,7 +459,7 @@ class BenchRun:
         """The run folder vanished: make it again and copy back what is still open."""
         self.folder_lost = True
         self.out.mkdir(parents=True, exist_ok=True)
-        for path, fh in ((self.buslog.path, self.buslog.writer.file),
+        for path, fh in ((self.buslog.record, self.buslog.file),
                          (self.stream.csv_path, self.stream.csv_file)):
             fh.flush()
             with open(f"/proc/self/fd/{fh.fileno()}", "rb") as src, open(path, "wb") as dst:
