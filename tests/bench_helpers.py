@@ -8,6 +8,8 @@ import sys
 from contextlib import contextmanager
 from pathlib import Path
 
+import can
+
 from hil.runtime.process import terminate
 
 HIL = [sys.executable, "-m", "hil"]
@@ -50,3 +52,14 @@ def node(name: str, *args: str, log: Path):
         yield proc
     finally:
         end(proc)
+
+
+def frames_so_far(folder: Path, log: str = "bus.asc") -> int:
+    """Frames a running ``hil run`` has logged into ``folder`` so far (its live frame record,
+    flushed each control period); 0 before the record exists."""
+    from hil.bench.busrecorder import read_record, record_path
+
+    record = record_path(folder / log)
+    if not record.exists():
+        return 0
+    return sum(1 for item in read_record(record, 0.0) if isinstance(item, can.Message))

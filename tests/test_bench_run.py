@@ -10,7 +10,7 @@ import time
 
 import can
 import pytest
-from bench_helpers import HIL, end, hil_json, hub, node
+from bench_helpers import HIL, end, frames_so_far, hil_json, hub, node
 
 pytestmark = pytest.mark.slow
 
@@ -85,7 +85,7 @@ def test_killed_node_ends_the_run(tmp_path):
         pids = None
         while time.monotonic() < deadline and proc.poll() is None:
             hb = tmp_path / "plant.npz"
-            if (tmp_path / "nodes.json").exists() and (tmp_path / "bus.asc").stat().st_size > 200_000:
+            if (tmp_path / "nodes.json").exists() and frames_so_far(tmp_path) > 1200:
                 pids = json.loads((tmp_path / "nodes.json").read_text())
                 break
             time.sleep(0.2)
@@ -248,8 +248,7 @@ def _running(cmd_out, *extra, duration="30", mf4=False):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and proc.poll() is None:
-        log = cmd_out / "bus.asc"
-        if (cmd_out / "nodes.json").exists() and log.exists() and log.stat().st_size > 100_000:
+        if (cmd_out / "nodes.json").exists() and frames_so_far(cmd_out) > 600:
             return proc, json.loads((cmd_out / "nodes.json").read_text())
         time.sleep(0.1)
     end(proc)

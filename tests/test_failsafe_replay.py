@@ -18,7 +18,7 @@ from pathlib import Path
 
 import can
 import pytest
-from bench_helpers import HIL, end
+from bench_helpers import HIL, end, frames_so_far
 from datagrams import inject, record
 
 from hil.config import load
@@ -97,8 +97,7 @@ def hostile_run(tmp_path_factory):
                         seen["checks"] += 1
                     except FileNotFoundError:     # a process ended meanwhile: the run is over
                         break
-                    log = out / "bus.asc"
-                    if "rss_before" not in seen and log.exists() and log.stat().st_size > 300_000:
+                    if "rss_before" not in seen and frames_so_far(out) > 1700:
                         seen["rss_before"] = {p: rss_mb(p) for p in pids}
                         for payload in HOSTILE:
                             inject(hub.spec, payload)
@@ -164,8 +163,7 @@ def test_a_node_that_stops_is_found_by_its_silent_heartbeat(tmp_path):
     try:
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline and proc.poll() is None:
-            log = tmp_path / "bus.asc"
-            if (tmp_path / "nodes.json").exists() and log.exists() and log.stat().st_size > 300_000:
+            if (tmp_path / "nodes.json").exists() and frames_so_far(tmp_path) > 1700:
                 pids = json.loads((tmp_path / "nodes.json").read_text())
                 break
             time.sleep(0.05)
