@@ -62,4 +62,4 @@ def frames_so_far(folder: Path, log: str = "bus.asc") -> int:
     record = record_path(folder / log)
     if not record.exists():
         return 0
-    return sum(1 for item in read_record(record, 0.0) if isinstance(item, can.Message))
+    return sum(1 for item in read_record(record) if isinstance(item, can.Message))

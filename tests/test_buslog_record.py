@@ -64,9 +64,12 @@ def test_a_record_cut_short_converts_up_to_its_last_whole_frame(tmp_path):
     record = record_path(log.path)
     whole = record.read_bytes()
     record.write_bytes(whole[:-3])        # the last frame (no data) is cut in its header
-    items = list(read_record(record, log.epoch))
+    items = list(read_record(record))
     assert len(items) == len(frames) - 1
-    assert convert_record(record, tmp_path / "recovered.asc", log.epoch) == len(frames) - 1
-    assert [m.arbitration_id for m in can.LogReader(str(tmp_path / "recovered.asc"))] == [
-        m.arbitration_id for m, _ in frames[:-1]]
+    assert convert_record(record, tmp_path / "recovered.asc") == len(frames) - 1
+    recovered = list(can.LogReader(str(tmp_path / "recovered.asc")))
+    assert [m.arbitration_id for m in recovered] == [m.arbitration_id for m, _ in frames[:-1]]
+    # on the wall clock, as logged: the epoch of the bench times is in the record's header
+    assert [m.timestamp for m in items] == pytest.approx([m.timestamp for m, _ in frames[:-1]],
+                                                         abs=1e-6)
     log.file.close()

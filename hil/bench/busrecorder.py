@@ -49,6 +49,9 @@ RECORD = struct.Struct("<dIHHB")
 FLAGS = ("is_rx", "is_extended_id", "is_fd", "bitrate_switch", "error_state_indicator",
          "is_remote_frame", "is_error_frame")
 EVENT = 1 << len(FLAGS)
+#: The record's header: its format and the wall clock at bench time 0 (the epoch of its times).
+HEADER = struct.Struct("<8sd")
+MAGIC = b"hilrec1\0"
 #: The live frame record beside the bus log, while the run goes (removed once converted).
 RECORD_SUFFIX = ".frames"
 
@@ -66,7 +69,7 @@ class BusLog:
     flushed at every :meth:`flush` (each cyclic control period), so a node that dies loses
     nothing; :meth:`close` writes the log (ASC or BLF by the suffix, python-can's ``can.Logger``)
     from it and removes it. Should the runner itself be killed, the record stays and
-    :func:`convert_record` turns it into the log."""
+    :func:`convert_record` turns it into the log (its header holds the epoch of its times)."""
 
     def __init__(self, path: Path) -> None:
         self.path = path
@@ -74,6 +77,7 @@ class BusLog:
         self.file = open(self.record, "wb")  # noqa: SIM115  (closed in close())
         self.t0 = time.perf_counter()
         self.epoch = time.time()          # wall clock at bench time 0
+        self.file.write(HEADER.pack(MAGIC, self.epoch))
         self.frames = 0
         self.first: float | None = None   # bench time of the first frame logged
         self.last = 0.0
@@ -119,7 +123,7 @@ class BusLog:
     def close(self) -> None:
         """Write the bus log from the record, then remove the record."""
         self.file.close()
-        convert_record(self.record, self.path, self.epoch)
+        convert_record(self.record, self.path)
         self.record.unlink()
 
 
@@ -128,13 +132,16 @@ def _flags(msg: can.Message) -> int:
             | msg.error_state_indicator << 4 | msg.is_remote_frame << 5 | msg.is_error_frame << 6)
 
 
-def read_record(path: Path, epoch: float) -> Iterator[can.Message | tuple[str, float]]:
-    """The frames (``can.Message``, timestamps ``epoch`` + bench time) and events (text,
-    timestamp) of a frame record, in the order they were logged; a record cut short (the
-    runner killed mid-write) ends at its last whole entry."""
+def read_record(path: Path) -> Iterator[can.Message | tuple[str, float]]:
+    """The frames (``can.Message``, timestamps on the wall clock) and events (text, timestamp)
+    of a frame record, in the order they were logged; a record cut short (the runner killed
+    mid-write) ends at its last whole entry."""
     with open(path, "rb") as fh:
         blob = fh.read()
-    at, end = 0, len(blob)
+    if len(blob) < HEADER.size or HEADER.unpack_from(blob)[0] != MAGIC:
+        raise ValueError(f"{path}: not a frame record of hil run")
+    epoch = HEADER.unpack_from(blob)[1]
+    at, end = HEADER.size, len(blob)
     while at + RECORD.size <= end:
         t, arb_id, flags, n, dlc = RECORD.unpack_from(blob, at)
         at += RECORD.size
@@ -149,13 +156,13 @@ def read_record(path: Path, epoch: float) -> Iterator[can.Message | tuple[str, f
                           check=False, **{f: bool(flags >> i & 1) for i, f in enumerate(FLAGS)})
 
 
-def convert_record(record: Path, log: Path, epoch: float) -> int:
+def convert_record(record: Path, log: Path) -> int:
     """Write the bus log ``log`` (any format ``can.Logger`` writes) from the frame ``record``;
-    returns the frames written. ``epoch``: the wall clock at bench time 0 (:attr:`BusLog.epoch`)."""
+    returns the frames written."""
     n = 0
     with can.Logger(str(log)) as writer:
         event = getattr(writer, "log_event", None)
-        for item in read_record(record, epoch):
+        for item in read_record(record):
             if isinstance(item, can.Message):
                 writer.on_message_received(item)
                 n += 1
