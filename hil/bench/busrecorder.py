@@ -78,6 +78,7 @@ class BusLog:
         self.t0 = time.perf_counter()
         self.epoch = time.time()          # wall clock at bench time 0
         self.file.write(HEADER.pack(MAGIC, self.epoch))
+        self.file.flush()
         self.frames = 0
         self.first: float | None = None   # bench time of the first frame logged
         self.last = 0.0
@@ -138,7 +139,9 @@ def read_record(path: Path) -> Iterator[can.Message | tuple[str, float]]:
     mid-write) ends at its last whole entry."""
     with open(path, "rb") as fh:
         blob = fh.read()
-    if len(blob) < HEADER.size or HEADER.unpack_from(blob)[0] != MAGIC:
+    if len(blob) < HEADER.size:      # killed before its first flush: no frame
+        return
+    if HEADER.unpack_from(blob)[0] != MAGIC:
         raise ValueError(f"{path}: not a frame record of hil run")
     epoch = HEADER.unpack_from(blob)[1]
     at, end = HEADER.size, len(blob)
