@@ -5,8 +5,10 @@
   clock at that start plus it), so the log is in timestamp order whatever the senders' clocks. A
   received frame is logged at the time its bus received it when the bus stamps it on this
   machine's clock (udp_loopback, SocketCAN: the kernel), else at the time the runner read it.
-  ASC or BLF by the file's suffix (python-can's ``can.Logger``), flushed every cyclic control
-  period. Observers (``observe(fn)``) see each frame with its bench time.
+  During the run a binary frame record (``bus.asc.frames``) flushed every cyclic control period;
+  at the end the log, ASC or BLF by the file's suffix, written from it by python-can's
+  ``can.Logger`` (:func:`convert_record`). Observers (``observe(fn)``) see each frame with its
+  bench time.
 * :class:`SignalStream`: the decoded signals per plant tick, held in a short window only (frames
   of a tick arrive within a few ticks of each other) and written to ``signals.csv`` and
   ``signals.mf4`` as the window moves on; the metrics are summed on the way, so memory does not
