@@ -20,6 +20,7 @@
 from __future__ import annotations
 
 import csv
+import functools
 import struct
 import time
 from collections.abc import Callable, Iterator
@@ -107,8 +108,8 @@ class BusLog:
             self.first = t
         msg.timestamp, msg.is_rx = self.epoch + t, is_rx
         data = msg.data
-        self.file.write(RECORD.pack(t, msg.arbitration_id, _flags(msg), len(data), msg.dlc))
-        self.file.write(data)
+        # one write: a signal (Ctrl-C raises in the runner) cannot fall between header and data
+        self.file.write(RECORD.pack(t, msg.arbitration_id, _flags(msg), len(data), msg.dlc) + data)
         self.frames += 1
         for fn in self.observers:
             fn(msg, t)
@@ -117,8 +118,7 @@ class BusLog:
     def mark(self, text: str) -> None:
         """An event line in the log (a fault's edge), now on the bench time base."""
         raw = text.encode()
-        self.file.write(RECORD.pack(max(self.now(), self.last), 0, EVENT, len(raw), 0))
-        self.file.write(raw)
+        self.file.write(RECORD.pack(max(self.now(), self.last), 0, EVENT, len(raw), 0) + raw)
 
     def flush(self) -> None:
         self.file.flush()
@@ -133,6 +133,12 @@ class BusLog:
 def _flags(msg: can.Message) -> int:
     return (msg.is_rx | msg.is_extended_id << 1 | msg.is_fd << 2 | msg.bitrate_switch << 3
             | msg.error_state_indicator << 4 | msg.is_remote_frame << 5 | msg.is_error_frame << 6)
+
+
+@functools.cache
+def _booleans(flags: int) -> dict[str, bool]:
+    """can.Message's booleans of a record's ``flags``."""
+    return {f: bool(flags >> i & 1) for i, f in enumerate(FLAGS)}
 
 
 def read_record(path: Path) -> Iterator[can.Message | tuple[str, float]]:
@@ -158,7 +164,7 @@ def read_record(path: Path) -> Iterator[can.Message | tuple[str, float]]:
             yield body.decode(errors="replace"), epoch + t
             continue
         yield can.Message(timestamp=epoch + t, arbitration_id=arb_id, data=body, dlc=dlc,
-                          check=False, **{f: bool(flags >> i & 1) for i, f in enumerate(FLAGS)})
+                          check=False, **_booleans(flags))
 
 
 def convert_record(record: Path, log: Path) -> int:
