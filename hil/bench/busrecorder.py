@@ -145,26 +145,23 @@ def read_record(path: Path) -> Iterator[can.Message | tuple[str, float]]:
     """The frames (``can.Message``, timestamps on the wall clock) and events (text, timestamp)
     of a frame record, in the order they were logged; a record cut short (the runner killed
     mid-write) ends at its last whole entry."""
-    with open(path, "rb") as fh:
-        blob = fh.read()
-    if len(blob) < HEADER.size:      # killed before its first flush: no frame
-        return
-    if HEADER.unpack_from(blob)[0] != MAGIC:
-        raise ValueError(f"{path}: not a frame record of hil run")
-    epoch = HEADER.unpack_from(blob)[1]
-    at, end = HEADER.size, len(blob)
-    while at + RECORD.size <= end:
-        t, arb_id, flags, n, dlc = RECORD.unpack_from(blob, at)
-        at += RECORD.size
-        if at + n > end:
+    with open(path, "rb") as fh:       # entry by entry: memory does not grow with the run
+        head = fh.read(HEADER.size)
+        if len(head) < HEADER.size:    # killed before its first flush: no frame
             return
-        body = blob[at:at + n]
-        at += n
-        if flags & EVENT:
-            yield body.decode(errors="replace"), epoch + t
-            continue
-        yield can.Message(timestamp=epoch + t, arbitration_id=arb_id, data=body, dlc=dlc,
-                          check=False, **_booleans(flags))
+        magic, epoch = HEADER.unpack(head)
+        if magic != MAGIC:
+            raise ValueError(f"{path}: not a frame record of hil run")
+        while len(entry := fh.read(RECORD.size)) == RECORD.size:
+            t, arb_id, flags, n, dlc = RECORD.unpack(entry)
+            body = fh.read(n)
+            if len(body) < n:
+                return
+            if flags & EVENT:
+                yield body.decode(errors="replace"), epoch + t
+            else:
+                yield can.Message(timestamp=epoch + t, arbitration_id=arb_id, data=body, dlc=dlc,
+                                  check=False, **_booleans(flags))
 
 
 def convert_record(record: Path, log: Path) -> int:
