@@ -79,7 +79,11 @@ def test_signal_stream_keeps_a_window_and_writes_every_tick(tmp_path, codec) -> 
                                       "FAULT": EcuFault.NONE, "GAP": 1e-4,
                                       "F_VALVE": 1.0, "F_PZT": 2.0})
         assert stream.window.shape == shape
+    # during the run the rows leave the window raw, flushed chunk by chunk: the ticks so far
+    assert stream.rows_path.stat().st_size >= (n - shape[0]) * shape[1] * 8
+    assert not stream.csv_path.exists()
     stream.close()
+    assert not stream.rows_path.exists()
     sig = read_signals(stream.csv_path)
     assert sig["tick"].size == n
     np.testing.assert_array_equal(sig["ys"], ys)

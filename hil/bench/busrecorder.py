@@ -190,8 +190,18 @@ def _units(codec: Codec) -> dict[str, str]:
     return units
 
 
+#: The signals' live record beside ``signals.csv`` while the run goes (removed once written).
+ROWS_SUFFIX = ".rows"
+
+
 class SignalStream:
-    """Signals per plant tick: a window of ``3 * chunk`` ticks in memory, the rest on disk."""
+    """Signals per plant tick: a window of ``3 * chunk`` ticks in memory, the rest on disk.
+
+    While the run goes the window's rows leave it as raw float64 (``signals.csv.rows``, one row
+    of ``columns`` per tick from tick 0, flushed with each chunk): formatting them (``repr`` of
+    every cell, asammdf's blocks) cost the runner 16-36 ms per 1 000 ticks, in the loop.
+    :meth:`close` writes ``signals.csv`` and ``signals.mf4`` from it, chunk by chunk, and removes
+    it; the metrics are summed as the rows leave the window."""
 
     def __init__(self, folder: Path, n_ticks: int, tick: float, codec: Codec, epoch: float,
                  chunk: int = 1000) -> None:
@@ -211,14 +221,9 @@ class SignalStream:
         self._active = 0
         self._col = {c: i for i, c in enumerate(self.columns)}
         self.csv_path, self.mf4_path = folder / "signals.csv", folder / "signals.mf4"
-        self.csv_file = open(self.csv_path, "w", newline="")  # noqa: SIM115  (closed in close())
-        self._rows = csv.writer(self.csv_file)
-        self._rows.writerow([self._head(c) for c in ("t", "tick", *self.columns)])
-        from asammdf import MDF
-
-        self._mdf = MDF(version="4.10")
-        self._mdf.header.start_time = datetime.fromtimestamp(epoch)
-        self._mdf_group: int | None = None
+        self.rows_path = self.csv_path.with_name(self.csv_path.name + ROWS_SUFFIX)
+        self.rows_file = open(self.rows_path, "wb")  # noqa: SIM115  (closed in close())
+        self.epoch = epoch
 
     def _head(self, col: str) -> str:
         unit = self.units[col]
@@ -248,27 +253,31 @@ class SignalStream:
         if n <= 0:
             return
         rows = self.window[:n]
-        ticks = np.arange(self.base, self.base + n)
         c = self._col
         got = ~np.isnan(rows[:, c["ys"]])
         self.ticks_recorded += int(np.count_nonzero(got))
         self._sum_ys2 += float(np.sum(rows[got, c["ys"]] ** 2))
         self._sum_yr2 += float(np.sum(rows[got, c["yr"]] ** 2))
         self._active += int(np.count_nonzero(rows[:, c["mode"]] == MODE_ACTIVE))
+        rows.astype("<f8").tofile(self.rows_file)
+        self.rows_file.flush()
+        self.window = np.roll(self.window, -n, axis=0)
+        self.window[-n:] = np.nan
+        self.base += n
+        self.written += n
+
+    def _write_csv(self, rows_out: Any, ticks: np.ndarray, rows: np.ndarray) -> None:
         # column by column (one comprehension per column, not a generator per cell), in the
         # cells csv would write: repr of a float, str of an integer, "" for a missing value
         cells = [[repr(k * self.tick) for k in ticks.tolist()], [str(k) for k in ticks.tolist()]]
         for col, values in zip(self.columns, rows.T.tolist(), strict=True):
             fmt = _integer_cell if col in INTEGER_COLUMNS else repr
             cells.append(["" if v != v else fmt(v) for v in values])
-        self._rows.writerows(zip(*cells, strict=True))
-        self._append_mf4(ticks * self.tick, rows)
-        self.window = np.roll(self.window, -n, axis=0)
-        self.window[-n:] = np.nan
-        self.base += n
-        self.written += n
+        rows_out.writerows(zip(*cells, strict=True))
 
-    def _append_mf4(self, t: np.ndarray, rows: np.ndarray) -> None:
+    def _append_mf4(self, mdf: Any, group: int | None, t: np.ndarray, rows: np.ndarray) -> int:
+        """Append ``rows`` at times ``t`` to ``mdf``'s signal group (made on the first call);
+        returns the group's index."""
         from asammdf import Signal
 
         missing = np.isnan(rows)
@@ -278,22 +287,42 @@ class SignalStream:
             if col in INTEGER_COLUMNS:
                 v = np.where(missing[:, i], 0, v).astype(np.int64)
             cols.append((col, v, missing[:, i]))
-        if self._mdf_group is None:
-            self._mdf.append([Signal(v, t, name=col, unit=self.units[col], invalidation_bits=bad)
-                              for col, v, bad in cols], comment="hil run: signals per plant tick")
-            self._mdf_group = len(self._mdf.groups) - 1
-        else:
-            self._mdf.extend(self._mdf_group, [(t, None), *((v, bad) for _, v, bad in cols)])
+        if group is None:
+            mdf.append([Signal(v, t, name=col, unit=self.units[col], invalidation_bits=bad)
+                        for col, v, bad in cols], comment="hil run: signals per plant tick")
+            return len(mdf.groups) - 1
+        mdf.extend(group, [(t, None), *((v, bad) for _, v, bad in cols)])
+        return group
 
     def close(self) -> None:
-        """Write what is left and close both files."""
+        """Take what is left out of the window, then write ``signals.csv`` and ``signals.mf4``
+        from the rows, ``chunk`` ticks at a time, and remove them."""
+        from asammdf import MDF
+
         while self.base < self.n_ticks and (self.base <= self.last_plant_tick
                                             or np.any(~np.isnan(self.window))):
             self._write(self.chunk)
-        self.csv_file.close()
-        if self._mdf_group is not None:
-            self._mdf.save(self.mf4_path, overwrite=True)
-        self._mdf.close()
+        self.rows_file.close()
+        width = len(self.columns)
+        mdf = MDF(version="4.10")
+        mdf.header.start_time = datetime.fromtimestamp(self.epoch)
+        group = None
+        try:
+            with open(self.csv_path, "w", newline="") as out, open(self.rows_path, "rb") as src:
+                rows_out = csv.writer(out)
+                rows_out.writerow([self._head(c) for c in ("t", "tick", *self.columns)])
+                base = 0
+                while (rows := np.fromfile(src, dtype="<f8", count=self.chunk * width)).size:
+                    rows = rows.reshape(-1, width)
+                    ticks = np.arange(base, base + len(rows))
+                    self._write_csv(rows_out, ticks, rows)
+                    group = self._append_mf4(mdf, group, ticks * self.tick, rows)
+                    base += len(rows)
+            if group is not None:
+                mdf.save(self.mf4_path, overwrite=True)
+        finally:
+            mdf.close()
+        self.rows_path.unlink()
 
     def metrics(self) -> dict[str, Any]:
         n = self.ticks_recorded

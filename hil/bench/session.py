@@ -67,7 +67,8 @@ HEARTBEAT_NAMES = frozenset(HEARTBEATS.values())
 ARTEFACTS = ("metrics.json", "config.yaml", "nodes.json", "bus.asc", "bus.blf", "bus.mf4",
              *(str(record_path(Path(f"bus.{ext}"))) for ext in ("asc", "blf")),
              "faults.yaml", "bus.faults.json", "ecu_state.png",
-             "signals.csv", "signals.mf4", "signals.png", "timing_histogram.png", "cycle_times.png",
+             "signals.csv", "signals.csv.rows", "signals.mf4", "signals.png", "timing_histogram.png",
+             "cycle_times.png",
              *(f"{n}.{ext}" for n in HEARTBEATS for ext in ("log", "json", "npz")))
 
 
@@ -460,7 +461,7 @@ class BenchRun:
         self.folder_lost = True
         self.out.mkdir(parents=True, exist_ok=True)
         for path, fh in ((self.buslog.record, self.buslog.file),
-                         (self.stream.csv_path, self.stream.csv_file)):
+                         (self.stream.rows_path, self.stream.rows_file)):
             fh.flush()
             with open(f"/proc/self/fd/{fh.fileno()}", "rb") as src, open(path, "wb") as dst:
                 shutil.copyfileobj(src, dst)
