@@ -73,3 +73,24 @@ def test_a_record_cut_short_converts_up_to_its_last_whole_frame(tmp_path):
     assert [m.timestamp for m in items] == pytest.approx([m.timestamp for m, _ in frames[:-1]],
                                                          abs=1e-6)
     log.file.close()
+
+
+def test_hil_bus_recover_writes_the_log_and_refuses_what_is_not_a_record(tmp_path, capsys):
+    from hil.cli import main
+
+    log = BusLog(tmp_path / "bus.asc")
+    frames = _frames(log.epoch)
+    for msg, is_rx in frames:
+        log.log(msg, is_rx)
+    log.flush()
+    log.file.close()                      # as a SIGKILL leaves it: the record, no bus.asc
+    record = record_path(log.path)
+    assert main(["bus", "recover", str(record)]) == 0
+    assert "7 frames" in capsys.readouterr().err
+    assert [m.arbitration_id for m in can.LogReader(str(log.path))] == [
+        m.arbitration_id for m, _ in frames]
+    assert main(["bus", "recover", str(tmp_path / "missing.asc.frames")]) == 2
+    assert "no such file" in capsys.readouterr().err
+    (tmp_path / "other.asc.frames").write_bytes(b"not a record at all, longer than a header")
+    assert main(["bus", "recover", str(tmp_path / "other.asc.frames")]) == 2
+    assert "not a frame record" in capsys.readouterr().err
