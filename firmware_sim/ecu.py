@@ -64,6 +64,9 @@ class CommandRules(NamedTuple):
 class EcuNode(Node):
     name = "ECU"
     rx = ("GAP_CMD", "PLANT_STATE", "BENCH_CONTROL")
+    # PLANT_STATE releases the control task; a GAP_CMD is only validated and stored for it, so
+    # it is handled at the next PLANT_STATE or timer tick (in bus order, at its receive time).
+    wakes = ("PLANT_STATE", "BENCH_CONTROL")
 
     def __init__(self, params: EcuParams, valve: ValveDriver, defects: Defects = CLEAN) -> None:
         super().__init__(params.period)

@@ -51,7 +51,7 @@ from hil.transport.connect import (
     add_bus_arguments,
     bus_counts,
     bus_from_args,
-    open_bus,
+    open_split,
 )
 
 NODES = ("plant", "controller", "ecu")
@@ -262,7 +262,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     from hil.bench.faults import load_timeline, owner
     from hil.cli import UsageError, print_json
     from hil.runtime.clock import wall_clock
-    from hil.runtime.node import Runtime
+    from hil.runtime.node import Runtime, held_rx
 
     try:
         spec, cfg_bus = bus_from_args(args, cfg.bus)
@@ -274,7 +274,11 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         timeline = load_timeline(args.faults, codec) if args.faults else []
         node = build_node(args.node, cfg, args, timeline)
         faults = [f for f in timeline if owner(codec, f) == node.name]
-        bus = open_bus(spec, cfg_bus, receive_ids=[codec.message(n).frame_id for n in node.rx])
+        # Only the messages that drive its work wake the node; it takes the others when it wakes.
+        held = held_rx(node)
+        bus, held_bus = open_split(spec, cfg_bus,
+                                   [codec.message(n).frame_id for n in node.rx if n not in held],
+                                   [codec.message(n).frame_id for n in held])
         member = bus     # the bus itself, under any fault wrapper: its counts go into the report
     except ValueError as exc:
         raise UsageError(str(exc)) from None
@@ -296,7 +300,8 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     runtime = Runtime(node, bus, codec, clock=wall_clock(args.clock),
                       answer_wait=(cfg.bench.lockstep_timeout if args.clock == "lockstep"
                                    else cfg.bench.realtime_wait),
-                      tick_gated=args.node == "plant", capacity=record_capacity(node, args, cfg))
+                      tick_gated=args.node == "plant", capacity=record_capacity(node, args, cfg),
+                      held=held_bus)
     signal.signal(signal.SIGTERM, lambda *_: runtime.stop())
     if args.node == "plant":
         runtime.trace_sends("PLANT_STATE")
@@ -325,6 +330,8 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         drop_realtime(rt)
         watch.remove()
     try:
+        if held_bus is not None:
+            held_bus.shutdown()
         bus.shutdown()
     except (OSError, can.CanError) as exc:
         failure = failure or f"the bus {spec} failed on shutdown: {type(exc).__name__}: {exc}"

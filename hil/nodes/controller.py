@@ -61,6 +61,7 @@ class ControllerNode(Node):
     name = "CONTROLLER"
     rx = ("PLANT_STATE", "ECU_STATUS", "BENCH_CONTROL")
     periodic = False     # every GAP_CMD answers a PLANT_STATE: all its work is in on_frame
+    wakes = ("PLANT_STATE", "BENCH_CONTROL")   # ECU_STATUS is only read at the next PLANT_STATE
 
     def __init__(self, parts: ControllerParts) -> None:
         bench = parts.bench

@@ -76,6 +76,9 @@ class PlantParts(NamedTuple):
 class PlantNode(Node):
     name = "PLANT"
     rx = ("ECU_STATUS", "BENCH_CONTROL", "GAP_CMD")
+    # Its tick is due on the clock; the answers are read at the tick (with their receive times),
+    # and wake it only while a gated tick waits for them (lockstep, or late in real time).
+    wakes = ("BENCH_CONTROL",)
 
     def __init__(self, parts: PlantParts, duration: float | None = None) -> None:
         bench = parts.bench

@@ -9,9 +9,10 @@ only thing the clock decides:
 * on a :class:`~hil.runtime.clock.VirtualClock` the clock moves to that deadline at once, so a
   run is exactly repeatable and takes no longer than its computations;
 * on the wall clock (real time, lockstep) the group sleeps in ONE ``select()`` on the file
-  descriptors of the buses of every runtime it steps and of every tap (``can.BusABC.fileno()``),
-  until a frame arrives or the deadline comes. A bus without a descriptor (a wrapper that hides
-  it, a bus without one) is polled every :data:`POLL` instead.
+  descriptors whose frames wake the runtimes it steps (:meth:`Runtime.filenos`: on a split bus
+  not the held handle's) and on those of every tap (``can.BusABC.fileno()``), until a frame
+  arrives or the deadline comes. A bus without a descriptor (a wrapper that hides it, a bus
+  without one) is polled every :data:`POLL` instead.
 
 So virtual time, lockstep and real time share one loop, one send path and one set of faults.
 
@@ -32,7 +33,7 @@ from collections.abc import Callable, Sequence
 import can
 
 from hil.runtime.clock import Clock, VirtualClock
-from hil.runtime.node import Runtime
+from hil.runtime.node import Runtime, bus_fileno
 
 #: A tap's observer: (frame stamped with the group's time, the timestamp it came with).
 Tap = Callable[[can.Message, float], None]
@@ -43,15 +44,6 @@ POLL = 200e-6
 
 class RunTimeout(RuntimeError):
     """The runtimes did not reach the end condition within the time limit."""
-
-
-def _fileno(bus: can.BusABC) -> int | None:
-    """The descriptor ``select()`` can wait on for ``bus``'s frames, or None."""
-    try:
-        fd = bus.fileno()
-    except (NotImplementedError, AttributeError, OSError, ValueError):
-        return None
-    return fd if isinstance(fd, int) and fd >= 0 else None
 
 
 class RuntimeGroup:
@@ -66,7 +58,7 @@ class RuntimeGroup:
         #: Runtimes not stepped now (:meth:`pause`).
         self.paused: set[Runtime] = set()
         self._taps: list[tuple[can.BusABC, Tap]] = []
-        self._fds: dict[int, int | None] = {id(rt.bus): _fileno(rt.bus) for rt in self.runtimes}
+        self._tap_fds: dict[int, int | None] = {}
         self._due: dict[Runtime, float] = {}      # the deadline each runtime last asked for
         #: Called with the time before each instant is settled (tests: inject a stall here).
         self.before_instant: Callable[[float], None] | None = None
@@ -76,7 +68,7 @@ class RuntimeGroup:
         came with, its own timestamp set to the group's time it was read at (a listen-only
         port: a bus logger's view)."""
         self._taps.append((bus, observer))
-        self._fds[id(bus)] = _fileno(bus)
+        self._tap_fds[id(bus)] = bus_fileno(bus)
 
     def pause(self, rt: Runtime) -> None:
         """Stop stepping ``rt`` (a SIGSTOP): no tick, no heartbeat, no frame handled."""
@@ -85,8 +77,7 @@ class RuntimeGroup:
     def resume(self, rt: Runtime) -> None:
         """Step ``rt`` again; what reached it while paused is lost (it never ran its RX handler)."""
         self.paused.discard(rt)
-        while rt.bus.recv(0.0) is not None:
-            pass
+        rt.discard()
 
     def kill(self, rt: Runtime) -> None:
         """End ``rt`` for good, without the last heartbeat a runtime that finishes sends."""
@@ -109,7 +100,7 @@ class RuntimeGroup:
     def _readable(self) -> set[int | None] | None:
         """The descriptors with frames waiting, or None when every bus must be read to know
         (the virtual clock, or a bus without a descriptor)."""
-        fds = list(self._fds.values())
+        fds = [fd for rt in self.runtimes for fd in rt.filenos()] + list(self._tap_fds.values())
         if isinstance(self.clock, VirtualClock) or None in fds:
             return None
         return set(select.select(fds, [], [], 0)[0])
@@ -118,7 +109,7 @@ class RuntimeGroup:
         """The frames the taps' buses received, to their observers; True if there was any."""
         seen = False
         for bus, observer in self._taps:
-            if ready is not None and self._fds[id(bus)] not in ready:
+            if ready is not None and self._tap_fds[id(bus)] not in ready:
                 continue
             msg = bus.recv(0.0)
             while msg is not None:
@@ -141,7 +132,7 @@ class RuntimeGroup:
                 if rt in self.paused:
                     continue
                 if not rt.done():
-                    if (ready is None or self._fds[id(rt.bus)] in ready
+                    if (ready is None or not ready.isdisjoint(rt.filenos())
                             or self._due.get(rt, -math.inf) <= self.clock.now()):
                         self._due[rt] = rt.step(self.clock.now())
                     deadlines.append(self._due[rt])
@@ -160,8 +151,8 @@ class RuntimeGroup:
         if isinstance(self.clock, VirtualClock):
             self.clock.advance_to(later)
             return
-        buses = [rt.bus for rt in self.runtimes if rt not in self.paused and not rt.done()]
-        fds = [self._fds[id(bus)] for bus in buses + [bus for bus, _ in self._taps]]
+        fds = [fd for rt in self.runtimes if rt not in self.paused and not rt.done()
+               for fd in rt.filenos()] + list(self._tap_fds.values())
         timeout = later - self.clock.now()
         if None in fds:
             timeout = min(timeout, POLL)

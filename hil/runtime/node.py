@@ -15,6 +15,15 @@ process, one node), :class:`hil.runtime.driver.RuntimeGroup` drives several in o
   counted as late.
 * Lockstep (:class:`hil.runtime.clock.LockstepClock`): a gated node's tick is due as soon as
   :meth:`Node.ready` says the answers it needs have arrived.
+* Wake-ups: a node names the rx messages that drive its work (:attr:`Node.wakes`); on a split bus
+  (``held``: a second receive handle with the other rx messages, see
+  :func:`hil.transport.connect.open_split`) the runtime waits only on the first handle, and takes
+  the held frames at its next wake-up — a waking frame, its tick, its heartbeat — in bus order: the
+  frames held before a waking frame are handed to the node before it, the later ones after it. On
+  a split bus every frame's receive time is its kernel time stamp (mapped on the clock), so a
+  frame taken late still counts as received when it came. A gated tick waiting for its answers
+  waits on both handles (the answers are what it waits for). A wake-up of a process costs far more
+  CPU on a small machine than the frame it reads (cold caches, IPIs, timer programming).
 
 In both, a gated node (the plant) waits at most ``answer_wait`` past the moment its tick could
 first run for those answers, then ticks without them (``answer_timeouts``): in real time the bench
@@ -26,6 +35,8 @@ from __future__ import annotations
 
 import math
 import os
+import select
+from collections import deque
 from collections.abc import Callable
 from typing import Any, ClassVar
 
@@ -55,6 +66,9 @@ class Node:
     #: schedules no tick: a wake-up every period that would only do bookkeeping costs a process
     #: switch and a cold cache each time. Its heartbeat and frames run as before.
     periodic: ClassVar[bool] = True
+    #: The messages of :attr:`rx` whose arrival drives work of the node: on a split bus only they
+    #: wake it, the others wait for its next wake-up (see the module doc). None: all of them.
+    wakes: ClassVar[tuple[str, ...] | None] = None
 
     def __init__(self, period: float) -> None:
         self.period = period
@@ -92,6 +106,20 @@ class Node:
         return self.state in (STOPPED, FAULT)
 
 
+def held_rx(node: Node) -> tuple[str, ...]:
+    """The messages of ``node.rx`` that do not wake it (:attr:`Node.wakes`)."""
+    return () if node.wakes is None else tuple(n for n in node.rx if n not in node.wakes)
+
+
+def bus_fileno(bus: can.BusABC) -> int | None:
+    """The descriptor ``select()`` can wait on for ``bus``'s frames, or None."""
+    try:
+        fd = bus.fileno()
+    except (NotImplementedError, AttributeError, OSError, ValueError):
+        return None
+    return fd if isinstance(fd, int) and fd >= 0 else None
+
+
 def _unbound(name: str, values: dict[str, Any]) -> None:
     raise RuntimeError(f"node is not bound to a runtime: cannot send {name}")
 
@@ -103,12 +131,25 @@ def version_parts() -> tuple[int, int]:
 
 class Runtime:
     """Runs one node on one bus, on ``clock`` (a :mod:`hil.runtime.clock` clock or its name; real
-    time by default)."""
+    time by default).
+
+    ``held``: the second receive handle of a split bus (the node's rx messages that do not wake
+    it); ``bus`` then receives only the waking ones, and both must have a file descriptor and
+    kernel receive time stamps in epoch seconds (:func:`hil.transport.connect.open_split` opens
+    such a pair, or no ``held`` where it cannot). Without it every frame wakes the node.
+    """
 
     def __init__(self, node: Node, bus: can.BusABC, codec: Codec, clock: Clock | str = "realtime",
                  answer_wait: float = 0.5, log: Callable[[can.Message], None] | None = None,
-                 tick_gated: bool = False, capacity: int = 4096) -> None:
+                 tick_gated: bool = False, capacity: int = 4096,
+                 held: can.BusABC | None = None) -> None:
         self.node, self.bus, self.codec = node, bus, codec
+        self.held = held
+        self._fd = bus_fileno(bus)
+        self._held_fd = None if held is None else bus_fileno(held)
+        if held is not None and (self._fd is None or self._held_fd is None):
+            raise ValueError("a split bus needs a file descriptor on both of its handles")
+        self._held: deque[can.Message] = deque()   # read from ``held``, not yet handed over
         #: The time of this node; a bus wrapper that needs it calls ``runtime.clock.now()``.
         #: Given by name (``"realtime"``, ``"lockstep"``: ``--clock``) it is the wall clock.
         self.clock: Clock = wall_clock(clock) if isinstance(clock, str) else clock
@@ -179,11 +220,27 @@ class Runtime:
             "LOST_FRAMES": min(stats["lost"], 65535),
             "LATE_TICKS": min(self.node.late_ticks, 65535)})
 
+    def filenos(self) -> list[int | None]:
+        """The descriptors whose frames wake this runtime now (None: a bus without one): its
+        bus's, and on a split bus the held handle's too while a gated tick waits for answers."""
+        if self._held_fd is not None and self._wait_until is not None:
+            return [self._fd, self._held_fd]
+        return [self._fd]
+
+    def discard(self) -> None:
+        """Drop every frame received and not yet handled (a node that did not run meanwhile)."""
+        self._held.clear()
+        for bus in (self.bus, self.held):
+            while bus is not None and bus.recv(0.0) is not None:
+                pass
+
     def frame(self, msg: can.Message | None) -> None:
         """One frame from the bus (None: nothing came), handed to the node if it is accepted."""
         if msg is None:
             return
         now = self.clock.now()
+        if self.held is not None:     # received at its kernel time stamp (epoch, as timestamp())
+            now -= max(0.0, self.clock.timestamp() - msg.timestamp)
         if self._log is not None:
             self._log(msg)
         name = self.receiver.update(msg, now)
@@ -191,10 +248,25 @@ class Runtime:
             self.node.on_frame(name, self.receiver.values(name), now)
 
     def _drain(self) -> None:
-        msg = self.bus.recv(timeout=0.0)
-        while msg is not None:
-            self.frame(msg)
+        if self.held is None:
             msg = self.bus.recv(timeout=0.0)
+            while msg is not None:
+                self.frame(msg)
+                msg = self.bus.recv(timeout=0.0)
+            return
+        while True:
+            msg = self.bus.recv(timeout=0.0)
+            # Read after the waking frame: every held frame received before it is in by now.
+            held = self.held.recv(timeout=0.0)
+            while held is not None:
+                self._held.append(held)
+                held = self.held.recv(timeout=0.0)
+            upto = math.inf if msg is None else msg.timestamp
+            while self._held and self._held[0].timestamp < upto:
+                self.frame(self._held.popleft())
+            if msg is None:
+                return
+            self.frame(msg)
 
     def step(self, now: float) -> float:
         """Everything due at ``now``: the frames received so far, the heartbeat, at most one tick.
@@ -234,17 +306,20 @@ class Runtime:
         ``parent`` (a pid), it ends once that process is gone (checked every heartbeat period)."""
         clock = self.clock
         t0 = next_check = clock.now()
+        end = math.inf if max_seconds is None else t0 + max_seconds
         while not self.done():
             now = clock.now()
-            if max_seconds is not None and now - t0 > max_seconds:
+            if now > end:
                 break
             if now >= next_check:
                 if parent is not None and os.getppid() != parent:
                     break
                 next_check = now + self.hb_period
-            wait = self.step(now) - clock.now()
-            if wait > 0:
+            wait = min(self.step(now), end) - clock.now()
+            if wait > 0 and self.held is None:
                 self.frame(self.bus.recv(timeout=wait))
+            elif wait > 0:
+                select.select(self.filenos(), [], [], wait)
         self.heartbeat()
 
     def _tick(self, now: float, deadline: float) -> None:

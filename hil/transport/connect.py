@@ -26,7 +26,7 @@ import os
 import re
 import socket
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import can
 
@@ -135,6 +135,42 @@ def open_bus(spec: str | None, cfg_bus: BusConfig, receive_ids: list[int] | None
         if interface == "udp_multicast" and isinstance(cause, OSError) and cause.errno == errno.ENODEV:
             raise BusUnavailable(NO_MULTICAST_ROUTE) from exc
         raise BusUnavailable(f"cannot open {interface} bus {channel!r}: {exc}") from exc
+
+
+#: Interfaces on which a node may open a second receive handle (:func:`open_split`): each handle
+#: is a socket of its own that gets every frame its filters pass, and stamps it with the kernel's
+#: receive time in epoch seconds, so two handles merge into one bus order. Not others: a second
+#: handle on a hardware channel (pcan, kvaser, ...) may be refused or steal frames from the first,
+#: and their time stamps are the adapter's; stock ``udp_multicast`` hands its own frames back.
+SPLITTABLE = ("udp_loopback", "socketcan")
+
+
+class SplitBus(NamedTuple):
+    """A node's receive handles (:func:`open_split`): ``wake`` receives (and sends) the frames
+    that wake it, ``held`` the others (None: ``wake`` receives them all)."""
+
+    wake: can.BusABC
+    held: can.BusABC | None
+
+
+def open_split(spec: str | None, cfg_bus: BusConfig, wake_ids: list[int],
+               held_ids: list[int]) -> SplitBus:
+    """Open the bus named by ``spec`` (as :func:`open_bus`) for a node that waits only on
+    ``wake_ids`` and takes ``held_ids`` at its next wake-up (:class:`hil.runtime.node.Runtime`'s
+    ``held``): two handles with those filters on a :data:`SPLITTABLE` interface; elsewhere, or
+    with nothing to hold, one handle receiving both (every frame wakes the node, as before).
+    ``wake_ids`` must not be empty (no filter at all would pass every frame)."""
+    if not wake_ids:
+        raise ValueError("a node on a split bus needs at least one message that wakes it")
+    spec = spec if spec is not None else embedded_bus().spec     # both handles on one bus
+    if not held_ids or parse_spec(spec)[0] not in SPLITTABLE:
+        return SplitBus(open_bus(spec, cfg_bus, receive_ids=sorted({*wake_ids, *held_ids})), None)
+    wake = open_bus(spec, cfg_bus, receive_ids=wake_ids)
+    try:
+        return SplitBus(wake, open_bus(spec, cfg_bus, receive_ids=held_ids))
+    except BusUnavailable:
+        wake.shutdown()
+        raise
 
 
 #: What a member of the embedded bus counts (:class:`hil.transport.multicast.LoopbackMulticastBus`).

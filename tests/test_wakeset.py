@@ -1,0 +1,220 @@
+"""A node wakes only for the frames that drive its work (:attr:`Node.wakes`, a split bus).
+
+On the embedded bus (udp_loopback, kernel receive time stamps) a node's held frames wait in
+their own socket: a runtime that waits is not woken by them, takes them at its next wake-up in
+bus order, each at the time it was received; a gated tick waiting for answers wakes for them.
+"""
+
+from __future__ import annotations
+
+import select
+import threading
+import time
+from typing import Any
+
+import pytest
+
+from hil.config import load
+from hil.contract.codec import Codec, load_database
+from hil.runtime.clock import LockstepClock, RealTimeClock
+from hil.runtime.driver import RuntimeGroup
+from hil.runtime.node import RUNNING, Node, Runtime, held_rx
+from hil.transport.connect import SplitBus, embedded_bus, open_bus, open_split
+
+DB = load_database()
+CODEC = Codec(DB)
+#: How long the test keeps a held frame waiting before its trigger: long against a wake-up.
+HOLD = 0.2
+
+
+class Reader(Node):
+    """Records every frame it is handed; only PLANT_STATE wakes it. Named RUNNER: no heartbeat
+    (so nothing but a frame, or the end of the run, can wake its runtime)."""
+
+    name = "RUNNER"
+    rx = ("ECU_STATUS", "GAP_CMD", "PLANT_STATE")
+    wakes = ("PLANT_STATE",)
+    periodic = False
+
+    def __init__(self, period: float = 1e-3) -> None:
+        super().__init__(period)
+        self.state = RUNNING
+        self.seen: list[tuple[str, int, float]] = []
+
+    def on_frame(self, name: str, values: dict[str, Any], now: float) -> None:
+        self.seen.append((name, int(values["TICK"]), now))
+
+
+class GatedReader(Reader):
+    """A gated node (as the plant): tick i + 1 needs ECU_STATUS i, which does not wake it."""
+
+    rx = (*Reader.rx, "BENCH_CONTROL")
+    wakes = ("BENCH_CONTROL",)
+    periodic = True
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.ticks = 0
+
+    def on_tick(self, now: float) -> None:
+        self.ticks += 1
+
+    def ready(self) -> bool:
+        return self.ticks == 0 or any(n == "ECU_STATUS" and k == self.ticks - 1
+                                      for n, k, _ in self.seen)
+
+
+def ids(names) -> list[int]:
+    return [CODEC.message(n).frame_id for n in names]
+
+
+@pytest.fixture
+def bench():
+    """``(split(node), sender)`` on a fresh embedded bus; everything opened is shut down."""
+    cfg_bus = load().bus
+    opened = []
+    with embedded_bus() as bus:
+        def split(node: Node) -> SplitBus:
+            held = held_rx(node)
+            pair = open_split(bus.spec, cfg_bus, ids(n for n in node.rx if n not in held), ids(held))
+            opened.extend(b for b in pair if b is not None)
+            return pair
+        sender = open_bus(bus.spec, cfg_bus)
+        opened.append(sender)
+        yield split, sender
+    for b in opened:
+        b.shutdown()
+
+
+def send(bus, name: str, tick: int) -> None:
+    bus.send(CODEC.encode(name, {**CODEC.initial_values(name), "TICK": tick}))
+
+
+def test_the_split_follows_wakes():
+    assert held_rx(Reader()) == ("ECU_STATUS", "GAP_CMD")
+    assert held_rx(GatedReader()) == ("ECU_STATUS", "GAP_CMD", "PLANT_STATE")
+    plain = Reader()
+    plain.wakes = None
+    assert held_rx(plain) == ()
+
+
+def test_a_held_frame_does_not_wake_a_waiting_runtime_and_comes_before_its_trigger(bench):
+    """Runtime.run waits; ECU_STATUS and GAP_CMD arrive and it does not run; PLANT_STATE comes
+    HOLD later and the node is handed all three in bus order, each at its receive time."""
+    split, sender = bench
+    node = Reader()
+    wake, held = split(node)
+    assert held is not None
+    rt = Runtime(node, wake, CODEC, RealTimeClock(), held=held)
+    runner = threading.Thread(target=rt.run, kwargs={"max_seconds": 30.0})
+    runner.start()
+    try:
+        time.sleep(0.05)            # the runtime is in its wait
+        send(sender, "ECU_STATUS", 7)
+        send(sender, "GAP_CMD", 7)
+        time.sleep(HOLD)
+        assert node.seen == []      # delivered to its held socket, but it did not wake
+        assert select.select([held.fileno()], [], [], 0)[0]
+        send(sender, "PLANT_STATE", 8)
+        end = time.monotonic() + 10.0
+        while len(node.seen) < 3 and time.monotonic() < end:
+            time.sleep(0.01)
+    finally:
+        rt.stop()
+        send(sender, "PLANT_STATE", 9)      # wakes it to see the stop
+        runner.join(10.0)
+    assert not runner.is_alive()
+    assert [(n, k) for n, k, _ in node.seen[:3]] == [("ECU_STATUS", 7), ("GAP_CMD", 7),
+                                                      ("PLANT_STATE", 8)]
+    (_, _, t_status), (_, _, t_cmd), (_, _, t_state) = node.seen[:3]
+    assert t_status <= t_cmd < t_state
+    assert t_state - t_cmd >= HOLD * 0.9     # received when they came, not when they were read
+
+
+def test_held_and_waking_frames_interleave_in_bus_order(bench):
+    split, sender = bench
+    node = Reader()
+    wake, held = split(node)
+    rt = Runtime(node, wake, CODEC, RealTimeClock(), held=held)
+    order = [("ECU_STATUS", 1), ("PLANT_STATE", 2), ("GAP_CMD", 3), ("ECU_STATUS", 4),
+             ("PLANT_STATE", 5), ("GAP_CMD", 6)]
+    for name, tick in order:
+        send(sender, name, tick)
+    time.sleep(0.01)
+    rt.step(rt.clock.now())
+    assert [(n, k) for n, k, _ in node.seen] == order
+    times = [t for _, _, t in node.seen]
+    assert times == sorted(times)
+
+
+def test_a_group_waits_on_the_waking_descriptor_only(bench):
+    """RuntimeGroup on the wall clock: a held frame sent from a thread does not step the runtime;
+    the trigger HOLD later does, and the node gets both. (Its tick, 10 s away, is the group's
+    deadline.)"""
+    split, sender = bench
+    node = Reader(period=10.0)
+    node.periodic = True
+    wake, held = split(node)
+    rt = Runtime(node, wake, CODEC, RealTimeClock(), held=held)
+    group = RuntimeGroup(rt.clock, [rt])
+    stepped: list[float] = []
+    step = rt.step
+
+    def counted(now: float) -> float:
+        stepped.append(now)
+        return step(now)
+    rt.step = counted
+    group.run(until=lambda: True, max_time=rt.clock.now() + 1.0)     # started, settled
+    before = len(stepped)
+
+    def outside() -> None:
+        send(sender, "ECU_STATUS", 1)
+        time.sleep(HOLD)
+        send(sender, "PLANT_STATE", 2)
+    t = threading.Thread(target=outside)
+    t0 = rt.clock.now()
+    t.start()
+    group.run(until=lambda: len(node.seen) == 2, max_time=t0 + 30.0)
+    t.join()
+    assert [(n, k) for n, k, _ in node.seen] == [("ECU_STATUS", 1), ("PLANT_STATE", 2)]
+    assert min(stepped[before:]) - t0 >= HOLD * 0.9     # not stepped before the trigger
+
+
+def test_a_gated_tick_waiting_for_its_answer_wakes_for_a_held_frame(bench):
+    """Lockstep: the gated node's tick 1 waits for ECU_STATUS 0, which it holds: while it waits,
+    its runtime waits on the held descriptor too, and the answer releases the tick."""
+    split, sender = bench
+    node = GatedReader()
+    wake, held = split(node)
+    rt = Runtime(node, wake, CODEC, LockstepClock(), answer_wait=30.0, tick_gated=True, held=held)
+    rt.step(rt.clock.now())                 # tick 0 (nothing to wait for)
+    assert node.ticks == 1
+    rt.step(rt.clock.now())                 # tick 1 waits for ECU_STATUS 0
+    assert node.ticks == 1
+    assert rt.filenos() == [wake.fileno(), held.fileno()]
+    send(sender, "ECU_STATUS", 0)
+    assert select.select(rt.filenos(), [], [], 10.0)[0] == [held.fileno()]
+    rt.step(rt.clock.now())
+    assert node.ticks == 2 and rt.answer_timeouts == 0
+    assert rt.filenos()[:1] == [wake.fileno()]
+
+
+def test_where_a_second_handle_is_not_known_safe_one_handle_takes_everything():
+    """The in-process bus (and any interface but udp_loopback and socketcan): no held handle,
+    the one handle receives the held messages too."""
+    cfg_bus = load().bus
+    pair = open_split("inprocess:wakeset-fallback", cfg_bus, ids(["PLANT_STATE"]), ids(["GAP_CMD"]))
+    other = open_bus("inprocess:wakeset-fallback", cfg_bus)
+    try:
+        assert pair.held is None
+        send(other, "GAP_CMD", 3)
+        msg = pair.wake.recv(1.0)
+        assert msg is not None and msg.arbitration_id == CODEC.message("GAP_CMD").frame_id
+    finally:
+        pair.wake.shutdown()
+        other.shutdown()
+
+
+def test_a_split_needs_a_waking_message():
+    with pytest.raises(ValueError):
+        open_split(None, load().bus, [], ids(["GAP_CMD"]))
