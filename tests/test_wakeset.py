@@ -10,8 +10,10 @@ from __future__ import annotations
 import select
 import threading
 import time
+from collections.abc import Iterable
 from typing import Any
 
+import can
 import pytest
 
 from hil.config import load
@@ -19,7 +21,7 @@ from hil.contract.codec import Codec, load_database
 from hil.runtime.clock import LockstepClock, RealTimeClock
 from hil.runtime.driver import RuntimeGroup
 from hil.runtime.node import RUNNING, Node, Runtime, held_rx
-from hil.transport.connect import SplitBus, embedded_bus, open_bus, open_split
+from hil.transport.connect import embedded_bus, open_bus, split_off
 
 DB = load_database()
 CODEC = Codec(DB)
@@ -64,7 +66,7 @@ class GatedReader(Reader):
                                       for n, k, _ in self.seen)
 
 
-def ids(names) -> list[int]:
+def ids(names: Iterable[str]) -> list[int]:
     return [CODEC.message(n).frame_id for n in names]
 
 
@@ -74,9 +76,11 @@ def bench():
     cfg_bus = load().bus
     opened = []
     with embedded_bus() as bus:
-        def split(node: Node) -> SplitBus:
+        def split(node: Node) -> tuple[can.BusABC, can.BusABC | None]:
+            wake = open_bus(bus.spec, cfg_bus, receive_ids=ids(node.rx))
             held = held_rx(node)
-            pair = open_split(bus.spec, cfg_bus, ids(n for n in node.rx if n not in held), ids(held))
+            pair = wake, split_off(wake, bus.spec, cfg_bus, ids(n for n in node.rx if n not in held),
+                                   ids(held))
             opened.extend(b for b in pair if b is not None)
             return pair
         sender = open_bus(bus.spec, cfg_bus)
@@ -200,21 +204,48 @@ def test_a_gated_tick_waiting_for_its_answer_wakes_for_a_held_frame(bench):
 
 
 def test_where_a_second_handle_is_not_known_safe_one_handle_takes_everything():
-    """The in-process bus (and any interface but udp_loopback and socketcan): no held handle,
-    the one handle receives the held messages too."""
+    """The in-process bus (as any interface but udp_loopback and socketcan), or a wrapper that
+    hides the descriptor: no held handle, the one handle keeps receiving the held messages."""
     cfg_bus = load().bus
-    pair = open_split("inprocess:wakeset-fallback", cfg_bus, ids(["PLANT_STATE"]), ids(["GAP_CMD"]))
-    other = open_bus("inprocess:wakeset-fallback", cfg_bus)
+    spec = "inprocess:wakeset-fallback"
+    bus = open_bus(spec, cfg_bus, receive_ids=ids(["PLANT_STATE", "GAP_CMD"]))
+    other = open_bus(spec, cfg_bus)
     try:
-        assert pair.held is None
+        assert split_off(bus, spec, cfg_bus, ids(["PLANT_STATE"]), ids(["GAP_CMD"])) is None
         send(other, "GAP_CMD", 3)
-        msg = pair.wake.recv(1.0)
+        msg = bus.recv(1.0)
         assert msg is not None and msg.arbitration_id == CODEC.message("GAP_CMD").frame_id
     finally:
-        pair.wake.shutdown()
+        bus.shutdown()
         other.shutdown()
+    with embedded_bus() as embedded:
+        hidden = Hidden(open_bus(embedded.spec, cfg_bus))
+        try:
+            assert split_off(hidden, embedded.spec, cfg_bus, ids(["PLANT_STATE"]),
+                             ids(["GAP_CMD"])) is None
+        finally:
+            hidden.shutdown()
 
 
-def test_a_split_needs_a_waking_message():
+class Hidden(can.BusABC):
+    """A wrapper without ``fileno``."""
+
+    def __init__(self, bus: can.BusABC) -> None:
+        self.bus = bus
+        super().__init__(channel="hidden")
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self.bus.send(msg, timeout)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        return self.bus.recv(timeout), True
+
+    def shutdown(self) -> None:
+        super().shutdown()
+        self.bus.shutdown()
+
+
+def test_a_split_needs_a_waking_message(bench):
+    split, sender = bench
     with pytest.raises(ValueError):
-        open_split(None, load().bus, [], ids(["GAP_CMD"]))
+        split_off(sender, "udp_loopback:239.74.163.2:1", load().bus, [], ids(["GAP_CMD"]))

@@ -51,7 +51,8 @@ from hil.transport.connect import (
     add_bus_arguments,
     bus_counts,
     bus_from_args,
-    open_split,
+    open_bus,
+    split_off,
 )
 
 NODES = ("plant", "controller", "ecu")
@@ -274,11 +275,12 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         timeline = load_timeline(args.faults, codec) if args.faults else []
         node = build_node(args.node, cfg, args, timeline)
         faults = [f for f in timeline if owner(codec, f) == node.name]
+        bus = open_bus(spec, cfg_bus, receive_ids=[codec.message(n).frame_id for n in node.rx])
         # Only the messages that drive its work wake the node; it takes the others when it wakes.
         held = held_rx(node)
-        bus, held_bus = open_split(spec, cfg_bus,
-                                   [codec.message(n).frame_id for n in node.rx if n not in held],
-                                   [codec.message(n).frame_id for n in held])
+        held_bus = split_off(bus, spec, cfg_bus,
+                             [codec.message(n).frame_id for n in node.rx if n not in held],
+                             [codec.message(n).frame_id for n in held])
         member = bus     # the bus itself, under any fault wrapper: its counts go into the report
     except ValueError as exc:
         raise UsageError(str(exc)) from None

@@ -33,7 +33,8 @@ from collections.abc import Callable, Sequence
 import can
 
 from hil.runtime.clock import Clock, VirtualClock
-from hil.runtime.node import Runtime, bus_fileno
+from hil.runtime.node import Runtime
+from hil.transport import bus_fileno
 
 #: A tap's observer: (frame stamped with the group's time, the timestamp it came with).
 Tap = Callable[[can.Message, float], None]

@@ -17,7 +17,7 @@ process, one node), :class:`hil.runtime.driver.RuntimeGroup` drives several in o
   :meth:`Node.ready` says the answers it needs have arrived.
 * Wake-ups: a node names the rx messages that drive its work (:attr:`Node.wakes`); on a split bus
   (``held``: a second receive handle with the other rx messages, see
-  :func:`hil.transport.connect.open_split`) the runtime waits only on the first handle, and takes
+  :func:`hil.transport.connect.split_off`) the runtime waits only on the first handle, and takes
   the held frames at its next wake-up — a waking frame, its tick, its heartbeat — in bus order: the
   frames held before a waking frame are handed to the node before it, the later ones after it. On
   a split bus every frame's receive time is its kernel time stamp (mapped on the clock), so a
@@ -48,6 +48,7 @@ from hil.contract.codec import STRICT, Codec, Receiver, RxPolicy
 from hil.contract.enums import Command, NodeState
 from hil.runtime.clock import Clock, wall_clock
 from hil.runtime.timing import LATE_FRACTION, Series, TimingStats
+from hil.transport import bus_fileno
 
 # Heartbeat STATE values, by their DBC labels.
 INIT, READY, RUNNING, STOPPED, FAULT = (NodeState.INIT, NodeState.READY, NodeState.RUNNING,
@@ -111,15 +112,6 @@ def held_rx(node: Node) -> tuple[str, ...]:
     return () if node.wakes is None else tuple(n for n in node.rx if n not in node.wakes)
 
 
-def bus_fileno(bus: can.BusABC) -> int | None:
-    """The descriptor ``select()`` can wait on for ``bus``'s frames, or None."""
-    try:
-        fd = bus.fileno()
-    except (NotImplementedError, AttributeError, OSError, ValueError):
-        return None
-    return fd if isinstance(fd, int) and fd >= 0 else None
-
-
 def _unbound(name: str, values: dict[str, Any]) -> None:
     raise RuntimeError(f"node is not bound to a runtime: cannot send {name}")
 
@@ -135,7 +127,7 @@ class Runtime:
 
     ``held``: the second receive handle of a split bus (the node's rx messages that do not wake
     it); ``bus`` then receives only the waking ones, and both must have a file descriptor and
-    kernel receive time stamps in epoch seconds (:func:`hil.transport.connect.open_split` opens
+    kernel receive time stamps in epoch seconds (:func:`hil.transport.connect.split_off` makes
     such a pair, or no ``held`` where it cannot). Without it every frame wakes the node.
     """
 

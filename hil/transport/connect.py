@@ -26,11 +26,12 @@ import os
 import re
 import socket
 from dataclasses import dataclass
-from typing import Any, NamedTuple
+from typing import Any
 
 import can
 
 from hil.config_types import BusConfig
+from hil.transport import bus_fileno
 from hil.transport.multicast import DEFAULT_GROUP, free_port, lock_path
 
 SOCKETCAN_NAME = re.compile(r"^v?can\d+$")
@@ -107,6 +108,11 @@ def embedded_bus() -> EmbeddedBus:
     return EmbeddedBus(f"udp_loopback:{DEFAULT_GROUP}:{port}", lock_path(DEFAULT_GROUP, port))
 
 
+def id_filters(ids: list[int]) -> list[can.typechecking.CanFilter]:
+    """python-can acceptance filters passing exactly the standard ids ``ids``."""
+    return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids]
+
+
 def open_bus(spec: str | None, cfg_bus: BusConfig, receive_ids: list[int] | None = None) -> can.BusABC:
     """Open the bus named by ``spec`` (None: a fresh :func:`embedded_bus`, only useful alone).
 
@@ -122,8 +128,7 @@ def open_bus(spec: str | None, cfg_bus: BusConfig, receive_ids: list[int] | None
     if interface in MULTICAST and (m := GROUP_PORT.match(channel)):
         channel, kwargs["port"] = m.group(1), int(m.group(2))
     if receive_ids is not None:
-        kwargs["can_filters"] = [{"can_id": i, "can_mask": 0x7FF, "extended": False}
-                                 for i in receive_ids]
+        kwargs["can_filters"] = id_filters(receive_ids)
     if interface != "socketcan":     # socketcan takes its bit rates from `ip link`
         kwargs["bitrate"] = cfg_bus.bitrate
         if cfg_bus.fd:
@@ -137,7 +142,7 @@ def open_bus(spec: str | None, cfg_bus: BusConfig, receive_ids: list[int] | None
         raise BusUnavailable(f"cannot open {interface} bus {channel!r}: {exc}") from exc
 
 
-#: Interfaces on which a node may open a second receive handle (:func:`open_split`): each handle
+#: Interfaces on which a node may open a second receive handle (:func:`split_off`): each handle
 #: is a socket of its own that gets every frame its filters pass, and stamps it with the kernel's
 #: receive time in epoch seconds, so two handles merge into one bus order. Not others: a second
 #: handle on a hardware channel (pcan, kvaser, ...) may be refused or steal frames from the first,
@@ -145,32 +150,26 @@ def open_bus(spec: str | None, cfg_bus: BusConfig, receive_ids: list[int] | None
 SPLITTABLE = ("udp_loopback", "socketcan")
 
 
-class SplitBus(NamedTuple):
-    """A node's receive handles (:func:`open_split`): ``wake`` receives (and sends) the frames
-    that wake it, ``held`` the others (None: ``wake`` receives them all)."""
+def split_off(bus: can.BusABC, spec: str, cfg_bus: BusConfig, wake_ids: list[int],
+              held_ids: list[int]) -> can.BusABC | None:
+    """Move ``held_ids`` off ``bus`` (opened by :func:`open_bus` on ``spec`` for ``wake_ids`` and
+    ``held_ids``) to a second receive handle, for a node that waits only on ``wake_ids`` and takes
+    the others at its next wake-up (:class:`hil.runtime.node.Runtime`'s ``held``): returns that
+    handle, ``bus``'s filters narrowed to ``wake_ids``. On an interface not in :data:`SPLITTABLE`,
+    a ``bus`` without a file descriptor (a wrapper), or with nothing to hold: None, ``bus`` is
+    left as it is and every frame wakes the node, as before.
 
-    wake: can.BusABC
-    held: can.BusABC | None
-
-
-def open_split(spec: str | None, cfg_bus: BusConfig, wake_ids: list[int],
-               held_ids: list[int]) -> SplitBus:
-    """Open the bus named by ``spec`` (as :func:`open_bus`) for a node that waits only on
-    ``wake_ids`` and takes ``held_ids`` at its next wake-up (:class:`hil.runtime.node.Runtime`'s
-    ``held``): two handles with those filters on a :data:`SPLITTABLE` interface; elsewhere, or
-    with nothing to hold, one handle receiving both (every frame wakes the node, as before).
-    ``wake_ids`` must not be empty (no filter at all would pass every frame)."""
+    The held handle is opened before ``bus`` is narrowed, and a frame ``bus`` already had of a
+    held id is refused by its new filters when read: none is lost or handed over twice on the
+    embedded bus (on SocketCAN, whose kernel filter applies on arrival, a frame arriving in
+    between is received on both)."""
     if not wake_ids:
         raise ValueError("a node on a split bus needs at least one message that wakes it")
-    spec = spec if spec is not None else embedded_bus().spec     # both handles on one bus
-    if not held_ids or parse_spec(spec)[0] not in SPLITTABLE:
-        return SplitBus(open_bus(spec, cfg_bus, receive_ids=sorted({*wake_ids, *held_ids})), None)
-    wake = open_bus(spec, cfg_bus, receive_ids=wake_ids)
-    try:
-        return SplitBus(wake, open_bus(spec, cfg_bus, receive_ids=held_ids))
-    except BusUnavailable:
-        wake.shutdown()
-        raise
+    if not held_ids or parse_spec(spec)[0] not in SPLITTABLE or bus_fileno(bus) is None:
+        return None
+    held = open_bus(spec, cfg_bus, receive_ids=held_ids)
+    bus.set_filters(id_filters(wake_ids))
+    return held
 
 
 #: What a member of the embedded bus counts (:class:`hil.transport.multicast.LoopbackMulticastBus`).
