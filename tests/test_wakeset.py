@@ -8,9 +8,11 @@ bus order, each at the time it was received; a gated tick waiting for answers wa
 from __future__ import annotations
 
 import select
+import socket
 import threading
 import time
-from collections.abc import Iterable
+from collections import deque
+from collections.abc import Callable, Iterable
 from typing import Any
 
 import can
@@ -149,6 +151,62 @@ def test_held_and_waking_frames_interleave_in_bus_order(bench):
     assert [(n, k) for n, k, _ in node.seen] == order
     times = [t for _, _, t in node.seen]
     assert times == sorted(times)
+
+
+class Scripted(can.BusABC):
+    """A bus that hands out the frames put in :attr:`frames`; ``on_empty`` runs once, the first
+    time a read finds none (a frame that comes in just then). Its descriptor never fires."""
+
+    def __init__(self) -> None:
+        self.frames: deque[can.Message] = deque()
+        self.on_empty: Callable[[], None] | None = None
+        self._pair = socket.socketpair()
+        super().__init__(channel="scripted")
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        pass
+
+    def fileno(self) -> int:
+        return self._pair[0].fileno()
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        if self.frames:
+            return self.frames.popleft(), True
+        if self.on_empty is not None:
+            hook, self.on_empty = self.on_empty, None
+            hook()
+        return None, True
+
+    def shutdown(self) -> None:
+        super().shutdown()
+        for s in self._pair:
+            s.close()
+
+
+def stamped(name: str, tick: int, at: float) -> can.Message:
+    msg = CODEC.encode(name, {**CODEC.initial_values(name), "TICK": tick})
+    msg.timestamp = at
+    return msg
+
+
+def test_a_waking_frame_that_comes_while_held_frames_are_read_still_goes_first():
+    """The waking socket is found empty; then PLANT_STATE comes in, and the GAP_CMD answering it
+    right after, before the runtime reads its held socket: the node gets PLANT_STATE first."""
+    wake, held = Scripted(), Scripted()
+
+    def arrive() -> None:
+        t = time.time()
+        wake.frames.append(stamped("PLANT_STATE", 1, t))
+        held.frames.append(stamped("GAP_CMD", 1, t + 1e-6))
+    wake.on_empty = arrive
+    node = Reader()
+    rt = Runtime(node, wake, CODEC, RealTimeClock(), held=held)
+    try:
+        rt.step(rt.clock.now())
+    finally:
+        wake.shutdown()
+        held.shutdown()
+    assert [(n, k) for n, k, _ in node.seen] == [("PLANT_STATE", 1), ("GAP_CMD", 1)]
 
 
 def test_a_group_waits_on_the_waking_descriptor_only(bench):

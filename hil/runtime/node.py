@@ -246,19 +246,24 @@ class Runtime:
                 self.frame(msg)
                 msg = self.bus.recv(timeout=0.0)
             return
+        # Held frames go to the node up to the next waking frame: up to one read, or, when none
+        # was there, up to the moment the bus was looked at (a waking frame that came in after
+        # it, while the held ones were read, is later than that).
         while True:
+            looked = self.clock.timestamp()
             msg = self.bus.recv(timeout=0.0)
             # Read after the waking frame: every held frame received before it is in by now.
             held = self.held.recv(timeout=0.0)
             while held is not None:
                 self._held.append(held)
                 held = self.held.recv(timeout=0.0)
-            upto = math.inf if msg is None else msg.timestamp
+            upto = looked if msg is None else msg.timestamp
             while self._held and self._held[0].timestamp < upto:
                 self.frame(self._held.popleft())
-            if msg is None:
+            if msg is not None:
+                self.frame(msg)
+            elif not self._held:
                 return
-            self.frame(msg)
 
     def step(self, now: float) -> float:
         """Everything due at ``now``: the frames received so far, the heartbeat, at most one tick.
