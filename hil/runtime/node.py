@@ -316,7 +316,7 @@ class Runtime:
             if wait > 0 and self.held is None:
                 self.frame(self.bus.recv(timeout=wait))
             elif wait > 0:
-                select.select(self.filenos(), [], [], wait)
+                select.select(self.filenos(), [], [], None if math.isinf(wait) else wait)
         self.heartbeat()
 
     def _tick(self, now: float, deadline: float) -> None:
