@@ -146,7 +146,8 @@ def open_bus(spec: str | None, cfg_bus: BusConfig, receive_ids: list[int] | None
 #: is a socket of its own that gets every frame its filters pass, and stamps it with the kernel's
 #: receive time in epoch seconds, so two handles merge into one bus order. Not others: a second
 #: handle on a hardware channel (pcan, kvaser, ...) may be refused or steal frames from the first,
-#: and their time stamps are the adapter's; stock ``udp_multicast`` hands its own frames back.
+#: and their time stamps are the adapter's; stock ``udp_multicast`` was not checked for it (it
+#: needs a multicast route here, which this machine lacks).
 SPLITTABLE = ("udp_loopback", "socketcan")
 
 
