@@ -207,7 +207,9 @@ def _ping(bus, ps: tuple[int, int], st: tuple[int, int], ticks: int, period: flo
             j = TICK.unpack_from(msg.data)[0]
             seen.append((msg.arbitration_id, j))
             if msg.arbitration_id == st[0] and j < ticks and np.isnan(back[j]):
-                back[j] = t
+                # at the bus's receive time stamp, as the bench's plant takes its answers
+                # (hil.runtime.node.Runtime): the frame's age when read is not the loop's
+                back[j] = t - max(0.0, time.time() - msg.timestamp)
         if k >= ticks and (np.all(~np.isnan(back)) or t - last_rx > 1.0):
             break
     bus.send(_frame(ps[0], ps[1], ticks, stop=True))
