@@ -155,10 +155,15 @@ class EcuNode(Node):
             if self.state != RUNNING:
                 self.state = READY
             return
-        if (self.p.plant_watchdog and self.ecu_state == EcuState.ACTIVE
-                and now - self.last_rx > self.p.safe_after_cycles * self.period):
+        silent = (self.p.plant_watchdog
+                  and now - self.last_rx > self.p.safe_after_cycles * self.period)
+        if silent and self.ecu_state == EcuState.ACTIVE:
             self._enter_safe(EcuFault.PLANT_TIMEOUT)                # ECU-S05
-        if self.ecu_state == EcuState.SAFE and self.safe_reason == EcuFault.PLANT_TIMEOUT:
+        # The timer stands in for PLANT_STATE only while the bus is silent: once frames are back
+        # (the plant resumed, or a new run's START), PLANT_STATE releases the periods again, and a
+        # timer period then would be a second answer to its TICK (ECU-T01). SAFE stays until a
+        # valid GAP_CMD (ECU-S07).
+        if silent and self.ecu_state == EcuState.SAFE and self.safe_reason == EcuFault.PLANT_TIMEOUT:
             self._control_task(self.gap_open, self.plant_tick, now)
         while self.pending and self.pending[0][0] <= now:
             self.send("ECU_STATUS", self.pending.popleft()[1])

@@ -216,6 +216,33 @@ def test_plant_silence_goes_safe_on_the_wall_clock_in_real_time():
     assert lock.ecu_state == EcuState.ACTIVE
 
 
+def test_a_run_after_a_plant_timeout_gets_one_answer_per_plant_state():
+    """ECU-T01 after ECU-S05 (c): the timer runs the valve loop only while the bus is silent. On
+    the bench's bus the ECU runs on between runs and falls SAFE plant_timeout after each one;
+    the next run's START, then PLANT_STATE 0, must end the timer's periods, else a timer tick
+    before GAP_CMD 0 answers TICK 0 twice (run 3 of a `hil test --rt`: 2 extra answers)."""
+    ecu, sent, _ = logic_ecu(realtime=True)
+    lockstep(ecu, range(3))
+    end = 2 * TICK                                  # the previous run's last tick
+    quiet = SAFE_AFTER * TICK
+    for i in range(3):                              # between runs: the timer's periods
+        ecu.on_tick(end + quiet + (i + 1) * TICK)
+    between = status(sent)[3:]
+    assert [s["TICK"] for s in between] == [2, 2, 2]
+    assert {s["FAULT"] for s in between} == {EcuFault.PLANT_TIMEOUT}
+    start = end + quiet + 4.5 * TICK
+    ecu.on_frame("BENCH_CONTROL", START, start)      # the next run (the ECU is RUNNING: ignored)
+    ecu.on_tick(start + 0.5 * TICK)
+    ecu.on_frame("PLANT_STATE", plant_state(0), start + TICK)
+    ecu.on_tick(start + 1.2 * TICK)                 # a timer tick before GAP_CMD 0 came
+    ecu.on_frame("GAP_CMD", gap_cmd(0), start + 1.3 * TICK)
+    ecu.on_frame("PLANT_STATE", plant_state(1), start + 2 * TICK)
+    run = status(sent)[3 + len(between):]
+    assert [s["TICK"] for s in run] == [0, 1]
+    assert run[0]["STATE"] == EcuState.SAFE and run[0]["FAULT"] == EcuFault.PLANT_TIMEOUT
+    assert run[1]["STATE"] == EcuState.ACTIVE and run[1]["FAULT"] == EcuFault.NONE
+
+
 def test_force_limit_is_set_and_cleared_by_the_force_not_by_commands():
     """ECU-F01, ECU-F05."""
     ecu, sent, valve = logic_ecu(force=CFG.valve.force_limit)
