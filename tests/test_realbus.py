@@ -7,6 +7,7 @@ import pytest
 
 from hil.bench.observers import FrameLog
 from hil.contract.codec import Codec, load_database
+from hil.contract.enums import Clock, Command, Scenario
 from hil.runtime.clock import LockstepClock, RealTimeClock
 from hil.testing.realbus import BenchClock, LogPort
 
@@ -61,3 +62,35 @@ def test_lockstep_log_stamps_each_frame_with_the_plant_time_it_came_at(codec):
     log = FrameLog(codec)
     port.flush(log)
     assert [f.t for f in log.frames] == [7 * TICK, 7 * TICK]
+
+
+def _start(codec, sent):
+    msg = codec.encode("BENCH_CONTROL", {"COMMAND": Command.START, "SCENARIO": Scenario.ACTIVE2,
+                                         "CLOCK": Clock.REALTIME})
+    msg.timestamp = sent
+    return msg
+
+
+@pytest.mark.parametrize("in_flight", [False, True], ids=["before START", "after START"])
+def test_an_ecu_status_before_the_runs_first_plant_state_is_not_the_runs(codec, in_flight):
+    """The ECU runs on between a session's runs (SAFE plant_timeout in real time, its timer
+    answering on the previous run's last TICK): such a frame, on the bus before this run's START
+    or in flight at it, answers none of this run's ticks — a `hil test --rt` re-run of a run as
+    long read it as a second answer to its last tick, at the valve's open GAP."""
+    clock = BenchClock(RealTimeClock(), 0.0)
+    port = LogPort(codec, clock, TICK, end=4 * TICK)
+    clock.start()
+    epoch = 1000.0
+    leftover = _frame(codec, "ECU_STATUS", 3, epoch - (1e-4 if in_flight else 3e-4))
+    frames = [leftover, _start(codec, epoch - 2e-4)]
+    for k in range(4):
+        frames += [_state(codec, k, epoch + k * TICK),
+                   _frame(codec, "ECU_STATUS", k, epoch + k * TICK + 2e-4)]
+    for msg in sorted(frames, key=lambda m: m.timestamp):
+        _tap(port, msg)
+    log = FrameLog(codec)
+    port.flush(log)
+    assert log.frames[0].name == "BENCH_CONTROL"
+    answers = [f for f in log.frames if f.name == "ECU_STATUS"]
+    assert [int(f.values["TICK"]) for f in answers] == [0, 1, 2, 3]
+    assert [f.t for f in answers] == pytest.approx([k * TICK + 2e-4 for k in range(4)], abs=1e-9)

@@ -151,12 +151,20 @@ class LogPort:
     bench time of the plant (PLANT_STATE TICK k is at k * tick): in lockstep the plant's time
     when it came, in real time the time it came with, counted from the plant's schedule — the
     earliest of the PLANT_STATE k stamps less k ticks (a tick runs at its deadline or later,
-    never before). :meth:`flush` gives them to the log once the run is over."""
+    never before). :meth:`flush` gives them to the log once the run is over.
+
+    An ECU_STATUS on the bus before the run's first PLANT_STATE answers none of its ticks: it is
+    the session's previous run's. The ECU runs on between runs, SAFE (plant_timeout) in real
+    time, its timer answering on that run's last TICK until a frame of the next run reaches it
+    (one may be in flight at START); a run as long read such a frame as a second answer to its
+    own last tick, at the open valve's GAP (a `hil test --rt` re-run: ECU-T01, ECU-M02)."""
 
     def __init__(self, codec: Codec, clock: BenchClock, tick: float, end: float) -> None:
         self.codec, self.clock, self.tick, self.end = codec, clock, tick, end
         self.plant_time = PlantTime(codec, tick)
         self._state_id = codec.message("PLANT_STATE").frame_id
+        self._status_id = codec.message("ECU_STATUS").frame_id
+        self._asked = False              # the run's first PLANT_STATE is in
         self._kept: list[tuple[can.Message, float, float]] = []    # (frame, its stamp, plant time)
         self._origin = math.inf          # real time: the earliest PLANT_STATE stamp less its ticks
 
@@ -164,6 +172,10 @@ class LogPort:
         """One frame from the tap, with the timestamp it came with (epoch seconds)."""
         if self.clock.now() < -0.5 * self.tick:
             return                      # powering up: the log starts with the run
+        if msg.arbitration_id == self._state_id:
+            self._asked = True
+        elif msg.arbitration_id == self._status_id and not self._asked:
+            return                      # the previous run's (see the class doc)
         if self.clock.lockstep:
             self.plant_time.see(msg)
         elif msg.arbitration_id == self._state_id:
