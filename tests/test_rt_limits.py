@@ -16,7 +16,7 @@ import pytest
 
 from hil.bench.observers import answer_cycle_violations
 from hil.runtime.timing import LATE_FRACTION
-from hil.testing.bench import BenchError, NotJudged, until_judged
+from hil.testing.bench import Bench, BenchError, NotJudged, until_judged
 from hil.testing.machine import (
     MARGIN,
     SPARE,
@@ -137,6 +137,22 @@ def test_the_pace_gate_counts_the_answers_the_plant_never_had_against_the_ecu():
         bench._check_pace(PaceStats(199, 199, 200, 0), {"answers_s": {0: 3e-4}, "unanswered": 0})
 
 
+def test_a_bench_silent_longer_than_the_ecus_plant_watchdog_is_not_judged():
+    """A stall of the bench's thread longer than the ECU's plant watchdog takes the ECU SAFE
+    (plant_timeout), its timer answering on the last TICK: seen in a judged real-time clean run,
+    PLANT_STATE 226 7.9 ms after 225, 8 late ticks of 350 (2.3 %, within the late-tick limit),
+    3 extra answers (ECU-T01). Not the ECU's doing: not judged; in lockstep there is no watchdog."""
+    from hil.testing.realbus import PaceStats
+
+    bench = Bench(clock="realtime")
+    tick, watchdog = bench.tick, bench.cfg.bench.safe_after_cycles
+    answered = {"answers_s": {k: 3e-4 for k in range(350)}, "unanswered": 0}
+    bench._check_pace(PaceStats(0, 8, 350, 0, silent_s=(watchdog - 1) * tick), answered)
+    with pytest.raises(NotJudged, match=f"longest silence: measured 7.9 ticks, limit <= {watchdog} ticks"):
+        bench._check_pace(PaceStats(0, 8, 350, 0, silent_s=7.9 * tick), answered)
+    Bench(clock="lockstep")._check_pace(PaceStats(0, 0, 350, 0, silent_s=2.0), answered)
+
+
 def _hil_test(*args: str, timeout: float = 300) -> dict:
     proc = subprocess.run([sys.executable, "-m", "hil", "test", "--json", *args],
                           capture_output=True, text=True, timeout=timeout)
@@ -188,3 +204,50 @@ def test_timing_defects_fail_in_real_time(tmp_path, defect):
         assert int(late.group(2)) - int(late.group(1)) == relaxed[0]["measured"] > relaxed[0]["limit"]
     # a FAIL is never run again: each test's runs took the attempts the table says, the last judged
     assert all(t["attempts"] for t in doc["tests"] if t["outcome"] != "skipped")
+
+
+class _FirstNotJudged(Bench):
+    """A bench whose first run is not judged, as a machine too busy for the bench makes it: the
+    run happens, then its pace gate refuses it."""
+
+    refused = False
+
+    def _check_pace(self, pace, latency):
+        if not self.refused:
+            self.refused = True
+            raise NotJudged("not judged on purpose (the test's)")
+        super()._check_pace(pace, latency)
+
+
+@pytest.mark.slow
+def test_a_run_again_after_one_not_judged_is_judged_as_a_first_run():
+    """The run again of the acceptance suite's clean run (same stimulus, same length) once its
+    first attempt was not judged: the ECU ran on between them, SAFE plant_timeout, its timer
+    answering on the first attempt's last TICK (a `hil test --rt` FAILed ECU-T01 with 2 extra
+    answers and ECU-M02 with 0.3 s). The run again must begin with the bench's START and hold
+    only answers to its own PLANT_STATEs, one each, as a first run does."""
+    from hil import Step
+    from hil.testing import realbus
+    from hil.transport.connect import embedded_bus
+
+    with embedded_bus() as bus:
+        try:
+            bench = _FirstNotJudged(bus=bus.spec, clock="realtime", rt=True)
+            bench.stimulate(gap_ref=Step(at=0.05, before=150e-6, after=200e-6))
+            try:
+                r = bench.run(0.35)
+            except NotJudged as exc:
+                pytest.skip(f"no attempt after the first was judged either (the machine): {exc}")
+        finally:
+            realbus.close_all()
+    assert r.attempts >= 2
+    frames = r.log.frames
+    assert frames[0].name == "BENCH_CONTROL"
+    lat = r.observations.latency
+    assert (lat["extra"], lat["unanswered"]) == (0, 0)
+    asked: set[int] = set()
+    for f in frames:            # in bus order: every answer after its PLANT_STATE
+        if f.name == "PLANT_STATE":
+            asked.add(int(f.values["TICK"]))
+        elif f.name == "ECU_STATUS":
+            assert int(f.values["TICK"]) in asked, f

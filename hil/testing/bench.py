@@ -20,7 +20,7 @@ import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import can
 import numpy as np
@@ -51,6 +51,9 @@ from hil.runtime.virtual import VirtualBench
 from hil.testing.machine import RunMachine, machine_share
 from hil.testing.runner import RuntimeHandle
 from hil.transport.inprocess import InProcessBus
+
+if TYPE_CHECKING:
+    from hil.bench.verdicts import Check
 
 ECUS = ("emulated", "external")
 CLOCKS = ("lockstep", "virtual", "realtime")
@@ -353,7 +356,8 @@ class Bench:
         not the bench's. An ECU whose median answer is a tick or more late is judged whatever the
         bench's pace: it is late by design, not by the machine's noise (a tail), and waiting for
         it makes the bench late (each answer's latency is from its own PLANT_STATE, which a late
-        bench does not lengthen)."""
+        bench does not lengthen). In real time, a bench silent for longer than the ECU's plant
+        watchdog is not judged either (:meth:`_silence`)."""
         from hil.bench.verdicts import Check
 
         answers = list(latency["answers_s"].values())
@@ -368,9 +372,22 @@ class Bench:
                      self.cfg.verdict.late_ticks_max_pct, unit="%")
         waits = Check("expired answer waits", 100.0 * max(pace.answer_timeouts - ecu_late, 0) / n,
                       self.cfg.verdict.answer_timeouts_max_pct, unit="% of ticks")
-        bad = [c for c in (late, waits) if not c.passed]
+        bad = [c for c in (late, waits, self._silence(pace)) if c is not None and not c.passed]
         if bad:
             raise NotJudged("invalid run, the ECU is not judged: " + "; ".join(c.describe() for c in bad))
+
+    def _silence(self, pace: Any) -> Check | None:
+        """Real time: the bench silent (no PLANT_STATE) for longer than the ECU's plant watchdog
+        (``bench.safe_after_cycles`` ticks, ECU-S05 c) took the ECU SAFE itself, its timer then
+        answering on the last TICK: extra answers (ECU-T01), off the reference (ECU-M02), the
+        bench's doing — the ECU's answers cannot make that silence, the plant waits at most
+        ``bench.realtime_wait`` for each. None in lockstep (the watchdog is off)."""
+        from hil.bench.verdicts import Check
+
+        if self.clock != "realtime":
+            return None
+        return Check("the bench's longest silence", pace.silent_s / self.tick,
+                     self.cfg.bench.safe_after_cycles, unit="ticks")
 
     def _link(self) -> Any:
         """The session's bus to the ECU (see :class:`hil.testing.realbus.Link`)."""

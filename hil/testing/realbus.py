@@ -70,8 +70,11 @@ class PaceStats:
     #: the plant's ticks it never had an ECU_STATUS for (a frame its receiver refused, e.g. with
     #: a wrong E2E DataID, is none): each one made it wait
     unanswered: int = 0
+    #: the longest interval between two of the plant's ticks (its PLANT_STATE sends, before any
+    #: fault) [s]: the bench's silence, as the ECU's plant watchdog sees it
+    silent_s: float = 0.0
 
-    def as_dict(self) -> dict[str, int]:
+    def as_dict(self) -> dict[str, float]:
         return asdict(self)
 
 
@@ -278,8 +281,10 @@ def run_on_bus(bench: Bench, nodes: dict[str, Node], node_faults: list[Fault], l
             bus.shutdown()
     rt = runtimes["plant"]
     unanswered = int(np.count_nonzero(np.isnan(plant.status_times[:plant.tick])))
+    sends = plant.send_times[:plant.tick]
+    silent = float(np.diff(sends).max()) if sends.size > 1 else 0.0
     return BusRun(PaceStats(answer_timeouts=rt.answer_timeouts, late_ticks=plant.late_ticks,
-                            ticks=plant.tick, unanswered=unanswered), machine)
+                            ticks=plant.tick, unanswered=unanswered, silent_s=silent), machine)
 
 
 def _watched(watch: MachineWatch | None, epoch: float = 0.0) -> RunMachine | None:
