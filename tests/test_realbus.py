@@ -5,13 +5,14 @@ from __future__ import annotations
 
 import pytest
 
-from hil.bench.observers import FrameLog
+from hil.bench.observers import FrameLog, observe
 from hil.contract.codec import Codec, load_database
 from hil.contract.enums import Clock, Command, Scenario
 from hil.runtime.clock import LockstepClock, RealTimeClock
 from hil.testing.realbus import BenchClock, LogPort
 
 TICK = 1e-3
+WAIT = 1e-3     # the plant's answer wait past a tick (bench.realtime_wait)
 
 
 @pytest.fixture
@@ -37,7 +38,7 @@ def _state(codec, k, sent):
 
 def test_real_time_log_is_on_the_plant_schedule_and_ends_with_the_run(codec):
     clock = BenchClock(RealTimeClock(), 0.0)
-    port = LogPort(codec, clock, TICK, end=4 * TICK)
+    port = LogPort(codec, clock, TICK, end=4 * TICK, wait=0.0)
     _tap(port, _state(codec, 0, 50.0))        # before start(): not the run's
     clock.start()
     epoch = 1000.0
@@ -55,7 +56,7 @@ def test_real_time_log_is_on_the_plant_schedule_and_ends_with_the_run(codec):
 def test_lockstep_log_stamps_each_frame_with_the_plant_time_it_came_at(codec):
     clock = BenchClock(LockstepClock(), 0.0)
     clock.start()
-    port = LogPort(codec, clock, TICK, end=1.0)
+    port = LogPort(codec, clock, TICK, end=1.0, wait=WAIT)
     _tap(port, _state(codec, 7, 0.0))
     status = _frame(codec, "ECU_STATUS", 7, 123.0)         # a wall stamp: not the bench's time
     _tap(port, status)
@@ -78,7 +79,7 @@ def test_an_ecu_status_before_the_runs_first_plant_state_is_not_the_runs(codec, 
     or in flight at it, answers none of this run's ticks — a `hil test --rt` re-run of a run as
     long read it as a second answer to its last tick, at the valve's open GAP."""
     clock = BenchClock(RealTimeClock(), 0.0)
-    port = LogPort(codec, clock, TICK, end=4 * TICK)
+    port = LogPort(codec, clock, TICK, end=4 * TICK, wait=0.0)
     clock.start()
     epoch = 1000.0
     leftover = _frame(codec, "ECU_STATUS", 3, epoch - (1e-4 if in_flight else 3e-4))
@@ -94,3 +95,51 @@ def test_an_ecu_status_before_the_runs_first_plant_state_is_not_the_runs(codec, 
     answers = [f for f in log.frames if f.name == "ECU_STATUS"]
     assert [int(f.values["TICK"]) for f in answers] == [0, 1, 2, 3]
     assert [f.t for f in answers] == pytest.approx([k * TICK + 2e-4 for k in range(4)], abs=1e-9)
+
+
+def _answered_run(codec, last_late, answer_after):
+    """A real-time run of 4 ticks, each answered 0.3 ms after its PLANT_STATE but the last, whose
+    PLANT_STATE comes ``last_late`` after its deadline and its answer ``answer_after`` that: the
+    frame log's latency observer."""
+    clock = BenchClock(RealTimeClock(), 0.0)
+    port = LogPort(codec, clock, TICK, end=4 * TICK, wait=WAIT)
+    clock.start()
+    epoch = 1000.0
+    for k in range(4):
+        sent = epoch + k * TICK + (last_late if k == 3 else 0.0)
+        _tap(port, _state(codec, k, sent))
+        _tap(port, _frame(codec, "ECU_STATUS", k, sent + (answer_after if k == 3 else 3e-4)))
+    log = FrameLog(codec)
+    port.flush(log)
+    return observe(log, end=4 * TICK).latency
+
+
+@pytest.mark.parametrize(("last_late", "answer_after"), [
+    (0.7e-3, 0.4e-3),     # the last tick ran late, its answer on time: after the run's end
+    (0.0, 1.8e-3),        # a late answer to the last tick, within the plant's wait
+    (1.5e-3, 0.9e-3),     # the last tick later than the next deadline: its wait from there
+])
+def test_real_time_log_keeps_the_answer_the_plant_would_take_for_its_last_tick(
+        codec, last_late, answer_after):
+    lat = _answered_run(codec, last_late, answer_after)
+    assert (lat["unanswered"], lat["answered"]) == (0, 4)
+    assert lat["answers_s"][3] == pytest.approx(answer_after, abs=1e-9)
+
+
+@pytest.mark.parametrize(("last_late", "answer_after"), [(0.0, 2.1e-3), (1.5e-3, 1.1e-3)])
+def test_real_time_log_ends_with_the_plants_wait_for_its_last_tick(codec, last_late, answer_after):
+    """An answer later than the plant would wait for it is unanswered, as for any other tick."""
+    lat = _answered_run(codec, last_late, answer_after)
+    assert (lat["unanswered"], lat["answered"]) == (1, 3)
+
+
+def test_lockstep_log_ends_with_the_run(codec):
+    """Lockstep stays exact: the log ends at the run's end, whatever the wait."""
+    clock = BenchClock(LockstepClock(), 0.0)
+    clock.start()
+    port = LogPort(codec, clock, TICK, end=4 * TICK, wait=WAIT)
+    for k in range(6):      # plant time moves with each PLANT_STATE: 4 and 5 are past the end
+        _tap(port, _state(codec, k, 0.0))
+    log = FrameLog(codec)
+    port.flush(log)
+    assert [f.t for f in log.frames] == pytest.approx([k * TICK for k in range(5)])

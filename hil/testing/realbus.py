@@ -156,20 +156,29 @@ class LogPort:
     earliest of the PLANT_STATE k stamps less k ticks (a tick runs at its deadline or later,
     never before). :meth:`flush` gives them to the log once the run is over.
 
+    In real time the log ends where the plant would stop waiting for the answer to its last
+    tick — ``wait`` (``bench.realtime_wait``) after the time its next tick could run: ``end``,
+    or the last tick's PLANT_STATE when that came later — as it waits for every other tick's:
+    an answer the plant would have taken is not unanswered (ECU-T01, ECU-B01) for coming after
+    ``end`` (the last tick ran late, or the answer did: ECU-T02 judges that).
+
     An ECU_STATUS on the bus before the run's first PLANT_STATE answers none of its ticks: it is
     the session's previous run's. The ECU runs on between runs, SAFE (plant_timeout) in real
     time, its timer answering on that run's last TICK until a frame of the next run reaches it
     (one may be in flight at START); a run as long read such a frame as a second answer to its
     own last tick, at the open valve's GAP (a `hil test --rt` re-run: ECU-T01, ECU-M02)."""
 
-    def __init__(self, codec: Codec, clock: BenchClock, tick: float, end: float) -> None:
-        self.codec, self.clock, self.tick, self.end = codec, clock, tick, end
+    def __init__(self, codec: Codec, clock: BenchClock, tick: float, end: float,
+                 wait: float) -> None:
+        self.codec, self.clock, self.tick, self.end, self.wait = codec, clock, tick, end, wait
         self.plant_time = PlantTime(codec, tick)
         self._state_id = codec.message("PLANT_STATE").frame_id
         self._status_id = codec.message("ECU_STATUS").frame_id
         self._asked = False              # the run's first PLANT_STATE is in
         self._kept: list[tuple[can.Message, float, float]] = []    # (frame, its stamp, plant time)
         self._origin = math.inf          # real time: the earliest PLANT_STATE stamp less its ticks
+        self._last_tick = round(end / tick) - 1
+        self._last = -math.inf           # real time: the stamp of the last tick's PLANT_STATE
 
     def __call__(self, msg: can.Message, sent: float) -> None:
         """One frame from the tap, with the timestamp it came with (epoch seconds)."""
@@ -184,7 +193,10 @@ class LogPort:
         elif msg.arbitration_id == self._state_id:
             decoded = self.codec.decode(msg)
             if decoded is not None:
-                self._origin = min(self._origin, sent - int(decoded[1]["TICK"]) * self.tick)
+                k = int(decoded[1]["TICK"])
+                self._origin = min(self._origin, sent - k * self.tick)
+                if k == self._last_tick:
+                    self._last = sent
         self._kept.append((msg, sent, self.plant_time.now()))
 
     @property
@@ -194,9 +206,10 @@ class LogPort:
 
     def flush(self, log: FrameLog) -> None:
         origin = self.origin
+        end = self.end if self.clock.lockstep else max(self.end, self._last - origin) + self.wait
         for msg, sent, plant_t in self._kept:
             t = plant_t if self.clock.lockstep else sent - origin
-            if -0.5 * self.tick <= t <= self.end:
+            if -0.5 * self.tick <= t <= end:
                 msg.timestamp = t
                 log(msg, sent)
 
@@ -252,7 +265,7 @@ def run_on_bus(bench: Bench, nodes: dict[str, Node], node_faults: list[Fault], l
         runtimes["plant"].before_tick = lambda now: faults.poll()
         monitor = open_bus(lk.spec, cfg.bus)
         opened.append(monitor)
-        port = LogPort(codec, clock, tick, end=plant.n_ticks * tick)
+        port = LogPort(codec, clock, tick, end=plant.n_ticks * tick, wait=wait)
         group.tap(monitor, port)
         limit = 1.0 + plant.n_ticks * (tick + wait)
         with fifo(bench.rt), frozen_heap():
