@@ -146,8 +146,12 @@ def test_held_and_waking_frames_interleave_in_bus_order(bench):
              ("PLANT_STATE", 5), ("GAP_CMD", 6)]
     for name, tick in order:
         send(sender, name, tick)
-    time.sleep(0.01)
-    rt.step(rt.clock.now())
+    # Under load the kernel may hand the frames over later (its softirq deferred to ksoftirqd):
+    # step until all came, which must still be in bus order.
+    end = time.monotonic() + 5.0
+    while len(node.seen) < len(order) and time.monotonic() < end:
+        time.sleep(0.01)
+        rt.step(rt.clock.now())
     assert [(n, k) for n, k, _ in node.seen] == order
     times = [t for _, _, t in node.seen]
     assert times == sorted(times)
