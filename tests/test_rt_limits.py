@@ -25,6 +25,7 @@ from hil.testing.machine import (
     RunMachine,
     machine_share,
     probe,
+    rivals,
 )
 from hil.testing.realbus import rt_cpus
 
@@ -70,6 +71,37 @@ def test_an_answer_keeps_only_its_time_outside_the_machines_stalls():
     # the late answer breaks two periods; without the stall none
     assert answer_cycle_violations(answers | {99: 0.0003, 102: 0.0003}, TICK) == 3
     assert answer_cycle_violations(own | {99: 0.0003, 102: 0.0003}, TICK) == 0
+
+
+def test_a_real_time_process_that_may_take_the_ecus_cpu_is_a_rival():
+    """What the watch cannot see: a SCHED_FIFO process at the ECU's priority or above that may run
+    on its CPU. Lower priorities, other CPUs and the session's own processes are not rivals."""
+    cpu = min(os.sched_getaffinity(0))
+    proc = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        try:
+            os.sched_setaffinity(proc.pid, {cpu})
+            os.sched_setscheduler(proc.pid, os.SCHED_FIFO, os.sched_param(12))
+        except PermissionError:
+            pytest.skip("SCHED_FIFO not permitted to this user (RLIMIT_RTPRIO 0, not root)")
+        mine = [r for r in rivals(cpu, 12, ours=set()) if r.split()[0] == str(proc.pid)]
+        assert len(mine) == 1 and mine[0].endswith(" prio 12")
+        assert not [r for r in rivals(cpu, 13, ours=set()) if r.split()[0] == str(proc.pid)]
+        assert not [r for r in rivals(cpu, 12, ours={proc.pid}) if r.split()[0] == str(proc.pid)]
+        others = set(os.sched_getaffinity(0)) - {cpu}
+        if others:
+            os.sched_setaffinity(proc.pid, others)
+            assert not [r for r in rivals(cpu, 12, ours=set()) if r.split()[0] == str(proc.pid)]
+    finally:
+        proc.kill()
+        proc.wait()
+
+
+def test_a_run_after_which_a_rival_could_take_the_ecus_cpu_is_not_judged():
+    rival = RunMachine(_loop(0), (), ("4242 python3 prio 12",))
+    with pytest.raises(NotJudged, match="another real-time process .* 4242 python3 prio 12"):
+        Bench(clock="realtime")._check_machine(rival)
+    Bench(clock="realtime")._check_machine(RunMachine(_loop(0), ()))     # none: judged
 
 
 def test_the_watch_sees_a_stall_of_its_cpu_where_it_was():

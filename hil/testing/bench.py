@@ -339,9 +339,14 @@ class Bench:
 
     def _check_machine(self, machine: RunMachine) -> None:
         """A run during which the machine's watch was late more often than the bench may be
-        (``verdict.late_ticks_max_pct``) judges no real-time timing: :class:`NotJudged`."""
+        (``verdict.late_ticks_max_pct``), or after which another real-time process could take the
+        ECU's CPU from it unseen by the watch (:attr:`RunMachine.rivals`), judges no real-time
+        timing: :class:`NotJudged`."""
         from hil.bench.verdicts import Check
 
+        if machine.rivals:
+            raise NotJudged("another real-time process may run on the ECU's CPU at its priority "
+                            "or above, the ECU is not judged: " + ", ".join(machine.rivals))
         watch = Check("late wake-ups of the machine's watch", 100.0 * machine.loop.late_fraction,
                       self.cfg.verdict.late_ticks_max_pct, unit="%")
         if not watch.passed:

@@ -31,7 +31,7 @@ import select
 import subprocess
 import sys
 import time
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from dataclasses import asdict, dataclass
 
 from hil.runtime.timing import TimingStats
@@ -141,6 +141,9 @@ class RunMachine:
 
     loop: LoopLatency
     stalls: tuple[tuple[float, float], ...]
+    #: Other real-time processes that could run on the ECU's CPU at its priority or above
+    #: (:func:`rivals`), seen after the run.
+    rivals: tuple[str, ...] = ()
 
     def stalled(self, start: float, end: float) -> float:
         """Seconds of ``[start, end]`` the machine was stalled."""
@@ -154,7 +157,41 @@ class RunMachine:
                 f"{self.loop.ticks} wake-ups, {len(self.stalls)} stalls, worst {worst * 1e3:.2g} ms")
 
     def as_dict(self) -> dict:
-        return {"loop": self.loop.as_dict(), "stalls_s": [list(s) for s in self.stalls]}
+        return {"loop": self.loop.as_dict(), "stalls_s": [list(s) for s in self.stalls],
+                "rivals": list(self.rivals)}
+
+
+#: ``/proc/PID/stat`` after the command's closing parenthesis: the indexes of flags,
+#: rt_priority and policy (fields 9, 40 and 41 of proc(5)).
+_FLAGS, _RT_PRIORITY, _POLICY = 6, 37, 38
+_PF_KTHREAD = 0x00200000
+_REALTIME = {getattr(os, "SCHED_FIFO", 1), getattr(os, "SCHED_RR", 2)}
+
+
+def rivals(cpu: int, priority: int, ours: Collection[int]) -> tuple[str, ...]:
+    """The user processes other than ``ours`` scheduled SCHED_FIFO or SCHED_RR at ``priority``
+    or above that may run on ``cpu``, each as ``"PID NAME prio P"``.
+
+    While one of them runs, the ECU's CPU is not its own, and the watch cannot show it: it runs one
+    priority above the ECU, and a SCHED_FIFO process is not preempted by one of its own
+    priority (seen: a second real-time `hil test` session's ECU on the same CPU stopped this
+    one's answering for 53 ms while the watch saw nothing). Kernel threads are left out."""
+    found = []
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit() or int(entry) in ours:
+            continue
+        try:
+            with open(f"/proc/{entry}/stat") as f:
+                head, _, rest = f.read().rpartition(")")
+            fields = rest.split()
+            if (int(fields[_POLICY]) not in _REALTIME or int(fields[_RT_PRIORITY]) < priority
+                    or int(fields[_FLAGS]) & _PF_KTHREAD
+                    or cpu not in os.sched_getaffinity(int(entry))):
+                continue
+        except (OSError, ValueError, IndexError):
+            continue                  # gone meanwhile, or not ours to read
+        found.append(f"{entry} {head.partition('(')[2]} prio {fields[_RT_PRIORITY]}")
+    return tuple(found)
 
 
 def machine_share(asked: Mapping[int, float], answers: Mapping[int, float],
@@ -169,13 +206,16 @@ class MachineWatch:
     """The watch process (:func:`watch_loop`) of a session, beside the emulated ECU: scheduled
     as ``hil ecu --rt --cpu`` is, one priority above it (``rt``), or as a plain process."""
 
-    def __init__(self, period: float, rt: bool = False) -> None:
+    def __init__(self, period: float, rt: bool = False, ecu_pid: int | None = None) -> None:
         from hil.commands.nodes import RT_PRIORITY_OFFSET
         from hil.testing.realbus import RT_BASE_PRIORITY, rt_cpus
 
         cpus = rt_cpus() if rt else None
+        self.ecu_priority = RT_BASE_PRIORITY + RT_PRIORITY_OFFSET["ecu"]
+        self.ecu_cpu = cpus[0] if cpus else None
+        self.ecu_pid = ecu_pid
         cmd = [sys.executable, "-m", "hil.testing.machine", "0", repr(period), "--watch",
-               "--priority", str(RT_BASE_PRIORITY + RT_PRIORITY_OFFSET["ecu"] + 1)]
+               "--priority", str(self.ecu_priority + 1)]
         cmd += (["--rt"] if rt else []) + (["--cpu", str(cpus[0])] if cpus else [])
         self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
                                      start_new_session=True)
@@ -191,7 +231,9 @@ class MachineWatch:
             raise RuntimeError(f"the machine watch failed: {exc}") from None
         loop = LoopLatency(**{**{k: doc[k] for k in LoopLatency.__dataclass_fields__},
                               "cpus": tuple(doc["cpus"])})
-        return RunMachine(loop, tuple((a - epoch, b - epoch) for a, b in doc["stalls"]))
+        others = () if self.ecu_cpu is None else rivals(
+            self.ecu_cpu, self.ecu_priority, {os.getpid(), self.proc.pid, self.ecu_pid or 0})
+        return RunMachine(loop, tuple((a - epoch, b - epoch) for a, b in doc["stalls"]), others)
 
     def close(self) -> None:
         from hil.runtime.process import terminate

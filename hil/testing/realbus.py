@@ -389,7 +389,7 @@ class Link:
             self.proc = spawn_ecu(self.spec, "realtime" if clock == "realtime" else "lockstep",
                                   defect, self.log, rt)
             if clock == "realtime":
-                self.watch = MachineWatch(tick / WATCH_PER_TICK, rt)
+                self.watch = MachineWatch(tick / WATCH_PER_TICK, rt, self.proc.pid)
         self.ready = False
         self.scenario = scenario     # BENCH_CONTROL.SCENARIO of the session's stop
 
