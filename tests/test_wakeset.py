@@ -73,21 +73,28 @@ def ids(names: Iterable[str]) -> list[int]:
 
 
 @pytest.fixture
-def bench():
-    """``(split(node), sender)`` on a fresh embedded bus; everything opened is shut down."""
+def spec():
+    """A fresh embedded bus, by its spec."""
+    with embedded_bus() as bus:
+        yield bus.spec
+
+
+@pytest.fixture
+def bench(spec):
+    """``(split(node), sender)`` on the fresh embedded bus; everything opened is shut down."""
     cfg_bus = load().bus
     opened = []
-    with embedded_bus() as bus:
-        def split(node: Node) -> tuple[can.BusABC, can.BusABC | None]:
-            wake = open_bus(bus.spec, cfg_bus, receive_ids=ids(node.rx))
-            held = held_rx(node)
-            pair = wake, split_off(wake, bus.spec, cfg_bus, ids(n for n in node.rx if n not in held),
-                                   ids(held))
-            opened.extend(b for b in pair if b is not None)
-            return pair
-        sender = open_bus(bus.spec, cfg_bus)
-        opened.append(sender)
-        yield split, sender
+
+    def split(node: Node) -> tuple[can.BusABC, can.BusABC | None]:
+        wake = open_bus(spec, cfg_bus, receive_ids=ids(node.rx))
+        held = held_rx(node)
+        pair = wake, split_off(wake, spec, cfg_bus, ids(n for n in node.rx if n not in held),
+                               ids(held))
+        opened.extend(b for b in pair if b is not None)
+        return pair
+    sender = open_bus(spec, cfg_bus)
+    opened.append(sender)
+    yield split, sender
     for b in opened:
         b.shutdown()
 
@@ -137,21 +144,29 @@ def test_a_held_frame_does_not_wake_a_waiting_runtime_and_comes_before_its_trigg
     assert t_state - t_cmd >= HOLD * 0.9     # received when they came, not when they were read
 
 
-def test_held_and_waking_frames_interleave_in_bus_order(bench):
+def test_held_and_waking_frames_interleave_in_bus_order(bench, spec):
     split, sender = bench
     node = Reader()
     wake, held = split(node)
     rt = Runtime(node, wake, CODEC, RealTimeClock(), held=held)
     order = [("ECU_STATUS", 1), ("PLANT_STATE", 2), ("GAP_CMD", 3), ("ECU_STATUS", 4),
              ("PLANT_STATE", 5), ("GAP_CMD", 6)]
-    for name, tick in order:
-        send(sender, name, tick)
-    # Under load the kernel may hand the frames over later (its softirq deferred to ksoftirqd):
-    # step until all came, which must still be in bus order.
-    end = time.monotonic() + 5.0
-    while len(node.seen) < len(order) and time.monotonic() < end:
-        time.sleep(0.01)
-        rt.step(rt.clock.now())
+    observer = open_bus(spec, load().bus)
+    try:
+        for name, tick in order:
+            send(sender, name, tick)
+        # The loopback's multicast delivery clones a frame to every member socket in one pass,
+        # but on a loaded machine that pass may run in ksoftirqd long after the send, and a frame
+        # sent from the other CPU may overtake one still waiting there (seen once beside a CPU
+        # hog: PLANT_STATE 2 handed over before ECU_STATUS 1). Once a member that reads every
+        # frame has all six, each handle has its own.
+        seen, end = 0, time.monotonic() + 5.0
+        while seen < len(order) and time.monotonic() < end:
+            seen += observer.recv(0.1) is not None
+    finally:
+        observer.shutdown()
+    assert seen == len(order)
+    rt.step(rt.clock.now())
     assert [(n, k) for n, k, _ in node.seen] == order
     times = [t for _, _, t in node.seen]
     assert times == sorted(times)
