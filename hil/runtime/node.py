@@ -48,7 +48,7 @@ from hil.contract.codec import STRICT, Codec, Receiver, RxPolicy
 from hil.contract.enums import Command, NodeState
 from hil.runtime.clock import Clock, wall_clock
 from hil.runtime.timing import LATE_FRACTION, Series, TimingStats
-from hil.transport import bus_fileno
+from hil.transport import bus_fileno, drain
 
 # Heartbeat STATE values, by their DBC labels.
 INIT, READY, RUNNING, STOPPED, FAULT = (NodeState.INIT, NodeState.READY, NodeState.RUNNING,
@@ -223,8 +223,8 @@ class Runtime:
         """Drop every frame received and not yet handled (a node that did not run meanwhile)."""
         self._held.clear()
         for bus in (self.bus, self.held):
-            while bus is not None and bus.recv(0.0) is not None:
-                pass
+            if bus is not None:
+                drain(bus)
 
     def frame(self, msg: can.Message | None) -> None:
         """One frame from the bus (None: nothing came), handed to the node if it is accepted."""

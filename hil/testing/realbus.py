@@ -51,6 +51,7 @@ from hil.runtime.node import Node, Runtime
 from hil.runtime.process import terminate
 from hil.testing.machine import WATCH_PER_TICK, MachineWatch, RunMachine
 from hil.testing.runner import RuntimeHandle
+from hil.transport import drain
 
 if TYPE_CHECKING:
     from hil.bench.faults import Fault
@@ -225,7 +226,7 @@ def run_on_bus(bench: Bench, nodes: dict[str, Node], node_faults: list[Fault], l
         raise BenchError("node_pause: not the plant on a bus: it is the bench's clock there (paused, "
                          "no bench time passes to resume it); kill it, or pause the controller or ECU")
     lk = bench._link()
-    lk.drain()
+    drain(lk.uplink)     # what the bus carried between runs
     if not lk.ready:
         try:
             wait_ecu_ready(lk.uplink, Receiver(bench.codec, ["HEARTBEAT_ECU"]), 60.0, lk.proc)
@@ -273,8 +274,7 @@ def run_on_bus(bench: Bench, nodes: dict[str, Node], node_faults: list[Fault], l
             # Nor what the ECU sent while the ports opened: its 1 kHz answers in SAFE between
             # runs, some 10-50 frames, read all at once at the start made the first ticks late.
             for bus in opened:
-                while bus.recv(0.0) is not None:
-                    pass
+                drain(bus)
             clock.start()
             try:
                 group.run(until=runtimes["plant"].done, max_time=limit)
@@ -393,10 +393,6 @@ class Link:
         self.ready = False
         self.scenario = scenario     # BENCH_CONTROL.SCENARIO of the session's stop
 
-    def drain(self) -> None:
-        """Drop what the bus carried between runs."""
-        while self.uplink.recv(0.0) is not None:
-            pass
 
     def close(self) -> None:
         """BENCH_CONTROL stop for the ECU, then end what this link started."""

@@ -15,3 +15,9 @@ def bus_fileno(bus: can.BusABC) -> int | None:
     except (NotImplementedError, AttributeError, OSError, ValueError):
         return None
     return fd if isinstance(fd, int) and fd >= 0 else None
+
+
+def drain(bus: can.BusABC) -> None:
+    """Drop every frame ``bus`` has received and not yet handed out."""
+    while bus.recv(0.0) is not None:
+        pass
