@@ -224,6 +224,11 @@ def test_bench_latency_benchmark_json(bus_args):
     processes = {"runner", "plant", "controller", "ecu", "total"}
     assert set(r["cpu_us_per_tick"]) == processes and set(r["cpu_us_per_ms"]) == processes
     assert all(v > 0 for v in r["cpu_us_per_tick"].values())
+    # ... and for every peer of the floor, and the bare loop's one process (each from the OS).
+    assert set(r["floor"]["cpu_us_per_tick"]) == {"plant", "ecu", "controller", "listener", "total"}
+    assert r["floor"]["cpu_us_per_tick"]["total"] == pytest.approx(
+        sum(v for k, v in r["floor"]["cpu_us_per_tick"].items() if k != "total"))
+    assert r["floor"]["cpu_us_per_tick"]["plant"] > 0 and r["bare_loop"]["cpu_us_per_tick"] > 0
     # The bench's loop against the bare ping-pong of the same bus, in the same run: its two hops
     # plus the ECU's valve loop and the codec, within three floors and half a tick.
     assert r["bench_us"]["p50"] <= 3.0 * r["floor_us"]["p50"] + 0.5 * CFG_TICK * 1e6, (name, r)

@@ -52,6 +52,7 @@ def test_probe_runs_a_bare_loop_under_the_ecus_scheduling(rt):
     assert 0.0 <= m.p99_s <= m.worst_s
     # a wake-up counted late was later than LATE_FRACTION of a period: then so was the worst
     assert m.late == 0 or m.worst_s > LATE_FRACTION * TICK
+    assert m.cpu_us_per_tick is not None and m.cpu_us_per_tick > 0   # its own CPU, from the OS
     if not rt:
         assert m.policy == "SCHED_OTHER"
     elif m.policy == "SCHED_FIFO" and rt_cpus() is not None:

@@ -60,6 +60,8 @@ WARMUP = 200
 TICK = struct.Struct("<I")
 STOP_BYTE = 0xFF
 TARGET_RATIO = 1.2
+#: ``--rt``: the base SCHED_FIFO priority, `hil run --rt`'s default (``--rt-priority``).
+RT_BASE = 10
 #: The embedded bus options compared side by side (name -> what it is).
 OPTIONS = {
     "udp_loopback": "the embedded bus: python-can udp_multicast frames, pinned to the loopback",
@@ -84,6 +86,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--loop", type=float, default=3.0,
                    help="bare 1 kHz loop before each bench run: seconds (default 3)")
     p.add_argument("--case", default="active2", help="bench case (default active2)")
+    p.add_argument("--rt", action="store_true",
+                   help="the floor's peers, the bare loop and the bench's nodes SCHED_FIFO, as "
+                        "`hil run --rt` schedules the nodes: like compared with like")
     p.add_argument("--options", action="store_true",
                    help="also run the bench with each real-time option (--gc disable, --rt, both)")
     p.add_argument("--repeat", type=int, default=1, help="with --options: interleaved rounds (default 1)")
@@ -150,15 +155,20 @@ def _receivers() -> dict[str, list[int] | None]:
     return {"plant": [st, cmd], "ecu": [ps, cmd], "controller": [ps, st], "listener": None}
 
 
-def peer(role: str, spec: str, ticks: int, period: float, out: str) -> int:
-    """One floor peer (``python -m hil.benchmarks.latency ROLE SPEC TICKS PERIOD OUT``); writes
-    the frames it received, in order, to ``OUT.ROLE.json``."""
+def peer(role: str, spec: str, ticks: int, period: float, out: str, rt: bool = False) -> int:
+    """One floor peer (``python -m hil.benchmarks.latency ROLE SPEC TICKS PERIOD OUT [rt]``);
+    writes the frames it received, in order, to ``OUT.ROLE.json``. With ``rt`` the plant, ECU and
+    controller peers take the SCHED_FIFO priority of their bench node (`hil run --rt`); the
+    listener, like the bench's runner, stays SCHED_OTHER."""
+    from hil.commands.nodes import NODES, apply_realtime
     from hil.config import load
     from hil.transport.connect import open_bus
 
     ids = _ids()
     ps, cmd, st = ids["PLANT_STATE"], ids["GAP_CMD"], ids["ECU_STATUS"]
     bus = open_bus(spec, load().bus, receive_ids=_receivers()[role])
+    if rt and role in NODES:
+        apply_realtime(role, argparse.Namespace(rt=True, slow_tick_us=0, cpu=None, rt_priority=RT_BASE))
     print("ready", flush=True)
     seen: list[tuple[int, int]] = []
     try:
@@ -258,25 +268,29 @@ def _ready(role: str, p: subprocess.Popen) -> None:
         raise RuntimeError(f"floor peer {role} did not start (exit {p.poll()})")
 
 
-def floor(spec: str, ticks: int, period: float, work: Path) -> dict:
-    """The ping-pong with the bench's topology on ``spec``."""
-    procs: list[subprocess.Popen] = []
+def floor(spec: str, ticks: int, period: float, work: Path, rt: bool = False) -> dict:
+    """The ping-pong with the bench's topology on ``spec``; ``cpu_us_per_tick``: the CPU each peer
+    spent from the moment all were ready to its exit (from the OS), per tick of the ping-pong."""
+    procs: dict[str, subprocess.Popen] = {}
     out = str(work / "floor")
+    extra = ["rt"] if rt else []
+    cpu: dict[str, float] = {}
     try:
         # The answering peers start together (their start-up is import time), the plant once
         # they all listen.
         for role in ("listener", "controller", "ecu"):
-            procs.append(_start([role, spec, str(ticks), repr(period), out]))
-        for role, p in zip(("listener", "controller", "ecu"), procs, strict=True):
+            procs[role] = _start([role, spec, str(ticks), repr(period), out, *extra])
+        for role, p in procs.items():
             _ready(role, p)
-        ping = _start(["plant", spec, str(ticks), repr(period), out])
-        procs.append(ping)
-        _ready("plant", ping)
-        ping.wait(timeout=ticks * period * 5 + 60)
-        for p in procs:
-            p.wait(timeout=10)
+        procs["plant"] = _start(["plant", spec, str(ticks), repr(period), out, *extra])
+        _ready("plant", procs["plant"])
+        start = {role: cpu_seconds(p.pid) for role, p in procs.items()}
+        for role, p in procs.items():
+            end = _cpu_at_exit(p, ticks * period * 5 + 60 if role == "plant" else 10)
+            if end is not None and start[role] is not None:
+                cpu[role] = (end - start[role]) / ticks * 1e6
     finally:
-        for p in procs:
+        for p in procs.values():
             if p.poll() is None:
                 p.kill()
                 p.wait()
@@ -285,16 +299,33 @@ def floor(spec: str, ticks: int, period: float, work: Path) -> dict:
             for r in ("plant", "ecu", "controller", "listener")}
     lost, violations = order_check(seen, ticks)
     lat = np.array(doc["latency_s"])
+    if cpu:
+        cpu["total"] = sum(cpu.values())
     return {**percentiles(lat), "lost": lost, "order_violations": violations,
-            "late_ticks": doc["late_ticks"], "bus": spec}
+            "late_ticks": doc["late_ticks"], "bus": spec, "cpu_us_per_tick": cpu}
 
 
-def bare_loop(seconds: float, period: float) -> dict:
+def _cpu_at_exit(p: subprocess.Popen, timeout: float) -> float | None:
+    """The CPU seconds of ``p`` once it has exited, read before it is reaped (None: unknown)."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        try:
+            if os.waitid(os.P_PID, p.pid, os.WEXITED | os.WNOWAIT | os.WNOHANG) is not None:
+                cpu = cpu_seconds(p.pid)
+                p.wait()
+                return cpu
+        except ChildProcessError:
+            return None
+        time.sleep(0.02)
+    raise subprocess.TimeoutExpired(p.args, timeout)
+
+
+def bare_loop(seconds: float, period: float, rt: bool = False) -> dict:
     """Late ticks of a bare 1 kHz sleep loop in a process of its own, now
-    (:func:`hil.testing.machine.probe`)."""
+    (:func:`hil.testing.machine.probe`; ``rt``: SCHED_FIFO as the emulated ECU)."""
     from hil.testing.machine import probe
 
-    return probe(seconds, period).as_dict()
+    return probe(seconds, period, rt=rt).as_dict()
 
 
 # --- CPU per tick from the OS ------------------------------------------------------------------
@@ -425,9 +456,9 @@ def measure(name: str, cfg: Config, args: argparse.Namespace, spec: str | None, 
     period = cfg.bench.tick
     from hil.bench.runner import RunError
     _say(f"hil bench latency: {name}: floor, bare python-can ping-pong, {args.ticks} ticks on {spec} ...")
-    fl = floor(spec, args.ticks, period, work)
+    fl = floor(spec, args.ticks, period, work, args.rt)
     _say(f"hil bench latency: {name}: bare 1 kHz loop, {args.loop:g} s ...")
-    loop = bare_loop(args.loop, period)
+    loop = bare_loop(args.loop, period, args.rt)
     _say(f"hil bench latency: {name}: bench, hil run {args.case} realtime {args.duration:g} s "
          f"{' '.join(node_args) or '(default options)'} ...")
     with CpuSampler(work / "run", {"hub": pid} if pid else {}) as cpu:
@@ -481,7 +512,8 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
             try:
                 ctx = contextlib.nullcontext((spec, None)) if spec else bus_option(name)
                 with ctx as (bus_spec, pid):
-                    results[name] = measure(name, cfg, args, bus_spec, pid, work, [])
+                    results[name] = measure(name, cfg, args, bus_spec, pid, work,
+                                            ["--rt"] if args.rt else [])
                     if args.options and not options:
                         options = _options(name, cfg, args, bus_spec, work)
             except BusUnavailable as exc:
@@ -533,7 +565,9 @@ def _options(name: str, cfg: Config, args: argparse.Namespace, spec: str, work: 
 
 
 def _print(doc: dict, args: argparse.Namespace) -> None:
-    print("control loop latency (plant -> ECU -> plant, 2 hops), µs, per bus option, one session")
+    policy = "SCHED_FIFO (--rt)" if args.rt else "SCHED_OTHER"
+    print("control loop latency (plant -> ECU -> plant, 2 hops), µs, per bus option, one session;"
+          f" floor, bare loop and bench {policy}")
     print(f"  {'bus':14}{'':9}{'p50':>7} {'p99':>8} {'max':>9}  {'ratio':>5}  lost order  late %  "
           f"bare %  CPU µs per plant tick run, per process")
     for name, r in doc["buses"].items():
@@ -544,7 +578,15 @@ def _print(doc: dict, args: argparse.Namespace) -> None:
         lost = fl["lost"] + (b["frames_lost"] or 0)
         parts = ", ".join(f"{k} {v:.0f}" for k, v in cpu.items() if k != "total")
         per_ms = r["cpu_us_per_ms"].get("total", float("nan"))
-        print(f"  {name:14}{'floor':9}{_fmt(fl)}")
+        fcpu = fl.get("cpu_us_per_tick") or {}
+        fparts = ", ".join(f"{k} {v:.0f}" for k, v in fcpu.items() if k != "total")
+        ftotal = f"total {fcpu['total']:.0f} ({fparts})" if fcpu else "-"
+        print(f"  {name:14}{'floor':9}{_fmt(fl)}  {'':5}  {'':4} {'':5}  {'':6}  {'':6}  {ftotal}")
+        bare_cpu = r["bare_loop"].get("cpu_us_per_tick")
+        if bare_cpu is not None:
+            print(f"  {'':14}{'bare':9}{'':26}  {'':5}  {'':4} {'':5}  {'':6}  "
+                  f"{100 * r['bare_loop']['late_fraction']:6.1f}  {bare_cpu:.0f} (one process "
+                  "that only wakes at 1 kHz)")
         ratio = f"{r['ratio_p50']:5.2f}" if r["ratio_p50"] else "    -"
         order = fl["order_violations"]
         print(f"  {'':14}{'bench':9}{_fmt(b['loop_latency_us'])}  {ratio}  {lost:4d} {order:5d}"
@@ -572,7 +614,7 @@ def _print(doc: dict, args: argparse.Namespace) -> None:
 def main(argv: list[str] | None = None) -> int:
     a = sys.argv[1:] if argv is None else argv
     role, spec, ticks, period = a[0], a[1], int(a[2]), float(a[3])
-    return peer(role, spec, ticks, period, a[4])
+    return peer(role, spec, ticks, period, a[4], rt=a[5:] == ["rt"])
 
 
 if __name__ == "__main__":

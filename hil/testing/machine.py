@@ -32,7 +32,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Collection, Mapping
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 from hil.runtime.timing import TimingStats
 
@@ -65,6 +65,9 @@ class LoopLatency:
     worst_s: float        #: the worst lateness [s]
     policy: str           #: SCHED_FIFO or SCHED_OTHER, as granted
     cpus: tuple[int, ...]
+    #: CPU the loop's process spent per wake-up (from the OS), when measured (:func:`bare_loop`):
+    #: what a process costs here only to wake at 1 kHz, before any work
+    cpu_us_per_tick: float | None = None
 
     @property
     def late_fraction(self) -> float:
@@ -93,12 +96,14 @@ def bare_loop(ticks: int, period: float) -> LoopLatency:
     busy-waits), late by the runtime's rule (:data:`~hil.runtime.timing.LATE_FRACTION`: the ECU's
     answer, some 0.3-0.5 ms of bus and work after its wake-up, then misses the tick)."""
     stats = TimingStats(period, ticks)
+    cpu = time.process_time()
     deadline = time.perf_counter() + period
     for _ in range(ticks):
         time.sleep(max(deadline - time.perf_counter(), 0.0))
         stats.record_tick(time.perf_counter() - deadline, 0.0)
         deadline += period
-    return _latency(stats, period)
+    return replace(_latency(stats, period),
+                   cpu_us_per_tick=(time.process_time() - cpu) / ticks * 1e6)
 
 
 def _latency(stats: TimingStats, period: float) -> LoopLatency:
