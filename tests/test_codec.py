@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+from collections import Counter
+
 import can
+import numpy as np
 import pytest
 
 from hil.contract import e2e
@@ -203,32 +206,229 @@ def _random_values(message, rng) -> dict[str, float]:
     return out
 
 
-@pytest.mark.parametrize("name", [m.name for m in load_database().messages])
-def test_compiled_layout_equals_cantools(db, name):
+NAMES = [m.name for m in load_database().messages]
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_compiled_codec_equals_cantools(db, name):
     """The compiled codec against cantools, the reference, in both directions: random physical
-    values encode to cantools' bytes; random payloads decode to cantools' values."""
-    import numpy as np
-
-    from hil.contract.codec import Layout
-
+    values encode to cantools' bytes (E2E applied on top); random payloads decode to cantools'
+    values, types included."""
+    codec = Codec(db)
     message = db.get_message_by_name(name)
-    assert Layout.fits(message)
-    layout = Layout(message)
+    data_id = codec.data_id(name)
     rng = np.random.default_rng(sum(map(ord, name)))
-    for _ in range(2000):
+    for i in range(2000):
         values = _random_values(message, rng)
-        want = message.encode(values, scaling=True, padding=False, strict=False)
-        assert bytes(layout.encode(values)) == want, values
+        want = bytearray(message.encode(values | dict.fromkeys(E2E_SIGNALS, 0), scaling=True,
+                                        padding=False, strict=False))
+        if data_id is not None:
+            e2e.protect(want, data_id, i % e2e.COUNTER_MODULO)
+        assert bytes(codec.encode(name, values).data) == bytes(want), values
         data = rng.integers(0, 256, message.length, dtype=np.uint8).tobytes()
         ref = message.decode(data, decode_choices=False, scaling=True)
-        got = layout.decode(data)
+        got = codec.decode(_frame(message, data))[1]
         assert got == ref and all(type(got[k]) is type(ref[k]) for k in ref), data.hex()
+    assert codec.out_of_range == {}
+
+
+def _frame(message, data: bytes) -> can.Message:
+    return can.Message(arbitration_id=message.frame_id, is_extended_id=message.is_extended_frame,
+                       is_fd=True, data=data)
+
+
+def _wild_values(message, rng) -> dict[str, float]:
+    """Values of every given signal inside, at and beyond its limits (±inf for scaled ones); an
+    enum's values stay within its bits (passed on raw, they are encoded as they are)."""
+    out = {}
+    for s in message.signals:
+        if s.name in E2E_SIGNALS:
+            continue
+        lo, hi, pick = s.minimum, s.maximum, rng.integers(6)
+        if s.choices:
+            out[s.name] = int(rng.integers(0, 1 << s.length))
+        elif pick == 0:
+            out[s.name] = (lo, hi)[int(rng.integers(2))]
+        elif pick == 1 and s.scale != 1:
+            out[s.name] = float(rng.choice([-np.inf, np.inf]))
+        elif s.scale == 1 and s.offset == 0:
+            out[s.name] = int(rng.integers(int(lo) - 3, int(hi) + 3, endpoint=True))
+        else:
+            out[s.name] = float(rng.uniform(lo - (hi - lo), hi + (hi - lo)))
+    return out
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_compiled_range_rule_equals_generic(db, name):
+    """Beyond the limits the compiled path does what the generic one (cantools and a loop over the
+    limits) does: the same bytes and counts on send; on receive of arbitrary payloads the same
+    values, types and counts."""
+    fast, slow = Codec(db), Codec(db, compiled=False)
+    message = db.get_message_by_name(name)
+    rng = np.random.default_rng(7 + sum(map(ord, name)))
+    fast_rx, slow_rx = Counter(), Counter()
+    for _ in range(2000):
+        values = _wild_values(message, rng)
+        assert bytes(fast.encode(name, values).data) == bytes(slow.encode(name, values).data), values
+        msg = _frame(message, rng.integers(0, 256, message.length, dtype=np.uint8).tobytes())
+        got, want = fast.receive(name, msg, fast_rx), slow.receive(name, msg, slow_rx)
+        assert got == want and all(type(got[k]) is type(want[k]) for k in want), msg.data.hex()
+    assert fast.out_of_range == slow.out_of_range and fast.out_of_range
+    assert list(fast.out_of_range) == list(slow.out_of_range)
+    assert fast_rx == slow_rx and list(fast_rx) == list(slow_rx)
+    assert fast_rx[f"{name}.E2E_COUNTER"] > 0     # counter 15 is outside [0, 14], on every message
+
+
+def _raw_frame(message, raws: dict[str, int]) -> can.Message:
+    """A frame with the given raw integers (two's complement) in place, zeros elsewhere."""
+    raw = 0
+    for s in message.signals:
+        raw |= (raws.get(s.name, 0) & ((1 << s.length) - 1)) << s.start
+    return _frame(message, raw.to_bytes(message.length, "little"))
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_receive_range_rule_at_half_a_step(db, name):
+    """On receive, a raw value one step beyond a limit is outside (counted, a scaled signal clamped
+    to the limit, an enum passed raw); the raw value at the limit is inside. Both codecs."""
+    message = db.get_message_by_name(name)
+    for codec in (Codec(db), Codec(db, compiled=False)):
+        for s in message.signals:
+            for limit, beyond in ((s.minimum, -1), (s.maximum, +1)):
+                at = round((limit - s.offset) / s.scale)
+                lowest, highest = (-(1 << s.length - 1), (1 << s.length - 1) - 1) if s.is_signed \
+                    else (0, (1 << s.length) - 1)
+                counts = Counter()
+                got = codec.receive(name, _raw_frame(message, {s.name: at}), counts)
+                assert got[s.name] == pytest.approx(limit) and counts == {}, (s.name, limit)
+                if not lowest <= at + beyond <= highest:
+                    continue                        # no raw value beyond this limit
+                got = codec.receive(name, _raw_frame(message, {s.name: at + beyond}), counts)
+                assert counts == {f"{name}.{s.name}": 1}, (s.name, limit)
+                want = (at + beyond) * s.scale + s.offset if s.choices else limit
+                assert got[s.name] == want, (s.name, limit)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_send_range_rule_at_the_limits(db, name):
+    """On send there is no tolerance: a limit is inside, anything beyond is outside, down to the
+    next float; a NaN in any signal raises before anything is counted. Both codecs."""
+    message = db.get_message_by_name(name)
+    base = payload(Codec(db), name, "zero")
+    for codec in (Codec(db), Codec(db, compiled=False)):
+        for s in message.signals:
+            if s.name in E2E_SIGNALS:
+                continue
+            for limit, direction in ((s.minimum, -np.inf), (s.maximum, np.inf)):
+                codec.out_of_range.clear()
+                codec.encode(name, base | {s.name: limit})
+                assert codec.out_of_range == {}, (s.name, limit)
+                beyond = float(np.nextafter(limit, direction))
+                frame = codec.encode(name, base | {s.name: beyond})
+                assert codec.out_of_range == {f"{name}.{s.name}": 1}, (s.name, beyond)
+                if not s.choices:
+                    assert codec.decode(frame)[1][s.name] == pytest.approx(limit, abs=abs(s.scale) / 2)
+            codec.out_of_range.clear()
+            with pytest.raises(ValueError, match=f"{name}.{s.name} is NaN"):
+                codec.encode(name, dict.fromkeys(base, 1e9) | {s.name: float("nan")})
+            assert codec.out_of_range == {}
+
+
+def test_encode_takes_decoded_values_back(db):
+    """E2E fields given to encode are ignored (the frame gets its own), so decoded values can be
+    sent again; a missing signal is still an error when they are there."""
+    codec = Codec(db)
+    first = codec.encode("PLANT_STATE", payload(codec, "PLANT_STATE", "max"))
+    _, values = codec.decode(first)
+    again = codec.encode("PLANT_STATE", values)
+    assert bytes(again.data[1:]) != bytes(first.data[1:])          # the next counter
+    assert codec.decode(again)[1] | dict.fromkeys(E2E_SIGNALS, 0) == values | dict.fromkeys(E2E_SIGNALS, 0)
+    values.pop("YS")
+    with pytest.raises(ValueError, match=r"missing signals \['YS'\]"):
+        codec.encode("PLANT_STATE", values)
+
+
+SYNTHETIC_DBC = """VERSION ""
+NS_ :
+BS_:
+BU_: A B
+
+BO_ 100 SCALED: 6 A
+ SG_ STEP : 0|16@1+ (2,-10) [-10|1000] "" B
+ SG_ NEGATIVE : 16|16@1- (-0.5,3) [-100|100] "" B
+ SG_ LEVEL : 32|3@1+ (1,0) [0|5] "" B
+
+BO_ 101 MOTOROLA: 8 A
+ SG_ BIG : 7|12@0+ (0.5,0) [0|1000] "" B
+ SG_ SMALL : 16|8@1- (1,0) [-100|100] "" B
+
+VAL_ 100 LEVEL 0 "off" 1 "low" 2 "high" ;
+"""
+
+
+@pytest.mark.parametrize("name", ["SCALED", "MOTOROLA"])
+def test_other_conversions_and_layouts_equal_cantools(name):
+    """A DBC beyond the bench's: integer-linear and negative-scale conversions (SCALED, compiled,
+    the first through cantools' own conversion), a big-endian signal (MOTOROLA: cantools' path)."""
+    import cantools
+
+    db = cantools.database.load_string(SYNTHETIC_DBC, database_format="dbc", strict=True)
+    message = db.get_message_by_name(name)
+    fast, slow = Codec(db), Codec(db, compiled=False)
+    rng = np.random.default_rng(3)
+    fast_rx, slow_rx = Counter(), Counter()
+    for _ in range(500):
+        values = _random_values(message, rng)
+        want = message.encode(values, scaling=True, padding=False, strict=False)
+        assert bytes(fast.encode(name, values).data) == want == bytes(slow.encode(name, values).data)
+        wild = _wild_values(message, rng)
+        assert bytes(fast.encode(name, wild).data) == bytes(slow.encode(name, wild).data), wild
+        data = rng.integers(0, 256, message.length, dtype=np.uint8).tobytes()
+        ref = message.decode(data, decode_choices=False, scaling=True)
+        got = fast.decode(_frame(message, data))[1]
+        assert got == ref and all(type(got[k]) is type(ref[k]) for k in ref), data.hex()
+        got = fast.receive(name, _frame(message, data), fast_rx)
+        assert got == slow.receive(name, _frame(message, data), slow_rx)
+    assert fast.out_of_range == slow.out_of_range and fast.out_of_range
+    assert fast_rx == slow_rx and fast_rx
+
+
+def test_receiver_same_on_both_codecs(db):
+    """A receiver over the compiled codec counts and delivers what one over the generic codec
+    does, frame by frame: good frames, bad CRCs, repeated and skipped counters, wrong lengths,
+    values beyond the limits, timeouts."""
+    src = Codec(db)
+    rng = np.random.default_rng(11)
+    names = ["PLANT_STATE", "GAP_CMD", "ECU_STATUS"]
+    frames = []
+    for i in range(3000):
+        name = names[i % 3]
+        msg = src.encode(name, _wild_values(db.get_message_by_name(name), rng))
+        kind = rng.integers(8)
+        if kind == 0:
+            msg.data[e2e.CRC_BYTE] ^= 1 << int(rng.integers(8))
+        elif kind == 1:
+            frames.append(msg)                               # sent twice: repeated
+        elif kind == 2:
+            src.encode(name, payload(src, name, "zero"))     # one lost
+        elif kind == 3:
+            msg = can.Message(arbitration_id=msg.arbitration_id, is_extended_id=False, is_fd=True,
+                              data=msg.data[:-1])
+        frames.append(msg)
+    fast, slow = Receiver(Codec(db), names), Receiver(Codec(db, compiled=False), names)
+    for i, msg in enumerate(frames):
+        now = i * 1e-3 + (0.05 if i > len(frames) // 2 else 0.0)    # one gap: a timeout each
+        assert fast.update(msg, now) == slow.update(msg, now), i
+        for name in names:
+            assert fast.values(name) == slow.values(name) and fast.valid(name) == slow.valid(name)
+    stats = fast.stats()
+    assert stats == slow.stats()
+    assert all(stats[k] > 0 for k in ("received", "crc_errors", "lost", "repeated", "timeouts",
+                                      "malformed", "out_of_range")), stats
 
 
 def test_codec_encode_is_cantools_plus_e2e(db):
     """Codec.encode's frame = cantools' encoding of the clamped values with E2E applied."""
-    from hil.contract import e2e
-
     codec = Codec(db)
     for name in codec.names:
         m = db.get_message_by_name(name)

@@ -10,13 +10,14 @@ value counts as outside only when it exceeds a limit by more than half a step (q
 
 Node code uses message and signal names only, never raw ids.
 
-Speed: each message's layout is compiled once from the DBC into a :class:`Layout` (bit position,
-mask, sign and cantools' own conversion of every signal), so a frame is one ``int.from_bytes``
-and a shift and mask per signal, instead of cantools' generic per-frame encode/decode. cantools
-stays the source of truth (the layout is read from its database, values go through its
-conversions) and the reference: tests/test_codec.py checks both directions against cantools
-over random values for every message. A message the layout cannot express (big-endian or float
-signals, multiplexing) is encoded and decoded by cantools itself.
+Speed: each message is compiled once from the DBC into straight-line Python
+(:mod:`hil.contract.codegen`: the range rule folded in, one statement per signal), instead of a
+generic encode/decode per frame. cantools stays the source of truth (every constant is read from
+its database, the conversions are its own) and the reference: tests/test_codec.py checks both
+directions against cantools over random values for every message. A message the generator cannot
+express (big-endian or float signals, multiplexing) is encoded and decoded by cantools, with the
+range rule applied by a loop over its signals; ``Codec(db, compiled=False)`` takes that generic
+path for every message (the reference of the tests and of ``hil bench codec``).
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ import functools
 import math
 from collections import Counter
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -33,9 +34,9 @@ from typing import Any, NamedTuple
 import can
 import cantools
 from cantools.database import Database, Message
-from cantools.database.conversion import IdentityConversion, LinearConversion
 
 from hil.contract import e2e
+from hil.contract.codegen import Bound, compile_message, fits
 
 DBC_FILE = "active_damper.dbc"
 E2E_SIGNALS = ("E2E_CRC", "E2E_COUNTER")
@@ -88,110 +89,96 @@ def is_protected(message: Message) -> bool:
             and (cnt.start, cnt.length) == (8, 4) and crc.byte_order == cnt.byte_order == "little_endian")
 
 
-class Layout:
-    """One message's signals as shifts and masks over the frame read as a little-endian integer.
-
-    Each signal is ``(name, start, mask, sign bit or 0, scale, offset, kind)``; ``kind`` says which
-    of cantools' conversions it is, whose arithmetic is repeated here operation for operation
-    (identity: the raw value; linear: ``raw * scale + offset`` and ``round((v - offset) / scale)``);
-    any other conversion is called through cantools' own ``numeric_scaled_to_raw``.
-    """
-
-    def __init__(self, message: Message) -> None:
-        self.length = message.length
-        self.fields = tuple(
-            (s.name, s.start, (1 << s.length) - 1, (1 << (s.length - 1)) if s.is_signed else 0,
-             s.conversion.scale, s.conversion.offset, self._kind(s.conversion))
-            for s in message.signals)
-        self._to_raw = {s.name: s.conversion.numeric_scaled_to_raw for s in message.signals}
-
-    @staticmethod
-    def _kind(conversion: Any) -> str:
-        if isinstance(conversion, IdentityConversion):
-            return "identity"
-        return "linear" if isinstance(conversion, LinearConversion) else "other"
-
-    @staticmethod
-    def fits(message: Message) -> bool:
-        """True if every signal is a little-endian integer of a plain (not multiplexed) message."""
-        return not message.is_multiplexed() and all(
-            s.byte_order == "little_endian" and not s.is_float and s.multiplexer_ids is None
-            for s in message.signals)
-
-    def encode(self, values: dict[str, float]) -> bytearray:
-        raw = 0
-        for name, start, mask, _, scale, offset, kind in self.fields:
-            v = values[name]
-            if kind == "identity":
-                r = round(v)
-            elif kind == "linear":
-                r = round((v - offset) / scale)
-            else:
-                r = self._to_raw[name](v)
-            raw |= (r & mask) << start
-        return bytearray(raw.to_bytes(self.length, "little"))
-
-    def decode(self, data: bytes | bytearray) -> dict[str, Any]:
-        raw = int.from_bytes(data, "little")
-        out = {}
-        for name, start, mask, sign, scale, offset, kind in self.fields:
-            v = (raw >> start) & mask
-            if v & sign:
-                v -= sign << 1
-            out[name] = v if kind == "identity" else v * scale + offset
-        return out
+def _apply(values: dict[str, Any], counts: Counter[str], bounds: tuple[Bound, ...]) -> dict[str, Any]:
+    """The range rule over ``bounds``, in place: the generic path (the generated one writes it out)."""
+    for b in bounds:
+        v = values.get(b.signal)
+        if v is not None and (v < b.low or v > b.high):
+            counts[b.key] += 1
+            if not b.enum:
+                values[b.signal] = b.lo if v < b.lo else b.hi
+    return values
 
 
-@dataclass
 class _Spec:
-    message: Message
-    data_id: int | None
-    limits: dict[str, _Limit]
-    signals: frozenset[str] = field(init=False)
-    given: frozenset[str] = field(init=False)     # the signals a sender gives (not E2E's)
-    layout: Layout | None = field(init=False)
+    """One message as a codec uses it: its numbers, its TX counter and its three functions
+    (``encode``, ``decode``, ``receive``: generated for the message, or the generic ones)."""
 
-    _bounds: dict[float, tuple[_Bound, ...]] = field(init=False)
+    def __init__(self, message: Message, data_id: int | None, compiled: bool) -> None:
+        self.message = message
+        self.name: str = message.name
+        self.length: int = message.length
+        self.frame_id: int = message.frame_id
+        self.extended: bool = message.is_extended_frame
+        self.fd: bool = message.is_fd
+        self.data_id = data_id
+        self.tx_counter = 0
+        self.limits = _limits(message)
+        self.signals = frozenset(s.name for s in message.signals)
+        given = [s.name for s in message.signals if s.name not in E2E_SIGNALS]
+        self.given = frozenset(given)             # the signals a sender gives (not E2E's)
+        self._bounds: dict[float, tuple[Bound, ...]] = {}
+        if compiled and fits(message):
+            send = tuple(b for b in self.bounds(0.0) if b.signal in self.given)
+            code = compile_message(message, given, send, self.bounds(1.0), self.check_keys)
+            self.encode, self.decode, self.receive = code.encode, code.decode, code.receive
+        else:
+            self.encode, self.decode, self.receive = self._encode, self._decode, self._receive
 
-    def __post_init__(self) -> None:
-        self.signals = frozenset(s.name for s in self.message.signals)
-        self.given = self.signals - set(E2E_SIGNALS)
-        self.layout = Layout(self.message) if Layout.fits(self.message) else None
-        self._bounds = {}
-
-    def bounds(self, tolerance_steps: float) -> tuple[_Bound, ...]:
+    def bounds(self, tolerance_steps: float) -> tuple[Bound, ...]:
         """The range rule's bounds with ``tolerance_steps`` half steps, computed once."""
         found = self._bounds.get(tolerance_steps)
         if found is None:
             found = self._bounds[tolerance_steps] = tuple(
-                _Bound(sig, lim.lo - lim.half * tolerance_steps, lim.hi + lim.half * tolerance_steps,
-                       lim, f"{self.message.name}.{sig}")
+                Bound(sig, lim.lo - lim.half * tolerance_steps, lim.hi + lim.half * tolerance_steps,
+                      lim.lo, lim.hi, lim.enum, f"{self.name}.{sig}")
                 for sig, lim in self.limits.items())
         return found
 
+    def check_keys(self, values: Mapping[str, Any]) -> dict[str, Any]:
+        """``values`` less the E2E signals; ``ValueError`` unless that is every given signal."""
+        payload = {k: v for k, v in values.items() if k not in E2E_SIGNALS}
+        if payload.keys() != self.given:
+            missing, unknown = self.given - set(payload), set(payload) - self.signals
+            raise ValueError(f"{self.name}: missing signals {sorted(missing)}, unknown {sorted(unknown)}"
+                             ) from None
+        return payload
 
-class _Bound(NamedTuple):
-    signal: str
-    low: float            # a value below is outside (the limit less the tolerance)
-    high: float
-    limit: _Limit
-    key: str              # "MESSAGE.SIGNAL", the count's name
+    def _encode(self, values: Mapping[str, Any], counts: Counter[str]) -> bytearray:
+        payload = self.check_keys(values)
+        for sig, value in payload.items():
+            if value != value:        # NaN, the one value unequal to itself
+                raise ValueError(f"{self.name}.{sig} is NaN")
+        _apply(payload, counts, self.bounds(0.0))
+        payload.update(dict.fromkeys(self.signals - self.given, 0))
+        return bytearray(self.message.encode(payload, scaling=True, padding=False, strict=False))
+
+    def _decode(self, data: bytes | bytearray) -> dict[str, Any] | None:
+        try:
+            return self.message.decode(bytes(data), decode_choices=False, scaling=True)
+        except (cantools.database.DecodeError, ValueError):
+            return None
+
+    def _receive(self, data: bytes | bytearray, counts: Counter[str]) -> dict[str, Any] | None:
+        values = self._decode(data)
+        return None if values is None else _apply(values, counts, self.bounds(1.0))
 
 
 class Codec:
     """Encode/decode by name; keeps one TX counter per message and the clamp counts."""
 
-    def __init__(self, db: Database, data_ids: Mapping[str, int] | None = None) -> None:
-        """``data_ids`` overrides the DBC's DataID of some messages (a seeded ECU defect only)."""
+    def __init__(self, db: Database, data_ids: Mapping[str, int] | None = None,
+                 compiled: bool = True) -> None:
+        """``data_ids`` overrides the DBC's DataID of some messages (a seeded ECU defect only);
+        ``compiled=False`` encodes and decodes every message through cantools (the reference)."""
         self.db = db
         self._specs: dict[str, _Spec] = {}
         for m in db.messages:
             data_id = _data_id(m) if is_protected(m) else None
             if data_id is not None and data_ids and m.name in data_ids:
                 data_id = data_ids[m.name]
-            self._specs[m.name] = _Spec(m, data_id, _limits(m))
-        self._by_id = {(m.frame_id, m.is_extended_frame): m.name for m in db.messages}
-        self._tx_counter: Counter[str] = Counter()
+            self._specs[m.name] = _Spec(m, data_id, compiled)
+        self._by_id = {(s.frame_id, s.extended): s for s in self._specs.values()}
         #: ``"MESSAGE.SIGNAL" -> count`` of values clamped by :meth:`encode`.
         self.out_of_range: Counter[str] = Counter()
 
@@ -212,82 +199,67 @@ class Codec:
         return self._specs[name].data_id
 
     def name_of(self, msg: can.Message) -> str | None:
-        return self._by_id.get((msg.arbitration_id, msg.is_extended_id))
+        spec = self._by_id.get((msg.arbitration_id, msg.is_extended_id))
+        return None if spec is None else spec.name
 
     def clamp(self, name: str, values: dict[str, Any], counts: Counter[str],
               tolerance_steps: float = 0.0) -> dict[str, Any]:
         """Apply the range rule to a copy of ``values``, counting into ``counts``;
         ``tolerance_steps`` half steps beyond a limit are still inside."""
-        return self._clamp_in_place(name, dict(values), counts, tolerance_steps)
-
-    def _clamp_in_place(self, name: str, values: dict[str, Any], counts: Counter[str],
-                        tolerance_steps: float) -> dict[str, Any]:
-        for sig, low, high, limit, key in self._specs[name].bounds(tolerance_steps):
-            v = values.get(sig)
-            if v is not None and (v < low or v > high):
-                counts[key] += 1
-                if not limit.enum:
-                    values[sig] = limit.lo if v < limit.lo else limit.hi
-        return values
+        return _apply(dict(values), counts, self._specs[name].bounds(tolerance_steps))
 
     def initial_values(self, name: str) -> dict[str, float]:
         """Zero for every signal, or the nearest limit when zero is outside its range."""
         limits = self._specs[name].limits
-        return {s.name: min(max(0, limits[s.name][0]), limits[s.name][1]) if s.name in limits else 0
+        return {s.name: min(max(0, limits[s.name].lo), limits[s.name].hi) if s.name in limits else 0
                 for s in self._specs[name].message.signals}
 
-    def encode(self, name: str, values: dict[str, float]) -> can.Message:
+    def encode(self, name: str, values: Mapping[str, float]) -> can.Message:
         """One frame of ``name``; E2E_CRC/E2E_COUNTER are filled here (given values are ignored).
 
         Every other signal must be given; unknown names are an error.
         """
         spec = self._specs[name]
-        payload = {k: v for k, v in values.items() if k not in E2E_SIGNALS}
-        if payload.keys() != spec.given:
-            missing, unknown = spec.given - set(payload), set(payload) - spec.signals
-            raise ValueError(f"{name}: missing signals {sorted(missing)}, unknown {sorted(unknown)}")
-        for sig, value in payload.items():
-            if value != value:        # NaN, the one value unequal to itself
-                raise ValueError(f"{name}.{sig} is NaN")
-        payload = self._clamp_in_place(name, payload, self.out_of_range, 0.0)
+        data = spec.encode(values, self.out_of_range)
         if spec.data_id is not None:
-            for sig in E2E_SIGNALS:
-                payload[sig] = 0
-        data = (spec.layout.encode(payload) if spec.layout is not None else
-                bytearray(spec.message.encode(payload, scaling=True, padding=False, strict=False)))
-        if spec.data_id is not None:
-            e2e.protect(data, spec.data_id, self._tx_counter[name])
-            self._tx_counter[name] = (self._tx_counter[name] + 1) % e2e.COUNTER_MODULO
-        return can.Message(arbitration_id=spec.message.frame_id,
-                           is_extended_id=spec.message.is_extended_frame,
-                           is_fd=spec.message.is_fd, bitrate_switch=spec.message.is_fd,
-                           data=data)
+            e2e.protect(data, spec.data_id, spec.tx_counter)
+            spec.tx_counter = (spec.tx_counter + 1) % e2e.COUNTER_MODULO
+        return can.Message(arbitration_id=spec.frame_id, is_extended_id=spec.extended,
+                           is_fd=spec.fd, bitrate_switch=spec.fd, data=data)
 
     def decode(self, msg: can.Message) -> tuple[str, dict[str, Any]] | None:
         """Raw decode, no E2E or range check: ``(name, values)``, or None if the id is unknown or
         the frame does not fit the message (wrong length, error/remote frame)."""
-        name = self.name_of(msg)
-        if name is None or msg.is_error_frame or msg.is_remote_frame:
+        spec = self._by_id.get((msg.arbitration_id, msg.is_extended_id))
+        if spec is None or msg.is_error_frame or msg.is_remote_frame or len(msg.data) != spec.length:
             return None
-        spec = self._specs[name]
-        if len(msg.data) != spec.message.length:
-            return None
-        if spec.layout is not None:
-            return name, spec.layout.decode(msg.data)
-        try:
-            return name, spec.message.decode(bytes(msg.data), decode_choices=False, scaling=True)
-        except (cantools.database.DecodeError, ValueError):
-            return None
+        values = spec.decode(msg.data)
+        return None if values is None else (spec.name, values)
+
+    def receive(self, name: str, msg: can.Message, counts: Counter[str]) -> dict[str, Any] | None:
+        """The values of ``msg``, a frame of ``name`` of the right length, with the receive range
+        rule (half a step of tolerance) applied and counted into ``counts``; None if cantools cannot
+        decode it. What :class:`Receiver` calls for a frame that passed its checks."""
+        return self._specs[name].receive(msg.data, counts)
 
 
-@dataclass
+@dataclass(slots=True)
 class _RxState:
+    name: str
+    length: int
+    data_id: int | None
+    timeout: float | None       # [s], None if not cyclic
     values: dict[str, Any]
     valid: bool = False
     last_time: float | None = None
     counter: int | None = None
     resync: bool = True         # the next new frame sets the counter, no loss counted
-    stats: Counter[str] = field(default_factory=Counter)
+    received: int = 0
+    crc_errors: int = 0
+    lost: int = 0
+    repeated: int = 0
+    timeouts: int = 0
+    malformed: int = 0
 
 
 class RxPolicy(NamedTuple):
@@ -317,6 +289,9 @@ class Receiver:
       until the next accepted frame. Timeouts are checked on every update and by
       :meth:`check_timeouts`.
     - Ids not in the DBC count as ``unknown``; DBC messages not in ``names`` as ``ignored``.
+
+    The checks run in that order; a frame of a message decoded by cantools (one the codec does not
+    compile) that cantools cannot decode counts as ``malformed`` once it passed the E2E checks.
     """
 
     COUNTS = ("received", "crc_errors", "lost", "repeated", "timeouts", "malformed")
@@ -325,8 +300,13 @@ class Receiver:
                  policy: RxPolicy = STRICT) -> None:
         self.codec = codec
         self.policy = policy
-        self._state = {n: _RxState(codec.initial_values(n)) for n in names}
-        self._timeout = {n: (timeout_cycles * c if (c := codec.cycle_time(n)) else None) for n in names}
+        self._state: dict[str, _RxState] = {}
+        self._by_id: dict[tuple[int, bool], _RxState] = {}
+        for n in names:
+            m, cycle = codec.message(n), codec.cycle_time(n)
+            st = _RxState(n, m.length, codec.data_id(n), timeout_cycles * cycle if cycle else None,
+                          codec.initial_values(n))
+            self._state[n] = self._by_id[(m.frame_id, m.is_extended_frame)] = st
         self.unknown = 0
         self.ignored = 0
         self.out_of_range: Counter[str] = Counter()
@@ -338,54 +318,54 @@ class Receiver:
         """Offer one received frame; returns its message name if it was accepted."""
         if now >= self._next_expiry:
             self.check_timeouts(now)
-        codec = self.codec
-        name = codec.name_of(msg)
-        if name is None:
-            self.unknown += 1
-            return None
-        st = self._state.get(name)
+        st = self._by_id.get((msg.arbitration_id, msg.is_extended_id))
         if st is None:
-            self.ignored += 1
+            if self.codec.name_of(msg) is None:
+                self.unknown += 1
+            else:
+                self.ignored += 1
             return None
-        decoded = codec.decode(msg)      # (a codec may extend it: hil.studies.mil's exact one)
-        if decoded is None:
-            st.stats["malformed"] += 1
+        data = msg.data
+        if len(data) != st.length or msg.is_error_frame or msg.is_remote_frame:
+            st.malformed += 1
             return None
-        data_id = codec.data_id(name)
+        data_id = st.data_id
         if data_id is not None:
-            if not e2e.check(msg.data, data_id):
-                st.stats["crc_errors"] += 1
+            if not e2e.check(data, data_id):
+                st.crc_errors += 1
                 if self.policy.drop_bad_crc:
                     return None
-            count = e2e.counter(msg.data)
-            if st.counter is not None:
-                step = e2e.counter_delta(st.counter, count)
-                if step == 0:
-                    st.stats["repeated"] += 1
-                    if self.policy.drop_repeated:
-                        return None
-                if not st.resync:
-                    st.stats["lost"] += max(step - 1, 0)
+            count = e2e.counter(data)
+            step = None if st.counter is None else e2e.counter_delta(st.counter, count)
+            if step == 0:
+                st.repeated += 1
+                if self.policy.drop_repeated:
+                    return None
+        values = self.codec.receive(st.name, msg, self.out_of_range)
+        if values is None:
+            st.malformed += 1
+            return None
+        if data_id is not None:
+            if not st.resync and step > 1:      # (no resync: there is a counter, so a step)
+                st.lost += step - 1
             st.counter, st.resync = count, False
-        st.values = codec._clamp_in_place(name, decoded[1], self.out_of_range, 1.0)
-        st.valid, st.last_time = True, now
-        st.stats["received"] += 1
-        limit = self._timeout[name]
-        if limit is not None:
-            self._next_expiry = min(self._next_expiry, now + limit - _EXPIRY_MARGIN)
-        return name
+        st.values, st.valid, st.last_time = values, True, now
+        st.received += 1
+        if st.timeout is not None and now + st.timeout - _EXPIRY_MARGIN < self._next_expiry:
+            self._next_expiry = now + st.timeout - _EXPIRY_MARGIN
+        return st.name
 
     def check_timeouts(self, now: float) -> list[str]:
         """Mark messages invalid that are overdue at ``now``; returns the ones that just timed out."""
         expired = []
         next_expiry = math.inf
         for name, st in self._state.items():
-            limit = self._timeout[name]
+            limit = st.timeout
             if not st.valid or limit is None:
                 continue
             if now - st.last_time > limit:
                 st.valid, st.resync = False, True
-                st.stats["timeouts"] += 1
+                st.timeouts += 1
                 expired.append(name)
             else:
                 next_expiry = min(next_expiry, st.last_time + limit - _EXPIRY_MARGIN)
@@ -404,7 +384,7 @@ class Receiver:
 
     def stats(self) -> dict[str, Any]:
         """Totals of every count, plus ``per_message`` and ``out_of_range`` by ``MESSAGE.SIGNAL``."""
-        per = {n: {k: st.stats[k] for k in self.COUNTS} for n, st in self._state.items()}
+        per = {n: {k: getattr(st, k) for k in self.COUNTS} for n, st in self._state.items()}
         totals = {k: sum(p[k] for p in per.values()) for k in self.COUNTS}
         totals["e2e_errors"] = totals["crc_errors"] + totals["repeated"] + totals["malformed"]
         return {**totals, "out_of_range": sum(self.out_of_range.values()), "unknown": self.unknown,

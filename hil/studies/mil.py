@@ -16,6 +16,7 @@ values it was made from (:class:`ExactFrame`) and the receivers take those.
 
 from __future__ import annotations
 
+from collections import Counter
 from typing import Any
 
 import can
@@ -63,6 +64,12 @@ class ExactCodec(Codec):
         if decoded is None or not isinstance(msg, ExactFrame):
             return decoded
         return decoded[0], {**decoded[1], **msg.exact}
+
+    def receive(self, name: str, msg: can.Message, counts: Counter[str]) -> dict[str, Any] | None:
+        if not isinstance(msg, ExactFrame):
+            return super().receive(name, msg, counts)
+        decoded = self.decode(msg)
+        return None if decoded is None else self.clamp(name, decoded[1], counts, tolerance_steps=1.0)
 
 
 class SingleProcessBench:
