@@ -9,11 +9,12 @@ import importlib
 BENCHMARKS: dict[str, str] = {
     "sim": "paper-step simulation speed (x real time) beside python-control",
     "latency": "control-loop latency of the bench against a bare ping-pong on the same bus (the floor)",
+    "codec": "the DBC codec per message: cantools' generic path beside the compiled one",
 }
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
-    p = sub.add_parser("bench", help="benchmarks (sim, latency)")
+    p = sub.add_parser("bench", help="benchmarks (sim, latency, codec)")
     inner = p.add_subparsers(dest="benchmark", required=True, metavar="BENCHMARK")
     for name, text in BENCHMARKS.items():
         module = importlib.import_module(f"hil.benchmarks.{name}")
