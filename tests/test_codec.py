@@ -439,3 +439,18 @@ def test_codec_encode_is_cantools_plus_e2e(db):
         if codec.data_id(name) is not None:
             e2e.protect(want, codec.data_id(name), 0)
         assert bytes(frame.data) == bytes(want), name
+
+
+def test_bench_codec_prints_one_json_document(capsys):
+    """``hil bench codec --json``: both paths timed for every message and operation, the document
+    alone on stdout."""
+    import json
+
+    from hil.benchmarks.codec import OPERATIONS, PATHS
+    from hil.cli import main
+
+    assert main(["bench", "codec", "--json", "--repeat", "1", "--number", "5"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert list(doc["us_per_call"]) == NAMES
+    for rows in doc["us_per_call"].values():
+        assert all(rows[op][path] > 0 for op in OPERATIONS for path in PATHS), rows

@@ -25,9 +25,19 @@ PATHS = ("generic", "compiled")
 OPERATIONS = ("encode", "decode", "update")
 
 
+def _count(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"{n}: expected at least 1")
+    return n
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--repeat", type=int, default=15, help="timed rounds per path (median; default 15)")
-    p.add_argument("--number", type=int, default=1000, help="calls per round (default 1000)")
+    p.add_argument("--repeat", type=_count, default=15, help="timed rounds per path (median; default 15)")
+    p.add_argument("--number", type=_count, default=1000, help="calls per round (default 1000)")
 
 
 def _workload(codec: Any, name: str) -> dict[str, Callable[[], object]]:
@@ -68,7 +78,7 @@ def measure(repeat: int, number: int) -> dict[str, dict[str, dict[str, float]]]:
             times: dict[str, list[float]] = {path: [] for path in PATHS}
             for path in PATHS:                                  # warm up
                 _round(work[path][op], max(1, number // 10))
-            for _ in range(max(1, repeat)):
+            for _ in range(repeat):
                 for path in PATHS:
                     times[path].append(_round(work[path][op], number))
             row = {path: statistics.median(times[path]) for path in PATHS}
