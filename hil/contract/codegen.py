@@ -44,7 +44,7 @@ class Bound(NamedTuple):
 
 
 class CompiledMessage(NamedTuple):
-    """The generated functions of one message (``source`` is their text, for reading)."""
+    """The generated functions of one message."""
 
     #: ``encode(values, counts) -> bytearray``: every given signal (not E2E's, which stay 0) with
     #: the send range rule applied and counted into ``counts``. ``ValueError`` for a NaN;
@@ -55,7 +55,6 @@ class CompiledMessage(NamedTuple):
     decode: Callable[[bytes | bytearray], dict[str, Any]]
     #: ``receive(data, counts) -> dict``: every signal, the receive range rule applied and counted.
     receive: Callable[[bytes | bytearray, Counter[str]], dict[str, Any]]
-    source: str
 
 
 def fits(message: Message) -> bool:
@@ -85,7 +84,7 @@ def compile_message(message: Message, given: Sequence[str], send: Sequence[Bound
     code = compile(source, f"<codec of {message.name}>", "exec")
     exec(code, gen.namespace)  # noqa: S102 - our own source, built from the DBC's numbers
     ns = gen.namespace
-    return CompiledMessage(ns["encode"], ns["decode"], ns["receive"], source)
+    return CompiledMessage(ns["encode"], ns["decode"], ns["receive"])
 
 
 class _Field(NamedTuple):
