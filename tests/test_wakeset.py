@@ -20,7 +20,7 @@ import pytest
 
 from hil.config import load
 from hil.contract.codec import Codec, load_database
-from hil.runtime.clock import LockstepClock, RealTimeClock
+from hil.runtime.clock import LockstepClock, RealTimeClock, VirtualClock
 from hil.runtime.driver import RuntimeGroup
 from hil.runtime.node import RUNNING, Node, Runtime, held_rx
 from hil.transport.connect import embedded_bus, open_bus, split_off
@@ -226,6 +226,25 @@ def test_a_waking_frame_that_comes_while_held_frames_are_read_still_goes_first()
         wake.shutdown()
         held.shutdown()
     assert [(n, k) for n, k, _ in node.seen] == [("PLANT_STATE", 1), ("GAP_CMD", 1)]
+
+
+def test_a_held_frame_stamped_at_the_very_moment_of_the_look_is_handed_over():
+    """On a clock that stands still (virtual time) a held frame received at the current time,
+    with no waking frame, is taken at the step; it used to wait for a later look forever."""
+    wake, held = Scripted(), Scripted()
+    clock = VirtualClock(5.0)
+    held.frames.append(stamped("GAP_CMD", 3, clock.timestamp()))
+    node = Reader()
+    rt = Runtime(node, wake, CODEC, clock, held=held)
+    done = threading.Event()
+    stepper = threading.Thread(target=lambda: (rt.step(clock.now()), done.set()), daemon=True)
+    try:
+        stepper.start()
+        assert done.wait(5.0), "the step never returned"
+    finally:
+        wake.shutdown()
+        held.shutdown()
+    assert [(n, k) for n, k, _ in node.seen] == [("GAP_CMD", 3)]
 
 
 def test_a_group_waits_on_the_waking_descriptor_only(bench):

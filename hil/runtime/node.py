@@ -248,7 +248,8 @@ class Runtime:
             return
         # Held frames go to the node up to the next waking frame: up to one read, or, when none
         # was there, up to the moment the bus was looked at (a waking frame that came in after
-        # it, while the held ones were read, is later than that).
+        # it, while the held ones were read, is later than that; one stamped at that very moment
+        # goes too: on a clock that stands still, the virtual one, it would wait forever).
         while True:
             looked = self.clock.timestamp()
             msg = self.bus.recv(timeout=0.0)
@@ -257,8 +258,8 @@ class Runtime:
             while held is not None:
                 self._held.append(held)
                 held = self.held.recv(timeout=0.0)
-            upto = looked if msg is None else msg.timestamp
-            while self._held and self._held[0].timestamp < upto:
+            while self._held and (self._held[0].timestamp <= looked if msg is None
+                                  else self._held[0].timestamp < msg.timestamp):
                 self.frame(self._held.popleft())
             if msg is not None:
                 self.frame(msg)
