@@ -87,6 +87,32 @@ def test_judge_run_names_each_limit(cfg):
     assert not judge_run({**clean, "answer_timeouts": 9}, cfg.verdict).passed
 
 
+def test_a_silent_bench_not_the_ecu_is_named_for_a_plant_timeout_safe(cfg):
+    """Real time: a bench silent longer than the ECU's plant watchdog (the machine stalled) fails
+    on that silence, and the ECU's plant_timeout SAFE entry, its right reaction, is not counted;
+    a silence within the watchdog leaves the same entry unexpected; other entries always count."""
+    watchdog = cfg.bench.safe_after_cycles
+
+    def run(longest_ms: float, *faults: str) -> dict:
+        return {"exit_reason": "completed", "late_fraction": 0.006, "answer_timeouts": 1,
+                "ticks": 3000, "frames_lost": 0, "e2e_errors": 0, "ecu_safe_entries": len(faults),
+                "ecu_state": {"safe_entries": [{"t": 2.77, "fault": f} for f in faults]},
+                "cycle_times": {"PLANT_STATE": {"cycle_ms": 1.0, "period_ms": {"max": longest_ms}}}}
+
+    stalled = judge_run(run(watchdog + 0.8, "plant_timeout"), cfg.verdict, watchdog)
+    assert [c.name for c in stalled.failures] == ["the bench's longest silence"]
+    assert stalled.reason() == (f"invalid: the bench's longest silence: measured {watchdog + 0.8:g} "
+                                f"ticks, limit <= {watchdog} ticks")
+    assert next(c for c in stalled.checks if c.name == "unexpected SAFE entries").measured == 0
+    paced = judge_run(run(watchdog - 0.5, "plant_timeout"), cfg.verdict, watchdog)
+    assert [c.name for c in paced.failures] == ["unexpected SAFE entries"]
+    both = judge_run(run(watchdog + 0.8, "plant_timeout", "command_timeout"), cfg.verdict, watchdog)
+    assert [c.name for c in both.failures] == ["the bench's longest silence", "unexpected SAFE entries"]
+    # lockstep: no watchdog, no silence judged, every entry counts
+    lockstep = judge_run(run(watchdog + 0.8, "plant_timeout"), cfg.verdict)
+    assert [c.name for c in lockstep.failures] == ["unexpected SAFE entries"]
+
+
 @pytest.fixture(scope="module")
 def stop_run(cfg):
     bench = Bench(cfg)

@@ -73,8 +73,11 @@ class BenchMetrics:
     verdict: dict[str, Any] = field(default_factory=lambda: {"verdict": FAIL, "reason": "not judged",
                                                              "checks": []})
 
-    def judge(self, signals: dict[str, np.ndarray] | None, limits: VerdictConfig) -> None:
-        """The ECU's state history from the recorded ``signals`` and the run's verdict."""
+    def judge(self, signals: dict[str, np.ndarray] | None, limits: VerdictConfig,
+              watchdog_ticks: int | None = None) -> None:
+        """The ECU's state history from the recorded ``signals`` and the run's verdict
+        (``watchdog_ticks``: the ECU's plant watchdog in real time, see
+        :func:`hil.bench.verdicts.judge_run`)."""
         from hil.bench.observers import state_history
         from hil.bench.verdicts import judge_run
 
@@ -95,7 +98,7 @@ class BenchMetrics:
                 from hil.bench.observers import fault_reactions
 
                 self.fault_reactions = fault_reactions(self.faults, self.ecu_state["safe_entries"])
-        self.verdict = judge_run(self.to_dict(), limits).as_dict()
+        self.verdict = judge_run(self.to_dict(), limits, watchdog_ticks).as_dict()
 
     @property
     def passed(self) -> bool:

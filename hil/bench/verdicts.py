@@ -13,6 +13,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from hil.config_types import VerdictConfig
+from hil.contract.enums import EcuFault, label
 
 OPS = {"<=": operator.le, "<": operator.lt, ">=": operator.ge, ">": operator.gt, "==": operator.eq}
 
@@ -82,11 +83,18 @@ class Verdict:
 PERTURBED = ("frames lost", "E2E errors", "expired answer waits", "deviation from the simulation")
 
 
-def judge_run(metrics: dict[str, Any], limits: VerdictConfig) -> Verdict:
+def judge_run(metrics: dict[str, Any], limits: VerdictConfig,
+              watchdog_ticks: int | None = None) -> Verdict:
     """The validity of a bench run (``hil run``'s metrics) against the ``verdict`` limits.
 
     A run that did not complete fails on that alone. Without injected faults a SAFE entry is
-    unexpected. With faults (``metrics["faults"]``, ``metrics["fault_reactions"]``) a SAFE entry
+    unexpected, except the ECU's answer to the bench's own silence: with ``watchdog_ticks`` (real
+    time: the ECU's plant watchdog, ``bench.safe_after_cycles`` ticks, ECU-S05 c) the longest
+    period of PLANT_STATE is checked against it, and when the bench was silent longer (the
+    machine stalled: every process stops), the ECU's plant_timeout SAFE entries are its right
+    reaction, not counted — the run fails on the silence, which names the cause.
+
+    With faults (``metrics["faults"]``, ``metrics["fault_reactions"]``) a SAFE entry
     within a fault's window is expected, each fault that withholds valid commands must put the
     ECU in SAFE within the watchdog's cycles and, once over, let it leave SAFE within as many;
     the checks of :data:`PERTURBED` are not judged."""
@@ -114,9 +122,28 @@ def judge_run(metrics: dict[str, Any], limits: VerdictConfig) -> Verdict:
     if dev is not None:
         checks.append(Check("deviation from the simulation", abs(dev), limits.sim_deviation_max_pct,
                             unit="%"))
-    checks.append(Check("unexpected SAFE entries", metrics.get("ecu_safe_entries"),
-                        limits.safe_entries_max))
+    silence = _silence(metrics, watchdog_ticks)
+    entries, note = metrics.get("ecu_safe_entries"), ""
+    if silence is not None:
+        checks.append(silence)
+        if not silence.passed and entries is not None:
+            timeouts = sum(e["fault"] == label(EcuFault.PLANT_TIMEOUT)
+                           for e in (metrics.get("ecu_state") or {}).get("safe_entries", []))
+            entries = entries - timeouts
+            note = f"{timeouts} plant_timeout entries after the silence not counted"
+    checks.append(Check("unexpected SAFE entries", entries, limits.safe_entries_max, note=note))
     return Verdict(checks, not_judged)
+
+
+def _silence(metrics: dict[str, Any], watchdog_ticks: int | None) -> Check | None:
+    """The bench's longest silence (PLANT_STATE's longest period, in ticks) against the ECU's
+    plant watchdog; None without a watchdog or a PLANT_STATE cycle measured."""
+    ps = (metrics.get("cycle_times") or {}).get("PLANT_STATE") or {}
+    longest, cycle = (ps.get("period_ms") or {}).get("max"), ps.get("cycle_ms")
+    if watchdog_ticks is None or longest is None or not cycle:
+        return None
+    return Check("the bench's longest silence", longest / cycle, watchdog_ticks, unit="ticks",
+                 note="the longest PLANT_STATE period against the ECU's plant watchdog")
 
 
 def _fault_checks(metrics: dict[str, Any], windows: list[dict], limits: VerdictConfig) -> list[Check]:

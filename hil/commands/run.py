@@ -150,7 +150,9 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         signals = read_signals(bench.stream.csv_path) if bench.n_ticks <= FIGURE_TICKS else None
     except (OSError, ValueError):
         signals = None   # the folder is gone or the disk full: judged without the ECU's history
-    metrics.judge(signals, cfg.verdict)
+    # In real time the ECU's plant watchdog is armed (in lockstep time stands still meanwhile).
+    metrics.judge(signals, cfg.verdict,
+                  cfg.bench.safe_after_cycles if metrics.clock == "realtime" else None)
     doc = metrics.to_dict()
     try:
         (bench.out / "metrics.json").write_text(json.dumps(doc, indent=2))
