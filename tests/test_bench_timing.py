@@ -194,12 +194,16 @@ def test_a_slow_node_is_reported_not_hidden(slow, bus_args, tmp_path):
         assert ps["period_ms"]["p50"] > 1.5
         assert ps["violations"]["slow"] > 0.5 * ps["n"]
     else:
-        # The ECU answers late: the plant's wait for the answer expires, stale answers counted,
-        # and a PLANT_STATE that arrives in the first half of one of the ECU's 2 ms ticks waits
-        # more than a tick for its answer. (Not the median: where in the ECU's tick the frames
-        # arrive is the phase of the plant's sends, which the machine's load sets — measured
-        # p50 0.6-2.5 ticks, p99 7-17 ticks.)
-        assert m["answer_timeouts"] > 0.1 * m["ticks"]
+        # The ECU answers late: the plant's wait for the answer expires, which invalidates the
+        # run by name, stale answers are counted, and a PLANT_STATE that arrives in the first
+        # half of one of the ECU's 2 ms ticks waits more than a tick for its answer. (No share
+        # of expired waits, nor the median: the ECU takes its frames once per 2 ms tick, so
+        # half of the answers come about 2 ms after their PLANT_STATE, right where the plant's
+        # wait (a tick + bench.realtime_wait) ends, and which side of it they fall is the phase
+        # of the plant's sends, which the machine's load sets: measured 8.2 % of ticks expired
+        # in one run, over 10 % in others; loop latency p50 0.6-2.5 ticks, p99 7-17 ticks.)
+        failed = [c["name"] for c in m["verdict"]["checks"] if c["verdict"] == "FAIL"]
+        assert m["answer_timeouts"] > 0 and "expired answer waits" in failed, failed
         assert m["stale_status"] > 0
         assert m["loop_latency_ticks"]["p99"] > 1.0
 
