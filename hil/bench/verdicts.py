@@ -142,8 +142,14 @@ def _silence(metrics: dict[str, Any], watchdog_ticks: int | None) -> Check | Non
     longest, cycle = (ps.get("period_ms") or {}).get("max"), ps.get("cycle_ms")
     if watchdog_ticks is None or longest is None or not cycle:
         return None
-    return Check("the bench's longest silence", longest / cycle, watchdog_ticks, unit="ticks",
-                 note="the longest PLANT_STATE period against the ECU's plant watchdog")
+    return silence_check(longest / cycle, watchdog_ticks,
+                         note="the longest PLANT_STATE period against the ECU's plant watchdog")
+
+
+def silence_check(silent_ticks: float, watchdog_ticks: int, note: str = "") -> Check:
+    """The bench silent for ``silent_ticks`` against the ECU's plant watchdog (ECU-S05 c): one
+    check for `hil run` and `hil test` alike."""
+    return Check("the bench's longest silence", silent_ticks, watchdog_ticks, unit="ticks", note=note)
 
 
 def _fault_checks(metrics: dict[str, Any], windows: list[dict], limits: VerdictConfig) -> list[Check]:

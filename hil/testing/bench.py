@@ -387,12 +387,11 @@ class Bench:
         answering on the last TICK: extra answers (ECU-T01), off the reference (ECU-M02), the
         bench's doing — the ECU's answers cannot make that silence, the plant waits at most
         ``bench.realtime_wait`` for each. None in lockstep (the watchdog is off)."""
-        from hil.bench.verdicts import Check
+        from hil.bench.verdicts import silence_check
 
         if self.clock != "realtime":
             return None
-        return Check("the bench's longest silence", pace.silent_s / self.tick,
-                     self.cfg.bench.safe_after_cycles, unit="ticks")
+        return silence_check(pace.silent_s / self.tick, self.cfg.bench.safe_after_cycles)
 
     def _link(self) -> Any:
         """The session's bus to the ECU (see :class:`hil.testing.realbus.Link`)."""
