@@ -140,8 +140,7 @@ class _Spec:
         payload = {k: v for k, v in values.items() if k not in E2E_SIGNALS}
         if payload.keys() != self.given:
             missing, unknown = self.given - set(payload), set(payload) - self.signals
-            raise ValueError(f"{self.name}: missing signals {sorted(missing)}, unknown {sorted(unknown)}"
-                             ) from None
+            raise ValueError(f"{self.name}: missing signals {sorted(missing)}, unknown {sorted(unknown)}")
         return payload
 
     def _encode(self, values: Mapping[str, Any], counts: Counter[str]) -> bytearray:
