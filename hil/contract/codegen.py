@@ -23,6 +23,8 @@ from __future__ import annotations
 import math
 from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
+from functools import lru_cache
+from types import CodeType
 from typing import Any, NamedTuple
 
 from cantools.database import Message
@@ -81,10 +83,18 @@ def compile_message(message: Message, given: Sequence[str], send: Sequence[Bound
         f"{message.name}.{next(k for k, v in values.items() if k in names and v != v)} is NaN")
     source = "\n".join([gen.encoder(given, send), gen.decoder("decode", ()),
                         gen.decoder("receive", receive)])
-    code = compile(source, f"<codec of {message.name}>", "exec")
-    exec(code, gen.namespace)  # noqa: S102 - our own source, built from the DBC's numbers
+    exec(_compiled(source, f"<codec of {message.name}>"), gen.namespace)  # noqa: S102 - our own source, built from the DBC's numbers
     ns = gen.namespace
     return CompiledMessage(ns["encode"], ns["decode"], ns["receive"])
+
+
+@lru_cache(maxsize=256)
+def _compiled(source: str, filename: str) -> CodeType:
+    """``source`` compiled once per process: every codec of one database writes the same source
+    for a message (what is not a plain number is bound by name in each codec's own namespace), and
+    a process makes many codecs (each node, observer and bench of a test session); compiling it
+    was most of a codec's construction."""
+    return compile(source, filename, "exec")
 
 
 class _Field(NamedTuple):
