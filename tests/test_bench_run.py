@@ -18,14 +18,16 @@ pytestmark = pytest.mark.slow
 @pytest.fixture(scope="module")
 def lockstep_run(tmp_path_factory):
     """``lockstep_run(case)``: a 1 s lockstep ``hil run`` of ``case`` (its folder and metrics), run
-    once for the module: the equivalence, the artefact and the external-ECU tests read the same."""
+    once for the module: the equivalence, the artefact and the external-ECU tests read the same.
+    Only the default case's run writes the MF4 logs (the MF4 tests read that one)."""
     runs = {}
 
     def run(case: str = "active2"):
         if case not in runs:
             out = tmp_path_factory.mktemp(f"lockstep-{case}")
             code, m, err = hil_json("run", "--clock", "lockstep", "--case", case, "--duration", "1.0",
-                                    "--out", str(out), "--no-figures")
+                                    "--out", str(out), "--no-figures",
+                                    *([] if case == "active2" else ["--no-mf4"]))
             assert code == 0, err[-2000:]
             runs[case] = out, m
         return runs[case]
@@ -49,7 +51,8 @@ def test_external_ecu_gives_the_emulated_result(tmp_path, lockstep_run):
                             log=tmp_path / "ecu.log") as ecu:
         code, m, err = hil_json("run", "--bus", spec, "--ecu", "external", "--clock",
                                 "lockstep", "--case", "active2", "--duration", "1.0",
-                                "--out", str(tmp_path / "external"), "--no-figures", "--no-compare")
+                                "--out", str(tmp_path / "external"), "--no-figures", "--no-compare",
+                                "--no-mf4")
         assert code == 0, err[-2000:]
         ecu.wait(10)   # BENCH_CONTROL stop ends the ECU too
         assert ecu.returncode == 0
@@ -227,7 +230,7 @@ def test_plant_and_controller_left_to_the_bus(tmp_path):
         code, m, err = hil_json("run", "--bus", spec, "--plant", "external",
                                 "--controller", "external", "--clock", "lockstep",
                                 "--duration", "1.0", "--out", str(tmp_path / "run"), "--no-figures",
-                                "--no-compare")
+                                "--no-compare", "--no-mf4")
         # The plant's report stays with it: late ticks come from its heartbeat, the answer waits
         # are not judged (and say so), and a clean lockstep run passes.
         assert code == 0 and m["verdict"]["verdict"] == "PASS", err[-2000:]

@@ -54,9 +54,10 @@ def bare_reference() -> dict:
 
 
 def realtime_active2(bus_args: list[str], out) -> tuple[int, dict, str]:
-    """``hil run`` of the case active2 for 3 s in real time (figures and comparison included)."""
+    """``hil run`` of the case active2 for 3 s in real time (figures and comparison included; no
+    MF4 logs, converted after the run and read by no test here)."""
     return hil_json("run", *bus_args, "--clock", "realtime", "--case", "active2", "--duration", "3",
-                    "--out", str(out))
+                    "--out", str(out), "--no-mf4")
 
 
 @pytest.fixture(scope="module")
@@ -176,7 +177,7 @@ def test_a_slow_node_is_reported_not_hidden(slow, bus_args, tmp_path):
     half a second gives the medians 500 ticks."""
     code, m, err = hil_json("run", *bus_args, "--clock", "realtime", "--case", "active2",
                             "--duration", "0.5", "--out", str(tmp_path), "--no-figures",
-                            "--no-compare", "--slow-tick-us", "2000", "--slow-node", slow)
+                            "--no-compare", "--no-mf4", "--slow-tick-us", "2000", "--slow-node", slow)
     assert code == 1 and m["exit_reason"] == "completed", err[-3000:]   # completed, not valid
     assert "invalid:" in err and m["verdict"]["verdict"] == "FAIL"
     nodes = m["nodes"]

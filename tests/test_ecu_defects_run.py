@@ -14,7 +14,7 @@ from hil.cli import main
 @pytest.mark.slow
 def test_hil_run_passes_a_defect_to_the_ecu(tmp_path):
     code, m, err = hil_json("run", "--clock", "lockstep", "--duration", "0.2", "--no-figures",
-                            "--ecu-defect", "babble", "--out", str(tmp_path))
+                            "--no-compare", "--no-mf4", "--ecu-defect", "babble", "--out", str(tmp_path))
     assert code == 0, err[-2000:]
     assert json.loads((tmp_path / "ecu.json").read_text())["defects"] == ["babble"]
     assert m["node_options"] == ["--ecu-defect", "babble"]

@@ -180,7 +180,7 @@ def test_verdict_expects_the_safe_a_fault_causes_and_fails_when_it_does_not_come
 def _run(tmp_path, *extra: str):
     faults = _file(tmp_path, STOP)
     return hil_json("run", "--clock", "lockstep", "--duration", "0.4", "--faults", str(faults),
-                    "--out", str(tmp_path / "run"), "--no-compare", "--no-figures", *extra)
+                    "--out", str(tmp_path / "run"), "--no-compare", "--no-figures", "--no-mf4", *extra)
 
 
 @pytest.mark.slow
