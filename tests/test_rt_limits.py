@@ -187,8 +187,12 @@ def test_a_bench_silent_longer_than_the_ecus_plant_watchdog_is_not_judged():
 
 
 def _hil_test(*args: str, timeout: float = 300) -> dict:
+    """``hil test --json ARGS``: its JSON document. Its suite draws no figures (its own
+    ``--hil-no-figures``, through pytest's ``PYTEST_ADDOPTS``): no test here reads the report's
+    PNGs, and drawing them took a second of each run."""
+    env = {**os.environ, "PYTEST_ADDOPTS": "--hil-no-figures"}
     proc = subprocess.run([sys.executable, "-m", "hil", "test", "--json", *args],
-                          capture_output=True, text=True, timeout=timeout)
+                          capture_output=True, text=True, timeout=timeout, env=env)
     assert "Traceback" not in proc.stderr
     return json.loads(proc.stdout)
 
