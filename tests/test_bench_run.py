@@ -61,9 +61,9 @@ def test_external_ecu_gives_the_emulated_result(tmp_path, lockstep_run):
 
 
 # Long enough for the emulated plant and controller to report READY on a loaded machine (their
-# start-up is 1-3 s here, numba caches warm: the lockstep runs before compiled them), so that the
-# ECU alone is named; the run waits all of it.
-NO_ECU_TIMEOUT = "8"
+# start-up is 1-3 s here, numba caches warm: the lockstep runs before compiled them; twice the
+# worst of it), so that the ECU alone is named; the run waits all of it.
+NO_ECU_TIMEOUT = "6"
 
 
 def test_external_ecu_that_never_answers_fails_clearly(tmp_path):
