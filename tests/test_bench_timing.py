@@ -36,7 +36,9 @@ def bus_args(request) -> list[str]:
 
 
 CFG_TICK = load().bench.tick
-BARE_TICKS = 2000
+# 1 s each side of the run: its share of late ticks and violations is the reference (a term of
+# each bound beside LATE_FLOOR's 25 %), not a count; the worse of the two is taken.
+BARE_TICKS = 1000
 # The bench against the machine: the bench is five processes (runner, hub, three nodes) on a
 # machine where the reference is one busy loop, so it may be this many times as late, plus a
 # floor that leaves room for its own per-tick work; beyond 1 the bound says nothing, rightly:
