@@ -10,6 +10,7 @@ Once valid, the data is built once into the frozen records of :mod:`hil.config_t
 from __future__ import annotations
 
 import copy
+import functools
 import math
 import re
 from importlib import resources
@@ -118,7 +119,15 @@ def _compose(text: str, name: str) -> tuple[Any, dict[str, Where]]:
 
 
 def defaults() -> Tree:
-    """The packaged defaults: the paper's values and the documented choices."""
+    """The packaged defaults: the paper's values and the documented choices (a fresh copy)."""
+    return copy.deepcopy(_packaged_defaults())
+
+
+@functools.lru_cache(maxsize=1)
+def _packaged_defaults() -> Tree:
+    """defaults.yaml parsed once per process: it is package data, and every :func:`load` and
+    :func:`override` starts from it (a process that loads many configurations, as a test session
+    or a sweep does, spent most of each load parsing it again)."""
     text = resources.files("hil").joinpath("defaults.yaml").read_text()
     return _compose(text, "defaults.yaml")[0]
 
