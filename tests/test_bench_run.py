@@ -331,7 +331,7 @@ def test_full_disk_ends_the_run_in_one_line(tmp_path):
 
     def small_files():
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)   # write() then fails with EFBIG
-        resource.setrlimit(resource.RLIMIT_FSIZE, (400_000, 400_000))
+        resource.setrlimit(resource.RLIMIT_FSIZE, (200_000, 200_000))
 
     proc = subprocess.Popen([*HIL, "run", "--clock", "lockstep", "--duration", "20", "--out",
                              str(tmp_path), "--no-figures"], stdout=subprocess.PIPE,

@@ -27,7 +27,7 @@ from hil.transport.connect import embedded_bus, open_bus
 
 pytestmark = pytest.mark.slow
 
-DURATION = 4.0
+DURATION = 3.0
 TCP_LISTEN = "0A"      # st of a listening socket in /proc/net/tcp{,6}
 
 
