@@ -98,9 +98,11 @@ def run_suite(args: argparse.Namespace, defect: str | None, junit: Path | None) 
     argv += ["--hil-rt"] if args.rt else []
     argv += [f"--hil-attempts={args.attempts}"] if args.attempts is not None else []
     argv += [f"--hil-config={args.config}"] if args.config else []
-    # no report, no figures: --defects keeps only the verdicts (the PNGs were most of its time)
+    # no report, no figures: --defects keeps only the verdicts (the PNGs were most of its time);
+    # nor pytest's hunt for unraisable exceptions, two full garbage collections of this process's
+    # heap per suite run (~0.2 s each time, 11 runs), for warnings nobody reads there
     argv += [f"--junitxml={junit}", f"--hil-log-dir={junit.parent / 'logs'}"] if junit else [
-        "--hil-no-figures"]
+        "--hil-no-figures", "-p", "no:unraisableexception"]
     argv += ["-k", args.select] if args.select else []
     t0 = time.monotonic()
     with contextlib.redirect_stdout(sys.stderr):
