@@ -64,6 +64,9 @@ def test_answers_every_plant_state(clean, hil):
     hil.figure(clean, "clean run: GAP_REF step")
     lat = clean.observations.latency
     tick = _cycles(clean, 1)
+    # Extra answers first: they do not depend on the machine, and an ECU that babbles is named for
+    # it even when its extra frames also make its answers late (seen in real time beside a hog).
+    hil.check("ECU-T01", lat["extra"], 0, unit="extra answers")
     if clean.machine is None:
         hil.check("ECU-T02", lat["max_s"], tick, "<", unit="s",
                   note="latency PLANT_STATE k -> ECU_STATUS k")
@@ -80,7 +83,6 @@ def test_answers_every_plant_state(clean, hil):
                        f"{machine}; {worst}")
     # (after ECU-T02: an answer later than the run's end is unanswered, and late, which says why)
     hil.check("ECU-T01", lat["unanswered"], 0, unit="ticks unanswered")
-    hil.check("ECU-T01", lat["extra"], 0, unit="extra answers")
 
 
 def test_tracks_gap_ref_step(clean, hil):
