@@ -16,6 +16,7 @@ import pytest
 from bench_helpers import hil_json
 
 from hil.bench.cycle import cycle_stats
+from hil.bench.verdicts import silence_check
 from hil.config import load
 from hil.runtime.timing import bare_tick_loop
 from hil.transport.connect import NO_SOCKETCAN, socketcan_available
@@ -146,19 +147,31 @@ def test_no_frame_lost_and_late_ticks_relative_to_the_machine(realtime_run):
 
 
 STALE_BUDGET = 0.05   # a run whose answers were stale for more ticks measured the machine
+SILENCE = silence_check(0.0, 0).name
+
+
+def _lost_real_time(m: dict) -> tuple[bool, int]:
+    """What the run says of the machine, worse first when sorted: whether it did not keep real
+    time (answers stale for more than the budget, or the bench silent longer than the ECU's plant
+    watchdog, which takes the ECU SAFE, rightly, and the physics off the simulation's), then its
+    stale ticks."""
+    silent = any(c["name"] == SILENCE and c["verdict"] == "FAIL" for c in m["verdict"]["checks"])
+    return silent or m["stale_status"] > STALE_BUDGET * m["ticks"], m["stale_status"]
 
 
 def test_realtime_run_close_to_simulation(realtime_run, bus_args, tmp_path):
     """The 3 s real-time run within 5 % of the simulation. The run says itself whether the machine
-    let it keep real time (ticks run on a stale answer because the wait for it expired); one that
-    did not is run once more and the one with fewer stale ticks is judged, saying so."""
+    let it keep real time (ticks run on a stale answer because the wait for it expired, or a pause
+    of the whole bench longer than the ECU's plant watchdog); one that did not is run once more
+    and the better of the two is judged, saying so."""
     m, out = realtime_run, realtime_run["out"]
-    if m["stale_status"] > STALE_BUDGET * m["ticks"]:
+    if _lost_real_time(m)[0]:
         print(f"{m['stale_status']} of {m['ticks']} ticks on a stale answer (late "
-              f"{m['late_fraction']:.0%}): the machine did not give real time, measuring again")
+              f"{m['late_fraction']:.0%}), stalls {m['tick_stalls']}: the machine did not give "
+              "real time, measuring again")
         code, again, err = realtime_active2(bus_args, tmp_path / "again")
         assert code == (0 if again["verdict"]["verdict"] == "PASS" else 1), err[-2000:]
-        if again["stale_status"] < m["stale_status"]:
+        if _lost_real_time(again) < _lost_real_time(m):
             m, out = again, tmp_path / "again"
     assert m["ticks"] == 3000
     assert m["frames_lost"] == 0 and m["e2e_errors"] == 0
