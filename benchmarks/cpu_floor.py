@@ -24,6 +24,7 @@ end), each Python process is started as the bench starts its nodes (a fresh inte
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import resource
@@ -141,9 +142,7 @@ def role_main(role: str, layer: str, ticks: int, port: int) -> None:
                     if name == "ECU_STATUS":
                         hops.append(time.perf_counter() - sent)
         result = {"p50_us": statistics.median(hops) * 1e6, "late_pct": 100.0 * late / ticks}
-        result["cpu_us"] = (_cpu() - c0) / ticks * 1e6
         net.send("PLANT_STATE", END)
-        net.close()
     else:
         while True:
             name, tick = net.recv()
@@ -151,8 +150,8 @@ def role_main(role: str, layer: str, ticks: int, port: int) -> None:
                 break
             if name == "PLANT_STATE" and role in ANSWER:
                 net.send(ANSWER[role], tick)
-        result["cpu_us"] = (_cpu() - c0) / ticks * 1e6
-        net.close()
+    result["cpu_us"] = (_cpu() - c0) / ticks * 1e6
+    net.close()
     print(json.dumps(result), flush=True)
 
 
@@ -162,17 +161,16 @@ def _free_port(span: int) -> int:
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
             s.bind(("127.0.0.1", 0))
             base = s.getsockname()[1]
-        if base + span < 65536:
+        if base + span >= 65536:
+            continue
+        with contextlib.ExitStack() as probes:
             try:
-                probes = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(span)]
-                for i, p in enumerate(probes):
-                    p.bind(("127.0.0.1", base + i))
-                return base
+                for i in range(span):
+                    probes.enter_context(socket.socket(socket.AF_INET, socket.SOCK_DGRAM)).bind(
+                        ("127.0.0.1", base + i))
             except OSError:
                 continue
-            finally:
-                for p in probes:
-                    p.close()
+        return base
 
 
 def python_layer(layer: str, ticks: int) -> dict:

@@ -16,7 +16,7 @@ import pytest
 from bench_helpers import hil_json
 
 from hil.bench.cycle import cycle_stats
-from hil.bench.verdicts import silence_check
+from hil.bench.verdicts import SILENCE
 from hil.config import load
 from hil.runtime.timing import bare_tick_loop
 from hil.transport.connect import NO_SOCKETCAN, socketcan_available
@@ -147,7 +147,6 @@ def test_no_frame_lost_and_late_ticks_relative_to_the_machine(realtime_run):
 
 
 STALE_BUDGET = 0.05   # a run whose answers were stale for more ticks measured the machine
-SILENCE = silence_check(0.0, 0).name
 
 
 def _lost_real_time(m: dict) -> tuple[bool, int]:

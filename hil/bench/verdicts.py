@@ -146,10 +146,14 @@ def _silence(metrics: dict[str, Any], watchdog_ticks: int | None) -> Check | Non
                          note="the longest PLANT_STATE period against the ECU's plant watchdog")
 
 
+#: The name of :func:`silence_check` (what a reader of a verdict looks for).
+SILENCE = "the bench's longest silence"
+
+
 def silence_check(silent_ticks: float, watchdog_ticks: int, note: str = "") -> Check:
     """The bench silent for ``silent_ticks`` against the ECU's plant watchdog (ECU-S05 c): one
     check for `hil run` and `hil test` alike."""
-    return Check("the bench's longest silence", silent_ticks, watchdog_ticks, unit="ticks", note=note)
+    return Check(SILENCE, silent_ticks, watchdog_ticks, unit="ticks", note=note)
 
 
 def _fault_checks(metrics: dict[str, Any], windows: list[dict], limits: VerdictConfig) -> list[Check]:
