@@ -1,6 +1,6 @@
 """What one 1 ms tick of the bench's frame exchange costs this machine, layer by layer.
 
-Issue 8 asks for the bench's CPU per tick, all processes together, at most 0.4 ms. This measures,
+The bench's target: at most 0.4 ms of CPU per 1 ms tick, all processes together. This measures,
 side by side in one run, the same exchange as the bench (four processes; the plant ticks at
 1 kHz and waits for ECU_STATUS and GAP_CMD; the ECU and the controller answer PLANT_STATE; a
 listener reads everything) with nothing else done, on ever more of the bench's transport:

@@ -1,6 +1,6 @@
 """Active-damper HIL bench: plant emulator, LQR/LQG supervisor and piezo-driver ECU over CAN.
 
-Public API for testing an ECU (see the README, "Testing your ECU")::
+Public API for testing an ECU (see docs/testing.md)::
 
     from hil import Bench, Step, Ramp, Sine, Table, Check, Verdict
 """

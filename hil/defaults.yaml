@@ -17,7 +17,8 @@ damper:                      # bellows damper; hydrodynamic sizing is chosen (Pa
   viscosity: 0.03            # oil dynamic viscosity [Pa s] (chosen)
   bellows_diameter: 0.025    # effective bellows diameter [m] (chosen)
   seat_diameter: 0.060       # valve seat diameter [m]: flow periphery pi*D = 188 mm, sized so the
-                             # fully open C is 453-466 Ns/m for |Vx| <= 0.45 m/s (chosen, README)
+                             # fully open C is 453.4-468.2 Ns/m for |Vx| <= 0.45 m/s (chosen,
+                             # docs/results.md "Valve sizing")
   land_length: 0.0002        # radial length of the valve land [m] (chosen)
   discharge_coefficient: 0.7 # orifice Cd (chosen)
   stem_diameter: 0.004       # unbalanced stem of the pressure-balanced core [m] (chosen)
@@ -78,7 +79,7 @@ cases:                       # Table 2; mode: passive (C fixed, no valve) | acti
 road:
   speed_kmh: 80.0            # paper
   profile: bumps             # bumps | iso8608 | csv
-  # Hanning obstacles (chosen, see README "Table 2"): two ("both obstacles"), 2.5 m long, 1.5 s
+  # Hanning obstacles (chosen, see docs/results.md "Table 2"): two ("both obstacles"), 2.5 m long, 1.5 s
   # apart, reached 0.225 s and 1.725 s into a 3 s run. Length: system 1's valve is then active
   # 0.24 s per obstacle (paper: about 0.25 s). Spacing: the passive response to one obstacle has
   # decayed to 2.1 % of its peak (body mode decay rate 2.85 /s) before the next. Height: scaled so that

@@ -40,7 +40,7 @@ def _coefficient_from_pressure_drops(d: DamperConfig, h: float, vx: float) -> fl
 
 
 def test_coefficients_scale_from_the_first_sizing(params: DamperConfig) -> None:
-    # DESIGN.md's first sizing (seat 20 mm): a = 2.76e-10, b = 2.66e-5; the land term goes as
+    # A 20 mm seat gives a = 2.76e-10, b = 2.66e-5 (the same flow laws); the land term goes as
     # 1/D (flow width pi D), the orifice term as 1/D^2 (orifice area pi D h).
     ratio = 0.020 / params.seat_diameter
     k = damper.hydraulics(params)
@@ -48,7 +48,7 @@ def test_coefficients_scale_from_the_first_sizing(params: DamperConfig) -> None:
     assert k.b == pytest.approx(2.66e-5 * ratio**2, rel=2e-3)
 
 
-WORKING_VX = 0.45   # largest |Vx| of the default track's runs is ~0.42 m/s (README)
+WORKING_VX = 0.45   # largest |Vx| of the default track's runs is ~0.42 m/s (docs/results.md)
 
 
 def test_fully_open_is_tables_c_min_over_the_working_vx(params: DamperConfig) -> None:
@@ -76,7 +76,7 @@ def test_reference_against_flow_laws(cfg: Config, params: DamperConfig, h: float
 
 
 def test_valve_force_stem_and_flow(params: DamperConfig) -> None:
-    # At C = 2000 and 0.5 m/s the valve drop is ~16 bar, ~20 N on a 4 mm stem (DESIGN.md).
+    # At C = 2000 and 0.5 m/s the valve drop is ~16 bar, ~20 N on a 4 mm stem.
     h = float(damper.gap_for_coefficient(params, 2000.0, 0.5))
     dp = (2000.0 - params.c0) * 0.5 / damper.hydraulics(params).bellows_area
     assert dp == pytest.approx(16e5, rel=0.02)

@@ -59,8 +59,8 @@ PUMP_BUDGET = 0.05
 #: (babble, delayed frames, node pauses) reads as frames come, for the faults' timing.
 RX_BATCH = 5e-3
 #: Heartbeat cycles (DBC) a running node may stay silent while the others' frames come before
-#: the run ends: it hangs, is stopped or has lost the bus (issue 12: the old bench ran on for
-#: thousands of ticks with its ECU in SAFE and ended "completed").
+#: the run ends: it hangs, is stopped or has lost the bus (a run must not go on for thousands
+#: of ticks with its ECU in SAFE and end "completed").
 HEARTBEAT_SILENCE_CYCLES = 10
 HEARTBEAT_NAMES = frozenset(HEARTBEATS.values())
 #: Files a run writes: removed from a reused --out first, so nothing of an older run survives.

@@ -24,7 +24,7 @@ In one run, for every bus option (:data:`OPTIONS`; ``--bus SPEC`` measures that 
 ``ratio_p50`` = bench p50 / floor p50 (target: <= 1.2). ``fastest`` is the option with the lowest
 floor p50 among those that lost no frame and kept one global order: the embedded bus
 (:func:`hil.transport.connect.embedded_bus`) was chosen from these numbers, against
-python-can-remote's hub (removed since; its figures are in the README's timing section). The first ``WARMUP``
+python-can-remote's hub (its figures are in docs/performance.md). The first ``WARMUP``
 ticks of the floor are not counted (connections, caches).
 
 ``--options`` also runs the bench once per real-time variant (default, ``--gc disable``, ``--rt``,

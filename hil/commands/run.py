@@ -64,7 +64,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument("--no-compare", dest="compare", action="store_false",
                    help="skip the single-process simulation of the same bench after the run")
     p.add_argument("--faults", metavar="FILE",
-                   help="fault timeline (YAML: a 'faults' list, see README 'Testing your ECU'): "
+                   help="fault timeline (YAML: a 'faults' list, see docs/running.md): "
                         "applied by the plant, the controller and the runner to the messages each "
                         "sends, nodes paused / killed by pid; edges in bus.asc, bus.faults.json, "
                         "metrics.json and the figures")

@@ -13,8 +13,9 @@ With F = A_b·dp_total and C = F/Vx the damping coefficient is
     C(h, Vx) = C0 + a/h^3 + b|Vx|/h^2,   a = 12 mu L A_b^2 / (pi D),
                                           b = rho A_b^3 / (2 Cd^2 pi^2 D^2)
 
-For the default sizing (oil 870 kg/m^3, 0.03 Pa s, bellows 25 mm, seat 20 mm, land 0.2 mm, Cd 0.7)
-this gives a = 2.762e-10 N s m^2 and b = 2.660e-5 N s^2, the numbers of DESIGN.md section 3.
+For the default sizing (oil 870 kg/m^3, 0.03 Pa s, bellows 25 mm, seat 60 mm, land 0.2 mm, Cd 0.7)
+this gives a = 9.204e-11 N s m^2 and b = 2.955e-6 N s^2; fully open (GAP 300 µm) C is
+453.4-468.2 Ns/m for |Vx| <= 0.45 m/s.
 
 Valve-core force, sign convention: ``valve_force`` is F_valve of eq. (5),
 ``MV g'' + CV g' + KV g = U_PZT - F_valve``, with g = GAP (positive opening), so a positive F_valve

@@ -8,8 +8,8 @@ section (``--bitrate``, ``--data-bitrate``, ``--fd/--no-fd`` override it).
 
 The embedded bus is :mod:`hil.transport.multicast` (``udp_loopback``): python-can's
 ``udp_multicast`` frames on one multicast group pinned to the loopback, a fresh UDP port per
-run. It was chosen on ``hil bench latency`` (README, "The bus"): against python-can-remote's
-websocket hub (the embedded bus before, since removed) it has no hub process — no extra hop, no
+run. It was chosen on ``hil bench latency`` (docs/performance.md, "The embedded bus"): against
+python-can-remote's websocket hub it has no hub process — no extra hop, no
 CPU of its own, no server to attack — a lower floor and less CPU per tick, and it kept every
 frame in one global order; it needs no network route. python-can's stock ``udp_multicast``
 stays selectable (``--bus udp_multicast:239.74.163.2``) but needs a multicast route and sends on

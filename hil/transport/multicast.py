@@ -409,10 +409,10 @@ class LoopbackMulticastBus(can.BusABC):
         ``ITIMER_REAL`` armed for :data:`LOCK_WAIT` only while it blocks (its ``SIGALRM`` ends
         the wait). A waiter the timer cannot reach (another thread than the main
         one, e.g. ``send_periodic``'s, or a process that uses or blocks ``SIGALRM``) polls every
-        :data:`LOCK_POLL` instead. It used to yield for up to 300 µs before polling: py-spy
-        found the controller there in 30 % of its samples and the ECU in 20 %, waiting for the
-        plant's ``sendto``; blocking at once made the bench's ticks later on an idle machine
-        (14-20 % against 5-11 %, two rounds each), the short yield first does not.
+        :data:`LOCK_POLL` instead. The yield is short because a longer one costs the waiters'
+        CPU (a 300 µs spin: 20-30 % of the controller's and the ECU's profile samples); it is
+        there because blocking at once makes the bench's ticks later on an idle machine (late
+        ticks 14-20 % against 5-11 % with the yield first).
         """
         if _try_lock(self._lock_fd) or _yield_briefly(self._lock_fd):
             return True

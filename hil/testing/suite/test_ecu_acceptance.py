@@ -228,7 +228,7 @@ def test_survives_babbling_node(bench, hil):
     bench.inject("babble", FAULT_AT, duration=FAULT_FOR, id=0x005, rate=rate)
     r = bench.run(RUN)
     hil.figure(r, f"babbling node 0x005 at {rate / 1e3:g} kHz")
-    note = f"babble at {rate / 1e3:g} kHz" + (" (real time: what the bus carries here, see README)"
+    note = f"babble at {rate / 1e3:g} kHz" + (" (real time: what the bus carries here, see docs/testing.md)"
                                               if bench.clock == "realtime" else "")
     hil.check("ECU-B01", r.observations.latency["unanswered"], 0, unit="ticks unanswered", note=note)
     hil.check("ECU-B01", len(r.observations.ecu["safe_entries"]), 0, unit="SAFE entries")
