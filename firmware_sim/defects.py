@@ -23,6 +23,8 @@ class Defects:
     wrong_data_id: bool = False          # ECU_STATUS protected with a wrong DataID
     late_answer: bool = False            # ECU_STATUS sent 1.5 periods after its PLANT_STATE
     babble: bool = False                 # ECU_STATUS repeated BABBLE_FRAMES times per period
+    never_safe: bool = False             # never enters SAFE (so never leaves it either)
+    crash: bool = False                  # stops at its first PLANT_STATE: sends nothing more
 
     @classmethod
     def from_names(cls, names: list[str] | tuple[str, ...] = ()) -> Defects:

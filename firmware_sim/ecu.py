@@ -30,7 +30,7 @@ from firmware_sim.defects import (
 )
 from firmware_sim.hal import ValveDriver, ValveReading
 from hil.contract.codec import load_database
-from hil.contract.enums import EcuFault, EcuState, Mode
+from hil.contract.enums import Clock, Command, EcuFault, EcuState, Mode
 from hil.runtime.node import READY, RUNNING, STOPPED, Node, version_parts
 
 MODES = frozenset(int(m) for m in Mode)
@@ -41,7 +41,7 @@ class EcuParams(NamedTuple):
 
     period: float              # bus tick = PLANT_STATE cycle [s]
     safe_after_cycles: int     # command watchdog, in PLANT_STATE frames; plant watchdog, periods
-    plant_watchdog: bool       # wall-time watchdog on PLANT_STATE (real-time clock only)
+    plant_watchdog: bool       # wall-time watchdog on PLANT_STATE, until a START says the clock
 
 
 class CommandRules(NamedTuple):
@@ -77,6 +77,9 @@ class EcuNode(Node):
         self.rules = CommandRules.for_valve(valve, params.safe_after_cycles)
         self.gap_open = valve.limits.gap_open
         self.watchdog_limit = params.safe_after_cycles * (LATE_SAFE_FACTOR if defects.late_safe else 1)
+        # ECU-S05 (c): armed in real time only; each BENCH_CONTROL start says which clock runs
+        self.plant_watchdog = params.plant_watchdog
+        self.crashed = False
         self.ecu_state = EcuState.INIT
         self.safe_reason = EcuFault.NONE
         self.fault = EcuFault.NONE
@@ -85,6 +88,7 @@ class EcuNode(Node):
         self.mode = Mode.OPEN
         self.gap_ref = self.gap_open
         self.hold_ref = self.gap_open
+        self.holding = False        # in a hold since its first command (ECU-M03)
         self.applied_ref = self.gap_open
         self.stuck_ref = math.nan
         self.vx = 0.0
@@ -101,7 +105,9 @@ class EcuNode(Node):
 
     # --- RX handlers -------------------------------------------------------------------------
     def on_frame(self, name: str, values: dict[str, Any], now: float) -> None:
-        self.last_rx = now
+        if self.crashed:
+            return
+        self.last_rx = now                       # any accepted frame feeds the plant watchdog
         if name == "PLANT_STATE":
             self._rx_plant_state(values, now)
         elif name == "GAP_CMD":
@@ -109,9 +115,20 @@ class EcuNode(Node):
         elif name == "BENCH_CONTROL":
             self.bench_control(values)
 
+    def bench_control(self, values: dict[str, Any]) -> None:
+        """BENCH_CONTROL as every node takes it; a start also says the bench's clock: the plant
+        watchdog (ECU-S05 c) is armed in real time only, in any state (on a bus the ECU runs on
+        between the runs of a session and sees each one's start)."""
+        if values["COMMAND"] == Command.START:
+            self.plant_watchdog = int(values["CLOCK"]) == Clock.REALTIME
+        super().bench_control(values)
+
     def _rx_plant_state(self, values: dict[str, Any], now: float) -> None:
         if self.ecu_state == EcuState.INIT:
             return                                          # ECU-S01: no answer before READY
+        if self.defects.crash:
+            self.crashed = True                             # stops here: nothing is sent again
+            return
         self.vx = values["VX"]
         self.vx_at_limit = abs(self.vx) >= self.rules.vx_limit      # ECU-F06
         self.plant_tick = int(values["TICK"])
@@ -133,8 +150,9 @@ class EcuNode(Node):
             self.invalid_commands += 1                              # ECU-C04
             self._enter_safe(EcuFault.COMMAND_INVALID)
             return
-        if mode == Mode.HOLD and not (self.has_command and self.mode == Mode.HOLD):
+        if mode == Mode.HOLD and not self.holding:
             self.hold_ref = gap_ref                                 # ECU-M03: latched on entry
+        self.holding = mode == Mode.HOLD
         self.has_command, self.mode, self.gap_ref = True, Mode(mode), gap_ref
         self.frames_since_cmd = 0
         if self.ecu_state == EcuState.SAFE and self.defects.stuck_safe:
@@ -150,12 +168,14 @@ class EcuNode(Node):
 
     # --- timer tick --------------------------------------------------------------------------
     def on_tick(self, now: float) -> None:
+        if self.crashed:
+            return
         if self.ecu_state == EcuState.INIT:
             self.ecu_state = EcuState.READY                         # ECU-S02
             if self.state != RUNNING:
                 self.state = READY
             return
-        silent = (self.p.plant_watchdog
+        silent = (self.plant_watchdog
                   and now - self.last_rx > self.p.safe_after_cycles * self.period)
         if silent and self.ecu_state == EcuState.ACTIVE:
             self._enter_safe(EcuFault.PLANT_TIMEOUT)                # ECU-S05
@@ -173,7 +193,10 @@ class EcuNode(Node):
 
     # --- control task and TX -----------------------------------------------------------------
     def _enter_safe(self, reason: EcuFault) -> None:
-        self.ecu_state, self.safe_reason = EcuState.SAFE, reason
+        if self.defects.never_safe:
+            return
+        # SAFE ends a hold: the first hold command after it latches its own GAP_REF (ECU-M03)
+        self.ecu_state, self.safe_reason, self.holding = EcuState.SAFE, reason, False
 
     def _control_task(self, gap_ref: float, tick: int, now: float) -> None:
         gap_ref = self._defective_reference(gap_ref)
@@ -216,4 +239,4 @@ class EcuNode(Node):
                                     "LATE_TICKS": 0})
 
     def finished(self) -> bool:
-        return self.state == STOPPED
+        return self.state == STOPPED or self.crashed

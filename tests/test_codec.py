@@ -454,3 +454,27 @@ def test_bench_codec_prints_one_json_document(capsys):
     assert list(doc["us_per_call"]) == NAMES
     for rows in doc["us_per_call"].values():
         assert all(rows[op][path] > 0 for op in OPERATIONS for path in PATHS), rows
+
+
+def test_a_run_start_resynchronizes_every_other_message():
+    """ECU-E06 between runs: after BENCH_CONTROL start the first frame of every other message is
+    new whatever its counter (a new run's PLANT_STATE 0 may repeat the last run's last counter);
+    BENCH_CONTROL itself is still judged against its own last counter."""
+    from hil.contract.enums import Clock, Command, Scenario
+
+    codec = Codec(load_database())
+    rx = Receiver(codec, ["PLANT_STATE", "BENCH_CONTROL"])
+    run1, run2 = Codec(codec.db), Codec(codec.db)      # each run's plant starts its counter at 0
+    ps = {**codec.initial_values("PLANT_STATE"), "TICK": 0}
+    assert rx.update(run1.encode("PLANT_STATE", ps), 0.0) == "PLANT_STATE"          # counter 0
+    start = {"COMMAND": Command.START, "SCENARIO": Scenario.PASSIVE, "CLOCK": Clock.LOCKSTEP}
+    assert rx.update(run2.encode("PLANT_STATE", ps), 1e-3) is None                 # 0 again
+    assert rx.update(run1.encode("BENCH_CONTROL", start), 2e-3) == "BENCH_CONTROL"
+    assert rx.update(Codec(codec.db).encode("PLANT_STATE", ps), 3e-3) == "PLANT_STATE"
+    assert rx.stats()["lost"] == 0 and rx.stats()["repeated"] == 1
+
+
+def test_counter_15_is_a_step_on_the_ring():
+    """ECU-E01: counter value 15 (reserved by profile 11, never sent) is taken as a step on the
+    0..14 ring like any value: (15 - c) mod 15 steps from c, so 15 after 0 repeats it."""
+    assert e2e.counter_delta(3, 15) == 12 and e2e.counter_delta(0, 15) == 0

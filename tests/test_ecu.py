@@ -34,18 +34,19 @@ class RecordingValve:
         return ValveReading(gap_ref, self.force, 0.0)
 
 
-def started(ecu: EcuNode) -> tuple[EcuNode, list]:
+def started(ecu: EcuNode, clock: Clock = Clock.LOCKSTEP) -> tuple[EcuNode, list]:
     sent: list = []
     ecu.send = lambda name, values: sent.append((name, dict(values)))
     ecu.on_tick(0.0)                       # leaves INIT
-    ecu.on_frame("BENCH_CONTROL", START, 0.0)
+    ecu.on_frame("BENCH_CONTROL", {**START, "CLOCK": clock}, 0.0)
     assert ecu.state == RUNNING
     return ecu, sent
 
 
 def logic_ecu(defects: Defects = CLEAN, force: float = 0.0, realtime: bool = False):
     valve = RecordingValve(force)
-    ecu, sent = started(EcuNode(EcuParams(TICK, SAFE_AFTER, realtime), valve, defects))
+    ecu, sent = started(EcuNode(EcuParams(TICK, SAFE_AFTER, realtime), valve, defects),
+                        Clock.REALTIME if realtime else Clock.LOCKSTEP)
     return ecu, sent, valve
 
 
@@ -231,7 +232,7 @@ def test_a_run_after_a_plant_timeout_gets_one_answer_per_plant_state():
     assert [s["TICK"] for s in between] == [2, 2, 2]
     assert {s["FAULT"] for s in between} == {EcuFault.PLANT_TIMEOUT}
     start = end + quiet + 4.5 * TICK
-    ecu.on_frame("BENCH_CONTROL", START, start)      # the next run (the ECU is RUNNING: ignored)
+    ecu.on_frame("BENCH_CONTROL", {**START, "CLOCK": Clock.REALTIME}, start)   # the next run
     ecu.on_tick(start + 0.5 * TICK)
     ecu.on_frame("PLANT_STATE", plant_state(0), start + TICK)
     ecu.on_tick(start + 1.2 * TICK)                 # a timer tick before GAP_CMD 0 came

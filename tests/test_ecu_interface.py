@@ -50,18 +50,101 @@ def _tests_in(file: str) -> set[str]:
     return {n.name for n in tree.body if isinstance(n, ast.FunctionDef)}
 
 
-def test_every_statement_is_mapped_to_a_test_that_exists():
+SUITE = ROOT / "hil" / "testing" / "suite"
+IDENT = re.compile(r"^ECU-[A-Z]\d\d$")
+
+
+def suite_checks(files: dict[str, str] | None = None) -> dict[str, set[str]]:
+    """``"file::test" -> the requirement ids it checks`` for every test of the acceptance suite:
+    the ids written in its body, and those of the module-level tables it reads (the parameters of
+    a parametrized test). ``files``: name -> source, default the suite's own files."""
+    if files is None:
+        files = {f.name: f.read_text(encoding="utf-8") for f in sorted(SUITE.glob("test_*.py"))}
+    out: dict[str, set[str]] = {}
+    for name, text in files.items():
+        tree = ast.parse(text)
+
+        def ids(node: ast.AST) -> set[str]:
+            return {c.value for c in ast.walk(node) if isinstance(c, ast.Constant)
+                    and isinstance(c.value, str) and IDENT.match(c.value)}
+
+        tables = {t.id: ids(n.value) for n in tree.body if isinstance(n, ast.Assign)
+                  for t in n.targets if isinstance(t, ast.Name)}
+        for n in tree.body:
+            if isinstance(n, ast.FunctionDef) and n.name.startswith("test_"):
+                found = ids(n)
+                for c in ast.walk(n):
+                    if isinstance(c, ast.Name) and c.id in tables:
+                        found |= tables[c.id]
+                out[f"{name}::{n.name}"] = found
+    return out
+
+
+def _table(text: str) -> dict[str, tuple[list[str], list[str]]]:
+    rows = re.findall(r"^\| (ECU-[A-Z]\d\d) \| (.+?) \| (.+?) \|$", text, flags=re.M)
+    return {i: ([r for r in acc.split("; ") if r != "—"], [r for r in unit.split("; ") if r != "—"])
+            for i, acc, unit in rows}
+
+
+def untraced(text: str, checks: dict[str, set[str]]) -> list[str]:
+    """What is wrong with the traceability of ``text`` against the suite's ``checks``: each
+    statement without an acceptance test, each listed test that is not in the suite or does not
+    check that statement's id, each statement absent from the table or the table's absent from
+    the statements."""
+    stated = set(re.findall(r"\*\*(ECU-[A-Z]\d\d)\*\*", text))
+    table = _table(text)
+    problems = [f"{i}: stated, not in the table" for i in sorted(stated - set(table))]
+    problems += [f"{i}: in the table, not stated" for i in sorted(set(table) - stated)]
+    for ident, (acceptance, _) in sorted(table.items()):
+        if not acceptance:
+            problems.append(f"{ident}: no acceptance test")
+        for test in acceptance:
+            if test not in checks:
+                problems.append(f"{ident}: {test} is not a test of the suite")
+            elif ident not in checks[test]:
+                problems.append(f"{ident}: {test} checks no {ident}")
+    return problems
+
+
+def test_every_statement_is_judged_by_an_acceptance_test():
+    """Each numbered statement: at least one acceptance test of `hil test` that checks its id
+    (a requirement check that can fail for it), as the table says; and the table is complete."""
     stated = set(re.findall(r"\*\*(ECU-[A-Z]\d\d)\*\*", TEXT))
-    table = dict(re.findall(r"^\| (ECU-[A-Z]\d\d) \| (.+) \|$", TEXT, flags=re.M))
-    assert len(stated) >= 30 and stated == set(table)
-    for ident, refs in table.items():
-        for ref in refs.split("; "):
-            if ref == "acceptance":
-                continue
+    assert len(stated) >= 36
+    assert untraced(TEXT, suite_checks()) == []
+
+
+def test_traceability_fails_for_a_statement_without_an_acceptance_test():
+    checks = suite_checks()
+    assert untraced(TEXT.replace("| ECU-S08 | test_ecu_acceptance.py::test_power_up_and_stop |",
+                                 "| ECU-S08 | — |"), checks) == ["ECU-S08: no acceptance test"]
+    # the test listed exists, but no longer checks the id: a check removed from the suite
+    no_s08 = {t: ids - {"ECU-S08"} for t, ids in checks.items()}
+    assert untraced(TEXT, no_s08) == [
+        "ECU-S08: test_ecu_acceptance.py::test_power_up_and_stop checks no ECU-S08"]
+    new = TEXT.replace("## Commands", "- **ECU-C99** A new statement.\n\n## Commands")
+    assert untraced(new, checks) == ["ECU-C99: stated, not in the table"]
+    parametrized = suite_checks({"t.py": 'T = {"ECU-X01": 1}\ndef test_a(r):\n    T[r]\n'})
+    assert parametrized == {"t.py::test_a": {"ECU-X01"}}
+
+
+def test_every_unit_test_listed_exists():
+    for ident, (_, units) in _table(TEXT).items():
+        for ref in units:
             file, _, func = ref.partition("::")
             assert (ROOT / "tests" / file).exists(), (ident, ref)
             if func:
                 assert func in _tests_in(file), (ident, ref)
+
+
+def test_the_suite_names_every_statement():
+    """The verdict table's statements (hil.testing.requirements) are the document's, and every
+    id the suite checks is one of them."""
+    from hil.testing.requirements import REQUIREMENTS
+
+    stated = set(re.findall(r"\*\*(ECU-[A-Z]\d\d)\*\*", TEXT))
+    assert set(REQUIREMENTS) == stated
+    assert set().union(*suite_checks().values()) <= stated
 
 
 def test_seeded_defects_are_the_firmware_s():

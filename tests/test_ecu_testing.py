@@ -268,3 +268,62 @@ def test_every_seeded_defect_is_caught(tmp_path):
     assert doc["clean_failed"] == []
     assert {d: r["caught_by"] for d, r in doc["defects"].items() if not r["caught_by"]} == {}
     assert proc.returncode == 0
+
+
+class _Checks:
+    """A stand-in for the plugin's checker: records the checks instead of failing the test."""
+
+    def __init__(self) -> None:
+        self.checks: list[Check] = []
+
+    def check(self, requirement, measured, limit, op="<=", unit="", note=""):
+        c = Check(requirement, None if measured is None else float(measured), float(limit), op, unit, note)
+        self.checks.append(c)
+        return c
+
+
+@pytest.mark.slow
+def test_a_crashed_ecu_on_a_bus_is_named_within_seconds(cfg):
+    """ECU-T01, ECU-T02: an ECU process that stops at its first PLANT_STATE (seeded defect crash)
+    on the embedded bus in lockstep: the run ends after 3 expired waits of
+    bench.lockstep_timeout, not after one per tick; the suite's gate FAILs ECU-T01 naming the
+    silence; the next run of the session says at once that the ECU's process is gone."""
+    import time
+
+    from hil.testing import realbus
+    from hil.testing.bench import BenchError
+    from hil.testing.suite.gates import answering
+    from hil.transport.connect import embedded_bus
+
+    with embedded_bus() as bus:
+        try:
+            t0 = time.monotonic()
+            r = Bench(cfg, bus=bus.spec, defect="crash").run(0.2)
+            first = time.monotonic() - t0
+            t1 = time.monotonic()
+            with pytest.raises(BenchError, match="stopped answering"):
+                Bench(cfg, bus=bus.spec, defect="crash").run(0.2)
+            second = time.monotonic() - t1
+        finally:
+            realbus.close_all()
+    waits = realbus.LOCKSTEP_EXPIRED_MAX * cfg.bench.lockstep_timeout
+    assert r.observations.pace["answer_timeouts"] == realbus.LOCKSTEP_EXPIRED_MAX
+    assert first < waits + 20.0 and second < 2.0          # (the ECU process starts in the first)
+    gate = _Checks()
+    answering(r, gate)
+    [c] = gate.checks
+    assert c.name == "ECU-T01" and not c.passed and "stopped answering" in c.note
+
+
+def test_s07_fails_for_an_ecu_that_never_enters_safe(tmp_path):
+    """ECU-S07 cannot pass for an ECU that never went SAFE (seeded defect never_safe): it has
+    nothing to leave, the check is measured as none, a FAIL; the clean ECU passes it."""
+    verdicts = {}
+    for defect in ([], ["--defect", "never_safe"]):
+        proc = subprocess.run([sys.executable, "-m", "hil", "test", "-k", "leaves_safe", "--json",
+                               "--out", str(tmp_path), *defect], capture_output=True, text=True,
+                              timeout=120)
+        [s07] = [c for c in json.loads(proc.stdout)["checks"] if c["name"] == "ECU-S07"]
+        verdicts[bool(defect)] = (s07["verdict"], s07["measured"], s07["note"])
+    assert verdicts[False][0] == "PASS"
+    assert verdicts[True][:2] == ("FAIL", None) and "never entered" in verdicts[True][2]

@@ -18,11 +18,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from firmware_sim.defects import DEFECT_NAMES
 from hil.config import Config
 
 #: The emulated ECU's seeded defects (`hil ecu --defect NAME`).
-DEFECTS = ("accept_bad_crc", "ignore_frozen_counter", "late_safe", "stuck_safe", "gap_stuck",
-           "slow_tracking", "wrong_heartbeat_cycle", "wrong_data_id", "late_answer", "babble")
+DEFECTS = DEFECT_NAMES
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:

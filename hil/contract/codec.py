@@ -44,6 +44,13 @@ DATA_ID_ATTRIBUTE = "E2EDataID"
 #: How much earlier than its deadline a receiver looks at a message's timeout [s]: the skip test
 #: and the timeout test are two float expressions that may round apart at the boundary.
 _EXPIRY_MARGIN = 1e-9
+#: (message, signal, label) of the frame that starts a run: BENCH_CONTROL start. A receiver
+#: forgets the last counter of every other message there (ECU-E06).
+RUN_START = ("BENCH_CONTROL", "COMMAND", "start")
+#: A message times out when MORE than its timeout passed since its last accepted frame, by more
+#: than this [s]: bench times are sums of float ticks, and a frame exactly 3 cycles after the last
+#: one (2 missing at 1 ms) must not time out or not by how the sum rounded (ECU-E08).
+TIMEOUT_TOLERANCE = 1e-6
 
 
 def load_database(path: str | Path | None = None) -> Database:
@@ -309,6 +316,10 @@ class Receiver:
         self.unknown = 0
         self.ignored = 0
         self.out_of_range: Counter[str] = Counter()
+        self._start = None          # RUN_START's raw value, when this receiver takes that message
+        if RUN_START[0] in self._state:
+            choices = codec.message(RUN_START[0]).get_signal_by_name(RUN_START[1]).choices
+            self._start = next(int(v) for v, lab in choices.items() if str(lab) == RUN_START[2])
         # No message can time out before this (a little early, never late): an update skips the
         # loop over every message until then.
         self._next_expiry = math.inf
@@ -350,9 +361,20 @@ class Receiver:
             st.counter, st.resync = count, False
         st.values, st.valid, st.last_time = values, True, now
         st.received += 1
-        if st.timeout is not None and now + st.timeout - _EXPIRY_MARGIN < self._next_expiry:
-            self._next_expiry = now + st.timeout - _EXPIRY_MARGIN
+        if st.name == RUN_START[0] and values.get(RUN_START[1]) == self._start:
+            self._restart(st)
+        expiry = None if st.timeout is None else now + st.timeout + TIMEOUT_TOLERANCE - _EXPIRY_MARGIN
+        if expiry is not None and expiry < self._next_expiry:
+            self._next_expiry = expiry
         return st.name
+
+    def _restart(self, start: _RxState) -> None:
+        """A new run begins (BENCH_CONTROL start, ECU-E06): every other message forgets its last
+        counter, so that its first frame of the run is new whatever its counter (the senders of
+        a new run start theirs afresh); the counts since power-up stay."""
+        for st in self._state.values():
+            if st is not start:
+                st.counter, st.resync = None, True
 
     def check_timeouts(self, now: float) -> list[str]:
         """Mark messages invalid that are overdue at ``now``; returns the ones that just timed out."""
@@ -362,12 +384,12 @@ class Receiver:
             limit = st.timeout
             if not st.valid or limit is None:
                 continue
-            if now - st.last_time > limit:
+            if now - st.last_time > limit + TIMEOUT_TOLERANCE:
                 st.valid, st.resync = False, True
                 st.timeouts += 1
                 expired.append(name)
             else:
-                next_expiry = min(next_expiry, st.last_time + limit - _EXPIRY_MARGIN)
+                next_expiry = min(next_expiry, st.last_time + limit + TIMEOUT_TOLERANCE - _EXPIRY_MARGIN)
         self._next_expiry = next_expiry
         return expired
 

@@ -271,7 +271,7 @@ class Bench:
             pace, machine = run_on_bus(self, nodes, node_faults, log, events)
             realtime = self.clock == "realtime"
             obs = observe(log, events, end=duration, timer_wall=not realtime,
-                          answer_ticks=self.tick if realtime else None)
+                          answer_ticks=self.tick)
             if machine is not None:
                 obs.machine = self._machine_view(log, obs.latency, machine)
                 self._check_machine(machine)
@@ -290,7 +290,9 @@ class Bench:
         others = [rt for k, rt in runtimes.items() if k != "runner"]
         driver.run(until=lambda: all(rt.done() or rt in driver.paused for rt in others),
                    max_time=limit)
-        obs = observe(log, events, end=duration)
+        # The ECU's states on the ticks its answers answer: a late answer is charged to ECU-T02
+        # alone, not again to every reaction time measured from it.
+        obs = observe(log, events, end=duration, answer_ticks=self.tick)
         return Result(log, sorted(events, key=lambda e: e.t), obs, duration, self.cfg)
 
     def _bench_side(self, nodes: dict[str, Node], node_faults: list[Fault], events: list[FaultEvent],

@@ -87,6 +87,10 @@ class BusRun(NamedTuple):
     machine: RunMachine | None
 
 
+#: Lockstep: expired answer waits after which a run ends at once (the ECU stopped answering).
+LOCKSTEP_EXPIRED_MAX = 3
+
+
 def rt_cpus() -> tuple[int, int] | None:
     """With ``--rt`` on a machine of two CPUs or more: the ECU's CPU and the bench's (the first
     and the last this process may use), so that neither preempts the other; None on one CPU."""
@@ -226,6 +230,9 @@ def run_on_bus(bench: Bench, nodes: dict[str, Node], node_faults: list[Fault], l
         raise BenchError("node_pause: not the plant on a bus: it is the bench's clock there (paused, "
                          "no bench time passes to resume it); kill it, or pause the controller or ECU")
     lk = bench._link()
+    if lk.proc is not None and lk.proc.poll() is not None:
+        raise BenchError(f"the ECU stopped answering: its process (hil ecu) has exited, code "
+                         f"{lk.proc.returncode}")
     drain(lk.uplink)     # what the bus carried between runs
     if not lk.ready:
         try:
@@ -248,7 +255,10 @@ def run_on_bus(bench: Bench, nodes: dict[str, Node], node_faults: list[Fault], l
             times[key] = PlantTime(codec, tick)
             port = FaultyBus(raw, codec, mine, times[key].now, events.append, watch=times[key].see)
             opened.append(port)
-            runtimes[key] = Runtime(node, port, Codec(codec.db), clock, answer_wait=wait,
+            # The runner's BENCH_CONTROL counter runs on across the session's runs: a START
+            # repeating the previous run's last counter would not be new to the ECU (ECU-E06).
+            own = lk.runner_codec if key == "runner" else Codec(codec.db)
+            runtimes[key] = Runtime(node, port, own, clock, answer_wait=wait,
                                     tick_gated=key == "plant")
         # The stimulus before the plant in every round: GAP_CMD k leaves before PLANT_STATE k + 1
         # even when the plant need not wait for it (a fault withholds it) and ECU_STATUS k is in.
@@ -276,11 +286,19 @@ def run_on_bus(bench: Bench, nodes: dict[str, Node], node_faults: list[Fault], l
             for bus in opened:
                 drain(bus)
             clock.start()
+            gated = runtimes["plant"]
+            # Lockstep: an expired wait (bench.lockstep_timeout) is never the machine's; after
+            # LOCKSTEP_EXPIRED_MAX of them the ECU has stopped answering, and the run ends there
+            # (what it recorded is judged: ECU-T01 names the silence) instead of waiting out
+            # every remaining tick.
+            def gave_up() -> bool:
+                return bench.clock == "lockstep" and gated.answer_timeouts >= LOCKSTEP_EXPIRED_MAX
+
             try:
-                group.run(until=runtimes["plant"].done, max_time=limit)
+                group.run(until=lambda: gated.done() or gave_up(), max_time=limit)
                 faults.poll()         # the edges due at the end of the last tick
-                # the last answers, for the log
-                end = clock.now() + wait + 2 * tick
+                # the last answers, for the log (none to wait for from an ECU that stopped)
+                end = clock.now() + (0.0 if gave_up() else wait) + 2 * tick
                 group.run(until=lambda: clock.now() >= end, max_time=end + 1.0)
             except RunTimeout:
                 raise BenchError(f"the plant did not finish its {plant.n_ticks} ticks within "
@@ -392,14 +410,16 @@ class Link:
                 self.watch = MachineWatch(tick / WATCH_PER_TICK, rt, self.proc.pid)
         self.ready = False
         self.scenario = scenario     # BENCH_CONTROL.SCENARIO of the session's stop
+        from hil.contract.codec import Codec, load_database
+
+        self.runner_codec = Codec(load_database())   # BENCH_CONTROL's counter, for every run
 
 
     def close(self) -> None:
         """BENCH_CONTROL stop for the ECU, then end what this link started."""
-        from hil.contract.codec import Codec, load_database
         from hil.contract.enums import Clock, Command
 
-        self.uplink.send(Codec(load_database()).encode(
+        self.uplink.send(self.runner_codec.encode(
             "BENCH_CONTROL", {"COMMAND": Command.STOP, "SCENARIO": self.scenario,
                               "CLOCK": Clock.LOCKSTEP}))
         if self.proc is not None:

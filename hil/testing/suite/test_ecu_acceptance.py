@@ -19,12 +19,14 @@ import pytest
 from hil import Step
 from hil.bench.observers import answer_cycle_violations
 from hil.contract.enums import EcuFault, EcuState, NodeState, label_of
+from hil.testing.suite.gates import answering
 
 GAP_LOW, GAP_HIGH = 150e-6, 200e-6    # a 50 µm step inside the valve's range (ECU-M02)
 STEP_AT = 0.05
 FAULT_AT, FAULT_FOR = 0.10, 0.05
 RUN = 0.20
 CLEAN_RUN = 0.35      # at least three HEARTBEAT_ECU periods, in real time too
+C_OPT_AT, C_OPT_BEFORE, C_OPT_AFTER = 0.2, 900.0, 4000.0   # ECU-C05: a step the ECU ignores
 #: The babbling node's rate [frames/s] (ECU-B01), in lockstep and in real time: on the embedded
 #: bus each frame costs the bench process (its sender and its log) and the kernel some 50 µs,
 #: so in real time, beside the bench's own 1 kHz, a 2-core machine carries 2.5 kHz of babble;
@@ -36,7 +38,8 @@ BABBLE_RATE = {False: 10000.0, True: 2500.0}
 def clean(bench_factory):
     """One run without faults: a GAP_REF step, then held."""
     bench = bench_factory()
-    bench.stimulate(gap_ref=Step(at=STEP_AT, before=GAP_LOW, after=GAP_HIGH))
+    bench.stimulate(gap_ref=Step(at=STEP_AT, before=GAP_LOW, after=GAP_HIGH),
+                    c_opt=Step(at=C_OPT_AT, before=C_OPT_BEFORE, after=C_OPT_AFTER))
     return bench.run(CLEAN_RUN)
 
 
@@ -62,14 +65,18 @@ def _answered_at(result, message: str = "ECU_STATUS") -> np.ndarray:
 
 def test_answers_every_plant_state(clean, hil):
     hil.figure(clean, "clean run: GAP_REF step")
+    answering(clean, hil)
     lat = clean.observations.latency
     tick = _cycles(clean, 1)
     # Extra answers first: they do not depend on the machine, and an ECU that babbles is named for
     # it even when its extra frames also make its answers late (seen in real time beside a hog).
     hil.check("ECU-T01", lat["extra"], 0, unit="extra answers")
     if clean.machine is None:
+        late = sum(1 for v in lat["answers_s"].values() if v >= tick)
         hil.check("ECU-T02", lat["max_s"], tick, "<", unit="s",
-                  note="latency PLANT_STATE k -> ECU_STATUS k")
+                  note=f"latency PLANT_STATE k -> ECU_STATUS k; {late} of {lat['answered']} answers "
+                       "a tick or more late (charged here only: the other requirements count on "
+                       "the ticks answered)")
     else:
         own = clean.observations.machine["own_s"]
         late = [k for k, v in lat["answers_s"].items() if v >= tick]
@@ -86,6 +93,7 @@ def test_answers_every_plant_state(clean, hil):
 
 
 def test_tracks_gap_ref_step(clean, hil):
+    answering(clean, hil)
     _, gap = clean.signal("ECU_STATUS.GAP")
     t = _answered_at(clean)
     band = 0.02 * (GAP_HIGH - GAP_LOW)
@@ -96,6 +104,45 @@ def test_tracks_gap_ref_step(clean, hil):
     settle = round((last_out + tick - STEP_AT) / tick) * tick   # first sample in band, for good
     hil.check("ECU-M02", settle, clean.cfg.pid.settling_time, unit="s",
               note="2 % band of the step")
+    # ECU-C01: GAP_CMD k - 1, the newest, is applied in the period PLANT_STATE k releases: the
+    # answer to the step's tick + 1 has left GAP_LOW already
+    k = round(STEP_AT / tick)
+    moved = t[(t > STEP_AT) & (np.abs(gap - GAP_LOW) > band)]
+    hil.check("ECU-C01", None if moved.size == 0 else round(moved[0] / tick) - k, 1, "==",
+              unit="ticks", note="from the GAP_CMD with the step to the first answer that moved")
+    # ECU-C05: C_OPT steps while GAP_REF is held; the valve stays in the band
+    held = (t >= C_OPT_AT) & (t < CLEAN_RUN)
+    hil.check("ECU-C05", int(np.count_nonzero(held & (np.abs(gap - GAP_HIGH) > band))), 0,
+              unit="answers off the 2 % band", note=f"C_OPT {C_OPT_BEFORE:g} -> {C_OPT_AFTER:g} "
+                                                    "Ns/m: not used by the ECU")
+
+
+def test_power_up_and_stop(clean, hil):
+    """ECU-S01..S04 and S08 from the clean run's first answers and its end."""
+    answering(clean, hil)
+    _, ticks = clean.signal("ECU_STATUS.TICK")
+    _, state = clean.signal("ECU_STATUS.STATE")
+    _, fault = clean.signal("ECU_STATUS.FAULT")
+    _, gap = clean.signal("ECU_STATUS.GAP")
+    hil.check("ECU-S01", int(np.count_nonzero(state == EcuState.INIT)), 0,
+              unit="answers with STATE init")
+    first = np.flatnonzero(ticks == 0)
+    hil.check("ECU-S02", first.size, 1, "==", unit="answers to PLANT_STATE 0",
+              note="READY by the run's start (power-up done on the first timer tick)")
+    if first.size:
+        i = first[0]
+        hil.check("ECU-S04", float(state[i] == EcuState.READY and fault[i] == EcuFault.NONE), 1.0,
+                  "==", note=f"answer 0: STATE {label_of(EcuState, int(state[i]))}, FAULT "
+                             f"{label_of(EcuFault, int(fault[i]))}: ready, none")
+        hil.check("ECU-S04", gap[i] / clean.cfg.damper.gap_max, 0.98, ">=",
+                  note="GAP / gap_max of answer 0: the open valve")
+    active = ticks[state == EcuState.ACTIVE]
+    hil.check("ECU-S03", int(active.min()) if active.size else None, 1, "==", unit="tick",
+              note="first ACTIVE answer: the one after GAP_CMD 0")
+    if clean.stopped:
+        seq = clean.observations.nodes["ECU"]["states"]
+        hil.check("ECU-S08", float(bool(seq) and seq[-1] == NodeState.STOPPED), 1.0, "==",
+                  note="HEARTBEAT_ECU STATE stopped after BENCH_CONTROL stop")
 
 
 # Each way of losing valid commands: (fault, SAFE reason the ECU must give).
@@ -134,6 +181,7 @@ def test_goes_safe(bench, hil, requirement):
     r = bench.run(RUN)
     reaction = next(x for x in r.observations.reactions if x["fault"] == fault.label)
     hil.figure(r, f"{requirement}: {fault.label}")
+    answering(r, hil)
     limit, allowed = _reaction_limit(r, r.cfg.bench.safe_after_cycles + 1)
     hil.check(requirement, reaction["safe_after_s"], limit, unit="s",
               note=f"SAFE reason {reaction['reason']}" + _timed(bench, allowed))
@@ -156,17 +204,24 @@ def test_leaves_safe(bench, hil):
     bench.stimulate(gap_ref=GAP_LOW)
     fault = bench.inject("stop", FAULT_AT, "GAP_CMD", duration=FAULT_FOR)
     r = bench.run(RUN)
-    _, end = r.fault_window(fault.label)
+    start, end = r.fault_window(fault.label)
     _, state = r.signal("ECU_STATUS.STATE")
     t = _answered_at(r)
-    back = t[(t >= end) & (state == EcuState.ACTIVE)]
     hil.figure(r, "recovery after silence")
+    answering(r, hil)
+    # Leaving SAFE is measured only where SAFE was entered: an ECU that never went SAFE during
+    # the fault has nothing to leave, and its S07 is a FAIL (measured: none), not a pass.
+    entered = np.flatnonzero((t >= start) & (t <= end) & (state == EcuState.SAFE))
+    back = t[(t >= end) & (state == EcuState.ACTIVE)]
     limit, allowed = _reaction_limit(r, 2)
-    hil.check("ECU-S07", back[0] - end if back.size else None, limit, unit="s",
-              note="the first valid GAP_CMD after the fault, one pipeline tick" + _timed(bench, allowed))
+    hil.check("ECU-S07", back[0] - end if back.size and entered.size else None, limit, unit="s",
+              note=("the first valid GAP_CMD after the fault, one pipeline tick"
+                    if entered.size else "SAFE never entered during the fault: nothing left")
+              + _timed(bench, allowed))
 
 
 def test_heartbeat(clean, hil):
+    answering(clean, hil)
     cyc = clean.observations.cycles.get("HEARTBEAT_ECU", {})
     cycle = cyc.get("cycle_ms")
     p50 = cyc.get("period_ms", {}).get("p50")
@@ -184,6 +239,7 @@ def test_heartbeat(clean, hil):
 
 
 def test_own_frames_e2e(clean, hil):
+    answering(clean, hil)
     for name in ("ECU_STATUS", "HEARTBEAT_ECU"):
         e = clean.observations.e2e.get(name, {})
         hil.check("ECU-E01", e.get("crc_errors"), 0, unit=f"{name} CRC errors")
@@ -195,12 +251,14 @@ def test_force_limit(bench, hil):
     gap_min = bench.cfg.damper.gap_min
     bench.stimulate(gap_ref=Step(at=0.02, before=gap_min, after=gap_max))   # the hardest step
     r = bench.run(0.08)
+    answering(r, hil)
     f = r["ECU_STATUS.F_PZT"]
     hil.figure(r, "full-range step")
     hil.check("ECU-F05", float(np.abs(f).max()), r.cfg.valve.force_limit, unit="N")
 
 
 def test_bus_discipline(clean, bench, hil):
+    answering(clean, hil)
     unknown = clean.observations.nodes["unknown_ids"]["ids"]
     hil.check("ECU-T04", sum(v["frames"] for v in unknown.values()), 0, unit="frames of non-DBC ids")
     if bench.clock != "realtime":
@@ -230,5 +288,26 @@ def test_survives_babbling_node(bench, hil):
     hil.figure(r, f"babbling node 0x005 at {rate / 1e3:g} kHz")
     note = f"babble at {rate / 1e3:g} kHz" + (" (real time: what the bus carries here, see docs/testing.md)"
                                               if bench.clock == "realtime" else "")
-    hil.check("ECU-B01", r.observations.latency["unanswered"], 0, unit="ticks unanswered", note=note)
+    answering(r, hil)
+    _, asked = r.signal("PLANT_STATE.TICK")
+    answers = r.observations.latency["answers_s"]
+    k0 = round(FAULT_AT / r.cfg.bench.tick)
+    k1 = round((FAULT_AT + FAULT_FOR) / r.cfg.bench.tick) + r.cfg.bench.safe_after_cycles
+    missed = sum(1 for k in asked.astype(int) if k0 <= k <= k1 and k not in answers)
+    hil.check("ECU-B01", missed, 0, unit="ticks unanswered", note=note + " (its window + N ticks)")
     hil.check("ECU-B01", len(r.observations.ecu["safe_entries"]), 0, unit="SAFE entries")
+
+
+def test_next_run_starts_afresh(bench_factory, hil):
+    """ECU-E06 between runs: two runs of 16 ticks, the second's PLANT_STATE 0 carrying the counter
+    the first run's last one had (15 ticks later on the 0..14 ring); the ECU answers it. On a bus
+    the ECU lives across the runs; in process each run has a fresh ECU, so there it passes alike."""
+    ticks = 16
+    for _ in range(2):
+        bench = bench_factory()
+        bench.stimulate(gap_ref=GAP_LOW)
+        r = bench.run(ticks * bench.tick)
+    answering(r, hil)
+    answered = r.observations.latency["answers_s"]
+    hil.check("ECU-E06", 0 if 0 in answered else 1, 0, unit="second run's tick 0 unanswered",
+              note="a BENCH_CONTROL start: every receiver's last counter forgotten")
