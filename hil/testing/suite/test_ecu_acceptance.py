@@ -129,17 +129,18 @@ def test_power_up_and_stop(clean, hil):
     first = np.flatnonzero(ticks == 0)
     hil.check("ECU-S02", first.size, 1, "==", unit="answers to PLANT_STATE 0",
               note="READY by the run's start (power-up done on the first timer tick)")
-    if first.size:
+    # (on a bus the ECU runs on between a session's runs: READY only before its first)
+    if first.size and clean.stopped:
         i = first[0]
         hil.check("ECU-S04", float(state[i] == EcuState.READY and fault[i] == EcuFault.NONE), 1.0,
                   "==", note=f"answer 0: STATE {label_of(EcuState, int(state[i]))}, FAULT "
                              f"{label_of(EcuFault, int(fault[i]))}: ready, none")
         hil.check("ECU-S04", gap[i] / clean.cfg.damper.gap_max, 0.98, ">=",
                   note="GAP / gap_max of answer 0: the open valve")
-    active = ticks[state == EcuState.ACTIVE]
-    hil.check("ECU-S03", int(active.min()) if active.size else None, 1, "==", unit="tick",
-              note="first ACTIVE answer: the one after GAP_CMD 0")
     if clean.stopped:
+        active = ticks[state == EcuState.ACTIVE]
+        hil.check("ECU-S03", int(active.min()) if active.size else None, 1, "==", unit="tick",
+                  note="first ACTIVE answer: the one after GAP_CMD 0")
         seq = clean.observations.nodes["ECU"]["states"]
         hil.check("ECU-S08", float(bool(seq) and seq[-1] == NodeState.STOPPED), 1.0, "==",
                   note="HEARTBEAT_ECU STATE stopped after BENCH_CONTROL stop")

@@ -136,6 +136,9 @@ def test_ready(run, hil):
     """READY before the first valid GAP_CMD: answered, valve open, FAULT per ECU-F01; SAFE from
     READY by the command watchdog, counted from the first PLANT_STATE."""
     r, a = run
+    if not r.stopped:
+        pytest.skip("on a bus the ECU runs on between the runs of a session: READY only in its "
+                    "first (these checks run in process)")
     n = r.cfg.bench.safe_after_cycles
     hil.check("ECU-S04", a.count(0.0, n * a.tick, STATE=EcuState.READY), n, ">=",
               unit="READY answers of ticks 0..N-1")
@@ -208,22 +211,28 @@ def test_hold_and_open(run, hil):
               unit="SAFE answers", note="GAP_REF 0 in open is not checked")
 
 
-def _last_heartbeat(result, signal: str) -> float | None:
+def _counted(result, signal: str) -> float | None:
+    """HEARTBEAT_ECU.``signal`` (a count since power-up) of the run's last heartbeat: in process
+    the ECU is fresh, so that is what this run's windows made."""
     _, v = result.signal(f"HEARTBEAT_ECU.{signal}")
     return float(v[-1]) if v.size else None
 
 
 def test_reception_counters(run, hil):
     r, _ = run
-    hil.check("ECU-E06", _last_heartbeat(r, "LOST_FRAMES"), LOST_EXPECTED, "==",
+    if not r.stopped:
+        pytest.skip("on a bus the ECU's receiver times out on its own clock while the lockstep "
+                    "bench pauses between ticks (ECU-E08), and its heartbeat comes when its clock "
+                    "says: the counts are judged in process, on the bench's time")
+    hil.check("ECU-E06", _counted(r, "LOST_FRAMES"), LOST_EXPECTED, "==",
               unit="LOST_FRAMES", note="2 dropped + a jump of 5 + 3 dropped (a timeout: none) "
                                        "+ 2 bad CRC + 1 wrong length")
-    hil.check("ECU-E08", _last_heartbeat(r, "LOST_FRAMES"), LOST_EXPECTED, "==", unit="LOST_FRAMES",
+    hil.check("ECU-E08", _counted(r, "LOST_FRAMES"), LOST_EXPECTED, "==", unit="LOST_FRAMES",
               note="3 missing 1 ms frames are a timeout (more than 3 cycles): resynchronized, "
                    "none counted lost")
-    hil.check("ECU-E09", _last_heartbeat(r, "E2E_ERRORS"), E2E_ERRORS_EXPECTED, "==",
+    hil.check("ECU-E09", _counted(r, "E2E_ERRORS"), E2E_ERRORS_EXPECTED, "==",
               unit="E2E_ERRORS", note="2 bad CRC + 1 wrong length")
-    hil.check("ECU-E04", _last_heartbeat(r, "E2E_ERRORS"), E2E_ERRORS_EXPECTED, "==",
+    hil.check("ECU-E04", _counted(r, "E2E_ERRORS"), E2E_ERRORS_EXPECTED, "==",
               unit="E2E_ERRORS", note="the wrong length counted, the frame dropped")
     _, state = r.signal("ECU_STATUS.STATE")
     t = r.signal("ECU_STATUS.TICK")[1] * r.cfg.bench.tick
