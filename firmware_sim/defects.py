@@ -25,13 +25,18 @@ class Defects:
     babble: bool = False                 # ECU_STATUS repeated BABBLE_FRAMES times per period
     never_safe: bool = False             # never enters SAFE (so never leaves it either)
     crash: bool = False                  # stops at its first PLANT_STATE: sends nothing more
+    dtc_never_confirmed: bool = False    # a DTC is pending, never confirmed
+    clear_not_clearing: bool = False     # ClearDiagnosticInformation answers, clears nothing
+    security_bypassed: bool = False      # calibration written and routines run while locked
+    wrong_nrc: bool = False              # NRC requestOutOfRange (0x31) sent as generalReject (0x10)
+    late_response: bool = False          # every UDS answer 1.5 P2 after its request
 
     @classmethod
     def from_names(cls, names: list[str] | tuple[str, ...] = ()) -> Defects:
         """The defects named; ``ValueError`` for an unknown name."""
-        unknown = sorted(set(names) - set(DEFECT_NAMES))
+        unknown = sorted(set(names) - set(ALL_DEFECT_NAMES))
         if unknown:
-            raise ValueError(f"unknown ECU defect {', '.join(unknown)} (known: {', '.join(DEFECT_NAMES)})")
+            raise ValueError(f"unknown ECU defect {', '.join(unknown)} (known: {', '.join(ALL_DEFECT_NAMES)})")
         return cls(**dict.fromkeys(names, True))
 
     @property
@@ -45,7 +50,14 @@ class Defects:
 
 
 CLEAN = Defects()
-DEFECT_NAMES = tuple(f.name for f in fields(Defects))
+#: The diagnostic defects (docs/diagnostics.md): caught by tests/test_diag_server.py; `hil test`
+#: has no diagnostic checks yet, so they are not among the suite's DEFECT_NAMES.
+DIAG_DEFECT_NAMES = ("dtc_never_confirmed", "clear_not_clearing", "security_bypassed", "wrong_nrc",
+                     "late_response")
+#: The defects the acceptance suite (`hil test --defects`) catches.
+DEFECT_NAMES = tuple(f.name for f in fields(Defects) if f.name not in DIAG_DEFECT_NAMES)
+#: Every defect `hil ecu --defect` seeds.
+ALL_DEFECT_NAMES = DEFECT_NAMES + DIAG_DEFECT_NAMES
 #: ``late_safe``: the command watchdog's limit is this many times the stated one.
 LATE_SAFE_FACTOR = 4
 #: ``slow_tracking``: time constant of the lag on the reference [s].

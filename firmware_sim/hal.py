@@ -35,3 +35,11 @@ class ValveDriver(Protocol):
     def run_period(self, gap_ref: float, vx: float) -> ValveReading:
         """Track ``gap_ref`` for one bus period at relative velocity ``vx``; the reading at its end."""
         ...
+
+    def gains(self) -> tuple[float, float, float]:
+        """The position loop's PID gains (kp [N/m], ki [N/(m s)], kd [N s/m]): its calibration."""
+        ...
+
+    def set_gains(self, kp: float, ki: float, kd: float) -> None:
+        """New PID gains from the next period on (calibration written over UDS)."""
+        ...

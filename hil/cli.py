@@ -34,6 +34,7 @@ COMMAND_MODULES = {
     "sweep": "hil.commands.sweep",
     "compare": "hil.commands.compare",
     "test": "hil.commands.test",
+    "diag": "hil.commands.diag",
 }
 
 

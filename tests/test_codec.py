@@ -18,6 +18,11 @@ def db():
     return load_database()
 
 
+def signal_messages(codec: Codec) -> list[str]:
+    """The messages with signals: every one but the ISO-TP transport frames (test_diag_contract)."""
+    return [n for n in codec.names if not codec.transport(n)]
+
+
 def payload(codec: Codec, name: str, which: str) -> dict[str, float]:
     pick = {"min": lambda s: s.minimum, "max": lambda s: s.maximum,
             "zero": lambda s: min(max(0, s.minimum), s.maximum)}[which]
@@ -28,7 +33,7 @@ def payload(codec: Codec, name: str, which: str) -> dict[str, float]:
 def test_round_trip_at_limits(db, which):
     codec = Codec(db)
     rx = Receiver(codec, codec.names)
-    for name in codec.names:
+    for name in signal_messages(codec):
         sent = payload(codec, name, which)
         msg = codec.encode(name, sent)
         assert msg.is_fd and msg.bitrate_switch and len(msg.data) == codec.message(name).length
@@ -42,7 +47,7 @@ def test_round_trip_at_limits(db, which):
 
 def test_every_flipped_bit_is_detected(db):
     codec = Codec(db)
-    for name in codec.names:
+    for name in signal_messages(codec):
         good = codec.encode(name, payload(codec, name, "zero"))
         for bit in range(8 * len(good.data)):
             rx = Receiver(codec, [name])
@@ -206,7 +211,7 @@ def _random_values(message, rng) -> dict[str, float]:
     return out
 
 
-NAMES = [m.name for m in load_database().messages]
+NAMES = signal_messages(Codec(load_database()))
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -430,7 +435,7 @@ def test_receiver_same_on_both_codecs(db):
 def test_codec_encode_is_cantools_plus_e2e(db):
     """Codec.encode's frame = cantools' encoding of the clamped values with E2E applied."""
     codec = Codec(db)
-    for name in codec.names:
+    for name in signal_messages(codec):
         m = db.get_message_by_name(name)
         values = payload(codec, name, "max")
         frame = codec.encode(name, values)

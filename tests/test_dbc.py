@@ -21,17 +21,25 @@ SIGNALS = {
     **{f"HEARTBEAT_{n}": {"STATE", "VERSION_MAJOR", "VERSION_MINOR", "E2E_ERRORS", "LOST_FRAMES",
                           "LATE_TICKS"} for n in ("PLANT", "CONTROLLER", "ECU")},
 }
+#: The diagnostic ISO-TP frames (docs/diagnostics.md): event frames, no E2E, one signal.
+TRANSPORT = {"DIAG_REQ_FUNC": 0x7DF, "DIAG_REQ_PHYS": 0x7E0, "DIAG_RESP": 0x7E8}
 
 
 def test_messages_signals_and_e2e():
     db = load_database()
     codec = Codec(db)
-    assert {m.name for m in db.messages} == set(SIGNALS)
+    assert {m.name for m in db.messages} == set(SIGNALS) | set(TRANSPORT)
     for m in db.messages:
+        if m.name in TRANSPORT:
+            assert codec.transport(m.name) and m.frame_id == TRANSPORT[m.name]
+            assert m.is_fd and m.length == 64 and not m.cycle_time and codec.data_id(m.name) is None
+            assert [s.name for s in m.signals] == ["N_PCI_TYPE"]
+            continue
         assert {s.name for s in m.signals} == SIGNALS[m.name] | {"E2E_CRC", "E2E_COUNTER"}
         assert m.is_fd and not m.is_extended_frame and m.cycle_time
         assert is_protected(m) and codec.data_id(m.name)
-    assert len({codec.data_id(n) for n in codec.names}) == len(codec.names)
+    protected = [n for n in codec.names if not codec.transport(n)]
+    assert len({codec.data_id(n) for n in protected}) == len(protected)
 
 
 def test_resolution_requirements():

@@ -34,8 +34,9 @@ def test_committed_document_has_the_dbc_tables():
 def test_document_covers_every_frame_and_signal_of_the_ecu():
     db = load_database()
     rx, tx = ecu_messages(db)
-    assert {m.name for m in rx} == {"BENCH_CONTROL", "PLANT_STATE", "GAP_CMD"}
-    assert {m.name for m in tx} == {"ECU_STATUS", "HEARTBEAT_ECU"}
+    assert {m.name for m in rx} == {"BENCH_CONTROL", "PLANT_STATE", "GAP_CMD", "DIAG_REQ_PHYS",
+                                    "DIAG_REQ_FUNC"}
+    assert {m.name for m in tx} == {"ECU_STATUS", "HEARTBEAT_ECU", "DIAG_RESP"}
     generated = TEXT.split(BEGIN)[1].split(END)[0]
     for m in rx + tx:
         assert f"#### {m.name}" in generated

@@ -71,7 +71,8 @@ def measure(repeat: int, number: int) -> dict[str, dict[str, dict[str, float]]]:
     db = load_database()
     codecs = {"generic": Codec(db, compiled=False), "compiled": Codec(db)}
     out = {}
-    for name in codecs["compiled"].names:
+    # The transport frames (ISO-TP) carry bytes, not signals: nothing is encoded there.
+    for name in [n for n in codecs["compiled"].names if not codecs["compiled"].transport(n)]:
         work = {path: _workload(codec, name) for path, codec in codecs.items()}
         rows = {}
         for op in OPERATIONS:

@@ -10,8 +10,10 @@ import cantools
 from cantools.database import Database
 
 from hil.config import Config
+from hil.contract import diag_icd
 from hil.contract.busload import bus_load, required_ranges
 from hil.contract.codec import Codec, is_protected, load_database
+from hil.contract.diagnostics import load_description
 from hil.contract.icd import render, splice
 
 ICD_FILE = Path("docs") / "ecu_interface.md"
@@ -25,7 +27,8 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     c.add_argument("--dbc", metavar="FILE", help="DBC file (default: dbc/active_damper.dbc)")
     c.set_defaults(func=run)
     d = dsub.add_parser("doc", parents=[common],
-                        help="write the DBC's frame and signal tables into the ECU interface document")
+                        help="write the DBC's frame and signal tables and the diagnostic tables "
+                             "(hil/contract/diagnostics.yaml) into the ECU interface document")
     d.add_argument("--out", metavar="FILE", default=str(ICD_FILE),
                    help=f"the document (default: {ICD_FILE}); its generated section is replaced")
     d.add_argument("--check", action="store_true",
@@ -77,8 +80,11 @@ def _print_text(doc: dict[str, Any]) -> None:
     print(f"{'message':<22} {'id':>5} {'len':>3} {'cycle':>7} {'frame':>9} {'load':>7}  senders -> receivers")
     for m in doc["messages"]:
         frame = "n/a" if m["frame_us"] is None else f"{m['frame_us']:.1f}us"
-        print(f"{m['name']:<22} {m['id']:#5x} {m['length']:>3} {m['cycle_ms']:>5}ms {frame:>9} "
+        every = f"{'>=' if m['event'] else ''}{m['cycle_ms']}ms"
+        print(f"{m['name']:<22} {m['id']:#5x} {m['length']:>3} {every:>7} {frame:>9} "
               f"{m['load']:>7.2%}  {','.join(m['senders'])} -> {','.join(m['receivers'])}")
+    if any(m["event"] and m["cycle_ms"] for m in doc["messages"]):
+        print("(>=: an event message at its smallest gap, GenMsgDelayTime: the diagnostic frames)")
     print(f"total worst-case load {doc['total']:.2%} on {fd} (limit {doc['max_load']:.0%})")
     for p in doc["problems"]:
         print(f"problem: {p}")
@@ -111,6 +117,7 @@ def run_doc(args: argparse.Namespace, cfg: Config) -> int:
     try:
         text = path.read_text(encoding="utf-8")
         updated = splice(text, render(load_database()))
+        updated = splice(updated, diag_icd.render(load_description()), diag_icd.BEGIN, diag_icd.END)
     except (OSError, UnicodeDecodeError, ValueError) as exc:
         raise UsageError(f"{path}: {exc}") from None
     current = updated == text

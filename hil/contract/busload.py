@@ -28,7 +28,12 @@ Time = (17 + 4 + 13) / f_nominal + (5 + 8n + s - 4 + 4 + CRC + fixed stuff) / f_
 Every FD frame of the DBC uses the bit-rate switch.
 
 The load of a message is its worst-case frame time divided by its cycle time; the total is the sum
-(each frame sent once per cycle, no retransmissions).
+(each frame sent once per cycle, no retransmissions). A message sent on event (the diagnostic
+ISO-TP frames) has no cycle time; its worst case is one frame every ``GenMsgDelayTime`` (the
+smallest gap between two of its frames, the attribute of the DBC), which its senders keep: the
+ECU's ISO-TP flow control asks the tester for STmin = that gap and the ECU sends its consecutive
+frames no faster, one request is served at a time (docs/diagnostics.md). Request and response
+are both charged at that rate at once, though UDS is half duplex (a bound, not an estimate).
 """
 
 from __future__ import annotations
@@ -44,6 +49,7 @@ FD_ARBITRATION_BITS = 17       # SOF, ID, RRS, IDE, FDF, res, BRS
 FD_CONTROL_DATA_BITS = 5       # ESI, DLC (data phase, before the data bytes)
 TAIL_BITS = 13                 # CRC delimiter, ACK slot, ACK delimiter, EOF, IFS
 STUFF_COUNT_BITS = 4
+DELAY_ATTRIBUTE = "GenMsgDelayTime"
 
 
 def classic_frame_bits(n: int) -> int:
@@ -71,18 +77,28 @@ def frame_time(message: Message, cfg_bus: BusConfig) -> float | None:
     return classic_frame_bits(message.length) / cfg_bus.bitrate if message.length <= 8 else None
 
 
+def min_interval_ms(message: Message) -> int | None:
+    """``GenMsgDelayTime`` of an event message [ms] (the smallest gap between two of its frames),
+    None when the DBC gives none."""
+    attrs = message.dbc.attributes if message.dbc is not None else {}
+    delay = attrs.get(DELAY_ATTRIBUTE)
+    return int(delay.value) if delay is not None and int(delay.value) > 0 else None
+
+
 def bus_load(db: Database, cfg_bus: BusConfig) -> dict[str, Any]:
-    """Per-message and total worst-case load (fraction of bus time) on the configured bus."""
+    """Per-message and total worst-case load (fraction of bus time) on the configured bus: a
+    cyclic message once per cycle, an event message once per ``GenMsgDelayTime``."""
     rows, errors, total = [], [], 0.0
     for m in db.messages:
         t = frame_time(m, cfg_bus)
-        cycle = m.cycle_time / 1000.0 if m.cycle_time else None
+        interval = m.cycle_time or min_interval_ms(m)
+        cycle = interval / 1000.0 if interval else None
         if t is None:
             errors.append(f"{m.name}: CAN FD frame of {m.length} bytes on a classic bus (bus.fd false)")
         load = t / cycle if t is not None and cycle else 0.0
         total += load
         rows.append({"name": m.name, "id": m.frame_id, "length": m.length, "fd": bool(m.is_fd),
-                     "cycle_ms": m.cycle_time, "senders": list(m.senders),
+                     "cycle_ms": interval, "event": not m.cycle_time, "senders": list(m.senders),
                      "receivers": sorted(m.receivers), "frame_us": None if t is None else t * 1e6,
                      "load": load})
     return {"bitrate": cfg_bus.bitrate, "data_bitrate": cfg_bus.data_bitrate,

@@ -10,6 +10,12 @@ value counts as outside only when it exceeds a limit by more than half a step (q
 
 Node code uses message and signal names only, never raw ids.
 
+Transport frames: a message the DBC marks ``DiagRequest`` or ``DiagResponse`` (the diagnostic
+ISO-TP frames) carries a PDU of ISO 15765-2, not signals: its values are ``{"DATA": bytes}``
+one way and ``{"DATA": bytes, "N_PCI_TYPE": int}`` the other (the frame type, its one signal in
+the DBC, for the log). Its length is any CAN FD length up to the DBC's (ISO-TP chooses it and
+pads); it has no E2E (:func:`is_transport`).
+
 Speed: each message is compiled once from the DBC into straight-line Python
 (:mod:`hil.contract.codegen`: the range rule folded in, one statement per signal), instead of a
 generic encode/decode per frame. cantools stays the source of truth (every constant is read from
@@ -96,6 +102,18 @@ def is_protected(message: Message) -> bool:
             and (cnt.start, cnt.length) == (8, 4) and crc.byte_order == cnt.byte_order == "little_endian")
 
 
+TRANSPORT_ATTRIBUTES = ("DiagRequest", "DiagResponse")
+#: The one value of a transport frame's values that a sender gives.
+PDU = "DATA"
+_FD_LENGTHS = frozenset((*range(0, 9), 12, 16, 20, 24, 32, 48, 64))
+
+
+def is_transport(message: Message) -> bool:
+    """True for a diagnostic ISO-TP frame (``DiagRequest``/``DiagResponse`` yes in the DBC)."""
+    attrs = message.dbc.attributes if message.dbc is not None else {}
+    return any(a in attrs and int(attrs[a].value) == 1 for a in TRANSPORT_ATTRIBUTES)
+
+
 def _apply(values: dict[str, Any], counts: Counter[str], bounds: tuple[Bound, ...]) -> dict[str, Any]:
     """The range rule over ``bounds``, in place: the generic path (the generated one writes it out)."""
     for b in bounds:
@@ -125,7 +143,12 @@ class _Spec:
         given = [s.name for s in message.signals if s.name not in E2E_SIGNALS]
         self.given = frozenset(given)             # the signals a sender gives (not E2E's)
         self._bounds: dict[float, tuple[Bound, ...]] = {}
-        if compiled and fits(message):
+        self.transport = is_transport(message)
+        if self.transport:
+            self.limits, self.given = {}, frozenset((PDU,))
+            self.encode, self.decode = self._encode_pdu, self._decode_pdu
+            self.receive = lambda data, counts: self._decode_pdu(data)
+        elif compiled and fits(message):
             send = tuple(b for b in self.bounds(0.0) if b.signal in self.given)
             code = compile_message(message, given, send, self.bounds(1.0), self.check_keys)
             self.encode, self.decode, self.receive = code.encode, code.decode, code.receive
@@ -158,6 +181,22 @@ class _Spec:
         _apply(payload, counts, self.bounds(0.0))
         payload.update(dict.fromkeys(self.signals - self.given, 0))
         return bytearray(self.message.encode(payload, scaling=True, padding=False, strict=False))
+
+    def fits_length(self, n: int) -> bool:
+        """True if a frame of ``n`` data bytes can be one of this message."""
+        return n == self.length or (self.transport and 1 <= n <= self.length and n in _FD_LENGTHS)
+
+    def _encode_pdu(self, values: Mapping[str, Any], counts: Counter[str]) -> bytearray:
+        if values.keys() != {PDU}:
+            raise ValueError(f"{self.name}: a transport frame takes {{{PDU!r}: bytes}}, "
+                             f"not {sorted(values)}")
+        data = bytearray(values[PDU])
+        if not self.fits_length(len(data)):
+            raise ValueError(f"{self.name}: {len(data)} bytes is no CAN FD length up to {self.length}")
+        return data
+
+    def _decode_pdu(self, data: bytes | bytearray) -> dict[str, Any]:
+        return {PDU: bytes(data), "N_PCI_TYPE": data[0] >> 4}
 
     def _decode(self, data: bytes | bytearray) -> dict[str, Any] | None:
         try:
@@ -200,6 +239,14 @@ class Codec:
         ms = self._specs[name].message.cycle_time
         return ms / 1000.0 if ms else None
 
+    def length_rule(self, name: str) -> Any:
+        """``(n) -> bool``: True if a frame of ``n`` data bytes can be one of ``name``."""
+        return self._specs[name].fits_length
+
+    def transport(self, name: str) -> bool:
+        """True if ``name`` is a diagnostic ISO-TP frame (:func:`is_transport`)."""
+        return self._specs[name].transport
+
     def data_id(self, name: str) -> int | None:
         """The E2E DataID, or None if the message is not E2E protected."""
         return self._specs[name].data_id
@@ -237,7 +284,7 @@ class Codec:
         """Raw decode, no E2E or range check: ``(name, values)``, or None if the id is unknown or
         the frame does not fit the message (wrong length, error/remote frame)."""
         spec = self._by_id.get((msg.arbitration_id, msg.is_extended_id))
-        if spec is None or msg.is_error_frame or msg.is_remote_frame or len(msg.data) != spec.length:
+        if spec is None or msg.is_error_frame or msg.is_remote_frame or not spec.fits_length(len(msg.data)):
             return None
         values = spec.decode(msg.data)
         return None if values is None else (spec.name, values)
@@ -253,6 +300,7 @@ class Codec:
 class _RxState:
     name: str
     length: int
+    fits_length: Any            # (n) -> bool: the codec's length rule of the message
     data_id: int | None
     timeout: float | None       # [s], None if not cyclic
     values: dict[str, Any]
@@ -310,8 +358,8 @@ class Receiver:
         self._by_id: dict[tuple[int, bool], _RxState] = {}
         for n in names:
             m, cycle = codec.message(n), codec.cycle_time(n)
-            st = _RxState(n, m.length, codec.data_id(n), timeout_cycles * cycle if cycle else None,
-                          codec.initial_values(n))
+            st = _RxState(n, m.length, codec.length_rule(n), codec.data_id(n),
+                          timeout_cycles * cycle if cycle else None, codec.initial_values(n))
             self._state[n] = self._by_id[(m.frame_id, m.is_extended_frame)] = st
         self.unknown = 0
         self.ignored = 0
@@ -336,7 +384,8 @@ class Receiver:
                 self.ignored += 1
             return None
         data = msg.data
-        if len(data) != st.length or msg.is_error_frame or msg.is_remote_frame:
+        if (len(data) != st.length and not st.fits_length(len(data))) or msg.is_error_frame \
+                or msg.is_remote_frame:
             st.malformed += 1
             return None
         data_id = st.data_id

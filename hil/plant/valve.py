@@ -52,12 +52,21 @@ class SimulatedValve:
         self.n_sub = sub_steps(period, valve_cfg.dt)
         tuned = ValveParams.from_config(valve_cfg)        # the gains are tuned at valve.dt
         valve = dataclasses.replace(tuned, dt=period / self.n_sub)
-        self.loop = pack_valve_loop(valve, resolve_gains(tuned, pid))
+        self._valve = valve
+        self._gains = resolve_gains(tuned, pid)
+        self.loop = pack_valve_loop(valve, self._gains)
         self.damper = load_direct_model(damper).packed
         self.limits = ValveLimits(damper.gap_min, damper.gap_max, valve.force_limit)
         self.state = initial_state(self.loop, damper.gap_max)
         # Load the compiled kernel at power-up, not in the first control period.
         valve_pid_run(self.state.copy(), self.loop, damper.gap_max, 0.0, 1, self.damper)
+
+    def gains(self) -> tuple[float, float, float]:
+        return (self._gains.kp, self._gains.ki, self._gains.kd)
+
+    def set_gains(self, kp: float, ki: float, kd: float) -> None:
+        self._gains = dataclasses.replace(self._gains, kp=kp, ki=ki, kd=kd)
+        self.loop = pack_valve_loop(self._valve, self._gains)
 
     def run_period(self, gap_ref: float, vx: float) -> ValveReading:
         f_valve = valve_pid_run(self.state, self.loop, gap_ref, vx, self.n_sub, self.damper)

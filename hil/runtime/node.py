@@ -76,6 +76,9 @@ class Node:
         self.state = INIT
         self.late_ticks = 0
         self.send: Send = _unbound
+        #: The reception counts of the node's receiver (:meth:`Receiver.stats`), given to it by
+        #: its runtime as :attr:`send` is: what a node reports of its own reception.
+        self.receive_stats: Callable[[], dict[str, Any]] = dict
 
     def on_frame(self, name: str, values: dict[str, Any], now: float) -> None:
         """A valid, fresh frame of one of :attr:`rx` arrived."""
@@ -160,6 +163,7 @@ class Runtime:
         self._hb_name = hb_name if hb_name in codec.names else None
         self.hb_period = codec.cycle_time(hb_name) if self._hb_name else math.inf
         node.send = self._send
+        node.receive_stats = self.receiver.stats
         #: Fault injection (``--slow-tick-us``): each tick takes at least this long (on the wall
         #: clock a busy wait; on the virtual clock the time it takes).
         self.slow_tick = 0.0
