@@ -93,3 +93,21 @@ def test_a_broken_description_is_refused():
     del doc["security"]
     with pytest.raises(DescriptionError):
         parse(doc)
+
+
+def test_every_diagnostic_statement_is_mapped_to_tests_that_exist():
+    """docs/diagnostics.md: each ECU-D statement in its traceability table, each test there."""
+    import ast
+    import re
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    text = (root / "docs" / "diagnostics.md").read_text(encoding="utf-8")
+    stated = set(re.findall(r"\*\*(ECU-D\d\d)\*\*", text))
+    table = dict(re.findall(r"^\| (ECU-D\d\d) \| (.+) \|$", text, flags=re.M))
+    assert len(stated) >= 25 and stated == set(table)
+    for ident, refs in table.items():
+        for ref in refs.split("; "):
+            file, _, func = ref.partition("::")
+            tree = ast.parse((root / "tests" / file).read_text(encoding="utf-8"))
+            assert func in {n.name for n in tree.body if isinstance(n, ast.FunctionDef)}, (ident, ref)
