@@ -36,7 +36,8 @@ class Defects:
         """The defects named; ``ValueError`` for an unknown name."""
         unknown = sorted(set(names) - set(ALL_DEFECT_NAMES))
         if unknown:
-            raise ValueError(f"unknown ECU defect {', '.join(unknown)} (known: {', '.join(ALL_DEFECT_NAMES)})")
+            raise ValueError(f"unknown ECU defect {', '.join(unknown)} "
+                             f"(known: {', '.join(ALL_DEFECT_NAMES)})")
         return cls(**dict.fromkeys(names, True))
 
     @property
