@@ -236,6 +236,8 @@ class VerdictConfig:
     e2e_errors_max: int             # frames with a bad CRC or length, all receivers
     sim_deviation_max_pct: float    # |RMS body bench / simulation - 1| [%]
     safe_entries_max: int           # ECU SAFE entries in a run without injected faults
+    foreign_rate_max_per_s: float   # peak of refused datagrams + frames of ids not in the DBC [1/s]
+    foreign_senders_max: int        # frames of DBC ids from an unexpected sender (E2E fails)
 
 
 @dataclass(frozen=True)

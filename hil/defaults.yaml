@@ -112,6 +112,13 @@ verdict:                     # limits a bench run must meet to be valid (`hil ru
   e2e_errors_max: 0          # frames with a bad CRC or length, all receivers
   sim_deviation_max_pct: 5.0 # |RMS body bench / single-process simulation - 1| [%]
   safe_entries_max: 0        # ECU SAFE entries in a run without injected faults
+  # Foreign traffic on the bus (docs/foreign-traffic.md; counted by the runner, which reads every
+  # frame): up to this peak rate the datagrams that are no CAN frame and the frames of ids not in
+  # the DBC (together) are survived and reported, and the run is judged as usual; above it the run
+  # fails naming them. Chosen well below what every bench process absorbs (`hil bench foreign`).
+  foreign_rate_max_per_s: 5000.0
+  foreign_senders_max: 0     # frames of DBC ids failing their E2E check (not from their sender):
+                             # they reach the nodes' receivers, which drop them (1 in 256 passes)
 
 bus:
   fd: true                   # CAN FD frames with bit-rate switch

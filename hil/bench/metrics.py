@@ -69,6 +69,10 @@ class BenchMetrics:
     #: each bus member's own counts (runner, nodes): datagrams refused as no valid CAN frame,
     #: frames the kernel dropped for a member that did not read in time (hil.transport.connect)
     bus_counts: dict[str, dict[str, int | None]] = field(default_factory=dict)
+    #: what the bus carried that no bench node sent, as the runner read it: per kind (refused
+    #: datagrams, frames of ids not in the DBC, of DBC ids from an unexpected sender) its count and
+    #: peak rate [1/s], and ``rated``: the first two together (hil.bench.foreign)
+    foreign: dict[str, dict[str, float]] = field(default_factory=dict)
     #: PASS / FAIL, its one-line reason and the checks (hil.bench.verdicts): the exit code
     verdict: dict[str, Any] = field(default_factory=lambda: {"verdict": FAIL, "reason": "not judged",
                                                              "checks": []})

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import json
 import logging
+import select
 import shutil
 import signal
 import time
@@ -39,10 +40,12 @@ from hil.bench.children import Children
 from hil.bench.control import HEARTBEATS, Control
 from hil.bench.cycle import RULE, CycleTimes
 from hil.bench.faults import Fault, RunFaults
+from hil.bench.foreign import ForeignTraffic
 from hil.bench.metrics import COMPLETED, BenchMetrics
 from hil.config import Config, dump
 from hil.contract.codec import Codec, load_database
 from hil.contract.enums import Command, NodeState
+from hil.transport import bus_fileno
 from hil.transport.connect import BusUnavailable, EmbeddedBus, bus_counts, embedded_bus, open_bus
 
 log = logging.getLogger("hil.run")
@@ -151,6 +154,8 @@ class BenchRun:
         self.wall = 0.0
         self.folder_lost = False
         self.heard: dict[str, float] = {}    # heartbeat name -> the runner's clock when last read
+        self.dropped_at: dict[str, int] = {}  # ... and the runner's kernel drops by then
+        self.foreign = ForeignTraffic(self.codec)   # what the bus carried that no node sent
         self.last_heard = 0.0                # ... and the last frame of any sender
         # A node a fault pauses or kills is silent by design.
         self.silence_excused = {f.param("node") for f in opts.faults
@@ -251,31 +256,53 @@ class BenchRun:
         """Log, check and record the waiting frames; returns a reason to end the run, if any.
 
         At most ``PUMP_BUDGET`` seconds of frames per call: a runner that falls behind (a loaded
-        machine) still gets round to its checks, and a fault still ends the run at once.
+        machine) still gets round to its checks, and a fault still ends the run at once. A frame
+        no bench node sent (:mod:`hil.bench.foreign`) is counted and logged, and nothing else: it
+        is no bench frame for the checks, the recording or the silence watch. A receive that
+        returns nothing while the bus's socket still has datagrams (a bus that passed over
+        frames it filtered out) does not end the batch.
         """
         budget_end = time.perf_counter() + PUMP_BUDGET + timeout
         msg = self._recv(timeout)
-        while msg is not None:
+        while True:
+            if msg is None:
+                if time.perf_counter() > budget_end or not self._waiting():
+                    break
+                msg = self._recv(0.0)
+                continue
             name = self.codec.name_of(msg)
-            if name is not None:   # cycle times are the sender's: its send time, not ours
+            foreign = self.foreign.frame(msg, name)
+            if foreign is None and name is not None:   # cycle times are the sender's: its send time
                 self.cycles.add(name, msg.timestamp)
             t = self._log(msg, is_rx=True)
-            self.last_heard = t
-            if name in HEARTBEAT_NAMES:
-                self.heard[name] = t
-            reason = self.control.check(msg, name)
-            if reason is not None:
-                return reason
-            got = self.control.accept(msg, t)
-            if got is not None:
-                try:
-                    self.stream.add(*got)
-                except OSError as exc:
-                    raise _WriteFailed(f"cannot write the signals: {exc.strerror or exc}") from None
+            if foreign is None:
+                self.last_heard = t
+                if name in HEARTBEAT_NAMES:
+                    self.heard[name] = t
+                    self.dropped_at[name] = self._dropped()
+                reason = self.control.check(msg, name)
+                if reason is not None:
+                    return reason
+                got = self.control.accept(msg, t)
+                if got is not None:
+                    try:
+                        self.stream.add(*got)
+                    except OSError as exc:
+                        raise _WriteFailed(f"cannot write the signals: {exc.strerror or exc}") from None
             if time.perf_counter() > budget_end:
                 break
             msg = self._recv(0.0)
+        self.foreign.refused(self.member)
         return None
+
+    def _waiting(self) -> bool:
+        """True if the runner's bus has a descriptor and datagrams wait in it."""
+        fd = bus_fileno(self.bus)
+        return fd is not None and bool(select.select([fd], [], [], 0.0)[0])
+
+    def _dropped(self) -> int:
+        """Frames the kernel dropped for the runner so far (0 on a bus that does not count them)."""
+        return getattr(self.member, "dropped", None) or 0
 
     def _drain(self, limit: float) -> str | None:
         """Take the frames still queued (for up to ``limit`` seconds); a reason to end, if any."""
@@ -394,9 +421,13 @@ class BenchRun:
                 faults = [n for n in HEARTBEATS if self.control.state(n) == NodeState.FAULT]
                 if faults:
                     return f"fault reported by {', '.join(faults)}"
-                reason = self._silent_node()
-                if reason is not None:
-                    return reason
+                if self._silent_node() is not None:
+                    reason = self._drain(0.5)    # a heartbeat still queued is read before any
+                    if reason is not None:       # node is blamed for its silence
+                        return reason
+                    reason = self._silent_node()
+                    if reason is not None:
+                        return reason
                 if now - t0 > limit:
                     return f"timeout: the plant did not finish within {limit:.0f} s"
                 if now >= next_ctrl:   # cyclic, on absolute deadlines; ignored by running nodes
@@ -418,15 +449,23 @@ class BenchRun:
     def _silent_node(self) -> str | None:
         """A node whose heartbeat stopped while the bus still carried other frames.
 
-        Silence is measured on the runner's clock between frames it read, in their order: a
+        Silence is measured on the runner's clock between bench frames it read, in their order: a
         runner that falls behind reads the silent node's last heartbeat as late as the frames
-        after it, so its own lag is never taken for a node's silence."""
+        after it, so its own lag is never taken for a node's silence (and the caller reads what
+        is still queued before it believes one). Foreign frames do not count as the bus carrying
+        on. A runner whose socket overflowed since the node's last heartbeat names its own loss,
+        not the node."""
         for node, hb in HEARTBEATS.items():
             cycle = self.codec.cycle_time(hb)
             seen = self.heard.get(hb)
             if node in self.silence_excused or seen is None or not cycle:
                 continue
             if self.last_heard - seen > HEARTBEAT_SILENCE_CYCLES * cycle:
+                lost = self._dropped() - self.dropped_at.get(hb, 0)
+                if lost > 0:     # the kernel dropped frames for the runner since: maybe that one
+                    return (f"the runner lost {lost} frames in its socket (it did not read them in "
+                            f"time), among them maybe {node}'s heartbeats: it heard none for "
+                            f"{self.last_heard - seen:.1f} s")
                 return (f"no heartbeat from {node} for {self.last_heard - seen:.1f} s (its cycle is "
                         f"{cycle * 1e3:g} ms): it hangs, is stopped or lost the bus")
         return None
@@ -570,7 +609,7 @@ class BenchRun:
             loop_latency_ticks=plant.get("loop_latency_ticks"),
             loop_latency_from_tick_us=plant.get("loop_latency_from_tick_us"),
             cycle_times=self.cycles.stats(), cycle_rule=RULE, node_options=list(self.opts.extra_node_args),
-            nodes=reports, out=str(self.out), faults=faults,
+            nodes=reports, out=str(self.out), faults=faults, foreign=self.foreign.summary(),
             bus_counts={"runner": bus_counts(self.member),
                         **{n: r.get("bus", {}) for n, r in reports.items() if r}})
         return m

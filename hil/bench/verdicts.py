@@ -12,6 +12,7 @@ import operator
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
+from hil.bench.foreign import LABELS, RATED, describe, present
 from hil.config_types import VerdictConfig
 from hil.contract.enums import EcuFault, label
 
@@ -59,6 +60,9 @@ class Verdict:
     checks: list[Check] = field(default_factory=list)
     #: checks left out, and why (e.g. those the injected faults perturb by design)
     not_judged: list[str] = field(default_factory=list)
+    #: what the bus carried that no bench node sent (:func:`hil.bench.foreign.describe`), if any:
+    #: the first words of a failed verdict's reason, a note after a passed one's
+    foreign: str | None = None
 
     @property
     def passed(self) -> bool:
@@ -69,14 +73,18 @@ class Verdict:
         return [c for c in self.checks if not c.passed]
 
     def reason(self) -> str:
-        """One line: ``valid`` or the failed checks, measured vs limit."""
+        """One line: ``valid`` or the failed checks, measured vs limit; with foreign traffic on
+        the bus, a failed verdict says so first and a passed one ends with it, as a note."""
         if self.passed:
-            return "valid: every limit met"
-        return "invalid: " + "; ".join(c.describe() for c in self.failures)
+            note = "" if self.foreign is None else f"; note: {self.foreign}, tolerated"
+            return "valid: every limit met" + note
+        failed = "invalid: " + "; ".join(c.describe() for c in self.failures)
+        return failed if self.foreign is None else f"{self.foreign}; {failed}"
 
     def as_dict(self) -> dict[str, Any]:
         return {"verdict": "PASS" if self.passed else "FAIL", "reason": self.reason(),
-                "checks": [c.as_dict() for c in self.checks], "not_judged": self.not_judged}
+                "checks": [c.as_dict() for c in self.checks], "not_judged": self.not_judged,
+                "foreign": self.foreign}
 
 
 #: Checks a fault on the bus perturbs by design: with faults injected they say nothing of the run.
@@ -103,10 +111,15 @@ def judge_run(metrics: dict[str, Any], limits: VerdictConfig,
     late = metrics.get("late_fraction")
     checks.append(Check("late ticks", None if late is None else 100.0 * late,
                         limits.late_ticks_max_pct, unit="%"))
+    foreign = metrics.get("foreign")
+    if present(foreign):
+        checks += foreign_checks(foreign, limits)
+    foreign_text = describe(foreign)
     windows = [w for w in metrics.get("faults") or [] if w.get("start_s") is not None]
     if windows:
         return Verdict(checks + _fault_checks(metrics, windows, limits),
-                       [f"{name} (perturbed by the injected faults)" for name in PERTURBED])
+                       [f"{name} (perturbed by the injected faults)" for name in PERTURBED],
+                       foreign_text)
     not_judged = []
     if metrics.get("plant") == "external" and metrics.get("answer_timeouts") is None:
         not_judged.append("expired answer waits (an external plant keeps its report)")
@@ -132,7 +145,23 @@ def judge_run(metrics: dict[str, Any], limits: VerdictConfig,
             entries = entries - timeouts
             note = f"{timeouts} plant_timeout entries after the silence not counted"
     checks.append(Check("unexpected SAFE entries", entries, limits.safe_entries_max, note=note))
-    return Verdict(checks, not_judged)
+    return Verdict(checks, not_judged, foreign_text)
+
+
+#: The names of :func:`foreign_checks` (what a reader of a verdict looks for).
+FOREIGN_RATE, FOREIGN_SENDERS = "foreign traffic", "frames from unexpected senders"
+
+
+def foreign_checks(foreign: dict[str, Any], limits: VerdictConfig) -> list[Check]:
+    """The policy on foreign traffic (``foreign``: :meth:`hil.bench.foreign.ForeignTraffic.summary`):
+    its peak rate of refused datagrams and frames of ids not in the DBC against
+    ``foreign_rate_max_per_s``, its frames of DBC ids from an unexpected sender against
+    ``foreign_senders_max``."""
+    rated = ", ".join(f"{foreign[k]['count']} {LABELS[k]}" for k in RATED if foreign.get(k, {}).get("count"))
+    return [Check(FOREIGN_RATE, foreign["rated"]["peak_per_s"], limits.foreign_rate_max_per_s,
+                  unit="/s", note=f"peak rate of {rated or 'none'}"),
+            Check(FOREIGN_SENDERS, foreign["unexpected_senders"]["count"], limits.foreign_senders_max,
+                  unit="frames", note=LABELS["unexpected_senders"])]
 
 
 def _silence(metrics: dict[str, Any], watchdog_ticks: int | None) -> Check | None:

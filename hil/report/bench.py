@@ -59,6 +59,23 @@ def _ecu_line(m: dict) -> list[str]:
             f"{ecu['time_in_safe_s']:.3f} s in SAFE"]
 
 
+def _foreign_lines(m: dict) -> list[str]:
+    """Foreign traffic, as the runner read it (one line per kind seen), and what each process
+    refused of it; nothing without any."""
+    from hil.bench.foreign import KINDS, LABELS, present
+
+    foreign = m.get("foreign")
+    if not present(foreign):
+        return []
+    lines = [f"  foreign        {foreign[k]['count']} {LABELS[k]}, peak {foreign[k]['peak_per_s']:.0f}/s"
+             for k in KINDS if foreign[k]["count"]]
+    refused = {p: c.get("rejected") for p, c in (m.get("bus_counts") or {}).items()
+               if c.get("rejected") is not None}
+    if any(refused.values()):
+        lines.append("                 refused by " + ", ".join(f"{p} {n}" for p, n in refused.items()))
+    return lines
+
+
 def _fault_lines(m: dict) -> list[str]:
     """One line per injected fault: its window and the ECU's reaction."""
     reactions = {r["fault"]: r for r in m.get("fault_reactions") or []}
@@ -115,6 +132,7 @@ def bench_summary(m: dict) -> str:
         f"  valve active   {m['valve_active_s']:.3f} s",
         *_ecu_line(m),
         *_fault_lines(m),
+        *_foreign_lines(m),
         f"  bus            {m['bus']} (ECU {m['ecu']}, plant {m.get('plant', 'process')}, "
         f"controller {m.get('controller', 'process')})",
         f"  run folder     {m['out']}",

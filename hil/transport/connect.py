@@ -174,12 +174,13 @@ def split_off(bus: can.BusABC, spec: str, cfg_bus: BusConfig, wake_ids: list[int
 
 
 #: What a member of the embedded bus counts (:class:`hil.transport.multicast.LoopbackMulticastBus`).
-BUS_COUNTS = ("rejected", "dropped", "unordered")
+BUS_COUNTS = ("rejected", "rejected_peak_per_s", "dropped", "unordered")
 
 
 def bus_counts(bus: can.BusABC) -> dict[str, int | None]:
-    """A bus member's own counts: datagrams refused (not a valid CAN frame), frames the kernel
-    dropped for it (it did not read in time), sends without the order lock; {} for other buses."""
+    """A bus member's own counts: datagrams refused (not a valid CAN frame) and their peak rate
+    [1/s], frames the kernel dropped for it (it did not read in time), sends without the order
+    lock; {} for other buses."""
     return {k: getattr(bus, k) for k in BUS_COUNTS if hasattr(bus, k)}
 
 

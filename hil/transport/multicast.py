@@ -52,12 +52,18 @@ import msgpack
 from can.interfaces.udp_multicast.utils import pack_message
 from can.typechecking import CanFilters
 
+from hil.transport.rate import RateCount
+
 LOOPBACK = "127.0.0.1"
 DEFAULT_GROUP = "239.74.163.2"
 DEFAULT_PORT = 43113
 #: Largest datagram read: a 64-byte CAN FD frame packs into ~250 bytes.
 MAX_DATAGRAM = 1024
 RCVBUF = 1 << 20
+#: Datagrams one receive call reads past that are no frame for the reader (refused, filtered out,
+#: its own) before it returns None: more than a reader's socket holds between two of its reads at
+#: any rate it can absorb (``hil bench foreign``), and a bound on one call under a flood it cannot.
+MAX_SKIPPED = 512
 SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40)
 _OVFL = struct.Struct("@I")
 #: The kernel's receive time of each datagram (``struct timespec``, CLOCK_REALTIME): a reader
@@ -277,8 +283,9 @@ class LoopbackMulticastBus(can.BusABC):
         self._ids: frozenset[int] | None = None
         self._kernel_drops = 0
         self._sent = 0
-        #: Datagrams refused: too long, not a python-can record, or not a valid CAN frame.
-        self.rejected = 0
+        #: Datagrams refused (too long, not a python-can record, or not a valid CAN frame) and
+        #: their peak rate, on their kernel receive times.
+        self.refused = RateCount()
         super().__init__(channel=self.group, **kwargs)
 
     def _open(self) -> socket.socket:
@@ -314,6 +321,19 @@ class LoopbackMulticastBus(can.BusABC):
         return None if self._ids is not None else max(0, self._kernel_drops - self._sent)
 
     @property
+    def rejected(self) -> int:
+        """Datagrams refused: too long, not a python-can record, or not a valid CAN frame."""
+        return self.refused.count
+
+    @property
+    def rejected_peak_per_s(self) -> float:
+        """The most datagrams refused within one second."""
+        return self.refused.peak_per_s
+
+    def _refuse(self, stamp: float) -> None:
+        self.refused.add(stamp)
+
+    @property
     def protocol(self) -> can.CanProtocol:
         return can.CanProtocol.CAN_FD if self._fd else can.CanProtocol.CAN_20
 
@@ -343,30 +363,39 @@ class LoopbackMulticastBus(can.BusABC):
                 raise can.CanOperationError(f"udp_loopback: receive failed: {exc}") from exc
             if not readable:
                 return None, False
-        try:
-            nbytes, ancdata, flags, sender = self._sock.recvmsg_into([self._view], self._ancillary)
-        except BlockingIOError:
-            return None, False
-        except OSError as exc:
-            raise can.CanOperationError(f"udp_loopback: receive failed: {exc}") from exc
-        stamp = None
-        for level, kind, data in ancdata:
-            if level != socket.SOL_SOCKET:
+        # A datagram that is no frame for this member (refused, filtered out, its own) costs one
+        # read: the next one is read at once. Returning None for it would tell the reader "no
+        # more frames" (python-can's recv(0) passes the None on), and a reader that takes its
+        # frames in batches would leave the rest of the batch in the socket behind each one.
+        for _ in range(MAX_SKIPPED):
+            try:
+                nbytes, ancdata, flags, sender = self._sock.recvmsg_into([self._view], self._ancillary)
+            except BlockingIOError:
+                return None, False
+            except OSError as exc:
+                raise can.CanOperationError(f"udp_loopback: receive failed: {exc}") from exc
+            stamp = None
+            for level, kind, data in ancdata:
+                if level != socket.SOL_SOCKET:
+                    continue
+                if kind == SO_TIMESTAMPNS and len(data) >= _TIMESPEC.size:
+                    sec, nsec = _TIMESPEC.unpack_from(data)
+                    stamp = sec + nsec * 1e-9
+                elif kind == SO_RXQ_OVFL and len(data) >= _OVFL.size:
+                    self._kernel_drops = _OVFL.unpack_from(data)[0]
+            if sender == self._own:
                 continue
-            if kind == SO_TIMESTAMPNS and len(data) >= _TIMESPEC.size:
-                sec, nsec = _TIMESPEC.unpack_from(data)
-                stamp = sec + nsec * 1e-9
-            elif kind == SO_RXQ_OVFL and len(data) >= _OVFL.size:
-                self._kernel_drops = _OVFL.unpack_from(data)[0]
-        if sender == self._own:
-            return None, True
-        # Filtered here when the filters are a set of ids; otherwise python-can filters the Message.
-        return self._unpack(nbytes, flags, stamp or time.time()), self._ids is not None
+            stamp = stamp or time.time()
+            msg = self._unpack(nbytes, flags, stamp)
+            if msg is not None:
+                # Filtered here when the filters are a set of ids; otherwise python-can filters it.
+                return msg, self._ids is not None
+        return None, False
 
     def _unpack(self, nbytes: int, flags: int, stamp: float) -> can.Message | None:
         """The frame in the receive buffer, or None (counted) if it is not one we accept."""
         if flags & _TRUNC or nbytes >= MAX_DATAGRAM:
-            self.rejected += 1
+            self._refuse(stamp)
             return None
         try:
             record = msgpack.unpackb(self._view[:nbytes], raw=False)
@@ -378,7 +407,7 @@ class LoopbackMulticastBus(can.BusABC):
             record["timestamp"] = stamp
             msg = can.Message(check=True, **record)
         except (ValueError, TypeError, msgpack.UnpackException):
-            self.rejected += 1
+            self._refuse(stamp)
             return None
         if msg.is_fd and not self._fd:
             return None
