@@ -66,6 +66,12 @@ RX_BATCH = 5e-3
 #: of ticks with its ECU in SAFE and end "completed").
 HEARTBEAT_SILENCE_CYCLES = 10
 HEARTBEAT_NAMES = frozenset(HEARTBEATS.values())
+#: The runner's receive buffer on the embedded bus [bytes]: it reads every frame, foreign ones too,
+#: in batches; what it cannot read while the machine holds it back waits here. The kernel grants
+#: up to ``net.core.rmem_max`` and doubles it: 8 MB on the 2-core VM (rmem_max 4 MB), ~10 000
+#: frames, 0.7 s of a 10 000/s flood beside the bench's own frames; 0.4 MB where rmem_max is the
+#: kernel's default. A node's buffer keeps the bus's default.
+RUNNER_RCVBUF = 4 << 20
 #: Files a run writes: removed from a reused --out first, so nothing of an older run survives.
 ARTEFACTS = ("metrics.json", "config.yaml", "nodes.json", "bus.asc", "bus.blf", "bus.mf4",
              *(str(record_path(Path(f"bus.{ext}"))) for ext in ("asc", "blf")),
@@ -180,7 +186,7 @@ class BenchRun:
             spec = self.hub.spec
         self.spec = spec
         try:
-            bus = open_bus(spec, self.cfg.bus)
+            bus = open_bus(spec, self.cfg.bus, receive_buffer=RUNNER_RCVBUF)
         except (BusUnavailable, ValueError):
             raise
         except Exception as exc:  # noqa: BLE001 - a driver missing in python-can's own way

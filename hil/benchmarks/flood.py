@@ -18,7 +18,8 @@ Kinds (:data:`KINDS`):
 On the embedded bus the frames go out of a plain UDP socket to the bus's group and port
 (``IP_MULTICAST_IF`` 127.0.0.1, TTL 0: nothing leaves the loopback), without the bus's send lock,
 as a stock ``udp_multicast`` peer sends; on any other python-can bus (``vcan0``) through
-python-can. At the end it prints one JSON line on stdout: what it sent, over how long.
+python-can. On stdout it prints one JSON line as it begins sending (``{"start": epoch}``) and
+one at the end: what it sent, over how long (:func:`sent`).
 """
 
 from __future__ import annotations
@@ -133,8 +134,10 @@ def wait_for_start(spec: str, timeout: float) -> bool:
     return False
 
 
-def flood(spec: str, kind: str, rate: float, seconds: float, seed: int = 0) -> dict:
-    """Send ``rate`` items a second of ``kind`` for ``seconds`` on ``spec``; what was sent."""
+def flood(spec: str, kind: str, rate: float, seconds: float, seed: int = 0,
+          announce: bool = False) -> dict:
+    """Send ``rate`` items a second of ``kind`` for ``seconds`` on ``spec``; what was sent
+    (``announce``: first print a JSON line ``{"start": epoch}`` as the sending begins)."""
     from hil.contract.codec import Codec, load_database
 
     codec = Codec(load_database())
@@ -142,6 +145,8 @@ def flood(spec: str, kind: str, rate: float, seconds: float, seed: int = 0) -> d
     source = payloads(kind, dbc, seed)
     sender = _Sender(spec)
     sent = 0
+    if announce:
+        print(json.dumps({"start": time.time()}), flush=True)
     t0 = time.perf_counter()
     try:
         while True:
@@ -157,6 +162,11 @@ def flood(spec: str, kind: str, rate: float, seconds: float, seed: int = 0) -> d
         sender.close()
     wall = time.perf_counter() - t0
     return {"kind": kind, "sent": sent, "seconds": wall, "rate": sent / wall if wall else 0.0}
+
+
+def sent(stdout: str) -> dict:
+    """What a flood process sent, from its stdout (its last line)."""
+    return json.loads(stdout.strip().splitlines()[-1])
 
 
 def start(spec: str, kind: str, rate: float, seconds: float, after_start: float | None = None,
@@ -186,7 +196,7 @@ def main(argv: list[str] | None = None) -> int:
             return 1
         time.sleep(args.after_start)
     time.sleep(args.delay)
-    print(json.dumps(flood(args.bus, args.kind, args.rate, args.seconds)), flush=True)
+    print(json.dumps(flood(args.bus, args.kind, args.rate, args.seconds, announce=True)), flush=True)
     return 0
 
 

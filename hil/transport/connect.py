@@ -113,11 +113,13 @@ def id_filters(ids: list[int]) -> list[can.typechecking.CanFilter]:
     return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids]
 
 
-def open_bus(spec: str | None, cfg_bus: BusConfig, receive_ids: list[int] | None = None) -> can.BusABC:
+def open_bus(spec: str | None, cfg_bus: BusConfig, receive_ids: list[int] | None = None,
+             receive_buffer: int | None = None) -> can.BusABC:
     """Open the bus named by ``spec`` (None: a fresh :func:`embedded_bus`, only useful alone).
 
     ``receive_ids`` (standard ids) become acceptance filters: in the kernel for SocketCAN, in the
     controller for hardware interfaces, before a frame is unpacked on the embedded bus.
+    ``receive_buffer`` [bytes]: the embedded bus's socket receive buffer (other buses: ignored).
 
     Raises ``ValueError`` for a bad spec and :class:`BusUnavailable` when it cannot be opened.
     """
@@ -129,6 +131,8 @@ def open_bus(spec: str | None, cfg_bus: BusConfig, receive_ids: list[int] | None
         channel, kwargs["port"] = m.group(1), int(m.group(2))
     if receive_ids is not None:
         kwargs["can_filters"] = id_filters(receive_ids)
+    if receive_buffer is not None and interface == "udp_loopback":
+        kwargs["receive_buffer"] = receive_buffer
     if interface != "socketcan":     # socketcan takes its bit rates from `ip link`
         kwargs["bitrate"] = cfg_bus.bitrate
         if cfg_bus.fd:

@@ -24,10 +24,14 @@ counted in :attr:`~LoopbackMulticastBus.unordered`. Stock ``udp_multicast`` peer
 Received datagrams are bounded before anything is allocated (a fixed receive buffer of
 :data:`MAX_DATAGRAM` bytes); a datagram that does not unpack into a valid CAN frame (longer than
 64 bytes, DLC ≠ length, bad flags, bad id) is refused and counted in :attr:`~LoopbackMulticastBus.
-rejected`, never raised to the reader. Acceptance filters of simple ``(id, mask)`` form are applied
-to the unpacked record before a :class:`can.Message` is built. A received frame's ``timestamp``
-is the kernel's receive time (``SO_TIMESTAMPNS``, epoch seconds), not the time it was read: a
-reader may take its frames in batches. ``send_periodic`` is python-can's own (a thread per task).
+rejected` (and its peak rate), never raised to the reader, and the receive goes on to the next
+datagram at once: a refused, filtered-out or own datagram costs a reader one short step, never
+the frames behind it (python-can's ``recv(0)`` would pass a None on as "nothing more"). With id
+filters, the kernel drops what is no python-can record of those ids before it wakes the member.
+Acceptance filters of simple ``(id, mask)`` form are applied to the unpacked record before a
+:class:`can.Message` is built. A received frame's ``timestamp`` is the kernel's receive time
+(``SO_TIMESTAMPNS``, epoch seconds), not the time it was read: a reader may take its frames in
+batches. ``send_periodic`` is python-can's own (a thread per task).
 """
 
 from __future__ import annotations
@@ -110,10 +114,12 @@ def free_port() -> int:
 # --- the kernel's receive filter ------------------------------------------------------------
 # A classic BPF program on the member's socket (it sees the UDP header, then the datagram): drop
 # this member's own frames (their source port is its send socket's) and, given a set of standard
-# ids, every frame whose python-can record has an id outside it. Only records laid out exactly as
-# python-can's pack_message writes them are judged (map of 11, "timestamp" float64 first, then
-# "arbitration_id"); any other datagram is passed up and judged in Python. The kernel thus wakes a
-# node only for frames it reads.
+# ids, every datagram but python-can records of an id in it. A record is judged only as python-can's
+# pack_message lays it out (map of 11, "timestamp" float64 first, then "arbitration_id"): what a
+# stock udp_multicast peer sends. A member with id filters (a node) thus gets neither foreign ids
+# nor datagrams that are no such record (garbage): the kernel takes the first cut and wakes a
+# node only for frames it reads; the runner, which reads every id, takes them in Python, refusing
+# and counting what is no CAN frame.
 _LDH, _LDB, _JEQ, _JGE, _RET = 0x28, 0x30, 0x15, 0x35, 0x06
 _UDP = 8                                    # the record starts after the UDP header
 _LAYOUT = ((0, 0x8B), (1, 0xA9), (11, 0xCB), (20, 0xAE))   # map(11), fixstr 9, float64, fixstr 14
@@ -128,7 +134,7 @@ def bpf_program(own_port: int, ids: Iterable[int] | None) -> list[tuple[int, int
     if ids is not None:
         ids = sorted(set(ids))
         for offset, byte in _LAYOUT:
-            prog += [(_LDB, 0, 0, _UDP + offset), (_JEQ, 0, "accept", byte)]
+            prog += [(_LDB, 0, 0, _UDP + offset), (_JEQ, 0, "drop", byte)]
         prog += [(_LDB, 0, 0, _UDP + _ID), (_JGE, "wide", 0, 0x80)]
         prog += [(_JEQ, "accept", 0, i) for i in ids if i < 0x80] + [(_RET, 0, 0, 0)]
         prog.append(("wide", 0, 0, 0))
@@ -247,10 +253,13 @@ class LoopbackMulticastBus(can.BusABC):
     :param channel: IPv4 multicast group (``239.0.0.0/8``: administratively scoped).
     :param port: UDP port; one port per bench run keeps two runs apart.
     :param fd: accept CAN FD frames (always carried; ``False`` refuses to send them).
+    :param receive_buffer: the socket's receive buffer [bytes] (the kernel doubles it, within
+        ``net.core.rmem_max``): how many frames wait for a reader that is late.
     """
 
     def __init__(self, channel: str = DEFAULT_GROUP, port: int = DEFAULT_PORT, fd: bool = True,
-                 receive_own_messages: bool = False, **kwargs: Any) -> None:
+                 receive_own_messages: bool = False, receive_buffer: int = RCVBUF,
+                 **kwargs: Any) -> None:
         group = ipaddress.IPv4Address(channel)
         if not group.is_multicast:
             raise can.CanInitializationError(f"udp_loopback: {channel} is not an IPv4 multicast group")
@@ -260,7 +269,7 @@ class LoopbackMulticastBus(can.BusABC):
         kwargs.pop("bitrate", None)
         kwargs.pop("data_bitrate", None)
         self.channel_info = f"udp multicast {self.group}:{self.port} on loopback"
-        self._sock = self._open()
+        self._sock = self._open(int(receive_buffer))
         # Frames go out of a socket of their own, so that its port tells this member's own
         # frames apart when they come back to the group's socket.
         self._tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -288,12 +297,12 @@ class LoopbackMulticastBus(can.BusABC):
         self.refused = RateCount()
         super().__init__(channel=self.group, **kwargs)
 
-    def _open(self) -> socket.socket:
+    def _open(self, receive_buffer: int) -> socket.socket:
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, receive_buffer)
             sock.setsockopt(socket.SOL_SOCKET, SO_RXQ_OVFL, 1)
             sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
             sock.setblocking(False)
