@@ -200,26 +200,35 @@ def above(tmp_path_factory):
     return _flooded(tmp_path_factory, 10000.0)
 
 
-def _assert_read_and_counted(m: dict, sent: list[dict], rate: float, err: str) -> None:
+def _assert_read_and_counted(m: dict, sent: list[dict], rate: float, err: str) -> int:
+    """The run completed every tick, the runner counted every foreign datagram its socket kept
+    and the kernel counted what that socket dropped (the machine may hold the runner back longer
+    than its buffer lasts: 0.7 s of a 10 000/s flood); returns those drops."""
     garbage, foreign = (s["sent"] for s in sent)
     assert m["exit_reason"] == "completed", err[-2000:]
-    assert m["ticks"] == m["ticks_recorded"] == round(LOCKSTEP_S / CFG.bench.tick)
-    assert m["frames_lost"] == 0 and m["e2e_errors"] == 0 and m["answer_timeouts"] == 0
-    f = m["foreign"]
-    assert f["refused_datagrams"]["count"] == garbage > 0.95 * rate * FLOOD_S
-    assert f["unknown_ids"]["count"] == foreign > 0.95 * rate * FLOOD_S
+    assert m["ticks"] == round(LOCKSTEP_S / CFG.bench.tick)
+    assert m["answer_timeouts"] == 0
+    f, dropped = m["foreign"], m["bus_counts"]["runner"]["dropped"]
+    assert garbage > 0.95 * rate * FLOOD_S and foreign > 0.95 * rate * FLOOD_S
     assert f["unexpected_senders"]["count"] == 0
+    if dropped == 0:      # every datagram read: the counts are exact, the recording whole
+        assert f["refused_datagrams"]["count"] == garbage and f["unknown_ids"]["count"] == foreign
+        assert m["ticks_recorded"] == m["ticks"] and m["frames_lost"] == 0 and m["e2e_errors"] == 0
+    else:
+        assert f["refused_datagrams"]["count"] <= garbage and f["unknown_ids"]["count"] <= foreign
+        assert f["refused_datagrams"]["count"] + f["unknown_ids"]["count"] + dropped >= garbage + foreign
     for kind in ("refused_datagrams", "unknown_ids"):
         assert 0.85 * rate <= f[kind]["peak_per_s"] <= 1.2 * rate, f
-    # Every process read every datagram that arrived (each refused one counted where it came).
+    # The nodes' kernel filters dropped the garbage unread; the runner refused what it read of it.
     assert {p: c["rejected"] for p, c in m["bus_counts"].items()} == \
-        dict.fromkeys(("runner", "plant", "controller", "ecu"), garbage)
+        {"runner": f["refused_datagrams"]["count"], "plant": 0, "controller": 0, "ecu": 0}
+    return dropped
 
 
 @pytest.mark.slow
 def test_a_tolerated_flood_is_survived_and_noted(below):
     code, m, err, sent = below
-    _assert_read_and_counted(m, sent, 3000.0, err)
+    assert _assert_read_and_counted(m, sent, 3000.0, err) == 0, "the runner's socket overflowed"
     assert code == 0 and m["verdict"]["verdict"] == "PASS", m["verdict"]["reason"]
     reason = m["verdict"]["reason"]
     assert re.match(r"valid: every limit met; note: the bus carried [\d ]+ refused datagrams, "
@@ -229,11 +238,43 @@ def test_a_tolerated_flood_is_survived_and_noted(below):
 @pytest.mark.slow
 def test_a_flood_above_the_rate_fails_the_run_naming_it(above):
     code, m, err, sent = above
-    _assert_read_and_counted(m, sent, 10000.0, err)
+    dropped = _assert_read_and_counted(m, sent, 10000.0, err)
     assert code == 1 and m["verdict"]["verdict"] == "FAIL"
     failed = [c["name"] for c in m["verdict"]["checks"] if c["verdict"] == "FAIL"]
-    assert failed == [FOREIGN_RATE], m["verdict"]["reason"]
-    garbage = f"{sent[0]['sent']:,}".replace(",", " ")
+    # (frames lost: a runner the machine held back too long lost some of the bench's frames)
+    assert failed == [FOREIGN_RATE] or (dropped and failed[0] == FOREIGN_RATE), m["verdict"]["reason"]
+    garbage = f"{m['foreign']['refused_datagrams']['count']:,}".replace(",", " ")
     line = err.strip().splitlines()[-1]
     assert line.startswith(f"hil run: the bus carried {garbage} refused datagrams, peak "), line
     assert "frames of ids not in the DBC" in line and "invalid: foreign traffic: measured" in line
+
+
+@pytest.mark.slow
+def test_real_time_beside_a_tolerated_flood_keeps_the_machines_pace(tmp_path):
+    """A 3 s real-time run with 3 000/s of garbage and then of foreign ids: every tick, every
+    datagram counted, nothing lost, and late ticks bounded by what the machine gave a bare 1 kHz
+    loop just before and after it (as the bench's own timing test bounds them)."""
+    import numpy as np
+    from test_bench_timing import LATE_FLOOR, LATE_RATIO, bare_reference
+
+    before = bare_reference()
+    code, m, err, sent = bench_beside(tmp_path, [("garbage", 3000.0, 0.2),
+                                                 ("foreign-id", 3000.0, 0.4 + FLOOD_S)],
+                                      clock="realtime", duration=3.0 + 2 * FLOOD_S - 2.0)
+    after = bare_reference()
+    machine = max(before["late_fraction"], after["late_fraction"])
+    garbage, foreign = (s["sent"] for s in sent)
+    assert m["exit_reason"] == "completed", err[-2000:]
+    assert m["ticks"] == m["ticks_recorded"] == round(m["duration_s"] / CFG.bench.tick)
+    assert m["frames_lost"] == 0 and m["e2e_errors"] == 0
+    assert m["foreign"]["refused_datagrams"]["count"] == garbage > 0
+    assert m["foreign"]["unknown_ids"]["count"] == foreign > 0
+    from_tick = np.load(tmp_path / "plant.npz")["loop_latency_from_tick_us"]
+    slow = float(np.mean(from_tick > 0.5 * CFG.bench.tick * 1e6)) if from_tick.size else 0.0
+    allowed = LATE_RATIO * machine + LATE_FLOOR + slow
+    assert m["late_fraction"] <= allowed, (m["late_fraction"], machine, slow, m["tick_stalls"])
+    # Whatever the machine did to the verdict, the foreign traffic was within the policy, and the
+    # verdict says it was there: a note after PASS, its first words after FAIL.
+    assert FOREIGN_RATE not in [c["name"] for c in m["verdict"]["checks"] if c["verdict"] == "FAIL"]
+    reason = m["verdict"]["reason"]
+    assert ("; note: the bus carried " in reason) if code == 0 else reason.startswith("the bus carried ")

@@ -171,7 +171,10 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         print_json(doc)
     else:
         print(bench_summary(doc))
-    if not metrics.passed:   # why: how the run ended, else the limits it broke
+    if not metrics.passed:   # why: how the run ended, else the limits it broke; foreign traffic first
         why = metrics.verdict["reason"] if metrics.exit_reason == "completed" else metrics.exit_reason
+        foreign = metrics.verdict.get("foreign")
+        if foreign and not why.startswith(foreign):
+            why = f"{foreign}; {why}"
         print(f"hil run: {why}", file=sys.stderr)
     return 0 if metrics.passed else 1
