@@ -155,9 +155,10 @@ def test_the_policy_and_its_wording():
 # --- the bench under a flood ----------------------------------------------------------------------
 
 #: The lockstep runs: this many simulated seconds (at 1.4 x real time on the 2-core VM, idle,
-#: ~6 s of wall time: the floods, started with the run, are over by then).
-LOCKSTEP_S = 8.0
-FLOOD_S = 1.5
+#: 4.3 s of wall time, slower under a flood or a load: the floods, started with the run and
+#: 2.5 s long in all, are over by then).
+LOCKSTEP_S = 6.0
+FLOOD_S = 1.0
 
 
 def bench_beside(out, floods: list[tuple[str, float, float]], clock: str = "lockstep",
@@ -251,7 +252,7 @@ def test_a_flood_above_the_rate_fails_the_run_naming_it(above):
 
 @pytest.mark.slow
 def test_real_time_beside_a_tolerated_flood_keeps_the_machines_pace(tmp_path):
-    """A 3 s real-time run with 3 000/s of garbage and then of foreign ids: every tick, every
+    """A 3 s real-time run with 3 000/s of garbage and then of foreign ids (1 s each): every tick, every
     datagram counted, nothing lost, and late ticks bounded by what the machine gave a bare 1 kHz
     loop just before and after it (as the bench's own timing test bounds them)."""
     import numpy as np
@@ -260,7 +261,7 @@ def test_real_time_beside_a_tolerated_flood_keeps_the_machines_pace(tmp_path):
     before = bare_reference()
     code, m, err, sent = bench_beside(tmp_path, [("garbage", 3000.0, 0.2),
                                                  ("foreign-id", 3000.0, 0.4 + FLOOD_S)],
-                                      clock="realtime", duration=3.0 + 2 * FLOOD_S - 2.0)
+                                      clock="realtime", duration=3.0)
     after = bare_reference()
     machine = max(before["late_fraction"], after["late_fraction"])
     garbage, foreign = (s["sent"] for s in sent)

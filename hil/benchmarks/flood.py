@@ -99,12 +99,18 @@ class _Sender:
 
             self.bus = open_bus(spec, load().bus)
 
-    def send(self, item: can.Message | bytes) -> None:
+    def prepare(self, item: can.Message | bytes) -> can.Message | bytes | None:
+        """What :meth:`send` sends for ``item``: on the embedded bus its datagram; elsewhere the
+        frame, or None for a raw datagram (there are none on another bus)."""
         if self.sock is not None:
-            self.sock.sendto(item if isinstance(item, bytes) else pack_message(item), self.to)
-        elif isinstance(item, can.Message):
+            return item if isinstance(item, bytes) else pack_message(item)
+        return item if isinstance(item, can.Message) else None
+
+    def send(self, item: can.Message | bytes | None) -> None:
+        if self.sock is not None:
+            self.sock.sendto(item, self.to)
+        elif item is not None:
             self.bus.send(item)
-        # (raw datagrams exist on the embedded bus only: on another bus nothing is sent)
 
     def close(self) -> None:
         if self.sock is not None:
@@ -134,6 +140,10 @@ def wait_for_start(spec: str, timeout: float) -> bool:
     return False
 
 
+#: Distinct items a flood cycles through, made before it starts: sending is then one ``sendto``.
+POOL = 4096
+
+
 def flood(spec: str, kind: str, rate: float, seconds: float, seed: int = 0,
           announce: bool = False) -> dict:
     """Send ``rate`` items a second of ``kind`` for ``seconds`` on ``spec``; what was sent
@@ -142,8 +152,9 @@ def flood(spec: str, kind: str, rate: float, seconds: float, seed: int = 0,
 
     codec = Codec(load_database())
     dbc = {m.frame_id: m.length for m in codec.db.messages}
-    source = payloads(kind, dbc, seed)
     sender = _Sender(spec)
+    source = payloads(kind, dbc, seed)
+    pool = [sender.prepare(source()) for _ in range(POOL)]
     sent = 0
     if announce:
         print(json.dumps({"start": time.time()}), flush=True)
@@ -155,7 +166,7 @@ def flood(spec: str, kind: str, rate: float, seconds: float, seed: int = 0,
                 break
             due = min(int(elapsed * rate) + 1, int(seconds * rate))
             while sent < due:
-                sender.send(source())
+                sender.send(pool[sent % POOL])
                 sent += 1
             time.sleep(PACE)
     finally:
