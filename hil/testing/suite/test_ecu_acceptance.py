@@ -255,7 +255,8 @@ def test_force_limit(bench, hil):
     answering(r, hil)
     f = r["ECU_STATUS.F_PZT"]
     hil.figure(r, "full-range step")
-    hil.check("ECU-F05", float(np.abs(f).max()), r.cfg.valve.force_limit, unit="N")
+    hil.check("ECU-F05", float(np.abs(f).max()) if f.size else None, r.cfg.valve.force_limit,
+              unit="N")
 
 
 def test_bus_discipline(clean, bench, hil):
