@@ -479,7 +479,20 @@ def test_a_run_start_resynchronizes_every_other_message():
     assert rx.stats()["lost"] == 0 and rx.stats()["repeated"] == 1
 
 
-def test_counter_15_is_a_step_on_the_ring():
-    """ECU-E01: counter value 15 (reserved by profile 11, never sent) is taken as a step on the
-    0..14 ring like any value: (15 - c) mod 15 steps from c, so 15 after 0 repeats it."""
-    assert e2e.counter_delta(3, 15) == 12 and e2e.counter_delta(0, 15) == 0
+def test_counter_15_fails_the_check():
+    """ECU-E01, ECU-E03: counter value 15, reserved by profile 11 and never sent, fails the
+    profile's check even under the CRC computed for it: dropped as a CRC error, the last counter
+    kept (the next frame counts the gap)."""
+    codec = Codec(load_database())
+    rx = Receiver(codec, ["GAP_CMD"])
+    cmd = {"TICK": 0, "MODE": Mode.ACTIVE, "GAP_REF": 1e-4, "C_OPT": 0.0}
+    first = codec.encode("GAP_CMD", cmd)                  # counter 0
+    bad = bytearray(codec.encode("GAP_CMD", cmd).data)    # counter 1 ...
+    e2e.protect(bad, codec.data_id("GAP_CMD"), e2e.RESERVED_COUNTER)   # ... sent as 15
+    assert e2e.counter(bad) == 15 and not e2e.check(bad, codec.data_id("GAP_CMD"))
+    assert rx.update(first, 0.0) == "GAP_CMD"
+    assert rx.update(can.Message(arbitration_id=first.arbitration_id, is_extended_id=False,
+                                 is_fd=True, data=bad), 1e-3) is None
+    assert rx.update(codec.encode("GAP_CMD", cmd), 2e-3) == "GAP_CMD"   # counter 2
+    stats = rx.stats()
+    assert stats["crc_errors"] == 1 and stats["e2e_errors"] == 1 and stats["lost"] == 1

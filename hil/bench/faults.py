@@ -13,7 +13,8 @@ Kinds (``Fault.kind``) and their parameters:
 ``delay``                 each frame leaves ``delay`` s later, plus uniform ``jitter`` s (seeded)
 ``drop``                  drop with ``probability`` (seeded), or every ``every``-th frame; a burst
                           is ``drop`` with a ``count``
-``counter``               E2E counter ``mode``: ``value`` (= ``value``), ``freeze`` (the first
+``counter``               E2E counter ``mode``: ``value`` (= ``value``; 15, which profile 11
+                          reserves, as is), ``freeze`` (the first
                           affected frame's), ``random`` (seeded), ``offset`` (+ ``value``); the
                           CRC is recomputed, so only the sequence is wrong
 ``crc``                   byte 0 XOR ``xor`` (default 0xFF): a bad CRC
@@ -388,8 +389,8 @@ class FaultyBus(can.BusABC):
             elif mode == "random":
                 count = st.rng.randrange(e2e.COUNTER_MODULO)
             else:
-                count = count + f.param("value")
-            e2e.protect(data, data_id, count % e2e.COUNTER_MODULO)
+                count = (count + f.param("value")) % e2e.COUNTER_MODULO
+            e2e.protect(data, data_id, count)      # (value: onto the ring; 15, reserved, as given)
         else:
             data = self._resignal(st, data, data_id)
         return can.Message(arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id,

@@ -331,7 +331,8 @@ class Receiver:
     """Accepts fresh, intact frames of ``names`` (like opendbc's CANParser); never raises on a bad
     frame, it counts it. The rule (docs/ecu_interface.md, ECU-E05..E09):
 
-    - CRC fails → dropped, ``crc_errors``; wrong length / undecodable → dropped, ``malformed``.
+    - CRC fails (profile 11's check also fails a frame whose counter is 15, the value it
+      reserves) → dropped, ``crc_errors``; wrong length / undecodable → dropped, ``malformed``.
     - Counter: a frame is new only if its counter advanced. The same counter as the last accepted
       frame → not new: dropped and counted (``repeated``), the receiver stays on that counter;
       ``lost`` += steps − 1 between consecutive counters otherwise. After a timeout (or at start)

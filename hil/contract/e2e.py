@@ -11,12 +11,16 @@ from __future__ import annotations
 from e2e import p11
 
 COUNTER_MODULO = 15
+#: The counter value profile 11 reserves: never sent; its check fails a frame carrying it.
+RESERVED_COUNTER = 15
 CRC_BYTE, COUNTER_BYTE = 0, 1
 
 
 def protect(data: bytearray, data_id: int, counter: int) -> None:
-    """Write ``counter`` into byte 1 (low nibble) and the CRC into byte 0, in place."""
-    data[COUNTER_BYTE] = (data[COUNTER_BYTE] & 0xF0) | (counter % COUNTER_MODULO)
+    """Write ``counter`` into byte 1 (low nibble) and the CRC into byte 0, in place; a counter
+    beyond the ring wraps onto it, but for :data:`RESERVED_COUNTER` itself (a fault's frame)."""
+    nibble = counter if counter == RESERVED_COUNTER else counter % COUNTER_MODULO
+    data[COUNTER_BYTE] = (data[COUNTER_BYTE] & 0xF0) | nibble
     p11.e2e_p11_protect(data, data_id, increment_counter=False)
 
 

@@ -38,11 +38,12 @@ OFFSET5 = 0.21                      # counter +5 from here on: one jump, 5 lost 
 DROP3 = 0.23                        # 3 dropped at 1 ms: more than 3 cycles, a timeout, 0 lost (E08)
 CRC2 = 0.25                         # 2 bad CRCs: 2 E2E errors, 2 lost (ECU-E03, E09)
 DLC1 = 0.26                         # 1 wrong length: 1 E2E error, 1 lost (ECU-E04, E09)
+RESERVED2 = 0.265                   # 2 with counter 15, reserved: 2 E2E errors, 2 lost (ECU-E01)
 EDGES = ((0.27, 0.275), (0.275, 0.28))   # GAP_REF at gap_min, then gap_max: valid (ECU-C02)
 BAD_MODE = (0.29, 0.292)            # MODE 7, outside its value table: invalid (ECU-C04, E07)
 PLANT_SILENT = (0.31, 0.33)         # no PLANT_STATE: in lockstep no plant watchdog (ECU-S05 c)
-LOST_EXPECTED = 2 + 5 + 0 + 2 + 1
-E2E_ERRORS_EXPECTED = 2 + 1
+LOST_EXPECTED = 2 + 5 + 0 + 2 + 1 + 2
+E2E_ERRORS_EXPECTED = 2 + 1 + 2
 
 
 @dataclass(frozen=True)
@@ -113,6 +114,7 @@ def contract(bench_factory):
     bench.inject("drop", DROP3, "GAP_CMD", count=3)
     bench.inject("crc", CRC2, "GAP_CMD", count=2)
     bench.inject("dlc", DLC1, "GAP_CMD", count=1, length=8)
+    bench.inject("counter", RESERVED2, "GAP_CMD", count=2, mode="value", value=15)
     window("signal_override", EDGES[0], "GAP_CMD", signal="GAP_REF", value=bench.cfg.damper.gap_min)
     window("signal_override", EDGES[1], "GAP_CMD", signal="GAP_REF", value=bench.cfg.damper.gap_max)
     window("signal_override", BAD_MODE, "GAP_CMD", signal="MODE", value=7.0)
@@ -226,12 +228,14 @@ def test_reception_counters(run, hil):
                     "says: the counts are judged in process, on the bench's time")
     hil.check("ECU-E06", _counted(r, "LOST_FRAMES"), LOST_EXPECTED, "==",
               unit="LOST_FRAMES", note="2 dropped + a jump of 5 + 3 dropped (a timeout: none) "
-                                       "+ 2 bad CRC + 1 wrong length")
+                                       "+ 2 bad CRC + 1 wrong length + 2 with counter 15")
     hil.check("ECU-E08", _counted(r, "LOST_FRAMES"), LOST_EXPECTED, "==", unit="LOST_FRAMES",
               note="3 missing 1 ms frames are a timeout (more than 3 cycles): resynchronized, "
                    "none counted lost")
     hil.check("ECU-E09", _counted(r, "E2E_ERRORS"), E2E_ERRORS_EXPECTED, "==",
-              unit="E2E_ERRORS", note="2 bad CRC + 1 wrong length")
+              unit="E2E_ERRORS", note="2 bad CRC + 1 wrong length + 2 with counter 15")
+    hil.check("ECU-E01", _counted(r, "E2E_ERRORS"), E2E_ERRORS_EXPECTED, "==",
+              unit="E2E_ERRORS", note="counter 15, reserved by profile 11: its check fails")
     hil.check("ECU-E04", _counted(r, "E2E_ERRORS"), E2E_ERRORS_EXPECTED, "==",
               unit="E2E_ERRORS", note="the wrong length counted, the frame dropped")
     _, state = r.signal("ECU_STATUS.STATE")
