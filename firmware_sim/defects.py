@@ -34,10 +34,10 @@ class Defects:
     @classmethod
     def from_names(cls, names: list[str] | tuple[str, ...] = ()) -> Defects:
         """The defects named; ``ValueError`` for an unknown name."""
-        unknown = sorted(set(names) - set(ALL_DEFECT_NAMES))
+        unknown = sorted(set(names) - set(DEFECT_NAMES))
         if unknown:
             raise ValueError(f"unknown ECU defect {', '.join(unknown)} "
-                             f"(known: {', '.join(ALL_DEFECT_NAMES)})")
+                             f"(known: {', '.join(DEFECT_NAMES)})")
         return cls(**dict.fromkeys(names, True))
 
     @property
@@ -51,14 +51,7 @@ class Defects:
 
 
 CLEAN = Defects()
-#: The diagnostic defects (docs/diagnostics.md): caught by tests/test_diag_server.py; `hil test`
-#: has no diagnostic checks yet, so they are not among the suite's DEFECT_NAMES.
-DIAG_DEFECT_NAMES = ("dtc_never_confirmed", "clear_not_clearing", "security_bypassed", "wrong_nrc",
-                     "late_response")
-#: The defects the acceptance suite (`hil test --defects`) catches.
-DEFECT_NAMES = tuple(f.name for f in fields(Defects) if f.name not in DIAG_DEFECT_NAMES)
-#: Every defect `hil ecu --defect` seeds.
-ALL_DEFECT_NAMES = DEFECT_NAMES + DIAG_DEFECT_NAMES
+DEFECT_NAMES = tuple(f.name for f in fields(Defects))
 #: ``late_safe``: the command watchdog's limit is this many times the stated one.
 LATE_SAFE_FACTOR = 4
 #: ``slow_tracking``: time constant of the lag on the reference [s].

@@ -96,7 +96,8 @@ def test_a_broken_description_is_refused():
 
 
 def test_every_diagnostic_statement_is_mapped_to_tests_that_exist():
-    """docs/diagnostics.md: each ECU-D statement in its traceability table, each test there."""
+    """docs/diagnostics.md: each ECU-D statement there (those no run judges; the ICD has the
+    others) in its traceability table, each test there; none stated in both documents."""
     import ast
     import re
     from pathlib import Path
@@ -105,7 +106,9 @@ def test_every_diagnostic_statement_is_mapped_to_tests_that_exist():
     text = (root / "docs" / "diagnostics.md").read_text(encoding="utf-8")
     stated = set(re.findall(r"\*\*(ECU-D\d\d)\*\*", text))
     table = dict(re.findall(r"^\| (ECU-D\d\d) \| (.+) \|$", text, flags=re.M))
-    assert len(stated) >= 25 and stated == set(table)
+    assert len(stated) >= 5 and stated == set(table)
+    icd = (root / "docs" / "ecu_interface.md").read_text(encoding="utf-8")
+    assert not stated & set(re.findall(r"\*\*(ECU-D\d\d)\*\*", icd))
     for ident, refs in table.items():
         for ref in refs.split("; "):
             file, _, func = ref.partition("::")

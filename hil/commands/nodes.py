@@ -44,7 +44,7 @@ from pathlib import Path
 import can
 import numpy as np
 
-from firmware_sim.defects import ALL_DEFECT_NAMES
+from firmware_sim.defects import DEFECT_NAMES
 from hil.config import Config
 from hil.transport.connect import (
     BusUnavailable,
@@ -77,7 +77,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
                        help="fault timeline (YAML, as `hil run --faults` takes): the faults on the "
                             "messages this node sends (by the DBC's sender) are applied to its bus")
         if name == "ecu":
-            p.add_argument("--defect", action="append", default=[], choices=ALL_DEFECT_NAMES,
+            p.add_argument("--defect", action="append", default=[], choices=DEFECT_NAMES,
                            metavar="NAME", help="seed a defect (repeatable; = --ecu-defect)")
         add_timing_arguments(p)
         p.set_defaults(func=run, node=name)
@@ -102,9 +102,9 @@ def add_timing_arguments(p: argparse.ArgumentParser) -> None:
                    help="make every tick take at least N µs (busy wait): a deliberately slow node")
     g.add_argument("--slow-node", choices=NODES,
                    help="with --slow-tick-us: only this node is slowed (default: every node given it)")
-    g.add_argument("--ecu-defect", action="append", default=[], choices=ALL_DEFECT_NAMES, metavar="NAME",
+    g.add_argument("--ecu-defect", action="append", default=[], choices=DEFECT_NAMES, metavar="NAME",
                    help="seed a defect in the emulated ECU (repeatable; the other nodes ignore it): "
-                        + ", ".join(ALL_DEFECT_NAMES))
+                        + ", ".join(DEFECT_NAMES))
 
 
 def timing_node_args(args: argparse.Namespace) -> list[str]:

@@ -57,8 +57,12 @@ class TesterLink:
                                          data=bytearray(data), is_fd=True))
 
     def request(self, req: udsoncan.Request, functional: bool = False) -> None:
+        self.send(req.get_payload(), functional)
+
+    def send(self, payload: bytes, functional: bool = False) -> None:
+        """A request as its bytes (any SID, well formed or not: a tester's tests need both)."""
         name = self.desc.request_functional if functional else self.desc.request_physical
-        self.layers[name].send(req.get_payload())
+        self.layers[name].send(payload)
         self.layers[name].process()
 
     def process(self) -> list[bytes]:

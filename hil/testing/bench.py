@@ -18,7 +18,7 @@ import contextlib
 import itertools
 import sys
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -42,6 +42,7 @@ from hil.bench.stimuli import Constant, Profile, Stimulus, StimulusNode
 from hil.config import Config, load
 from hil.contract.codec import Codec, load_database
 from hil.contract.enums import Clock, Command, scenario_of
+from hil.diag.node import Exchange, TesterNode
 from hil.nodes.ecu import EcuParts, emulated_ecu
 from hil.nodes.plant import PlantNode, PlantParts
 from hil.nodes.runner import RunnerNode
@@ -90,6 +91,16 @@ class Result:
     #: real time with the emulated ECU: the machine during the run, as its watch saw it
     machine: RunMachine | None = None
     attempts: int = 1        #: runs it took (real time: the ones not judged run again)
+    #: the diagnostic requests of :meth:`Bench.diagnose`, each with its answers
+    diagnostics: list[Exchange] = field(default_factory=list)
+
+    def diag(self, label: str) -> Exchange:
+        """The diagnostic exchange labelled ``label`` (:meth:`Bench.diagnose`)."""
+        found = [e for e in self.diagnostics if e.label == label]
+        if not found:
+            raise KeyError(f"no diagnostic request {label!r}; labelled: "
+                           f"{[e.label for e in self.diagnostics]}")
+        return found[0]
 
     def signal(self, name: str, valid_only: bool = True) -> tuple[np.ndarray, np.ndarray]:
         """``(t, values)`` of ``"MESSAGE.SIGNAL"`` as numpy arrays on the bench time base [s]."""
@@ -167,6 +178,7 @@ class Bench:
         self.stimulus = Stimulus(gap_ref=Constant(self.cfg.damper.gap_max / 2))
         self.faults: list[Fault] = []
         self.duration: float | None = None     #: a scenario's duration, run()'s default
+        self.diag_script: list[Exchange] = []  #: the diagnostic requests of each run
         if defect is not None:
             self._ecu_node()    # an unknown defect, or none to seed, is an error now, not mid-run
 
@@ -189,6 +201,19 @@ class Bench:
         fault = make_fault(kind, start, message, codec=self.codec, **kw)
         self.add_faults([fault])
         return fault
+
+    def diagnose(self, at: float, request: bytes | Any, label: str | None = None,
+                 functional: bool = False) -> None:
+        """A UDS request to the ECU at bench time ``at`` [s] of each run: bytes, a
+        :class:`udsoncan.Request`, or a function of the exchanges before it returning the bytes
+        (a key computed from the seed just answered); its answers come back in
+        ``result.diag(label)`` (:class:`hil.diag.node.Exchange`). Requests go one at a time, in
+        the order of ``at``."""
+        make = request if callable(request) else None
+        payload = b"" if make is not None else (
+            request if isinstance(request, (bytes, bytearray)) else request.get_payload())
+        label = label or f"{at:g}:{bytes(payload).hex()}"
+        self.diag_script.append(Exchange(at, bytes(payload), label, functional, make=make))
 
     def add_faults(self, faults: list[Fault]) -> None:
         for f in faults:
@@ -250,6 +275,9 @@ class Bench:
             "runner": RunnerNode(self.codec, int(scenario_of(self.case)), bench_clock, self.tick),
             "plant": plant,
             "controller": StimulusNode(self.stimulus, self.tick)}
+        if self.diag_script:
+            nodes["tester"] = TesterNode(self.tick, [Exchange(e.at, e.request, e.label, e.functional,
+                                                              make=e.make) for e in self.diag_script])
         if self.in_process:
             nodes["ecu"] = self._ecu_node()
         return nodes
@@ -279,7 +307,7 @@ class Bench:
                 self._check_pace(pace, obs.latency)   # (a paused or killed ECU: waits expire)
             obs.pace = pace.as_dict()
             return Result(log, sorted(events, key=lambda e: e.t), obs, duration, self.cfg,
-                          stopped=False, machine=machine)
+                          stopped=False, machine=machine, diagnostics=_script(nodes))
         driver, runtimes, channel = self._bench_side(nodes, node_faults, events, stack)
         self._start(driver, channel, log, stack)
         plant, runner, clock = nodes["plant"], nodes["runner"], driver.clock
@@ -293,7 +321,8 @@ class Bench:
         # The ECU's states on the ticks its answers answer: a late answer is charged to ECU-T02
         # alone, not again to every reaction time measured from it.
         obs = observe(log, events, end=duration, answer_ticks=self.tick)
-        return Result(log, sorted(events, key=lambda e: e.t), obs, duration, self.cfg)
+        return Result(log, sorted(events, key=lambda e: e.t), obs, duration, self.cfg,
+                      diagnostics=_script(nodes))
 
     def _bench_side(self, nodes: dict[str, Node], node_faults: list[Fault], events: list[FaultEvent],
                     stack: contextlib.ExitStack) -> tuple[VirtualBench, dict[str, Runtime], str]:
@@ -428,6 +457,11 @@ def until_judged(run: Callable[[], Result], tries: int) -> tuple[Result, int]:
             print(f"hil bench: attempt {attempt} of {tries} not judged ({exc}); running it again",
                   file=sys.stderr)
     raise ValueError(f"tries {tries}: at least 1")
+
+
+def _script(nodes: dict[str, Node]) -> list[Exchange]:
+    tester = nodes.get("tester")
+    return list(tester.script) if isinstance(tester, TesterNode) else []
 
 
 def _sender(codec: Codec, message: str) -> str:
