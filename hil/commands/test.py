@@ -52,6 +52,8 @@ class Outcome:
     checks: list[dict] = field(default_factory=list)
     tests: list[dict] = field(default_factory=list)
     wall_s: float = 0.0
+    #: the ECU's identification read over UDS by the suite (None: not read)
+    identification: dict | None = None
 
     @property
     def failed_requirements(self) -> list[str]:
@@ -70,7 +72,11 @@ class _Collector:
 
     def pytest_runtest_logreport(self, report: Any) -> None:
         from hil.testing.plugin import attempts, records
+        from hil.testing.traceability import IDENTIFICATION_KEY
 
+        for key, value in report.user_properties:
+            if key == IDENTIFICATION_KEY:
+                self.outcome.identification = json.loads(value)
         if report.when == "call" or (report.when == "setup" and report.outcome != "passed"):
             checks, figures = records(report)
             self.outcome.checks.extend({**c, "test": report.nodeid.split("::")[-1]} for c in checks)
@@ -109,6 +115,34 @@ def run_suite(args: argparse.Namespace, defect: str | None, junit: Path | None) 
         pytest.main(argv, plugins=[collector])
     collector.outcome.wall_s = time.monotonic() - t0
     return collector.outcome
+
+
+def _junit_properties(path: Path, trace: dict) -> None:
+    """The traceability block as properties of every test suite of the JUnit XML (flattened:
+    ``ecu.part_number``, ``dbc.version``, ...); a file pytest did not write is left alone."""
+    import xml.etree.ElementTree as ET
+
+    if not path.exists():
+        return
+    flat: dict[str, str] = {}
+
+    def walk(prefix: str, node: Any) -> None:
+        if isinstance(node, dict):
+            for k, v in node.items():
+                walk(f"{prefix}.{k}" if prefix else k, v)
+        else:
+            flat[prefix] = str(node)
+    walk("", trace)
+    tree = ET.parse(path)
+    suites = [tree.getroot()] if tree.getroot().tag == "testsuite" else tree.getroot().findall("testsuite")
+    for suite in suites:
+        props = suite.find("properties")
+        if props is None:
+            props = ET.Element("properties")
+            suite.insert(0, props)
+        for k, v in flat.items():
+            ET.SubElement(props, "property", name=f"hil.{k}", value=v)
+    tree.write(path, encoding="utf-8", xml_declaration=True)
 
 
 def _tries(test: dict) -> str:
@@ -167,9 +201,14 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     if args.defects:
         return _defect_table(args, out)
     outcome = run_suite(args, args.defect, out / "junit.xml")
+    from hil.testing.traceability import context, describe
+
+    trace = context(cfg, outcome.identification)
+    _junit_properties(out / "junit.xml", trace)
     title = f"hil test: ECU {args.ecu}{f' (defect {args.defect})' if args.defect else ''}, {args.clock}"
-    write_html(out / "report.html", title, outcome)
+    write_html(out / "report.html", title, outcome, describe(trace))
     doc = {"passed": outcome.passed, "failed_requirements": outcome.failed_requirements,
+           "traceability": trace,
            "wall_s": outcome.wall_s, "checks": outcome.checks,
            "tests": [{k: v for k, v in t.items() if k != "figures"} for t in outcome.tests],
            "junit": str(out / "junit.xml"), "html": str(out / "report.html")}
@@ -177,6 +216,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     if args.json:
         print_json(doc)
     else:
+        print("\n".join(describe(trace)))
         print(verdict_table(outcome))
         unjudged = sum(1 for t in outcome.tests if t["outcome"] == "failed"
                        and t["test"] not in {c["test"] for c in outcome.checks})

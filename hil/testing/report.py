@@ -11,8 +11,9 @@ td,th{border:1px solid #ccc;padding:.25em .6em;font-size:90%}.PASS{background:#d
 .FAIL{background:#fdd}.SKIP{background:#eee}img{max-width:100%;border:1px solid #ddd}"""
 
 
-def write_html(path: Path, title: str, outcome: Any) -> None:
-    """One HTML file (figures as data: URIs), readable without a server."""
+def write_html(path: Path, title: str, outcome: Any, traceability: list[str] | None = None) -> None:
+    """One HTML file (figures as data: URIs), readable without a server; ``traceability``: the
+    lines naming the device under test, the contract's versions, the bench, date and machine."""
     from hil.testing.requirements import REQUIREMENTS
 
     e = html.escape
@@ -36,6 +37,7 @@ def write_html(path: Path, title: str, outcome: Any) -> None:
     path.write_text(
         f"<!doctype html><html><head><meta charset=utf-8><title>{e(title)}</title>"
         f"<style>{STYLE}</style></head><body><h1>{e(title)}</h1>"
+        + "".join(f"<p>{e(line)}</p>" for line in traceability or []) +
         f"<p class={verdict}>verdict: <b>{verdict}</b>, {len(outcome.checks)} checks, "
         f"{outcome.wall_s:.1f} s</p><table><tr><th>requirement</th><th>statement</th><th>test</th>"
         f"<th>measured</th><th>limit</th><th>verdict</th><th>note</th></tr>{''.join(rows)}</table>"

@@ -14,10 +14,8 @@ import udsoncan
 
 from firmware_sim.dtc import (
     CONFIRMED,
-    FAILED_SINCE_CLEAR,
     PENDING,
     TEST_FAILED,
-    TEST_FAILED_THIS_CYCLE,
 )
 from hil.contract.diagnostics import load_description
 from hil.contract.enums import EcuState
@@ -86,6 +84,7 @@ def diag_run(bench_factory):
         d(0.21 + 0.004 * i, bytes.fromhex("2701"), f"seed_{i}")
         d(0.212 + 0.004 * i, bytes.fromhex("2702") + bytes(DESC.seed_bytes), f"bad_key_{i}")
     d(0.23, bytes.fromhex("2701"), "seed_in_delay")
+    d(0.236, bytes.fromhex("1904") + TIMEOUT + b"\x01", "before_off")
     d(0.24, bytes.fromhex("8502"), "dtc_setting_off")
     d(0.30, bytes.fromhex("1904") + TIMEOUT + b"\x01", "frozen")
     d(0.31, bytes.fromhex("8501"), "dtc_setting_on")
@@ -98,10 +97,16 @@ def _status(result, label: str) -> int | None:
 
 
 def test_identification_and_live_values(diag_run, hil):
+    import json
+
+    from hil.testing.traceability import IDENTIFICATION_KEY, identification_doc
+
     ident = diag_run.diag("identification").response()
+    values = ident.service_data.values if ident is not None and ident.positive else None
+    # for the report's traceability block (hil test): what the device under test said it is
+    hil.item.user_properties.append((IDENTIFICATION_KEY, json.dumps(identification_doc(values))))
     hil.check("ECU-D11", 0 if ident is None else int(ident.positive), 1, ">=", unit="positive answers",
               note="ReadDataByIdentifier F187 F189 F18C")
-    values = ident.service_data.values
     _, major = diag_run.signal("HEARTBEAT_ECU.VERSION_MAJOR")
     _, minor = diag_run.signal("HEARTBEAT_ECU.VERSION_MINOR")
     same = int(len(major) > 0 and values[0xF189] == {"major": int(major[-1]), "minor": int(minor[-1])})
@@ -153,14 +158,14 @@ def test_a_command_silence_sets_its_dtc_pending_then_confirmed_with_a_snapshot(d
 
 
 def test_clear_clears(diag_run, hil):
-    """After the clear the status has no failure bit (0x50, or 0x00 once the test passed again)
-    and the snapshot is gone."""
+    """2 ms after the clear confirmedDTC is cleared (a fault still there fails the test again at
+    once, but cannot confirm it in 2 ms: pending and testFailed may be set again)."""
     st = _status(diag_run, "after_clear")
-    failed = TEST_FAILED | PENDING | CONFIRMED | FAILED_SINCE_CLEAR | TEST_FAILED_THIS_CYCLE
-    hil.check("ECU-D26", -1 if st is None else st & failed, 0, "==", unit="failure bits after the clear",
-              note=f"status 0x{st or 0:02X} after ClearDiagnosticInformation 0xFFFFFF")
-    answer = diag_run.diag("after_clear").final or b""
-    hil.check("ECU-D26", len(answer), 6, "==", unit="bytes (no snapshot record)", note=answer.hex())
+    hil.check("ECU-D26", -1 if st is None else st & CONFIRMED, 0, "==", unit="confirmedDTC after the clear",
+              note=f"status 0x{st or 0:02X} 2 ms after ClearDiagnosticInformation 0xFFFFFF")
+    if st is not None and not st & TEST_FAILED:        # the fault is gone: nothing of it is left
+        answer = diag_run.diag("after_clear").final or b""
+        hil.check("ECU-D26", len(answer), 6, "==", unit="bytes (no snapshot record)", note=answer.hex())
 
 
 def test_session_security_and_calibration(diag_run, hil):
@@ -197,11 +202,12 @@ def test_security_delay_after_repeated_bad_keys(diag_run, hil):
 
 
 def test_control_dtc_setting_freezes_the_status(diag_run, hil):
+    """ControlDTCSetting off, then 20 ms of GAP_CMD silence: the status is what it was."""
     off = diag_run.diag("dtc_setting_off").final or b""
-    st = _status(diag_run, "frozen")
-    hil.check("ECU-D27", int(off == bytes.fromhex("C502") and st is not None
-                             and st & FAILED_SINCE_CLEAR == 0), 1, ">=",
-              unit="status frozen while off", note=f"0x{st or 0:02X}")
+    before, st = _status(diag_run, "before_off"), _status(diag_run, "frozen")
+    hil.check("ECU-D27", int(off == bytes.fromhex("C502") and st is not None and st == before), 1,
+              ">=", unit="status frozen while off",
+              note=f"0x{before or 0:02X} before, 0x{st or 0:02X} after a silence")
 
 
 def test_dtcs_and_their_monitors(diag_run, hil):
