@@ -47,6 +47,10 @@ SIGNED_OR_ZERO = {"road.bumps.*.position", "road.iso8608.seed", "supervisor.kalm
 OPEN_MAPPINGS = {"cases"}
 MAX_FILE_BYTES = 1_000_000   # a configuration is a few kB; refuse anything this large unread
 MAX_NODES = 20_000           # YAML nodes after alias expansion (a "billion laughs" file is refused)
+#: Most fixed sub-steps of ``simulation.dt`` (plant RK4) or ``valve.dt`` (ECU PID) in one
+#: ``bench.tick``: a step costs about 0.5 µs, so 1000 of them take half of a 1 ms tick; a
+#: shorter step is not a bench that keeps real time (and its per-run arrays grow with it).
+MAX_SUB_STEPS = 1000
 
 
 class _Loader(yaml.SafeLoader):
@@ -226,8 +230,13 @@ def _check_values(cfg: Tree, marks: dict[str, Where]) -> None:
         if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
             raise ConfigError(f"bench.{key} ({b[key]}) must be a whole multiple of bench.tick "
                               f"({b['tick']}){_where(marks.get('bench.' + key))}")
-    if cfg["simulation"]["dt"] > b["tick"]:
-        raise ConfigError("simulation.dt must not exceed bench.tick")
+    for key in ("simulation.dt", "valve.dt"):
+        section, name = key.split(".")
+        dt = cfg[section][name]
+        if not b["tick"] / MAX_SUB_STEPS <= dt <= b["tick"]:
+            raise ConfigError(f"{key} ({dt:g} s) gives {b['tick'] / dt:.3g} sub-steps per bench.tick "
+                              f"({b['tick']:g} s): 1 to {MAX_SUB_STEPS} are allowed, a step from "
+                              f"{b['tick'] / MAX_SUB_STEPS:g} to {b['tick']:g} s{_where(marks.get(key))}")
     for i, bump in enumerate(cfg["road"]["bumps"]):
         if bump["position"] < 0:
             raise ConfigError(f"road.bumps.{i}.position: must be >= 0, got {bump['position']}")

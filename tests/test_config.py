@@ -223,3 +223,24 @@ def test_a_new_active_case_is_accepted(tmp_path) -> None:
     f = tmp_path / "c.yaml"
     f.write_text("cases: {mine: {mode: active, index: 1.0e-3}}\n")
     assert load(f).cases["mine"] == CaseConfig("active", index=1e-3)
+
+
+@pytest.mark.parametrize("item, says", [
+    ("simulation.dt=1e-12", "simulation.dt (1e-12 s) gives 1e+09 sub-steps per bench.tick"),
+    ("simulation.dt=9.9e-7", "1 to 1000 are allowed"),
+    ("simulation.dt=2e-3", "gives 0.5 sub-steps per bench.tick"),
+    ("valve.dt=1e-12", "valve.dt (1e-12 s)"),
+])
+def test_a_step_with_too_many_or_too_few_sub_steps_is_bad_input(tmp_path, capsys, item, says):
+    """Refused with the configuration, exit 2, before a bus opens or a node starts: the run
+    folder is never made (a node would allocate its sub-steps' arrays and fail in the plant)."""
+    out = tmp_path / "run"
+    t0 = time.monotonic()
+    assert main(["run", "--set", item, "--out", str(out), "--duration", "0.1"]) == 2
+    assert time.monotonic() - t0 < 5.0
+    err = capsys.readouterr().err
+    assert says in err and err.count("\n") == 1 and not out.exists()
+
+
+def test_the_sub_step_bounds_are_inclusive():
+    assert load(None, ["simulation.dt=1e-6", "valve.dt=1e-3"]).simulation.dt == 1e-6
