@@ -223,6 +223,7 @@ class BenchConfig:
     answer_ticks: int         # plant tick k uses the ECU answer to tick k - answer_ticks
     realtime_wait: float      # real time: longest wait past a tick's deadline for that answer [s]
     lockstep_timeout: float   # lockstep: longest wait for that answer [s]
+    lockstep_expired_max: int  # lockstep: expired waits after which the run ends, FAIL
     safe_after_cycles: int    # ECU goes safe after this many periods without a valid command
 
 

@@ -101,6 +101,8 @@ bench:
   answer_ticks: 1            # pipeline: plant tick k uses the ECU answer to tick k - answer_ticks
   realtime_wait: 1.0e-3      # real time: longest wait past a tick's deadline for that answer [s]
   lockstep_timeout: 2.0      # lockstep: longest wait for that answer [s] (well above VM stalls)
+  lockstep_expired_max: 3    # lockstep: expired waits after which the run ends, FAIL, naming the
+                             # node that did not answer and the ticks (a finding, not a pace)
   safe_after_cycles: 5       # ECU goes safe after this many periods without a valid command
 
 verdict:                     # limits a bench run must meet to be valid (`hil run` exits 1 otherwise)

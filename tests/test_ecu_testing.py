@@ -306,8 +306,8 @@ def test_a_crashed_ecu_on_a_bus_is_named_within_seconds(cfg):
             second = time.monotonic() - t1
         finally:
             realbus.close_all()
-    waits = realbus.LOCKSTEP_EXPIRED_MAX * cfg.bench.lockstep_timeout
-    assert r.observations.pace["answer_timeouts"] == realbus.LOCKSTEP_EXPIRED_MAX
+    waits = cfg.bench.lockstep_expired_max * cfg.bench.lockstep_timeout
+    assert r.observations.pace["answer_timeouts"] == cfg.bench.lockstep_expired_max
     assert first < waits + 20.0 and second < 2.0          # (the ECU process starts in the first)
     gate = _Checks()
     answering(r, gate)

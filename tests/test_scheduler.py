@@ -16,7 +16,7 @@ import pytest
 from hil.config import load
 from hil.contract.codec import Codec, load_database
 from hil.runtime.clock import VirtualClock
-from hil.runtime.node import RUNNING, Node, Runtime
+from hil.runtime.node import FAULT, RUNNING, Node, Runtime
 from hil.runtime.timing import LATE_FRACTION, TimingSummary, percentiles, stall_accounting
 from hil.runtime.virtual import VirtualBench
 from hil.studies.mil import SingleProcessBench
@@ -50,6 +50,9 @@ class Pinger(Node):
 
     def ready(self) -> bool:
         return self.i == 0 or self.i - 1 in self.answered
+
+    def missing(self) -> tuple[int, tuple[str, ...]]:
+        return self.i - 1, ("ECU_STATUS",)
 
     def finished(self) -> bool:
         return self.i >= self.n_ticks
@@ -479,3 +482,45 @@ def test_virtual_bench_taps_pause_resume_and_kill():
     assert [tick for name, tick, _, _ in seen if name == "ECU_STATUS"] == want
     heartbeats = [name for name, *_ in seen if name.startswith("HEARTBEAT")]
     assert heartbeats.count("HEARTBEAT_ECU") == 1 and heartbeats.count("HEARTBEAT_PLANT") == 2
+
+
+class LockstepVirtualClock(VirtualClock):
+    """Virtual time with the lockstep gate: a gated tick is due as soon as its answers are in."""
+
+    lockstep = True
+
+
+def run_lockstep(n_ticks: int, expired_max: int | None, drop) -> tuple[Runtime, VirtualClock]:
+    clock = LockstepVirtualClock()
+    channel = f"sched-{next(_channels)}"
+    ping = Runtime(Pinger(n_ticks), InProcessBus(channel), Codec(DB), clock, answer_wait=WAIT,
+                   tick_gated=True, expired_max=expired_max)
+    pong = Runtime(Echo(drop=drop), InProcessBus(channel), Codec(DB), clock)
+    try:
+        VirtualBench(clock, [ping, pong]).run(until=ping.done, max_time=10.0)
+    finally:
+        ping.bus.shutdown()
+        pong.bus.shutdown()
+    return ping, clock
+
+
+def test_lockstep_ends_at_the_stated_number_of_expired_waits():
+    """An ECU that stops answering at tick 10: the waits for ticks 10, 11 and 12 expire (WAIT
+    each, the ticks before them instant), and at the third the gated node ends in FAULT before
+    its tick 13, naming the message, its sender and the ticks."""
+    ping, clock = run_lockstep(50, 3, drop=range(10, 50))
+    assert ping.answer_timeouts == 3 and ping.done() and ping.node.state == FAULT
+    assert ping.node.i == 13                      # ticks 0..12 sent, tick 13 never ran
+    assert ping.expired == [(10, ("ECU_STATUS",)), (11, ("ECU_STATUS",)), (12, ("ECU_STATUS",))]
+    assert "3 answer waits" in ping.node.fault
+    assert "no ECU_STATUS from ECU answering ticks 10, 11, 12" in ping.node.fault
+    assert clock.now() == pytest.approx(3 * WAIT)
+    # Without the limit the same node waits out every one of them (ticks 10..48: the answer to
+    # its last tick, 49, no tick waits for) and runs to its end.
+    ping, _ = run_lockstep(50, None, drop=range(10, 50))
+    assert ping.answer_timeouts == 39 and ping.node.state == RUNNING and ping.node.i == 50
+
+
+def test_lockstep_fewer_expired_waits_than_the_limit_are_counted_only():
+    ping, _ = run_lockstep(50, 3, drop={10, 20})
+    assert ping.answer_timeouts == 2 and ping.node.fault is None and ping.node.i == 50

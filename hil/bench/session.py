@@ -53,6 +53,8 @@ log = logging.getLogger("hil.run")
 #: Frames up to which a failed run still gets its MF4 bus log (bounded so
 #: that a run ends within 2 s of a fault whatever its length).
 FAILED_RUN_POSTPROCESS_FRAMES = 20_000
+#: The start of the reason of a run ended by a node's FAULT heartbeat.
+FAULT_REPORTED = "fault reported by"
 #: Longest time one pass of the runner's loop spends on frames before its checks [s].
 PUMP_BUDGET = 0.05
 #: The runner reads the bus in batches this far apart [s]: it logs and watches and answers
@@ -419,14 +421,17 @@ class BenchRun:
                         return reason
                     if self._finished():
                         continue
+                    reason = self._fault_reported()   # its last heartbeat said FAULT
+                    if reason is not None:
+                        return reason
                     tail = dead.tail()
                     log.warning("hil run: node %s died (exit code %s) after %d plant ticks%s",
                                 dead.name, dead.proc.returncode, self._ticks_run(),
                                 f"\n{tail}" if tail else "")
                     return f"node {dead.name} died (exit code {dead.proc.returncode})"
-                faults = [n for n in HEARTBEATS if self.control.state(n) == NodeState.FAULT]
-                if faults:
-                    return f"fault reported by {', '.join(faults)}"
+                reason = self._fault_reported()
+                if reason is not None:
+                    return reason
                 if self._silent_node() is not None:
                     reason = self._drain(0.5)    # a heartbeat still queued is read before any
                     if reason is not None:       # node is blamed for its silence
@@ -451,6 +456,11 @@ class BenchRun:
                     self._progress(bar)
         finally:
             bar.close()
+
+    def _fault_reported(self) -> str | None:
+        """The nodes whose heartbeat says FAULT, if any; why, from their reports at the end."""
+        faults = [n for n in HEARTBEATS if self.control.state(n) == NodeState.FAULT]
+        return f"{FAULT_REPORTED} {', '.join(faults)}" if faults else None
 
     def _silent_node(self) -> str | None:
         """A node whose heartbeat stopped while the bus still carried other frames.
@@ -590,6 +600,10 @@ class BenchRun:
         notes += [f"node {n}: {r['bus_failure']}" for n, r in reports.items() if r and r.get("bus_failure")]
         if self.shutdown_failure:
             notes.append(self.shutdown_failure)
+        if self.exit_reason.startswith(FAULT_REPORTED):   # each node's own line, where it gave one
+            said = [f"{n}: {r['fault']}" for n, r in reports.items() if r and r.get("fault")]
+            if said:
+                self.exit_reason = f"{FAULT_REPORTED} {'; '.join(said)}"
         reason = self.exit_reason if not notes or not completed else f"{COMPLETED}, but {notes[0]}"
         for note in notes:
             if note not in reason:    # the reason is printed as the run's one line

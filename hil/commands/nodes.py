@@ -241,7 +241,7 @@ def node_report(node, runtime, extra: dict | None = None) -> dict:
     """What a node measured about itself, for the runner's metrics."""
     from hil.runtime.timing import percentiles
 
-    doc = {"node": node.name, "state": node.state, "tx_frames": runtime.tx_frames,
+    doc = {"node": node.name, "state": node.state, "fault": node.fault, "tx_frames": runtime.tx_frames,
            "rx": {k: v for k, v in runtime.receiver.stats().items() if k != "per_message"},
            "timing": runtime.timing.summary().as_dict(), "answer_timeouts": runtime.answer_timeouts,
            **(extra or {})}
@@ -303,7 +303,8 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                       answer_wait=(cfg.bench.lockstep_timeout if args.clock == "lockstep"
                                    else cfg.bench.realtime_wait),
                       tick_gated=args.node == "plant", capacity=record_capacity(node, args, cfg),
-                      held=held_bus)
+                      held=held_bus,
+                      expired_max=cfg.bench.lockstep_expired_max if args.clock == "lockstep" else None)
     signal.signal(signal.SIGTERM, lambda *_: runtime.stop())
     if args.node == "plant":
         runtime.trace_sends("PLANT_STATE")
@@ -360,6 +361,8 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                      loop_latency_from_tick_us=node.loop_latency() * 1e6)
     if args.json:
         print_json(report)
+    if node.fault is not None:
+        print(f"hil {args.node}: {node.fault}", file=sys.stderr)
     if failure is not None:
         print(f"hil {args.node}: {failure}", file=sys.stderr)
         return 1

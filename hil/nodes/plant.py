@@ -154,6 +154,14 @@ class PlantNode(Node):
         j = self.tick - self.answer_ticks
         return j < 0 or (self.command_seen[j] and not math.isnan(self.status_times[j]))
 
+    def missing(self) -> tuple[int, tuple[str, ...]]:
+        j = self.tick - self.answer_ticks
+        if j < 0:
+            return j, ()
+        absent = (("ECU_STATUS", math.isnan(self.status_times[j])),
+                  ("GAP_CMD", not self.command_seen[j]))
+        return j, tuple(name for name, gone in absent if gone)
+
     def _gap_for(self, k: int) -> float:
         """GAP over [t_k-1, t_k]: the ECU's answer to tick k - answer_ticks, else the latest."""
         j = k - self.answer_ticks

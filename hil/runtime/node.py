@@ -28,7 +28,10 @@ process, one node), :class:`hil.runtime.driver.RuntimeGroup` drives several in o
 In both, a gated node (the plant) waits at most ``answer_wait`` past the moment its tick could
 first run for those answers, then ticks without them (``answer_timeouts``): in real time the bench
 thus equals the lockstep run whenever no wait expired, and after a stall of the machine it catches
-up as fast as the answers come.
+up as fast as the answers come. In lockstep a wait that expires is a finding, not a pace to keep:
+after ``expired_max`` of them (``bench.lockstep_expired_max``) the gated node ends at once in
+FAULT, its :attr:`Node.fault` naming the messages, their senders and the ticks that went
+unanswered (:func:`unanswered`).
 """
 
 from __future__ import annotations
@@ -75,6 +78,8 @@ class Node:
         self.period = period
         self.state = INIT
         self.late_ticks = 0
+        #: Why the node ended in FAULT, in one line (None: it did not say).
+        self.fault: str | None = None
         self.send: Send = _unbound
         #: The reception counts of the node's receiver (:meth:`Receiver.stats`), given to it by
         #: its runtime as :attr:`send` is: what a node reports of its own reception.
@@ -89,6 +94,11 @@ class Node:
     def ready(self) -> bool:
         """Lockstep gate: True when the inputs the next tick needs have arrived."""
         return True
+
+    def missing(self) -> tuple[int, tuple[str, ...]]:
+        """Lockstep gate, when :meth:`ready` is False: ``(the tick whose answers the next tick
+        waits for, the messages answering it that are not in)``."""
+        return -1, ()
 
     def reset(self, scenario: int) -> None:
         """Prepare scenario ``scenario`` (BENCH_CONTROL.SCENARIO) before running it."""
@@ -108,6 +118,23 @@ class Node:
     def finished(self) -> bool:
         """True when the node has nothing more to do and its runtime may stop."""
         return self.state in (STOPPED, FAULT)
+
+
+def unanswered(expired: list[tuple[int, tuple[str, ...]]], codec: Codec, wait: float) -> str:
+    """One line for a gated node that gave up in lockstep: each message that did not come, its
+    sender (the DBC's) and the ticks it did not answer, from ``expired`` (:meth:`Node.missing` at
+    each expired wait)."""
+    ticks: dict[str, list[int]] = {}
+    for tick, names in expired:
+        for name in names:
+            ticks.setdefault(name, []).append(tick)
+    said = []
+    for name, ks in ticks.items():
+        senders = codec.message(name).senders
+        said.append(f"no {name} from {'/'.join(senders) or 'any node'} answering tick"
+                    f"{'s' if len(ks) > 1 else ''} {', '.join(map(str, ks))}")
+    return (f"lockstep: {len(expired)} answer waits of {wait:g} s expired ({'; '.join(said)}): "
+            "the run ends (bench.lockstep_expired_max)")
 
 
 def held_rx(node: Node) -> tuple[str, ...]:
@@ -137,7 +164,7 @@ class Runtime:
     def __init__(self, node: Node, bus: can.BusABC, codec: Codec, clock: Clock | str = "realtime",
                  answer_wait: float = 0.5, log: Callable[[can.Message], None] | None = None,
                  tick_gated: bool = False, capacity: int = 4096,
-                 held: can.BusABC | None = None) -> None:
+                 held: can.BusABC | None = None, expired_max: int | None = None) -> None:
         self.node, self.bus, self.codec = node, bus, codec
         self.held = held
         self._fd = bus_fileno(bus)
@@ -155,6 +182,10 @@ class Runtime:
         self.capacity = capacity
         self.timing = TimingStats(node.period, capacity)
         self.answer_timeouts = 0
+        #: Lockstep: expired waits after which the gated node gives up (None: it never does).
+        self.expired_max = expired_max
+        #: Lockstep: :meth:`Node.missing` at each expired wait.
+        self.expired: list[tuple[int, tuple[str, ...]]] = []
         self.tx_frames = 0
         self._log = log
         self._running = True
@@ -297,6 +328,14 @@ class Runtime:
             if now < self._wait_until:
                 return min(self._wait_until, self._next_hb)
             self.answer_timeouts += 1
+            if lockstep:
+                self.expired.append(node.missing())
+                if self.expired_max is not None and len(self.expired) >= self.expired_max:
+                    node.state, node.fault = FAULT, unanswered(self.expired, self.codec, self.answer_wait)
+                    self._wait_until = None
+                    self._running = False
+                    self.heartbeat()          # FAULT on the bus at once
+                    return now
         self._wait_until = None
         self._tick(now, now if lockstep else self._next_tick)
         self._next_tick = max(self._next_tick + period, now) if lockstep else self._next_tick + period

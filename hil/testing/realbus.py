@@ -87,10 +87,6 @@ class BusRun(NamedTuple):
     machine: RunMachine | None
 
 
-#: Lockstep: expired answer waits after which a run ends at once (the ECU stopped answering).
-LOCKSTEP_EXPIRED_MAX = 3
-
-
 def rt_cpus() -> tuple[int, int] | None:
     """With ``--rt`` on a machine of two CPUs or more: the ECU's CPU and the bench's (the first
     and the last this process may use), so that neither preempts the other; None on one CPU."""
@@ -233,15 +229,19 @@ def run_on_bus(bench: Bench, nodes: dict[str, Node], node_faults: list[Fault], l
     if lk.proc is not None and lk.proc.poll() is not None:
         raise BenchError(f"the ECU stopped answering: its process (hil ecu) has exited, code "
                          f"{lk.proc.returncode}")
+    if lk.failed is not None:
+        raise BenchError(f"{lk.failed} (in an earlier run of this session: not run again)")
     drain(lk.uplink)     # what the bus carried between runs
     if not lk.ready:
         try:
             wait_ecu_ready(lk.uplink, Receiver(bench.codec, ["HEARTBEAT_ECU"]), 60.0, lk.proc)
         except RuntimeError as exc:
-            raise BenchError(str(exc)) from None
+            lk.failed = str(exc)
+            raise BenchError(lk.failed) from None
         lk.ready = True
     cfg, tick, codec = bench.cfg, bench.tick, bench.codec
     wait = cfg.bench.lockstep_timeout if bench.clock == "lockstep" else cfg.bench.realtime_wait
+    expired_max = cfg.bench.lockstep_expired_max if bench.clock == "lockstep" else None
     clock = BenchClock(wall_clock(bench.clock), POWER_UP_TICKS * tick)
     plant_state = codec.message("PLANT_STATE").frame_id
     runtimes: dict[str, Runtime] = {}
@@ -259,7 +259,7 @@ def run_on_bus(bench: Bench, nodes: dict[str, Node], node_faults: list[Fault], l
             # repeating the previous run's last counter would not be new to the ECU (ECU-E06).
             own = lk.runner_codec if key == "runner" else Codec(codec.db)
             runtimes[key] = Runtime(node, port, own, clock, answer_wait=wait,
-                                    tick_gated=key == "plant")
+                                    tick_gated=key == "plant", expired_max=expired_max)
         # The stimulus before the plant in every round: GAP_CMD k leaves before PLANT_STATE k + 1
         # even when the plant need not wait for it (a fault withholds it) and ECU_STATUS k is in.
         group = RuntimeGroup(clock, [rt for k, rt in runtimes.items() if k != "plant"]
@@ -286,19 +286,19 @@ def run_on_bus(bench: Bench, nodes: dict[str, Node], node_faults: list[Fault], l
             for bus in opened:
                 drain(bus)
             clock.start()
-            gated = runtimes["plant"]
             # Lockstep: an expired wait (bench.lockstep_timeout) is never the machine's; after
-            # LOCKSTEP_EXPIRED_MAX of them the ECU has stopped answering, and the run ends there
-            # (what it recorded is judged: ECU-T01 names the silence) instead of waiting out
-            # every remaining tick.
-            def gave_up() -> bool:
-                return bench.clock == "lockstep" and gated.answer_timeouts >= LOCKSTEP_EXPIRED_MAX
-
+            # bench.lockstep_expired_max of them the plant gives up (its fault names the ticks
+            # left unanswered) and the run ends there: what it recorded is judged (ECU-T01 names
+            # the silence) instead of waiting out every remaining tick, and every later run of
+            # the session fails at once with that reason.
             try:
-                group.run(until=lambda: gated.done() or gave_up(), max_time=limit)
+                group.run(until=runtimes["plant"].done, max_time=limit)
+                gave_up = plant.fault is not None
+                if gave_up:
+                    lk.failed = f"the ECU stopped answering: {plant.fault}"
                 faults.poll()         # the edges due at the end of the last tick
                 # the last answers, for the log (none to wait for from an ECU that stopped)
-                end = clock.now() + (0.0 if gave_up() else wait) + 2 * tick
+                end = clock.now() + (0.0 if gave_up else wait) + 2 * tick
                 group.run(until=lambda: clock.now() >= end, max_time=end + 1.0)
             except RunTimeout:
                 raise BenchError(f"the plant did not finish its {plant.n_ticks} ticks within "
@@ -413,6 +413,10 @@ class Link:
         from hil.contract.codec import Codec, load_database
 
         self.runner_codec = Codec(load_database())   # BENCH_CONTROL's counter, for every run
+        #: Why a run of this session found no ECU (no READY heartbeat) or, in lockstep, ended
+        #: on answers it did not give: every later run fails at once with it (a finding, not a
+        #: reason to wait again).
+        self.failed: str | None = None
 
 
     def close(self) -> None:
