@@ -65,5 +65,7 @@ def test_the_acceptance_suite_against_it_ends_within_a_minute(late_ecu, tmp_path
     doc = json.loads(proc.stdout)
     assert proc.returncode == 1 and not doc["passed"] and "ECU-T01" in doc["failed_requirements"]
     assert doc["tests"] and all(t["outcome"] == "failed" for t in doc["tests"])
-    assert sum(SAYS in t["reason"] for t in doc["tests"]) >= len(doc["tests"]) - 2
+    reasons = [t["reason"] for t in doc["tests"]]
+    assert all(SAYS in r or "stopped answering" in r for r in reasons), reasons
+    assert any(SAYS in r for r in reasons)
     assert wall < 60.0, wall
