@@ -224,6 +224,7 @@ class BenchConfig:
     realtime_wait: float      # real time: longest wait past a tick's deadline for that answer [s]
     lockstep_timeout: float   # lockstep: longest wait for that answer [s]
     lockstep_expired_max: int  # lockstep: expired waits after which the run ends, FAIL
+    startup_timeout: float    # longest wait for every node's READY heartbeat [s]
     safe_after_cycles: int    # ECU goes safe after this many periods without a valid command
 
 

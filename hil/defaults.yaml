@@ -103,6 +103,9 @@ bench:
   lockstep_timeout: 2.0      # lockstep: longest wait for that answer [s] (well above VM stalls)
   lockstep_expired_max: 3    # lockstep: expired waits after which the run ends, FAIL, naming the
                              # node that did not answer and the ticks (a finding, not a pace)
+  startup_timeout: 60.0      # longest wait for every node's READY heartbeat [s]: a node's start is
+                             # ~1 s of CPU on a 2-core VM, the first one on a machine compiles the
+                             # kernels (~30 s); an emulated guest (TCG) needs minutes
   safe_after_cycles: 5       # ECU goes safe after this many periods without a valid command
 
 verdict:                     # limits a bench run must meet to be valid (`hil run` exits 1 otherwise)

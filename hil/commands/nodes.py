@@ -39,6 +39,7 @@ import json
 import os
 import signal
 import sys
+import time
 from pathlib import Path
 
 import can
@@ -319,9 +320,10 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         gc.disable()
     watch = GcWatch().install()
     rt = apply_realtime(args.node, args)
+    startup_cpu = time.process_time()     # imports, designs, caches: this process's CPU to READY
     print(f"hil {args.node}: ready on {spec} ({args.clock}, {rt['policy']}"
-          f"{' cpu ' + ','.join(map(str, rt['cpus'])) if 'cpus' in rt else ''}, gc {args.gc})",
-          file=sys.stderr)
+          f"{' cpu ' + ','.join(map(str, rt['cpus'])) if 'cpus' in rt else ''}, gc {args.gc}; "
+          f"{startup_cpu:.2f} s of CPU to start)", file=sys.stderr)
     failure = None    # the bus failed: one line, the report still written, exit 1
     try:
         runtime.run(args.max_seconds, args.parent)
@@ -344,6 +346,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         gc.enable()
         gc_doc["end_collected"] = gc.collect()
     report = node_report(node, runtime, {"rt": rt, "gc": gc_doc, "bus": bus_counts(member),
+                                         "startup_cpu_s": round(startup_cpu, 3),
                                          "slow_tick_us": runtime.slow_tick * 1e6})
     if failure is not None:
         report["bus_failure"] = failure

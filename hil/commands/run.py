@@ -69,9 +69,9 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
                         "sends, nodes paused / killed by pid; edges in bus.asc, bus.faults.json, "
                         "metrics.json and the figures")
     add_timing_arguments(p)   # --rt, --cpu, --gc, --slow-tick-us: passed on to the nodes
-    p.add_argument("--startup-timeout", type=seconds(3600.0), default=60.0, metavar="S",
-                   help="longest wait for every node's READY heartbeat (default 60 s: the first "
-                        "start on a machine compiles the kernels)")
+    p.add_argument("--startup-timeout", type=seconds(3600.0), metavar="S",
+                   help="longest wait for every node's READY heartbeat (default: "
+                        "bench.startup_timeout, 60 s)")
     p.set_defaults(func=run)
 
 
@@ -124,7 +124,8 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     opts = RunOptions(case=args.case, clock=args.clock, duration=args.duration, bus=spec,
                       ecu=args.ecu, plant=args.plant, controller=args.controller, out=out,
                       log_format=args.log_format, mf4=args.mf4,
-                      startup_timeout=args.startup_timeout,
+                      startup_timeout=(cfg.bench.startup_timeout if args.startup_timeout is None
+                                       else args.startup_timeout),
                       progress=log.isEnabledFor(logging.INFO), extra_node_args=timing_node_args(args),
                       faults=faults)
     try:
