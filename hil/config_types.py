@@ -236,6 +236,7 @@ class VerdictConfig:
     answer_timeouts_max_pct: float  # ticks whose wait for the ECU's answer expired [% of ticks]
     frames_lost_max: int            # frames missing from E2E counter gaps, all receivers
     e2e_errors_max: int             # frames with a bad CRC or length, all receivers
+    error_frames_max: int           # CAN error frames the runner received
     sim_deviation_max_pct: float    # |RMS body bench / simulation - 1| [%]
     safe_entries_max: int           # ECU SAFE entries in a run without injected faults
     foreign_rate_max_per_s: float   # peak of refused datagrams + frames of ids not in the DBC [1/s]

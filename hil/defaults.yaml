@@ -115,6 +115,7 @@ verdict:                     # limits a bench run must meet to be valid (`hil ru
                              # bounds its effect on the result)
   frames_lost_max: 0         # frames missing from E2E counter gaps, all receivers
   e2e_errors_max: 0          # frames with a bad CRC or length, all receivers
+  error_frames_max: 0        # CAN error frames the runner received (a healthy bus has none)
   sim_deviation_max_pct: 5.0 # |RMS body bench / single-process simulation - 1| [%]
   safe_entries_max: 0        # ECU SAFE entries in a run without injected faults
   # Foreign traffic on the bus (docs/foreign-traffic.md; counted by the runner, which reads every

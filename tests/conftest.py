@@ -10,6 +10,8 @@ from threadpoolctl import threadpool_limits
 from firmware_sim.valve_loop import ValveParams
 from hil.config import load
 
+pytest_plugins = ["socketcan_lane"]    # tests marked socketcan: here, or in a guest that has it
+
 # One BLAS thread in this process and in every process the suite starts (they inherit the
 # variable; this process loaded numpy with the plugin, before this file: threadpoolctl). OpenBLAS's
 # threads wait for each other spinning, so on two cores shared with the bench or a CPU-bound
@@ -29,3 +31,17 @@ def cfg():
 def valve(cfg):
     """The valve of the default configuration."""
     return ValveParams.from_config(cfg.valve)
+
+
+@pytest.fixture
+def vcan() -> str:
+    """The SocketCAN interface of the tests marked ``socketcan`` (``vcan0``, CAN FD MTU): a test
+    that gets it runs where SocketCAN is (tests/socketcan_lane.py), and fails where it is not."""
+    from hil.transport.connect import socketcan_available
+
+    if not socketcan_available():
+        pytest.fail("no SocketCAN in this kernel (CONFIG_CAN unset): run it in the lane's guest")
+    if not os.path.exists("/sys/class/net/vcan0"):
+        pytest.fail("SocketCAN, but no vcan0: ip link add dev vcan0 type vcan && "
+                    "ip link set vcan0 mtu 72 up")
+    return "vcan0"

@@ -73,6 +73,9 @@ class BenchMetrics:
     #: datagrams, frames of ids not in the DBC, of DBC ids from an unexpected sender) its count and
     #: peak rate [1/s], and ``rated``: the first two together (hil.bench.foreign)
     foreign: dict[str, dict[str, float]] = field(default_factory=dict)
+    #: CAN error frames the runner received, by class (hil.contract.errorframes); each node's
+    #: own count is in its report (``nodes.NAME.rx.error_frames``)
+    error_frames: dict[str, int] = field(default_factory=dict)
     #: PASS / FAIL, its one-line reason and the checks (hil.bench.verdicts): the exit code
     verdict: dict[str, Any] = field(default_factory=lambda: {"verdict": FAIL, "reason": "not judged",
                                                              "checks": []})

@@ -624,6 +624,7 @@ class BenchRun:
             stale_status=plant.get("stale_status"), answer_timeouts=plant.get("answer_timeouts"),
             frames_lost=stats["lost"] + sum(r["lost"] for r in node_rx),
             e2e_errors=stats["e2e_errors"] + sum(r["e2e_errors"] for r in node_rx),
+            error_frames=stats["error_frames"],
             frames_logged=self.buslog.frames,
             loop_latency_us=plant.get("loop_latency_us"),
             loop_latency_ticks=plant.get("loop_latency_ticks"),

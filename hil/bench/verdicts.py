@@ -131,6 +131,9 @@ def judge_run(metrics: dict[str, Any], limits: VerdictConfig,
                             note=f"{waits} of {ticks} ticks"))
     checks.append(Check("frames lost", metrics.get("frames_lost"), limits.frames_lost_max))
     checks.append(Check("E2E errors", metrics.get("e2e_errors"), limits.e2e_errors_max))
+    errors = metrics.get("error_frames") or {}
+    checks.append(Check("error frames", sum(errors.values()), limits.error_frames_max,
+                        note=", ".join(f"{k} {v}" for k, v in sorted(errors.items()))))
     dev = metrics.get("rms_body_diff_pct")
     if dev is not None:
         checks.append(Check("deviation from the simulation", abs(dev), limits.sim_deviation_max_pct,

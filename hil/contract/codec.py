@@ -41,7 +41,7 @@ import can
 import cantools
 from cantools.database import Database, Message
 
-from hil.contract import e2e
+from hil.contract import e2e, errorframes
 from hil.contract.codegen import Bound, compile_message, fits
 
 DBC_FILE = "active_damper.dbc"
@@ -343,7 +343,8 @@ class Receiver:
     - A message not received for ``timeout_cycles`` × its cycle time is invalid (``timeouts`` += 1)
       until the next accepted frame. Timeouts are checked on every update and by
       :meth:`check_timeouts`.
-    - Ids not in the DBC count as ``unknown``; DBC messages not in ``names`` as ``ignored``.
+    - Ids not in the DBC count as ``unknown``; DBC messages not in ``names`` as ``ignored``;
+      error frames as ``error_frames``, by class (:mod:`hil.contract.errorframes`).
 
     The checks run in that order; a frame of a message decoded by cantools (one the codec does not
     compile) that cantools cannot decode counts as ``malformed`` once it passed the E2E checks.
@@ -364,6 +365,7 @@ class Receiver:
             self._state[n] = self._by_id[(m.frame_id, m.is_extended_frame)] = st
         self.unknown = 0
         self.ignored = 0
+        self.error_frames: Counter[str] = Counter()
         self.out_of_range: Counter[str] = Counter()
         self._start = None          # RUN_START's raw value, when this receiver takes that message
         if RUN_START[0] in self._state:
@@ -377,6 +379,9 @@ class Receiver:
         """Offer one received frame; returns its message name if it was accepted."""
         if now >= self._next_expiry:
             self.check_timeouts(now)
+        if msg.is_error_frame:          # the bus's, not a message's: counted by class
+            errorframes.count(self.error_frames, msg)
+            return None
         st = self._by_id.get((msg.arbitration_id, msg.is_extended_id))
         if st is None:
             if self.codec.name_of(msg) is None:
@@ -459,5 +464,5 @@ class Receiver:
         totals = {k: sum(p[k] for p in per.values()) for k in self.COUNTS}
         totals["e2e_errors"] = totals["crc_errors"] + totals["repeated"] + totals["malformed"]
         return {**totals, "out_of_range": sum(self.out_of_range.values()), "unknown": self.unknown,
-                "ignored": self.ignored, "per_message": per,
+                "ignored": self.ignored, "error_frames": dict(self.error_frames), "per_message": per,
                 "out_of_range_signals": dict(self.out_of_range)}

@@ -1,0 +1,292 @@
+"""The bench on SocketCAN (vcan0), with Linux's own CAN tools beside it.
+
+Every test here is marked ``socketcan``: where this kernel has no SocketCAN it runs in the lane's
+QEMU guest (tests/socketcan_lane.py), where Python is an order of magnitude slower, so each run is
+short (``DURATION`` simulated seconds) and the READY wait is the guest's
+(``bench.startup_timeout``). The runs of a case are made once for the module.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import can
+import pytest
+from bench_helpers import HIL, end, frames_so_far, hil_json, node
+
+from hil.contract import e2e
+from hil.contract.codec import Codec, load_database
+
+pytestmark = [pytest.mark.socketcan, pytest.mark.slow]
+
+DURATION = "0.3"            # simulated seconds of each lockstep run (300 ticks)
+TICKS = 300
+# In the guest a node's start is tens of seconds of CPU, not one: READY may take minutes.
+GUEST = ["--set", "bench.startup_timeout=600"]
+TIMEOUT = 1500.0            # the longest a command of this module may take, in the guest
+CASES = ("passive", "active1", "active2")
+
+
+def codec() -> Codec:
+    return Codec(load_database())
+
+
+def run_vcan(vcan: str, out: Path, *args: str) -> tuple[int, dict, str]:
+    code, m, err = hil_json("run", "--bus", vcan, "--clock", "lockstep", "--duration", DURATION,
+                            "--out", str(out), "--no-figures", "--no-mf4", *GUEST, *args,
+                            timeout=TIMEOUT)
+    assert m is not None, err[-3000:]
+    return code, m, err
+
+
+@pytest.fixture(scope="module")
+def vcan_runs(tmp_path_factory):
+    """``vcan_runs(case)``: a lockstep ``hil run`` of ``case`` on vcan0, once for the module. The
+    run of active2 has ``candump -L`` and python-can's ``can.logger`` recording beside it."""
+    runs: dict[str, tuple[Path, dict, Path]] = {}
+
+    def run(case: str):
+        if case in runs:
+            return runs[case]
+        if not os.path.exists("/sys/class/net/vcan0"):
+            pytest.fail("no vcan0 (the socketcan lane's guest makes it)")
+        out = tmp_path_factory.mktemp(f"vcan-{case}")
+        tools = []
+        if case == "active2":
+            tools = [subprocess.Popen(["candump", "-L", "vcan0"], stdout=open(out / "candump.log", "w"),
+                                      stderr=subprocess.STDOUT),
+                     subprocess.Popen([sys.executable, "-m", "can.logger", "-i", "socketcan", "-c",
+                                       "vcan0", "--fd", "-f", str(out / "logger.asc")],
+                                      stdout=subprocess.DEVNULL, stderr=open(out / "logger.err", "w"))]
+            wait_listening(tools[1], out / "logger.asc")
+        try:
+            code, m, err = run_vcan("vcan0", out / "run", "--case", case)
+        finally:
+            time.sleep(0.5)             # the tools read the last frames
+            for proc in tools:
+                end(proc)
+        assert code == 0, err[-3000:]
+        runs[case] = out / "run", m, out
+        return runs[case]
+    return run
+
+
+def wait_listening(proc: subprocess.Popen, path: Path, limit: float = 300.0) -> None:
+    """python-can's logger starts slowly in the guest: wait until it opened its file."""
+    end_at = time.monotonic() + limit
+    while not path.exists():
+        assert proc.poll() is None, f"can.logger ended: {path.with_suffix('.err').read_text()}"
+        assert time.monotonic() < end_at, "can.logger did not start"
+        time.sleep(0.2)
+    time.sleep(2.0)
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_lockstep_on_vcan0_equals_the_single_process_bench(case, vcan, vcan_runs):
+    _, m, _ = vcan_runs(case)
+    assert m["bus"] == "vcan0" and m["exit_reason"] == "completed"
+    assert m["ticks"] == TICKS and m["ticks_recorded"] == TICKS
+    assert m["frames_lost"] == 0 and m["e2e_errors"] == 0 and m["answer_timeouts"] == 0
+    assert m["rms_body_m"] > 1e-6
+    assert m["rms_body_m"] == pytest.approx(m["mil_rms_body_m"], rel=1e-9)
+
+
+def test_lockstep_on_vcan0_equals_the_embedded_bus(vcan, vcan_runs, tmp_path):
+    _, m, _ = vcan_runs("active2")
+    code, ref, err = hil_json("run", "--clock", "lockstep", "--duration", DURATION, "--case",
+                              "active2", "--out", str(tmp_path), "--no-figures", "--no-mf4",
+                              "--no-compare", *GUEST, timeout=TIMEOUT)
+    assert code == 0, err[-3000:]
+    assert ref["bus"].startswith("udp_loopback:")
+    assert m["rms_body_m"] == pytest.approx(ref["rms_body_m"], rel=1e-9)
+    assert m["rms_wheel_m"] == pytest.approx(ref["rms_wheel_m"], rel=1e-9)
+
+
+def frames(reader) -> list[tuple]:
+    """The frames of a log as (id, extended, data, fd, brs, esi, error, remote), in order."""
+    return [(f.arbitration_id, f.is_extended_id, bytes(f.data), f.is_fd, f.bitrate_switch,
+             f.error_state_indicator, f.is_error_frame, f.is_remote_frame) for f in reader]
+
+
+def test_candump_records_the_frames_of_the_bus_log(vcan, vcan_runs):
+    folder, m, out = vcan_runs("active2")
+    bench = frames(can.ASCReader(folder / "bus.asc"))
+    dumped = frames(can.CanutilsLogReader(out / "candump.log"))
+    assert len(bench) == m["frames_logged"] > TICKS * 3
+    # candump ran before the bench's first frame and after its last: the bus log is a contiguous
+    # stretch of what the kernel delivered, ids, data, FD flags and order alike.
+    start = dumped.index(bench[0])
+    assert dumped[start:start + len(bench)] == bench
+    assert all(f[3] and f[4] for f in bench), "every bench frame is CAN FD with bit-rate switch"
+
+
+def test_python_can_logger_records_a_running_bench(vcan, vcan_runs):
+    folder, _, out = vcan_runs("active2")
+    bench = frames(can.ASCReader(folder / "bus.asc"))
+    logged = frames(can.ASCReader(out / "logger.asc"))
+    start = logged.index(bench[0])
+    assert logged[start:start + len(bench)] == bench
+
+
+def test_hil_test_against_an_ecu_process_on_vcan0(vcan, tmp_path):
+    """The acceptance suite against `hil ecu --bus vcan0` started as its own process: all PASS."""
+    with node("ecu", "--bus", vcan, "--clock", "lockstep", *GUEST, log=tmp_path / "ecu.log"):
+        code, doc, err = hil_json("test", "--ecu", "external", "--bus", vcan, "--clock",
+                                  "lockstep", "--out", str(tmp_path / "report"), *GUEST,
+                                  timeout=TIMEOUT)
+    assert doc is not None, err[-3000:]
+    failed = [c["name"] for c in doc["checks"] if c["verdict"] != "PASS"]
+    assert code == 0 and doc["passed"] and not failed, (failed, err[-3000:])
+    assert len(doc["checks"]) >= 20
+
+
+#: A representative subset of the seeded defects on vcan0, each with the tests that catch it:
+#: the frame path (a bad CRC accepted) and the bus load (a babbling ECU) are what SocketCAN
+#: carries differently from the embedded bus; the full table runs on the embedded bus.
+DEFECTS = {"accept_bad_crc": ("e2e or crc", "ECU-E01"), "babble": ("answers_every", "ECU-T01")}
+
+
+@pytest.mark.parametrize("defect", DEFECTS)
+def test_seeded_defect_is_caught_on_vcan0(defect, vcan, tmp_path):
+    expr, requirement = DEFECTS[defect]
+    code, doc, err = hil_json("test", "--bus", vcan, "--clock", "lockstep", "--defect", defect,
+                              "-k", expr, "--out", str(tmp_path), *GUEST, timeout=TIMEOUT)
+    assert doc is not None, err[-3000:]
+    assert code == 1 and not doc["passed"]
+    assert requirement in doc["failed_requirements"], doc["failed_requirements"]
+
+
+def test_readme_real_ecu_commands_run_on_vcan0(vcan, tmp_path):
+    """README, "With the real ECU and a real bus", each command in its own shell: `hil ecu
+    --bus vcan0` in one, `hil run --bus vcan0 --ecu external` in another."""
+    with node("ecu", "--bus", vcan, *GUEST, log=tmp_path / "ecu.log") as ecu:
+        code, m, err = hil_json("run", "--bus", vcan, "--ecu", "external", "--duration", DURATION,
+                                "--clock", "lockstep", "--out", str(tmp_path / "run"),
+                                "--no-figures", "--no-mf4", "--no-compare", *GUEST,
+                                timeout=TIMEOUT)
+        assert code == 0 and m["ecu"] == "external", err[-3000:]
+        ecu.wait(60)        # BENCH_CONTROL stop ends the ECU too
+        assert ecu.returncode == 0
+
+
+def gap_cmd_frames() -> tuple[can.Message, can.Message]:
+    """A GAP_CMD with a bad CRC, and one valid GAP_CMD (sent twice: a frozen counter)."""
+    c = codec()
+    good = c.encode("GAP_CMD", c.initial_values("GAP_CMD"))
+    bad = bytearray(good.data)
+    bad[0] ^= 0xFF
+    assert not e2e.check(bytes(bad), c.data_id("GAP_CMD"))
+    return can.Message(arbitration_id=good.arbitration_id, data=bad, is_fd=True,
+                       bitrate_switch=True, is_extended_id=False), good
+
+
+def cansend_arg(msg: can.Message) -> str:
+    """``cansend``'s frame syntax for a CAN FD frame with BRS: ``ID##1DATA``."""
+    return f"{msg.arbitration_id:03X}##{1 if msg.bitrate_switch else 0}{bytes(msg.data).hex().upper()}"
+
+
+def test_cansend_bad_crc_and_frozen_counter_are_dropped_and_counted(vcan, tmp_path):
+    """cansend injects a GAP_CMD with a bad CRC, then a valid one twice (a frozen counter) during
+    a run: the ECU drops and counts each (crc_errors, repeated), and the run fails saying so."""
+    bad, good = gap_cmd_frames()
+    out = tmp_path / "run"
+    proc = subprocess.Popen([*HIL, "run", "--bus", vcan, "--clock", "lockstep", "--duration", "1.0",
+                             "--out", str(out), "--no-figures", "--no-mf4", "--no-compare",
+                             "--json", *GUEST], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        end_at = time.monotonic() + TIMEOUT
+        while frames_so_far(out) < 400:           # the run is going: READY passed, ticks flow
+            assert proc.poll() is None and time.monotonic() < end_at, proc.stderr.read()[-3000:]
+            time.sleep(0.5)
+        for msg in (bad, good, good):
+            subprocess.run(["cansend", vcan, cansend_arg(msg)], check=True)
+        stdout, stderr = proc.communicate(timeout=TIMEOUT)
+    finally:
+        end(proc)
+    m = json.loads(stdout)
+    ecu = m["nodes"]["ecu"]["rx"]
+    assert ecu["crc_errors"] >= 1, ecu
+    assert ecu["repeated"] >= 1, ecu
+    assert proc.returncode == 1 and m["e2e_errors"] >= 2
+    assert "E2E errors" in stderr.splitlines()[0] or "E2E errors" in m["verdict"]["reason"], stderr[-2000:]
+
+
+def test_error_frames_are_counted_by_class_and_fail_the_run(vcan, tmp_path):
+    """Error frames (a controller problem, a bus error) sent by a raw socket during a run: every
+    receiver counts them by class, and the run fails naming them."""
+    out = tmp_path / "run"
+    proc = subprocess.Popen([*HIL, "run", "--bus", vcan, "--clock", "lockstep", "--duration", "1.0",
+                             "--out", str(out), "--no-figures", "--no-mf4", "--no-compare",
+                             "--json", *GUEST], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        end_at = time.monotonic() + TIMEOUT
+        while frames_so_far(out) < 400:
+            assert proc.poll() is None and time.monotonic() < end_at, proc.stderr.read()[-3000:]
+            time.sleep(0.5)
+        with can.Bus(interface="socketcan", channel=vcan, fd=True) as bus:
+            for cls in (0x004, 0x004, 0x080):       # CAN_ERR_CRTL twice, CAN_ERR_BUSERROR once
+                bus.send(can.Message(arbitration_id=cls, is_error_frame=True, data=bytes(8),
+                                     is_extended_id=False))
+        stdout, stderr = proc.communicate(timeout=TIMEOUT)
+    finally:
+        end(proc)
+    m = json.loads(stdout)
+    assert m["error_frames"] == {"controller": 2, "bus_error": 1}, m["error_frames"]
+    assert m["nodes"]["ecu"]["rx"]["error_frames"] == {"controller": 2, "bus_error": 1}
+    assert proc.returncode == 1 and "error frames" in stderr, stderr[-2000:]
+
+
+def test_link_down_mid_run_fails_naming_the_bus_and_keeps_the_logs(vcan, tmp_path):
+    out = tmp_path / "run"
+    proc = subprocess.Popen([*HIL, "run", "--bus", vcan, "--clock", "lockstep", "--duration", "2.0",
+                             "--out", str(out), "--no-figures", "--no-mf4", "--no-compare",
+                             "--json", *GUEST], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        end_at = time.monotonic() + TIMEOUT
+        while frames_so_far(out) < 400:
+            assert proc.poll() is None and time.monotonic() < end_at, proc.stderr.read()[-3000:]
+            time.sleep(0.5)
+        subprocess.run(["ip", "link", "set", vcan, "down"], check=True)
+        stdout, stderr = proc.communicate(timeout=TIMEOUT)
+    finally:
+        subprocess.run(["ip", "link", "set", vcan, "up"], check=True)
+        end(proc)
+    m = json.loads(stdout)
+    assert proc.returncode == 1
+    assert "Traceback" not in stderr
+    assert vcan in m["verdict"]["reason"] and "down" in m["verdict"]["reason"], m["verdict"]
+    assert (out / "bus.asc").stat().st_size > 0 and (out / "metrics.json").exists()
+    assert m["frames_logged"] >= 400
+
+
+def test_link_state_and_bit_timing_are_checked_before_a_run(vcan, tmp_path):
+    """vcan0 down: the run refuses to start in one line naming the link; a vcan link has no bit
+    timing, which the check says instead of a mismatch."""
+    from hil.transport.linkcheck import check_link, link_info
+
+    info = link_info(vcan)
+    assert info.kind == "vcan" and info.up and info.mtu == 72
+    assert check_link(vcan, bitrate=1_000_000, data_bitrate=5_000_000, fd=True) == []
+    subprocess.run(["ip", "link", "set", vcan, "down"], check=True)
+    try:
+        code, m, err = hil_json("run", "--bus", vcan, "--duration", DURATION, "--out",
+                                str(tmp_path), timeout=TIMEOUT)
+    finally:
+        subprocess.run(["ip", "link", "set", vcan, "up"], check=True)
+    assert code == 1 and m is None
+    assert f"{vcan} is down" in err and "Traceback" not in err, err
+
+
+def test_shutil_tools_are_there():
+    """The can-utils the lane uses."""
+    for tool in ("candump", "cansend", "cangen", "canplayer"):
+        assert shutil.which(tool), tool
