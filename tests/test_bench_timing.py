@@ -19,7 +19,6 @@ from hil.bench.cycle import cycle_stats
 from hil.bench.verdicts import SILENCE
 from hil.config import load
 from hil.runtime.timing import bare_tick_loop
-from hil.transport.connect import NO_SOCKETCAN, socketcan_available
 
 pytestmark = pytest.mark.slow
 
@@ -27,12 +26,10 @@ CYCLIC = ("PLANT_STATE", "GAP_CMD", "ECU_STATUS", "PLANT_ROAD", "BENCH_CONTROL",
           "HEARTBEAT_PLANT", "HEARTBEAT_CONTROLLER", "HEARTBEAT_ECU")
 
 
-@pytest.fixture(scope="module", params=["embedded", "vcan0"])
+# On the embedded bus: real time on SocketCAN is tests/test_socketcan.py's, in the lane's guest,
+# which cannot keep a 1 ms tick (its periods are scaled there).
+@pytest.fixture(scope="module", params=["embedded"])
 def bus_args(request) -> list[str]:
-    if request.param == "vcan0":
-        if not socketcan_available():
-            pytest.skip(NO_SOCKETCAN)
-        return ["--bus", "vcan0"]
     return []
 
 

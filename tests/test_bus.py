@@ -25,7 +25,6 @@ from datagrams import inject, record
 from hil.config import load
 from hil.contract.codec import Codec, load_database
 from hil.transport.connect import (
-    NO_SOCKETCAN,
     BusUnavailable,
     embedded_bus,
     open_bus,
@@ -85,10 +84,10 @@ def test_vcan0_without_socketcan_fails_clearly():
         open_bus("vcan0", CFG_BUS)
 
 
-@pytest.mark.skipif(not socketcan_available(), reason=NO_SOCKETCAN)
-def test_vcan0_round_trip():
+@pytest.mark.socketcan
+def test_vcan0_round_trip(vcan):
     codec = Codec(load_database())
-    with open_bus("vcan0", CFG_BUS) as a, open_bus("vcan0", CFG_BUS) as b:
+    with open_bus(vcan, CFG_BUS) as a, open_bus(vcan, CFG_BUS) as b:
         a.send(codec.encode("GAP_CMD", codec.initial_values("GAP_CMD")))
         assert codec.decode(b.recv(1.0))[0] == "GAP_CMD"
 

@@ -46,7 +46,14 @@ from hil.config import Config, dump
 from hil.contract.codec import Codec, load_database
 from hil.contract.enums import Command, NodeState
 from hil.transport import bus_fileno
-from hil.transport.connect import BusUnavailable, EmbeddedBus, bus_counts, embedded_bus, open_bus
+from hil.transport.connect import (
+    BusUnavailable,
+    EmbeddedBus,
+    bus_counts,
+    embedded_bus,
+    link_problem,
+    open_bus,
+)
 
 log = logging.getLogger("hil.run")
 
@@ -258,7 +265,9 @@ class BenchRun:
     def _bus_failed(self, what: str, exc: BaseException) -> str:
         """The reason a failed bus ends the run with; from then on it is not used again."""
         self.bus_failed = True
-        return f"the bus {self.spec} failed on {what}: {type(exc).__name__}: {exc}"
+        link = link_problem(self.spec, self.cfg.bus)
+        return (f"the bus {self.spec} failed on {what}: "
+                + (link if link else f"{type(exc).__name__}: {exc}"))
 
     def _pump(self, timeout: float) -> str | None:
         """Log, check and record the waiting frames; returns a reason to end the run, if any.
@@ -428,6 +437,9 @@ class BenchRun:
                     log.warning("hil run: node %s died (exit code %s) after %d plant ticks%s",
                                 dead.name, dead.proc.returncode, self._ticks_run(),
                                 f"\n{tail}" if tail else "")
+                    link = link_problem(self.spec, self.cfg.bus)   # a link gone down ends them all
+                    if link is not None:
+                        return f"the bus {self.spec} failed: {link} (node {dead.name} ended first)"
                     return f"node {dead.name} died (exit code {dead.proc.returncode})"
                 reason = self._fault_reported()
                 if reason is not None:

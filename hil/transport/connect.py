@@ -32,6 +32,7 @@ import can
 
 from hil.config_types import BusConfig
 from hil.transport import bus_fileno
+from hil.transport.linkcheck import check_link
 from hil.transport.multicast import DEFAULT_GROUP, free_port, lock_path
 
 SOCKETCAN_NAME = re.compile(r"^v?can\d+$")
@@ -50,6 +51,16 @@ NO_MULTICAST_ROUTE = (
 
 class BusUnavailable(RuntimeError):
     """The requested bus cannot be opened on this machine; the message says what to do."""
+
+
+def link_problem(spec: str, cfg_bus: BusConfig) -> str | None:
+    """Why the SocketCAN link of ``spec`` cannot carry the bus now (down, no FD, wrong bit timing),
+    in one line; None where it can, or ``spec`` is no SocketCAN link."""
+    interface, channel = parse_spec(spec)
+    if interface != "socketcan" or not socketcan_available():
+        return None
+    found = check_link(channel, cfg_bus.bitrate, cfg_bus.data_bitrate, cfg_bus.fd)
+    return "; ".join(found) or None
 
 
 def socketcan_available() -> bool:
@@ -124,8 +135,12 @@ def open_bus(spec: str | None, cfg_bus: BusConfig, receive_ids: list[int] | None
     Raises ``ValueError`` for a bad spec and :class:`BusUnavailable` when it cannot be opened.
     """
     interface, channel = parse_spec(spec if spec is not None else embedded_bus().spec)
-    if interface == "socketcan" and not socketcan_available():
-        raise BusUnavailable(SOCKETCAN_HELP)
+    if interface == "socketcan":
+        if not socketcan_available():
+            raise BusUnavailable(SOCKETCAN_HELP)
+        found = check_link(channel, cfg_bus.bitrate, cfg_bus.data_bitrate, cfg_bus.fd)
+        if found:
+            raise BusUnavailable("; ".join(found))
     kwargs: dict[str, Any] = {"fd": cfg_bus.fd}
     if interface in MULTICAST and (m := GROUP_PORT.match(channel)):
         channel, kwargs["port"] = m.group(1), int(m.group(2))
