@@ -30,6 +30,9 @@ GUEST = Path(__file__).resolve().parents[1] / "tools" / "vcan-guest"
 REPORT_ENV = "HIL_LANE_REPORT"
 #: The guest's own time limit for the whole lane [s]; the lane's tests are budgeted to ~15 min.
 LANE_TIMEOUT_S = float(os.environ.get("HIL_LANE_TIMEOUT", "2700"))
+#: A short lockstep run on the embedded bus: every kernel and the PID's tuning, compiled and cached.
+WARM_UP = [sys.executable, "-m", "hil", "run", "--clock", "lockstep", "--duration", "0.05",
+           "--out", "runs/socketcan-lane-warm-up", "--no-figures", "--no-mf4", "-q"]
 
 
 def pytest_configure(config: pytest.Config) -> None:
@@ -88,9 +91,15 @@ class Lane:
         report.unlink(missing_ok=True)
         cmd = [str(GUEST), "--", "env", f"{REPORT_ENV}={report}", sys.executable, "-m", "pytest",
                "-q", "-rs", "-p", "no:cacheprovider", "-m", MARK, *self.nodeids]
-        env = {**os.environ, "HIL_GUEST_TIMEOUT": f"{LANE_TIMEOUT_S:.0f}"}
+        # Kernels compiled for a generic x86-64 are cached under a key the guest's CPU shares:
+        # compiled here once (the host is an order of magnitude faster), loaded there.
+        env = {**os.environ, "HIL_GUEST_TIMEOUT": f"{LANE_TIMEOUT_S:.0f}", "NUMBA_CPU_NAME": "generic"}
         t0 = time.monotonic()
         with self.log.open("w") as log:
+            log.write("$ " + shlex.join(WARM_UP) + "\n")
+            log.flush()
+            subprocess.run(WARM_UP, cwd=self.root, env=env, stdout=log, stderr=subprocess.STDOUT,
+                           stdin=subprocess.DEVNULL, timeout=900)
             log.write("$ " + shlex.join(cmd) + "\n")
             log.flush()
             try:
