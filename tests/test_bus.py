@@ -85,6 +85,7 @@ def test_vcan0_without_socketcan_fails_clearly():
 
 
 @pytest.mark.socketcan
+@pytest.mark.slow
 def test_vcan0_round_trip(vcan):
     codec = Codec(load_database())
     with open_bus(vcan, CFG_BUS) as a, open_bus(vcan, CFG_BUS) as b:

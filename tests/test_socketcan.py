@@ -191,70 +191,100 @@ def cansend_arg(msg: can.Message) -> str:
     return f"{msg.arbitration_id:03X}##{1 if msg.bitrate_switch else 0}{bytes(msg.data).hex().upper()}"
 
 
-def test_cansend_bad_crc_and_frozen_counter_are_dropped_and_counted(vcan, tmp_path):
-    """cansend injects a GAP_CMD with a bad CRC, then a valid one twice (a frozen counter) during
-    a run: the ECU drops and counts each (crc_errors, repeated), and the run fails saying so."""
+def start_run(vcan: str, out: Path, duration: str) -> subprocess.Popen:
+    """A lockstep ``hil run --json`` on ``vcan`` in the background, its output piped."""
+    return subprocess.Popen([*HIL, "run", "--bus", vcan, "--clock", "lockstep", "--duration",
+                             duration, "--out", str(out), "--no-figures", "--no-mf4",
+                             "--no-compare", "--json", *GUEST],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def wait_running(proc: subprocess.Popen, out: Path, frames: int = 400) -> None:
+    """Until the run has logged ``frames`` frames: READY passed, its ticks go."""
+    end_at = time.monotonic() + TIMEOUT
+    while frames_so_far(out) < frames:
+        assert proc.poll() is None, proc.communicate()[1][-3000:]
+        assert time.monotonic() < end_at, "the run did not get going"
+        time.sleep(0.5)
+
+
+FOREIGN_CANGEN, FOREIGN_PLAYER = 0x7F0, 0x7F1     # ids the DBC does not define
+
+
+@pytest.fixture(scope="module")
+def disturbed_run(tmp_path_factory):
+    """A lockstep run on vcan0 with Linux's tools and python-can's beside it: ``cangen`` babbling
+    a foreign id (200 frames/s) and ``can.player`` playing a log of another (1 frame/s), both from
+    before the run to after it; once it runs, ``cansend`` injects a GAP_CMD with a bad CRC, then
+    a valid one twice (a frozen counter), and a raw socket sends three error frames."""
+    if not os.path.exists("/sys/class/net/vcan0"):
+        pytest.fail("no vcan0 (the socketcan lane's guest makes it)")
+    tmp = tmp_path_factory.mktemp("disturbed")
+    played = tmp / "foreign.asc"
+    with can.ASCWriter(played) as writer:
+        for i in range(600):
+            writer.on_message_received(can.Message(timestamp=float(i), arbitration_id=FOREIGN_PLAYER,
+                                                   data=bytes([i % 256] * 8), is_extended_id=False))
+    tools = [subprocess.Popen(["cangen", "vcan0", "-I", f"{FOREIGN_CANGEN:X}", "-L", "8", "-D", "i",
+                               "-g", "5"], stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT),
+             subprocess.Popen([sys.executable, "-m", "can.player", "-i", "socketcan", "-c", "vcan0",
+                               str(played)], stdout=subprocess.DEVNULL,
+                              stderr=open(tmp / "player.err", "w"))]
     bad, good = gap_cmd_frames()
-    out = tmp_path / "run"
-    proc = subprocess.Popen([*HIL, "run", "--bus", vcan, "--clock", "lockstep", "--duration", "1.0",
-                             "--out", str(out), "--no-figures", "--no-mf4", "--no-compare",
-                             "--json", *GUEST], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
+    out = tmp / "run"
+    proc = start_run("vcan0", out, "3.0")
     try:
-        end_at = time.monotonic() + TIMEOUT
-        while frames_so_far(out) < 400:           # the run is going: READY passed, ticks flow
-            assert proc.poll() is None and time.monotonic() < end_at, proc.stderr.read()[-3000:]
-            time.sleep(0.5)
+        wait_running(proc, out)
         for msg in (bad, good, good):
-            subprocess.run(["cansend", vcan, cansend_arg(msg)], check=True)
-        stdout, stderr = proc.communicate(timeout=TIMEOUT)
-    finally:
-        end(proc)
-    m = json.loads(stdout)
-    ecu = m["nodes"]["ecu"]["rx"]
-    assert ecu["crc_errors"] >= 1, ecu
-    assert ecu["repeated"] >= 1, ecu
-    assert proc.returncode == 1 and m["e2e_errors"] >= 2
-    assert "E2E errors" in stderr.splitlines()[0] or "E2E errors" in m["verdict"]["reason"], stderr[-2000:]
-
-
-def test_error_frames_are_counted_by_class_and_fail_the_run(vcan, tmp_path):
-    """Error frames (a controller problem, a bus error) sent by a raw socket during a run: every
-    receiver counts them by class, and the run fails naming them."""
-    out = tmp_path / "run"
-    proc = subprocess.Popen([*HIL, "run", "--bus", vcan, "--clock", "lockstep", "--duration", "1.0",
-                             "--out", str(out), "--no-figures", "--no-mf4", "--no-compare",
-                             "--json", *GUEST], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
-    try:
-        end_at = time.monotonic() + TIMEOUT
-        while frames_so_far(out) < 400:
-            assert proc.poll() is None and time.monotonic() < end_at, proc.stderr.read()[-3000:]
-            time.sleep(0.5)
-        with can.Bus(interface="socketcan", channel=vcan, fd=True) as bus:
-            for cls in (0x004, 0x004, 0x080):       # CAN_ERR_CRTL twice, CAN_ERR_BUSERROR once
-                bus.send(can.Message(arbitration_id=cls, is_error_frame=True, data=bytes(8),
+            subprocess.run(["cansend", "vcan0", cansend_arg(msg)], check=True)
+        with can.Bus(interface="socketcan", channel="vcan0", fd=True) as bus:
+            for bits in (0x004, 0x004, 0x080):      # CAN_ERR_CRTL twice, CAN_ERR_BUSERROR once
+                bus.send(can.Message(arbitration_id=bits, is_error_frame=True, data=bytes(8),
                                      is_extended_id=False))
         stdout, stderr = proc.communicate(timeout=TIMEOUT)
     finally:
         end(proc)
-    m = json.loads(stdout)
+        for tool in tools:
+            end(tool)
+    return proc.returncode, json.loads(stdout), stderr, out
+
+
+def test_cansend_bad_crc_and_frozen_counter_are_dropped_and_counted(vcan, disturbed_run):
+    """The ECU drops and counts each injected GAP_CMD; the run fails saying so."""
+    code, m, stderr, _ = disturbed_run
+    ecu = m["nodes"]["ecu"]["rx"]
+    assert ecu["crc_errors"] >= 1 and ecu["repeated"] >= 1, ecu
+    assert code == 1 and m["e2e_errors"] >= 2
+    assert m["foreign"]["unexpected_senders"]["count"] >= 1
+    assert "E2E errors" in m["verdict"]["reason"], m["verdict"]["reason"]
+
+
+def test_error_frames_are_counted_by_class(vcan, disturbed_run):
+    code, m, stderr, _ = disturbed_run
     assert m["error_frames"] == {"controller": 2, "bus_error": 1}, m["error_frames"]
-    assert m["nodes"]["ecu"]["rx"]["error_frames"] == {"controller": 2, "bus_error": 1}
-    assert proc.returncode == 1 and "error frames" in stderr, stderr[-2000:]
+    for role in ("plant", "controller", "ecu"):
+        assert m["nodes"][role]["rx"]["error_frames"] == {"controller": 2, "bus_error": 1}, role
+    assert "error frames: measured 3" in m["verdict"]["reason"], m["verdict"]["reason"]
+
+
+def test_cangen_and_can_player_beside_a_run_are_survived_and_counted(vcan, disturbed_run):
+    """Foreign ids from cangen and can.player: the kernel's filters keep them from the nodes, the
+    run goes to its end and counts every one it logged as foreign."""
+    code, m, stderr, out = disturbed_run
+    assert m["exit_reason"] == "completed" and m["ticks"] == 3000
+    logged = [f.arbitration_id for f in can.ASCReader(out / "bus.asc")]
+    cangen, player = logged.count(FOREIGN_CANGEN), logged.count(FOREIGN_PLAYER)
+    assert cangen > 10 and player >= 1, (cangen, player)
+    assert m["foreign"]["unknown_ids"]["count"] == cangen + player
+    for role in ("plant", "controller", "ecu"):
+        assert m["nodes"][role]["rx"]["unknown"] == 0, role      # filtered in the kernel
 
 
 def test_link_down_mid_run_fails_naming_the_bus_and_keeps_the_logs(vcan, tmp_path):
     out = tmp_path / "run"
-    proc = subprocess.Popen([*HIL, "run", "--bus", vcan, "--clock", "lockstep", "--duration", "2.0",
-                             "--out", str(out), "--no-figures", "--no-mf4", "--no-compare",
-                             "--json", *GUEST], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
+    proc = start_run(vcan, out, "3.0")
     try:
-        end_at = time.monotonic() + TIMEOUT
-        while frames_so_far(out) < 400:
-            assert proc.poll() is None and time.monotonic() < end_at, proc.stderr.read()[-3000:]
-            time.sleep(0.5)
+        wait_running(proc, out)
         subprocess.run(["ip", "link", "set", vcan, "down"], check=True)
         stdout, stderr = proc.communicate(timeout=TIMEOUT)
     finally:
@@ -263,7 +293,7 @@ def test_link_down_mid_run_fails_naming_the_bus_and_keeps_the_logs(vcan, tmp_pat
     m = json.loads(stdout)
     assert proc.returncode == 1
     assert "Traceback" not in stderr
-    assert vcan in m["verdict"]["reason"] and "down" in m["verdict"]["reason"], m["verdict"]
+    assert f"{vcan} is down" in m["verdict"]["reason"] or f"{vcan} is down" in m["exit_reason"], m
     assert (out / "bus.asc").stat().st_size > 0 and (out / "metrics.json").exists()
     assert m["frames_logged"] >= 400
 

@@ -125,12 +125,15 @@ def id_filters(ids: list[int]) -> list[can.typechecking.CanFilter]:
 
 
 def open_bus(spec: str | None, cfg_bus: BusConfig, receive_ids: list[int] | None = None,
-             receive_buffer: int | None = None) -> can.BusABC:
+             receive_buffer: int | None = None, error_frames: bool = True) -> can.BusABC:
     """Open the bus named by ``spec`` (None: a fresh :func:`embedded_bus`, only useful alone).
 
     ``receive_ids`` (standard ids) become acceptance filters: in the kernel for SocketCAN, in the
     controller for hardware interfaces, before a frame is unpacked on the embedded bus.
     ``receive_buffer`` [bytes]: the embedded bus's socket receive buffer (other buses: ignored).
+    ``error_frames``: on SocketCAN, the socket's error mask (``CAN_RAW_ERR_FILTER``) lets every
+    class of error frame through (False: none; a node's second handle, so that each error frame
+    is counted once).
 
     Raises ``ValueError`` for a bad spec and :class:`BusUnavailable` when it cannot be opened.
     """
@@ -148,7 +151,9 @@ def open_bus(spec: str | None, cfg_bus: BusConfig, receive_ids: list[int] | None
         kwargs["can_filters"] = id_filters(receive_ids)
     if receive_buffer is not None and interface == "udp_loopback":
         kwargs["receive_buffer"] = receive_buffer
-    if interface != "socketcan":     # socketcan takes its bit rates from `ip link`
+    if interface == "socketcan":
+        kwargs["ignore_rx_error_frames"] = not error_frames
+    else:                            # socketcan takes its bit rates from `ip link`
         kwargs["bitrate"] = cfg_bus.bitrate
         if cfg_bus.fd:
             kwargs["data_bitrate"] = cfg_bus.data_bitrate
@@ -187,7 +192,7 @@ def split_off(bus: can.BusABC, spec: str, cfg_bus: BusConfig, wake_ids: list[int
         raise ValueError("a node on a split bus needs at least one message that wakes it")
     if not held_ids or parse_spec(spec)[0] not in SPLITTABLE or bus_fileno(bus) is None:
         return None
-    held = open_bus(spec, cfg_bus, receive_ids=held_ids)
+    held = open_bus(spec, cfg_bus, receive_ids=held_ids, error_frames=False)
     bus.set_filters(id_filters(wake_ids))
     return held
 
