@@ -193,3 +193,8 @@ def test_every_hil_command_in_the_readme_parses():
             except SystemExit:
                 bad.append(line)
     assert not bad, bad
+
+
+def test_every_chapter_is_linked_from_the_readme():
+    linked = {(README.parent / t.partition("#")[0]).resolve() for t in LINK.findall(prose(README))}
+    assert [d.name for d in DOCS if d.resolve() not in linked] == []
