@@ -34,7 +34,7 @@ ENUMS: dict[str, tuple[str, ...]] = {
     "road.profile": ("bumps", "iso8608", "csv"),
     "road.iso8608.road_class": tuple("ABCDEFGH"),
     "cases.*.mode": ("passive", "active", "soft", "hard", "skyhook_onoff", "skyhook",
-                     "groundhook", "hybrid", "lqr_clipped"),
+                     "groundhook", "hybrid", "hybrid_sum", "lqr_clipped"),
 }
 # Keys that may be zero or negative; every other number must be > 0.
 SIGNED_OR_ZERO = {"road.bumps.*.position", "road.iso8608.seed", "supervisor.kalman.seed",

@@ -67,11 +67,12 @@ supervisor:                  # STEPS 2-3
 strategies:                  # gains of the other semi-active laws (chosen; `hil compare`)
   skyhook: {c_sky: 2500.0}   # wanted force c_sky * dyS [Ns/m]
   groundhook: {c_ground: 1500.0}  # wanted force -c_ground * dyR [Ns/m]
-  hybrid: {c_sky: 2500.0, c_ground: 1500.0, blend: 0.7}  # blend * skyhook + (1 - blend) * groundhook
+  hybrid: {c_sky: 2500.0, c_ground: 1500.0, blend: 0.7}  # blend * skyhook + (1 - blend) * groundhook,
+                             # each term gated by its own sign (hybrid) or not (hybrid_sum)
 
 cases:                       # Table 2; mode: passive (C fixed, no valve) | active (the paper's law,
                              # gate at `index`) | soft | hard | skyhook_onoff | skyhook | groundhook
-                             # | hybrid | lqr_clipped (hil.supervision.supervisor)
+                             # | hybrid | hybrid_sum | lqr_clipped (hil.supervision.supervisor)
   passive: {mode: passive, c: 2000.0}
   active1: {mode: active, index: 1.0e-2}
   active2: {mode: active, index: 1.0e-4}

@@ -91,3 +91,36 @@ def test_default_track_is_two_bumps() -> None:
     r = rd.from_config(cfg.road)
     assert len(cfg.road.bumps) == 2
     assert r.height.max() == pytest.approx(max(b.height for b in cfg.road.bumps), rel=1e-3)
+
+
+@pytest.mark.parametrize("cls", list("ABCDEFGH"))
+@pytest.mark.parametrize("length", [200.0, 500.0])
+def test_iso8608_rms_is_the_standard_s_integral(cls: str, length: float) -> None:
+    """The road's RMS height, over the road after its 5 m fade-in, within 3 % of the continuous
+    ISO 8608 integral over the standard's band, sqrt(Gd(n0) n0^2 (1/0.011 - 1/2.83)), for
+    every seed tried; the sines' variances add up to it exactly."""
+    want = np.sqrt(rd.ISO8608_GD0[cls] * rd.ISO8608_N0 ** 2 * (1 / 0.011 - 1 / 2.83))
+    assert np.sqrt(rd.iso8608_variance(cls)) == pytest.approx(want, rel=1e-12)
+    for seed in range(5):
+        r = rd.iso8608(cls, length, 20.0, seed)
+        after = r.distance >= 5.0
+        rms = np.sqrt(np.mean(r.height[after] ** 2))
+        assert rms == pytest.approx(want, rel=0.03), (seed, rms / want)
+
+
+def test_iso8608_sines_are_at_their_bins_centres() -> None:
+    """Its spectrum: a sine whose frequency is the centre of its bin, (k + 1/2) / length, and
+    whose power is the integral of Gd over [k, k + 1] / length (here bin k = 10 of a 200 m
+    road: 0.0525 cycle/m, over 0.050..0.055)."""
+    length, res = 200.0, 0.01
+    r = rd.iso8608("C", length, 20.0, seed=0, resolution=res)
+    # a sine of a half-integer number of periods over the road: its spectrum at twice the length
+    h = np.concatenate([r.height[:-1], -r.height[:-1]])   # sin(x + pi (2k+1)) = -sin(x)
+    h[:500] = 0.0                                          # (the fade-in left out: the tail's)
+    spec = np.fft.rfft(h) / h.size
+    n = np.fft.rfftfreq(h.size, res)
+    k = 10
+    centre = np.argmin(np.abs(n - (k + 0.5) / length))
+    assert n[centre] == pytest.approx((k + 0.5) / length)
+    power = 2 * np.abs(spec[centre]) ** 2                   # a^2 / 2 of that sine
+    assert power == pytest.approx(rd.iso8608_variance("C", k / length, (k + 1) / length), rel=0.1)

@@ -152,7 +152,7 @@ def test_the_other_strategies(cfg, model, inv) -> None:
     k = lqr_from_config(cfg.vehicle, cfg.damper, cfg.lqr).k
     rng = np.random.default_rng(3)
     laws = {m: _law(k=k, mode=m) for m in ("soft", "hard", "skyhook_onoff", "skyhook",
-                                          "groundhook", "hybrid", "lqr_clipped")}
+                                          "groundhook", "hybrid_sum", "lqr_clipped")}
     blend = g.hybrid.blend
     params = cfg.damper
     clip = lambda f, vx: float(np.clip(f / vx, c_min, c_max)) if f * vx > 0 else c_min  # noqa: E731
@@ -163,8 +163,8 @@ def test_the_other_strategies(cfg, model, inv) -> None:
                 "skyhook_onoff": c_max if x[2] * vx > 0 else c_min,
                 "skyhook": clip(g.skyhook.c_sky * x[2], vx),
                 "groundhook": clip(-g.groundhook.c_ground * x[3], vx),
-                "hybrid": clip(blend * g.hybrid.c_sky * x[2]
-                               - (1 - blend) * g.hybrid.c_ground * x[3], vx),
+                "hybrid_sum": clip(blend * g.hybrid.c_sky * x[2]
+                                   - (1 - blend) * g.hybrid.c_ground * x[3], vx),
                 "lqr_clipped": clip(c_min * vx - k @ x, vx)}
         for name, law in laws.items():
             d = _step(law, model, inv, x, vx, 1e-4, 1000.0)
@@ -174,6 +174,54 @@ def test_the_other_strategies(cfg, model, inv) -> None:
                                               rel=1e-9)
     hard = _step(laws["hard"], model, inv, np.zeros(4), 0.2, 1e-4, 450.0)
     assert model.coefficient(hard.gap_ref, 0.2) == pytest.approx(c_max, rel=0.01)
+
+
+def hybrid_reference(v_body: float, v_wheel: float, alpha: float, g_sky: float, g_ground: float,
+                     c_min: float, c_max: float) -> float:
+    """The hybrid skyhook-groundhook law as Ahmadian states it, written from the definition:
+    with v12 = v1 - v2 the damper's relative velocity,
+        sigma_sky = v1 v12:   F_sky = g_sky v1 if sigma_sky >= 0 else 0
+        sigma_gnd = -v2 v12:  F_gnd = -g_ground v2 if sigma_gnd >= 0 else 0
+        F = alpha F_sky + (1 - alpha) F_gnd
+    and the damper gives it as C = F / v12 within its range (C_min when F is no damper's)."""
+    v12 = v_body - v_wheel
+    f_sky = g_sky * v_body if v_body * v12 >= 0 else 0.0
+    f_gnd = -g_ground * v_wheel if -v_wheel * v12 >= 0 else 0.0
+    f = alpha * f_sky + (1 - alpha) * f_gnd
+    if f * v12 <= 0:
+        return c_min
+    return min(max(f / v12, c_min), c_max)
+
+
+def test_hybrid_is_the_textbook_law(cfg, model, inv) -> None:
+    """``hybrid`` against the definition over random states, each sign quadrant included; it
+    differs from ``hybrid_sum`` exactly where one term's gate is shut."""
+    c_min, c_max = cfg.damper.c_min, cfg.damper.c_max
+    h = cfg.strategies.hybrid
+    law, summed = _law(mode="hybrid"), _law(mode="hybrid_sum")
+    rng = np.random.default_rng(11)
+    differ = 0
+    for _ in range(400):
+        x = np.array([0.0, 0.0, *rng.normal(0, [0.2, 0.3])])
+        vx = x[2] - x[3]
+        want = hybrid_reference(x[2], x[3], h.blend, h.c_sky, h.c_ground, c_min, c_max)
+        d = _step(law, model, inv, x, vx, 1e-4, 1000.0)
+        assert d.c_opt == pytest.approx(want, rel=1e-12)
+        assert (d.mode == MODE_ACTIVE) == (d.c_opt > c_min)
+        one_gate_shut = (x[2] * vx > 0) != (-x[3] * vx > 0)
+        other = _step(summed, model, inv, x, vx, 1e-4, 1000.0).c_opt
+        differ += other != pytest.approx(d.c_opt, rel=1e-12)
+        if not one_gate_shut:
+            assert other == pytest.approx(d.c_opt, rel=1e-12)
+    assert differ > 50                        # the two laws are not the same law
+    # By hand: the body moves up with the damper extending (sky on), the wheel moves up too (its
+    # gate shut): the hybrid keeps the skyhook term alone, the sum loses part of it.
+    x = np.array([0.0, 0.0, 0.3, 0.1])
+    vx = 0.2
+    assert _step(law, model, inv, x, vx, 1e-4, 1000.0).c_opt == pytest.approx(
+        min(max(h.blend * h.c_sky * 0.3 / vx, c_min), c_max))
+    assert _step(summed, model, inv, x, vx, 1e-4, 1000.0).c_opt == pytest.approx(
+        min(max((h.blend * h.c_sky * 0.3 - (1 - h.blend) * h.c_ground * 0.1) / vx, c_min), c_max))
 
 
 def test_kalman_estimator_converges(cfg) -> None:

@@ -19,6 +19,14 @@ from hil.config_types import BumpConfig, RoadConfig
 # ISO 8608 displacement PSD at n0 = 0.1 cycle/m, geometric mean of each class [m^3].
 ISO8608_GD0 = {c: 16e-6 * 4.0 ** i for i, c in enumerate("ABCDEFGH")}
 ISO8608_N0 = 0.1
+#: The standard's band of spatial frequencies [cycle/m].
+ISO8608_BAND = (0.011, 2.83)
+
+
+def iso8608_variance(road_class: str, lo: float = ISO8608_BAND[0], hi: float = ISO8608_BAND[1]) -> float:
+    """The height variance of an ISO 8608 road between ``lo`` and ``hi`` cycle/m [m^2]: the
+    integral of Gd(n) = Gd(n0) (n / n0)^-2, which is Gd(n0) n0^2 (1/lo - 1/hi)."""
+    return ISO8608_GD0[road_class] * ISO8608_N0 ** 2 * (1.0 / lo - 1.0 / hi)
 
 
 @dataclass(frozen=True)
@@ -68,17 +76,26 @@ def iso8608(road_class: str, length: float, speed: float, seed: int,
             resolution: float = 0.01) -> Road:
     """Random road of an ISO 8608 class by superposed sines with random phases.
 
-    Gd(n) = Gd(n0) (n / n0)^-2 over 0.011..2.83 cycle/m (the standard's band), one sine per
-    frequency bin of the grid, amplitude sqrt(2 Gd(n) dn). The sum is evaluated exactly with one
-    inverse FFT: with n_j = n_lo + j dn, dn = 1/length and s_m = m * resolution,
-    sum_j a_j sin(2 pi n_j s_m + p_j) = Im(exp(2 pi i n_lo s_m) sum_j a_j e^(i p_j) e^(2 pi i j m / N)).
+    Gd(n) = Gd(n0) (n / n0)^-2 over the standard's band, 0.011..2.83 cycle/m, cut into bins
+    [k dn, (k + 1) dn] of dn = 1/length (the first and last clipped to the band): one sine per bin
+    at its centre n_k = (k + 1/2) dn, amplitude sqrt(2 G_k) with G_k the integral of Gd over the
+    bin (:func:`iso8608_variance`). The sines' variances thus add up to the band's integral
+    exactly, and each makes a whole number of half periods over the road (2 n_k length = 2k + 1),
+    so over the whole road they are orthogonal: its RMS height is the integral's square root
+    whatever the phases. The sum is evaluated exactly with one inverse FFT: with s_m = m *
+    resolution, sum_j a_j sin(2 pi n_j s_m + p_j) = Im(exp(2 pi i n_0 s_m) sum_j a_j e^(i p_j)
+    e^(2 pi i j m / N)), n_j = n_0 + j dn. The first 5 m fade in (the car starts at rest, on flat
+    road).
     """
     rng = np.random.default_rng(seed)
     n_grid = int(round(length / resolution))
     s = resolution * np.arange(n_grid + 1)
     dn = 1.0 / length
-    n = np.arange(max(dn, 0.011), 2.83, dn)
-    amp = np.sqrt(2.0 * ISO8608_GD0[road_class] * (n / ISO8608_N0) ** -2.0 * dn)
+    lo, hi = ISO8608_BAND
+    k = np.arange(int(np.floor(lo / dn)), int(np.ceil(hi / dn)))
+    n = (k + 0.5) * dn
+    edges_lo, edges_hi = np.maximum(k * dn, lo), np.minimum((k + 1) * dn, hi)
+    amp = np.sqrt(2.0 * iso8608_variance(road_class, edges_lo, edges_hi))
     phase = rng.uniform(0.0, 2.0 * np.pi, n.size)
     if n.size > n_grid:
         raise ValueError("iso8608: resolution too coarse for the 2.83 cycle/m band")
@@ -88,7 +105,7 @@ def iso8608(road_class: str, length: float, speed: float, seed: int,
     z = np.append(z, z[0])                      # s = length is m = N, periodic in m
     h = np.imag(np.exp(2j * np.pi * n[0] * s) * z)
     ramp = np.clip(s / 5.0, 0.0, 1.0)  # fade in over 5 m so the car starts at rest
-    return Road(s, (h - h[0]) * ramp, speed, f"iso8608-{road_class}")
+    return Road(s, h * ramp, speed, f"iso8608-{road_class}")
 
 
 def from_csv(path: str | Path, speed: float) -> Road:

@@ -15,7 +15,8 @@ from typing import Any
 from hil.config import Config, ConfigError, override
 from hil.studies.cells import run_cell
 
-OTHER_LAWS = ("soft", "hard", "skyhook_onoff", "skyhook", "groundhook", "hybrid", "lqr_clipped")
+OTHER_LAWS = ("soft", "hard", "skyhook_onoff", "skyhook", "groundhook", "hybrid", "hybrid_sum",
+              "lqr_clipped")
 DEFAULT_ROADS = ("iso:B@60", "iso:B@100", "iso:C@60", "iso:C@100", "bumps")
 
 

@@ -28,8 +28,14 @@ The other strategies (``mode`` of a case; gains in ``strategies``), all with F =
 
 * ``soft`` / ``hard``: the valve held at C_min / C_max (the passive car with the valve);
 * ``skyhook_onoff``: C_max when dyS Vx > 0, else C_min;
-* ``skyhook``, ``groundhook``, ``hybrid``: the wanted force c_sky dyS - c_ground dyR (skyhook:
-  c_ground = 0; groundhook: c_sky = 0; hybrid: both, weighted by ``blend``), C = F / Vx;
+* ``skyhook``, ``groundhook``: the wanted force c_sky dyS (skyhook) or -c_ground dyR
+  (groundhook), C = F / Vx;
+* ``hybrid``: the hybrid skyhook-groundhook law of Ahmadian: each term gated by its own sign
+  condition first — the skyhook term c_sky dyS only while dyS Vx > 0, the groundhook term
+  -c_ground dyR only while -dyR Vx > 0 (else each is 0) — then blended, F = blend * skyhook +
+  (1 - blend) * groundhook, C = F / Vx (C_min when both gates are shut);
+* ``hybrid_sum``: the two ungated terms blended and the sum clipped, F = blend c_sky dyS -
+  (1 - blend) c_ground dyR (a term of the wrong sign then lowers the other's force);
 * ``lqr_clipped``: clipped-optimal LQR, the wanted force C_min Vx + u with u = -K x, no gate
   and no rate limit.
 
@@ -60,17 +66,19 @@ class Strategy(IntEnum):
     PAPER = 0           # "active"
     FIXED = 1           # "soft", "hard"
     SKYHOOK_ONOFF = 2
-    FORCE = 3           # "skyhook", "groundhook", "hybrid"
+    FORCE = 3           # "skyhook", "groundhook", "hybrid_sum"
     LQR_CLIPPED = 4
+    HYBRID = 5          # "hybrid": each term gated by its own sign, then blended
 
 
-_PAPER, _FIXED, _SKYHOOK_ONOFF, _FORCE = (int(Strategy.PAPER), int(Strategy.FIXED),
-                                          int(Strategy.SKYHOOK_ONOFF), int(Strategy.FORCE))
+_PAPER, _FIXED, _SKYHOOK_ONOFF, _FORCE, _HYBRID = (
+    int(Strategy.PAPER), int(Strategy.FIXED), int(Strategy.SKYHOOK_ONOFF), int(Strategy.FORCE),
+    int(Strategy.HYBRID))
 
 STRATEGY_OF_MODE = {"active": Strategy.PAPER, "soft": Strategy.FIXED, "hard": Strategy.FIXED,
                     "skyhook_onoff": Strategy.SKYHOOK_ONOFF, "skyhook": Strategy.FORCE,
-                    "groundhook": Strategy.FORCE, "hybrid": Strategy.FORCE,
-                    "lqr_clipped": Strategy.LQR_CLIPPED}
+                    "groundhook": Strategy.FORCE, "hybrid": Strategy.HYBRID,
+                    "hybrid_sum": Strategy.FORCE, "lqr_clipped": Strategy.LQR_CLIPPED}
 
 
 class Law(NamedTuple):
@@ -104,10 +112,10 @@ def law_from_config(case: CaseConfig, s: SupervisorConfig, d: DamperConfig, g: S
                     period: float, k: np.ndarray) -> Law:
     """The law of ``case`` (not ``passive``) at supervisor period ``period``, LQR gain ``k``."""
     mode = case.mode
+    blended = (g.hybrid.blend * g.hybrid.c_sky, (1.0 - g.hybrid.blend) * g.hybrid.c_ground)
     c_sky, c_ground = {"skyhook": (g.skyhook.c_sky, 0.0),
                        "groundhook": (0.0, g.groundhook.c_ground),
-                       "hybrid": (g.hybrid.blend * g.hybrid.c_sky,
-                                  (1.0 - g.hybrid.blend) * g.hybrid.c_ground),
+                       "hybrid": blended, "hybrid_sum": blended,
                        }.get(mode, (0.0, 0.0))
     c_fixed = {"soft": d.c_min, "hard": d.c_max}.get(mode, 0.0)
     return Law(int(STRATEGY_OF_MODE[mode]), float(case.index or 0.0),
@@ -164,6 +172,10 @@ def law_step(p: Law, x: np.ndarray, vx: float, gap_reported: float, last: Demand
         mode, c_opt = (MODE_ACTIVE, p.c_max) if x[2] * vx > 0.0 else (MODE_OPEN, p.c_min)
     elif p.strategy == _FORCE:
         mode, c_opt = _force_law(p, p.c_sky * x[2] - p.c_ground * x[3], vx)
+    elif p.strategy == _HYBRID:
+        sky = p.c_sky * x[2] if x[2] * vx > 0.0 else 0.0          # skyhook's own condition
+        ground = -p.c_ground * x[3] if -x[3] * vx > 0.0 else 0.0   # groundhook's own condition
+        mode, c_opt = _force_law(p, sky + ground, vx)
     else:                      # Strategy.LQR_CLIPPED
         u = 0.0
         for j in range(4):
