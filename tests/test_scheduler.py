@@ -524,3 +524,40 @@ def test_lockstep_ends_at_the_stated_number_of_expired_waits():
 def test_lockstep_fewer_expired_waits_than_the_limit_are_counted_only():
     ping, _ = run_lockstep(50, 3, drop={10, 20})
     assert ping.answer_timeouts == 2 and ping.node.fault is None and ping.node.i == 50
+
+
+class FullQueueBus(InProcessBus):
+    """An in-process bus whose transmit queue is full (ENOBUFS) for the sends numbered in
+    ``full`` (counting every attempt from 0), as SocketCAN reports it through python-can."""
+
+    def __init__(self, channel: str, full: set[int]) -> None:
+        super().__init__(channel)
+        self.full, self.attempts = full, 0
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        attempt, self.attempts = self.attempts, self.attempts + 1
+        if attempt in self.full:
+            raise can.CanOperationError("Failed to transmit: No buffer space available", 105)
+        super().send(msg, timeout)
+
+
+def test_a_full_transmit_queue_is_retried_then_counted_never_fatal():
+    """Attempts 2-3 refused: the frame goes on the third try. Attempts 10-13 refused: the frame
+    is dropped after TX_FULL_RETRIES, counted; the run goes on and its receiver sees the gap."""
+    from hil.runtime.node import TX_FULL_RETRIES
+
+    clock = VirtualClock()
+    channel = f"sched-{next(_channels)}"
+    refused = {2, 3} | set(range(10, 10 + TX_FULL_RETRIES + 1))
+    ping = Runtime(Pinger(20), FullQueueBus(channel, refused), Codec(DB), clock, answer_wait=WAIT,
+                   tick_gated=True)
+    pong = Runtime(Echo(), InProcessBus(channel), Codec(DB), clock)
+    try:
+        VirtualBench(clock, [ping, pong]).run(until=ping.done, max_time=1.0)
+    finally:
+        ping.bus.shutdown()
+        pong.bus.shutdown()
+    assert ping.tx_full == len(refused) and ping.tx_full_dropped == 1
+    assert ping.node.i == 20 and ping.answer_timeouts == 1      # the dropped tick went unanswered
+    rx = pong.receiver.stats()      # the gap: a lost frame, or (the wait over) a timeout
+    assert rx["lost"] + rx["timeouts"] == 1

@@ -243,6 +243,7 @@ def node_report(node, runtime, extra: dict | None = None) -> dict:
     from hil.runtime.timing import percentiles
 
     doc = {"node": node.name, "state": node.state, "fault": node.fault, "tx_frames": runtime.tx_frames,
+           "tx_full": runtime.tx_full, "tx_full_dropped": runtime.tx_full_dropped,
            "rx": {k: v for k, v in runtime.receiver.stats().items() if k != "per_message"},
            "timing": runtime.timing.summary().as_dict(), "answer_timeouts": runtime.answer_timeouts,
            **(extra or {})}

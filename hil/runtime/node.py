@@ -36,6 +36,7 @@ unanswered (:func:`unanswered`).
 
 from __future__ import annotations
 
+import errno
 import math
 import os
 import select
@@ -58,6 +59,11 @@ INIT, READY, RUNNING, STOPPED, FAULT = (NodeState.INIT, NodeState.READY, NodeSta
                                         NodeState.STOPPED, NodeState.FAULT)
 
 Send = Callable[[str, dict[str, Any]], None]
+
+
+#: A send refused for a full transmit queue is tried this many times more, this far apart [s]:
+#: a 64-byte CAN FD frame takes ~0.15 ms at 1/5 Mbit/s, so the queue has room again within it.
+TX_FULL_RETRIES, TX_FULL_BACKOFF = 3, 2e-4
 
 
 class Node:
@@ -187,6 +193,8 @@ class Runtime:
         #: Lockstep: :meth:`Node.missing` at each expired wait.
         self.expired: list[tuple[int, tuple[str, ...]]] = []
         self.tx_frames = 0
+        self.tx_full = 0            #: sends refused by a full transmit queue (ENOBUFS), tried again
+        self.tx_full_dropped = 0    #: frames given up after TX_FULL_RETRIES refusals
         self._log = log
         self._running = True
         hb_name = f"HEARTBEAT_{node.name}"
@@ -231,10 +239,29 @@ class Runtime:
             trace[0].add(values["TICK"])
             trace[1].add(self.clock.now())
         msg.timestamp = self.clock.timestamp()
-        self.bus.send(msg)
+        if not self._transmit(msg):
+            return
         self.tx_frames += 1
         if self._log is not None:
             self._log(msg)
+
+    def _transmit(self, msg: can.Message) -> bool:
+        """Send ``msg``; a full transmit queue (ENOBUFS: the link's queue holds frames the bus has
+        not yet carried) is tried again ``TX_FULL_RETRIES`` times, ``TX_FULL_BACKOFF`` apart on
+        the node's clock, then the frame is dropped and counted (``tx_full_dropped``): its
+        receivers see the counter gap. Any other send failure is the bus's and is raised."""
+        for attempt in range(TX_FULL_RETRIES + 1):
+            try:
+                self.bus.send(msg)
+                return True
+            except can.CanOperationError as exc:
+                if exc.error_code != errno.ENOBUFS:
+                    raise
+                self.tx_full += 1
+                if attempt < TX_FULL_RETRIES:
+                    self.clock.spend(TX_FULL_BACKOFF, self.clock.now())
+        self.tx_full_dropped += 1
+        return False
 
     def heartbeat(self) -> None:
         if self._hb_name is None:
