@@ -40,7 +40,10 @@ RATED = ("refused_datagrams", "unknown_ids")
 
 def foreign_kind(codec: Codec, msg: can.Message, name: str | None) -> str | None:
     """The kind of foreign frame ``msg`` is (``name``: its DBC message, or None), or None for a
-    frame its DBC sender may have sent."""
+    frame its DBC sender may have sent. An error frame is none: the bus's own report
+    (:mod:`hil.contract.errorframes`)."""
+    if msg.is_error_frame:
+        return None
     if name is None:
         return "unknown_ids"
     if msg.is_error_frame or msg.is_remote_frame or len(msg.data) != codec.message(name).length:

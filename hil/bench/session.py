@@ -287,7 +287,9 @@ class BenchRun:
                     break
                 msg = self._recv(0.0)
                 continue
-            name = self.codec.name_of(msg)
+            # An error frame is the bus's own, of no message (its id holds its classes): counted
+            # by class by the receiver, never foreign traffic.
+            name = None if msg.is_error_frame else self.codec.name_of(msg)
             foreign = self.foreign.frame(msg, name)
             if foreign is None and name is not None:   # cycle times are the sender's: its send time
                 self.cycles.add(name, msg.timestamp)
