@@ -365,13 +365,6 @@ def test_can_logger_and_cantools_decode_read_our_frames(tmp_path, spec):
     assert "TICK: 42" in line and "YS: 0.0123456 m" in line and "VX: -0.5 m/s" in line
 
 
-def test_hil_bus_serve_explains_there_is_no_hub():
-    done = subprocess.run([HIL, "bus", "serve"], capture_output=True, text=True, timeout=30)
-    assert done.returncode == 2 and done.stdout == ""
-    assert "no hub" in done.stderr and "udp_loopback" in done.stderr
-    assert "Traceback" not in done.stderr
-
-
 def test_runs_get_buses_of_their_own():
     with embedded_bus() as one, embedded_bus() as two:
         assert one.spec != two.spec

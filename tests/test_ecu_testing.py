@@ -259,12 +259,10 @@ def test_every_seeded_defect_is_caught(tmp_path):
         from firmware_sim.defects import DEFECT_NAMES
     except ImportError:
         pytest.skip("this firmware_sim has no seeded defects")
-    from hil.commands.test import DEFECTS
-
-    assert set(DEFECTS) == set(DEFECT_NAMES)
     proc = subprocess.run([sys.executable, "-m", "hil", "test", "--defects", "--json", "--out",
                            str(tmp_path)], capture_output=True, text=True, timeout=900)
     doc = json.loads(proc.stdout)
+    assert set(doc["defects"]) == set(DEFECT_NAMES)       # every one of the firmware's defects
     assert doc["clean_failed"] == []
     assert {d: r["caught_by"] for d, r in doc["defects"].items() if not r["caught_by"]} == {}
     assert proc.returncode == 0

@@ -18,9 +18,8 @@ import can
 
 from hil.contract import e2e
 from hil.contract.codec import Codec, Receiver
-from hil.contract.enums import Clock, Command, scenario_of
+from hil.contract.enums import HEARTBEATS, Clock, Command, scenario_of
 
-HEARTBEATS = {"plant": "HEARTBEAT_PLANT", "controller": "HEARTBEAT_CONTROLLER", "ecu": "HEARTBEAT_ECU"}
 #: Consecutive frames each of two interleaved counter chains must reach to count as two senders.
 CHAINED = 4
 

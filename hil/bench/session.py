@@ -37,14 +37,14 @@ import can
 
 from hil.bench.busrecorder import BusLog, Observer, SignalStream, record_path, write_bus_mf4
 from hil.bench.children import Children
-from hil.bench.control import HEARTBEATS, Control
+from hil.bench.control import Control
 from hil.bench.cycle import RULE, CycleTimes
 from hil.bench.faults import Fault, RunFaults
 from hil.bench.foreign import ForeignTraffic
 from hil.bench.metrics import COMPLETED, BenchMetrics
 from hil.config import Config, dump
 from hil.contract.codec import Codec, load_database
-from hil.contract.enums import Command, NodeState
+from hil.contract.enums import HEARTBEATS, Command, NodeState
 from hil.transport import bus_fileno
 from hil.transport.connect import (
     BusUnavailable,
@@ -157,7 +157,7 @@ class BenchRun:
         self.control = Control(self.codec, opts.case, opts.clock)
         self.out: Path | None = opts.out          # the run folder, once the bus is open
         self.spec = opts.bus or ""
-        self.hub: EmbeddedBus | None = None     # the embedded bus, when no --bus was given
+        self.embedded: EmbeddedBus | None = None     # the embedded bus, when no --bus was given
         self.bus: can.BusABC | None = None
         self.member: can.BusABC | None = None
         self.buslog: BusLog | None = None
@@ -191,8 +191,8 @@ class BenchRun:
     def _open_bus(self) -> None:
         spec = self.opts.bus
         if spec is None:
-            self.hub = embedded_bus()
-            spec = self.hub.spec
+            self.embedded = embedded_bus()
+            spec = self.embedded.spec
         self.spec = spec
         try:
             bus = open_bus(spec, self.cfg.bus, receive_buffer=RUNNER_RCVBUF)
@@ -372,8 +372,6 @@ class BenchRun:
             self.children.spawn(name, self.spec, cfg_path, self.opts.clock,
                                 ["--duration", str(self.duration)])
         pids = self.children.pids()
-        if self.hub is not None and self.hub.pid is not None:
-            pids["hub"] = self.hub.pid
         (self.out / "nodes.json").write_text(json.dumps(pids))
         if self.faults is not None:
             self.faults.start(self.children, self.buslog)
@@ -555,8 +553,8 @@ class BenchRun:
             steps.append(("bus log", self.buslog.close))
         if self.bus is not None:
             steps.append(("bus", self._close_bus))
-        if self.hub is not None:
-            steps.append(("embedded bus", self.hub.stop))
+        if self.embedded is not None:
+            steps.append(("embedded bus", self.embedded.stop))
         for what, step in steps:
             log.debug("hil run: closing the %s (%.2f s)", what, time.monotonic())
             try:
@@ -571,7 +569,7 @@ class BenchRun:
             if not self.bus_failed:   # the first failure is the one the run ends with
                 self.shutdown_failure = self._bus_failed("shutdown", exc)
         finally:
-            # A bus whose own shutdown failed (e.g. its hub is gone) is still done with: mark it so
+            # A bus whose own shutdown failed is still done with: mark it so
             # through python-can's base class, or its __del__ tries again and prints a traceback.
             if isinstance(self.bus, can.BusABC):
                 can.BusABC.shutdown(self.bus)

@@ -112,12 +112,12 @@ def multicast_device(group: str) -> str:
 
 
 @contextlib.contextmanager
-def bus_option(name: str) -> Iterator[tuple[str, int | None]]:
-    """``(spec, pid of the bus's own process or None)`` of a fresh bus of option ``name``;
-    :class:`BusUnavailable` (with why) if it cannot run on this machine."""
+def bus_option(name: str) -> Iterator[str]:
+    """The spec of a fresh bus of option ``name``; :class:`BusUnavailable` (with why) if it
+    cannot run on this machine."""
     if name == "udp_loopback":
         with embedded_bus() as bus:
-            yield bus.spec, bus.pid
+            yield bus.spec
     elif name == "udp_multicast":
         device = multicast_device(DEFAULT_GROUP)
         if device != "lo":
@@ -125,7 +125,7 @@ def bus_option(name: str) -> Iterator[tuple[str, int | None]]:
                 f"python-can's udp_multicast would send out of {device}, off this machine (its "
                 "multicast route); measured only where that route is the loopback "
                 "(`ip route add 224.0.0.0/4 dev lo`, e.g. in a network namespace)")
-        yield f"udp_multicast:{DEFAULT_GROUP}:{free_port()}", None
+        yield f"udp_multicast:{DEFAULT_GROUP}:{free_port()}"
     else:
         raise ValueError(f"--buses: unknown bus option {name!r}; known: {', '.join(OPTIONS)}")
 
@@ -341,13 +341,12 @@ def cpu_seconds(pid: int) -> float | None:
 
 
 class CpuSampler:
-    """Samples, five times a second in a thread, the CPU time of the runner (this process), of
-    the pids the run lists in ``nodes.json`` and of ``extra`` (a bus process), and the plant ticks
-    run so far (``ticks()``, None before the run)."""
+    """Samples, five times a second in a thread, the CPU time of the runner (this process) and of
+    the pids the run lists in ``nodes.json``, and the plant ticks run so far (``ticks()``, None
+    before the run)."""
 
-    def __init__(self, out: Path, extra: dict[str, int],
-                 ticks: Callable[[], int | None] = lambda: None) -> None:
-        self.out, self.extra, self.ticks = out, extra, ticks
+    def __init__(self, out: Path, ticks: Callable[[], int | None] = lambda: None) -> None:
+        self.out, self.ticks = out, ticks
         self.samples: dict[str, list[tuple[float, float]]] = {}
         self.tick_samples: list[tuple[float, int]] = []
         self._stop = threading.Event()
@@ -366,7 +365,7 @@ class CpuSampler:
         while not self._stop.wait(0.2):
             if not pids and (self.out / "nodes.json").exists():
                 with contextlib.suppress(OSError, ValueError):
-                    pids = {"runner": os.getpid(), **self.extra,
+                    pids = {"runner": os.getpid(),
                             **json.loads((self.out / "nodes.json").read_text())}
             now = time.monotonic()
             for name, pid in pids.items():
@@ -450,8 +449,8 @@ def _fmt(d: dict | None) -> str:
     return f"{d['p50']:7.0f} {d['p99']:8.0f} {d['max']:9.0f}"
 
 
-def measure(name: str, cfg: Config, args: argparse.Namespace, spec: str | None, pid: int | None,
-            work: Path, node_args: list[str]) -> dict:
+def measure(name: str, cfg: Config, args: argparse.Namespace, spec: str | None, work: Path,
+            node_args: list[str]) -> dict:
     """Floor, bare loop and bench (with CPU per tick) on one bus."""
     period = cfg.bench.tick
     from hil.bench.runner import RunError
@@ -461,7 +460,7 @@ def measure(name: str, cfg: Config, args: argparse.Namespace, spec: str | None, 
     loop = bare_loop(args.loop, period, args.rt)
     _say(f"hil bench latency: {name}: bench, hil run {args.case} realtime {args.duration:g} s "
          f"{' '.join(node_args) or '(default options)'} ...")
-    with CpuSampler(work / "run", {"hub": pid} if pid else {}) as cpu:
+    with CpuSampler(work / "run") as cpu:
         m = bench_run(cfg, spec, args.case, args.duration, work / "run", node_args, cpu)
     if m["exit_reason"] != "completed":
         raise RunError(f"bench run on {name}: {m['exit_reason']}")
@@ -510,9 +509,9 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
             work = root / name.replace(":", "_").replace("/", "_")
             work.mkdir(parents=True, exist_ok=True)
             try:
-                ctx = contextlib.nullcontext((spec, None)) if spec else bus_option(name)
-                with ctx as (bus_spec, pid):
-                    results[name] = measure(name, cfg, args, bus_spec, pid, work,
+                ctx = contextlib.nullcontext(spec) if spec else bus_option(name)
+                with ctx as bus_spec:
+                    results[name] = measure(name, cfg, args, bus_spec, work,
                                             ["--rt"] if args.rt else [])
                     if args.options and not options:
                         options = _options(name, cfg, args, bus_spec, work)

@@ -11,7 +11,7 @@ report is written):
   kernel's threads; the ECU gets P+2 and the plant P+1, so that on a shared CPU the loop path
   plant -> ECU -> plant runs before the controller, whose command is needed a tick later), and the
   CPUs of ``--cpu`` if given. Measured on the 2-core VM: pinning all three nodes to one CPU
-  serializes them and the hub's hops wait behind them (loop latency p99 x3), so by default the
+  serializes them and the loop's hops wait behind them (loop latency p99 x3), so by default the
   affinity is left as it is. A refusal (no CAP_SYS_NICE, a container) is a warning on stderr and
   the run goes on as SCHED_OTHER; the report says what was granted. The kernel's RT throttling
   (95 % by default) stays on. Never combined with ``--slow-tick-us`` (a busy-waiting FIFO task

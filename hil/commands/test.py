@@ -21,9 +21,6 @@ from typing import Any
 from firmware_sim.defects import DEFECT_NAMES
 from hil.config import Config
 
-#: The emulated ECU's seeded defects (`hil ecu --defect NAME`).
-DEFECTS = DEFECT_NAMES
-
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     p = sub.add_parser("test", parents=[common], help="the ECU acceptance suite: requirement verdicts")
@@ -36,7 +33,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument("--attempts", type=int, default=None, metavar="N",
                    help="real time: a run the bench could not judge (its own late ticks, the machine "
                         "stalled) is run again, up to N runs in all (default 3); a FAIL never is")
-    p.add_argument("--defect", choices=DEFECTS, help="run against the emulated ECU with this defect")
+    p.add_argument("--defect", choices=DEFECT_NAMES, help="run against the emulated ECU with this defect")
     p.add_argument("--defects", action="store_true",
                    help="run once per seeded defect: the defect -> requirement table")
     p.add_argument("--out", metavar="DIR", default="test-report",
@@ -239,7 +236,7 @@ def _defect_table(args: argparse.Namespace, out: Path) -> int:
     print("hil test: the clean ECU ...", file=sys.stderr)
     clean = run_suite(args, None, None)
     rows = {}
-    for defect in DEFECTS:
+    for defect in DEFECT_NAMES:
         print(f"hil test: defect {defect} ...", file=sys.stderr)
         o = run_suite(args, defect, None)
         skipped = [t["reason"] for t in o.tests if t["outcome"] == "skipped"]
@@ -247,12 +244,12 @@ def _defect_table(args: argparse.Namespace, out: Path) -> int:
                         "wall_s": o.wall_s, "skipped": skipped[0] if skipped and not o.checks else None}
     caught = sum(1 for r in rows.values() if r["caught_by"])
     doc = {"clean_failed": clean.failed_requirements, "clean_wall_s": clean.wall_s, "defects": rows,
-           "caught": caught, "total": len(DEFECTS), "caught_pct": 100.0 * caught / len(DEFECTS)}
+           "caught": caught, "total": len(DEFECT_NAMES), "caught_pct": 100.0 * caught / len(DEFECT_NAMES)}
     (out / "defects.json").write_text(json.dumps(doc, indent=2))
     if args.json:
         print_json(doc)
     else:
-        width = max(map(len, DEFECTS))
+        width = max(map(len, DEFECT_NAMES))
         print(f"{'defect'.ljust(width)}  requirements that FAIL (and PASS on the clean ECU)")
         print(f"{'(clean)'.ljust(width)}  " + (f"FAILS {', '.join(clean.failed_requirements)}"
                                                if clean.failed_requirements else "all PASS"))
@@ -260,5 +257,5 @@ def _defect_table(args: argparse.Namespace, out: Path) -> int:
             what = ", ".join(r["caught_by"]) or (f"NOT RUN: {r['skipped']}" if r["skipped"]
                                                  else "NOT CAUGHT")
             print(f"{d.ljust(width)}  {what}")
-        print(f"caught {caught} / {len(DEFECTS)} ({doc['caught_pct']:.0f} %)")
-    return 0 if caught == len(DEFECTS) and not clean.failed_requirements else 1
+        print(f"caught {caught} / {len(DEFECT_NAMES)} ({doc['caught_pct']:.0f} %)")
+    return 0 if caught == len(DEFECT_NAMES) and not clean.failed_requirements else 1

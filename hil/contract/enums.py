@@ -35,6 +35,10 @@ def label_of(enum: type[IntEnum], value: int) -> str:
         return str(value)
 
 
+#: Each bench node's heartbeat message, by the node's name in lower case (the DBC's sender of
+#: every HEARTBEAT_* message), in the DBC's order: {"plant": "HEARTBEAT_PLANT", ...}.
+HEARTBEATS: dict[str, str] = {m.senders[0].lower(): m.name for m in load_database().messages
+                              if m.name.startswith("HEARTBEAT_") and m.senders}
 #: Heartbeat STATE of every bench node (the three heartbeats share one table).
 NodeState = value_enum("NodeState", "HEARTBEAT_PLANT", "STATE")
 #: BENCH_CONTROL.COMMAND, .SCENARIO and .CLOCK.

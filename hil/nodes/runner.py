@@ -20,14 +20,13 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Any
 
 from hil.contract.codec import Codec
-from hil.contract.enums import Clock, Command
+from hil.contract.enums import HEARTBEATS, Clock, Command
 from hil.runtime.node import READY, RUNNING, STOPPED, Node
 
 if TYPE_CHECKING:
     from hil.bench.faults import NodeFaults
     from hil.bench.recorder import Recorder
 
-HEARTBEATS = ("HEARTBEAT_PLANT", "HEARTBEAT_CONTROLLER", "HEARTBEAT_ECU")
 
 
 class RunnerNode(Node):
@@ -44,7 +43,7 @@ class RunnerNode(Node):
         self.scenario, self.clock = scenario, clock
         self.control_every = max(1, round(cycle / self.period))
         self.follow_heartbeats, self.recorder = follow_heartbeats, recorder
-        self.rx = ("PLANT_STATE", "GAP_CMD", "ECU_STATUS", *HEARTBEATS) if (
+        self.rx = ("PLANT_STATE", "GAP_CMD", "ECU_STATUS", *HEARTBEATS.values()) if (
             follow_heartbeats or recorder is not None) else ()
         self.node_faults: NodeFaults | None = None
         self.node_states: dict[str, int] = {}
@@ -59,14 +58,14 @@ class RunnerNode(Node):
             self.state = STOPPED
 
     def on_frame(self, name: str, values: dict[str, Any], now: float) -> None:
-        if name not in HEARTBEATS:
+        if name not in HEARTBEATS.values():
             if self.recorder is not None:
                 self.recorder.add(name, values)
             return
         self.node_states[name] = int(values["STATE"])
         if not self.follow_heartbeats:
             return
-        if self.state == READY and all(self.node_states.get(n) == READY for n in HEARTBEATS):
+        if self.state == READY and all(self.node_states.get(n) == READY for n in HEARTBEATS.values()):
             self.control(Command.START)
             self.state = RUNNING
         elif self.state == RUNNING and self.node_states["HEARTBEAT_PLANT"] == STOPPED:

@@ -93,13 +93,12 @@ def parse_spec(spec: str) -> tuple[str, str]:
 class EmbeddedBus:
     """The bench's own bus: ``spec`` names it for every node (``--bus``); ``stop()`` releases it.
 
-    The loopback multicast bus has no process of its own (``pid`` is None: members join and
-    leave the group); ``stop`` removes its send-lock file.
+    The loopback multicast bus has no process of its own (members join and leave the group);
+    ``stop`` removes its send-lock file.
     """
 
     spec: str
     lock: str
-    pid: int | None = None
 
     def stop(self) -> None:
         """Remove the bus's lock file (members still open keep their lock working)."""
