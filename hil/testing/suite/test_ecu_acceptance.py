@@ -313,3 +313,45 @@ def test_next_run_starts_afresh(bench_factory, hil):
     answered = r.observations.latency["answers_s"]
     hil.check("ECU-E06", 0 if 0 in answered else 1, 0, unit="second run's tick 0 unanswered",
               note="a BENCH_CONTROL start: every receiver's last counter forgotten")
+
+
+SILENT_AT, SILENT_FOR = 0.05, 0.02     # PLANT_STATE withheld (ECU-S05 c, in real time)
+
+
+def test_plant_silence_in_real_time(bench, hil):
+    """ECU-S05 (c), ECU-F04, ECU-T01's exception: PLANT_STATE withheld for 20 ms in real time
+    (the plant runs on, its frames dropped on the way: the bench keeps its pace). More than N
+    ticks without a frame: SAFE plant_timeout; the ECU's timer then answers once per period on
+    the last TICK it received; PLANT_STATE back, ACTIVE again. In lockstep (c) is off
+    (test_ecu_contract.py::test_plant_silent_in_lockstep)."""
+    if bench.clock != "realtime":
+        pytest.skip("real time only: in lockstep the plant watchdog is off (the contract run "
+                    "checks that)")
+    bench.stimulate(gap_ref=GAP_LOW)
+    bench.inject("stop", SILENT_AT, "PLANT_STATE", duration=SILENT_FOR)
+    r = bench.run(RUN)
+    hil.figure(r, "PLANT_STATE withheld 20 ms")
+    answering(r, hil)
+    t, fault = r.signal("ECU_STATUS.FAULT")
+    _, ticks = r.signal("ECU_STATUS.TICK")
+    _, state = r.signal("ECU_STATUS.STATE")
+    n, tick = r.cfg.bench.safe_after_cycles, r.cfg.bench.tick
+    timed_out = t[(fault == EcuFault.PLANT_TIMEOUT) & (t >= SILENT_AT)]
+    limit, allowed = _reaction_limit(r, n + 2)
+    hil.check("ECU-F04", timed_out[0] - SILENT_AT if timed_out.size else None, limit, unit="s",
+              note="first plant_timeout answer after the last PLANT_STATE" + _timed(bench, allowed))
+    sent, _ = r.signal("PLANT_STATE.TICK")
+    quiet_from = float(sent[sent < SILENT_AT].max())
+    # (more than N ticks by the ECU's clock; a tenth of a tick for the two processes' stamps)
+    hil.check("ECU-S05", timed_out[0] - quiet_from if timed_out.size else None, (n - 0.1) * tick,
+              ">=", unit="s", note="(c) not before N ticks without a frame (from the last "
+                                   "PLANT_STATE)")
+    last = round(SILENT_AT / tick) - 1
+    timer = int(np.count_nonzero((ticks == last) & (fault == EcuFault.PLANT_TIMEOUT)))
+    expected = round(SILENT_FOR / tick) - (n + 2)
+    hil.check("ECU-T01", timer, expected // 2, ">=", unit=f"timer answers on TICK {last}",
+              note=f"one per timer period while silent (about {expected}); the exception to "
+                   "one answer per PLANT_STATE")
+    back = t[(t >= SILENT_AT + SILENT_FOR) & (state == EcuState.ACTIVE)]
+    hil.check("ECU-S07", back[0] - (SILENT_AT + SILENT_FOR) if back.size else None,
+              _reaction_limit(r, 3)[0], unit="s", note="ACTIVE again once PLANT_STATE is back")
