@@ -53,7 +53,14 @@ import numpy as np
 
 from hil.config import Config
 from hil.runtime.timing import percentiles
-from hil.transport.connect import BusUnavailable, add_bus_arguments, bus_from_args, embedded_bus
+from hil.transport.connect import (
+    NO_SOCKETCAN,
+    BusUnavailable,
+    add_bus_arguments,
+    bus_from_args,
+    embedded_bus,
+    socketcan_available,
+)
 from hil.transport.multicast import DEFAULT_GROUP, free_port
 
 WARMUP = 200
@@ -66,7 +73,11 @@ RT_BASE = 10
 OPTIONS = {
     "udp_loopback": "the embedded bus: python-can udp_multicast frames, pinned to the loopback",
     "udp_multicast": "python-can's stock udp_multicast interface (its own routing)",
+    "socketcan": "SocketCAN's vcan0 (python-can's socketcan interface; the kernel's CAN_RAW)",
 }
+#: The default of ``--buses``: the embedded bus against python-can's stock one (SocketCAN where
+#: asked for: ``--buses udp_loopback,socketcan``; on a host without it, in tools/vcan-guest).
+DEFAULT_BUSES = ("udp_loopback", "udp_multicast")
 
 
 def variants() -> dict[str, list[str]]:
@@ -78,8 +89,9 @@ def variants() -> dict[str, list[str]]:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_bus_arguments(p)
-    p.add_argument("--buses", default=",".join(OPTIONS),
-                   help=f"bus options to compare, comma-separated (default: {','.join(OPTIONS)})")
+    p.add_argument("--buses", default=",".join(DEFAULT_BUSES),
+                   help=f"bus options to compare, comma-separated, of {', '.join(OPTIONS)} "
+                        f"(default: {','.join(DEFAULT_BUSES)})")
     p.add_argument("--ticks", type=int, default=3000, help="floor: ping-pong ticks (default 3000)")
     p.add_argument("--duration", type=float, default=3.0,
                    help="bench: simulated seconds of the realtime run (default 3)")
@@ -126,6 +138,10 @@ def bus_option(name: str) -> Iterator[str]:
                 "multicast route); measured only where that route is the loopback "
                 "(`ip route add 224.0.0.0/4 dev lo`, e.g. in a network namespace)")
         yield f"udp_multicast:{DEFAULT_GROUP}:{free_port()}"
+    elif name == "socketcan":
+        if not socketcan_available():
+            raise BusUnavailable(NO_SOCKETCAN + " (tools/vcan-guest runs it in a guest that has it)")
+        yield "vcan0"
     else:
         raise ValueError(f"--buses: unknown bus option {name!r}; known: {', '.join(OPTIONS)}")
 
