@@ -114,24 +114,41 @@ def frames(reader) -> list[tuple]:
              f.error_state_indicator, f.is_error_frame, f.is_remote_frame) for f in reader]
 
 
+def split_own(log: list[tuple]) -> tuple[list[tuple], list[tuple]]:
+    """A log's frames apart: the runner's own (BENCH_CONTROL, which its log records as it sends
+    them, not as the kernel delivers them to the others) and every other frame."""
+    own = codec().message("BENCH_CONTROL").frame_id
+    return [f for f in log if f[0] == own], [f for f in log if f[0] != own]
+
+
+def contiguous(haystack: list[tuple], needle: list[tuple]) -> bool:
+    """``needle`` is a contiguous stretch of ``haystack``, in order."""
+    n = len(needle)
+    return any(haystack[i:i + n] == needle for i, f in enumerate(haystack) if f == needle[0])
+
+
+def assert_same_frames(bench: list[tuple], other: list[tuple]) -> None:
+    """The frames of the bench's log are a contiguous stretch of ``other``'s, in the kernel's
+    order; the runner's own BENCH_CONTROL frames are there too, in their own order."""
+    (own, rest), (other_own, other_rest) = split_own(bench), split_own(other)
+    assert contiguous(other_rest, rest)
+    assert contiguous(other_own, own)
+
+
 def test_candump_records_the_frames_of_the_bus_log(vcan, vcan_runs):
     folder, m, out = vcan_runs("active2")
     bench = frames(can.ASCReader(folder / "bus.asc"))
     dumped = frames(can.CanutilsLogReader(out / "candump.log"))
     assert len(bench) == m["frames_logged"] > TICKS * 3
-    # candump ran before the bench's first frame and after its last: the bus log is a contiguous
-    # stretch of what the kernel delivered, ids, data, FD flags and order alike.
-    start = dumped.index(bench[0])
-    assert dumped[start:start + len(bench)] == bench
+    # candump ran before the bench's first frame and after its last: ids, data, FD flags, order.
+    assert_same_frames(bench, dumped)
     assert all(f[3] and f[4] for f in bench), "every bench frame is CAN FD with bit-rate switch"
 
 
 def test_python_can_logger_records_a_running_bench(vcan, vcan_runs):
     folder, _, out = vcan_runs("active2")
-    bench = frames(can.ASCReader(folder / "bus.asc"))
-    logged = frames(can.ASCReader(out / "logger.asc"))
-    start = logged.index(bench[0])
-    assert logged[start:start + len(bench)] == bench
+    assert_same_frames(frames(can.ASCReader(folder / "bus.asc")),
+                       frames(can.ASCReader(out / "logger.asc")))
 
 
 def test_hil_test_against_an_ecu_process_on_vcan0(vcan, tmp_path):

@@ -234,7 +234,8 @@ def run_on_bus(bench: Bench, nodes: dict[str, Node], node_faults: list[Fault], l
     drain(lk.uplink)     # what the bus carried between runs
     if not lk.ready:
         try:
-            wait_ecu_ready(lk.uplink, Receiver(bench.codec, ["HEARTBEAT_ECU"]), 60.0, lk.proc)
+            wait_ecu_ready(lk.uplink, Receiver(bench.codec, ["HEARTBEAT_ECU"]),
+                           bench.cfg.bench.startup_timeout, lk.proc)
         except RuntimeError as exc:
             lk.failed = str(exc)
             raise BenchError(lk.failed) from None
