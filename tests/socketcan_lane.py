@@ -70,6 +70,10 @@ def pytest_terminal_summary(terminalreporter, exitstatus, config: pytest.Config)
         terminalreporter.write_line(
             f"SocketCAN lane: {len(lane.nodeids)} tests in a QEMU guest with vcan0, "
             f"{lane.wall_s:.0f} s wall (guest exit {lane.rc}); its output: {lane.log}")
+        startup = lane.root / "runs" / "socketcan-lane-startup.json"
+        if startup.exists():
+            terminalreporter.write_line(f"SocketCAN lane: CPU to READY in the guest [s]: "
+                                        f"{startup.read_text()}")
 
 
 class Lane:
@@ -89,6 +93,7 @@ class Lane:
         report = self.root / "runs" / "socketcan-lane.json"
         report.parent.mkdir(parents=True, exist_ok=True)
         report.unlink(missing_ok=True)
+        (self.root / "runs" / "socketcan-lane-startup.json").unlink(missing_ok=True)
         cmd = [str(GUEST), "--", "env", f"{REPORT_ENV}={report}", sys.executable, "-m", "pytest",
                "-q", "-rs", "--color=no", "-p", "no:cacheprovider", "-m", MARK, *self.nodeids]
         # Kernels compiled for a generic x86-64 are cached under a key the guest's CPU shares:

@@ -73,8 +73,21 @@ def vcan_runs(tmp_path_factory):
                 end(proc)
         assert code == 0, err[-3000:]
         runs[case] = out / "run", m, out
+        record_startup(case, m)
         return runs[case]
     return run
+
+
+STARTUP = Path(__file__).resolve().parents[1] / "runs" / "socketcan-lane-startup.json"
+
+
+def record_startup(case: str, m: dict) -> None:
+    """Each node's CPU to READY in this run, for the lane's summary (the checkout is shared with
+    the host: runs/socketcan-lane-startup.json)."""
+    doc = json.loads(STARTUP.read_text()) if STARTUP.exists() else {}
+    doc[case] = {role: (r or {}).get("startup_cpu_s") for role, r in m["nodes"].items()}
+    STARTUP.parent.mkdir(exist_ok=True)
+    STARTUP.write_text(json.dumps(doc))
 
 
 def wait_listening(proc: subprocess.Popen, path: Path, limit: float = 300.0) -> None:
