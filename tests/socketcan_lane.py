@@ -105,7 +105,7 @@ class Lane:
             log.flush()
             subprocess.run(WARM_UP, cwd=self.root, env=env, stdout=log, stderr=subprocess.STDOUT,
                            stdin=subprocess.DEVNULL, timeout=900)
-            log.write("$ " + shlex.join(cmd) + "\n")
+            log.write(f"(warm-up: {time.monotonic() - t0:.0f} s)\n$ " + shlex.join(cmd) + "\n")
             log.flush()
             try:
                 self.rc = subprocess.run(cmd, cwd=self.root, env=env, stdout=log,
@@ -113,6 +113,7 @@ class Lane:
             except OSError as exc:
                 self.rc = 125
                 log.write(f"cannot start {GUEST}: {exc}\n")
+            log.write(f"(lane: {time.monotonic() - t0:.0f} s in all, guest exit {self.rc})\n")
         self.wall_s = time.monotonic() - t0
         try:
             self.results = json.loads(report.read_text())
