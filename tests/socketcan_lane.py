@@ -142,7 +142,8 @@ class Lane:
                 ihook.pytest_runtest_logreport(report=pytest.TestReport(
                     nodeid=item.nodeid, location=item.location, keywords={MARK: 1},
                     outcome=ph["outcome"], longrepr=longrepr, when=when,
-                    duration=ph["duration"], sections=[("guest", "ran in the SocketCAN guest")]))
+                    duration=ph["duration"],
+                    sections=[("socketcan lane", f"in the guest; its output: {self.log}")]))
         ihook.pytest_runtest_logfinish(nodeid=item.nodeid, location=item.location)
 
 
