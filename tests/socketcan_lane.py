@@ -94,8 +94,11 @@ class Lane:
         report.parent.mkdir(parents=True, exist_ok=True)
         report.unlink(missing_ok=True)
         (self.root / "runs" / "socketcan-lane-startup.json").unlink(missing_ok=True)
+        # -v: each test's name and outcome in the log as it ends; its files in the checkout.
+        basetemp = self.root / "runs" / "socketcan-lane-tmp"
         cmd = [str(GUEST), "--", "env", f"{REPORT_ENV}={report}", sys.executable, "-m", "pytest",
-               "-q", "-rs", "--color=no", "-p", "no:cacheprovider", "-m", MARK, *self.nodeids]
+               "-v", "-rs", "--color=no", "-p", "no:cacheprovider", f"--basetemp={basetemp}",
+               "-m", MARK, *self.nodeids]
         # Kernels compiled for a generic x86-64 are cached under a key the guest's CPU shares:
         # compiled here once (the host is an order of magnitude faster), loaded there.
         env = {**os.environ, "HIL_GUEST_TIMEOUT": f"{LANE_TIMEOUT_S:.0f}", "NUMBA_CPU_NAME": "generic"}

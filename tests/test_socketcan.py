@@ -27,8 +27,10 @@ pytestmark = [pytest.mark.socketcan, pytest.mark.slow]
 
 DURATION = "0.3"            # simulated seconds of each lockstep run (300 ticks)
 TICKS = 300
-# In the guest a node's start is tens of seconds of CPU, not one: READY may take minutes.
-GUEST = ["--set", "bench.startup_timeout=600"]
+# In the guest a node's start is tens of seconds of CPU, not one: READY may take minutes; and a
+# node starved of the guest's CPU may take seconds for an answer the host gives in a millisecond
+# (bench.lockstep_timeout, 2 s: three expired waits end a lockstep run).
+GUEST = ["--set", "bench.startup_timeout=600", "--set", "bench.lockstep_timeout=60"]
 TIMEOUT = 1500.0            # the longest a command of this module may take, in the guest
 CASES = ("passive", "active1", "active2")
 
