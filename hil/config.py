@@ -43,7 +43,7 @@ SIGNED_OR_ZERO = {"road.bumps.*.position", "road.iso8608.seed", "supervisor.kalm
                   "pid.manual.kp", "pid.manual.ki", "pid.manual.kd",
                   "verdict.answer_timeouts_max_pct", "verdict.frames_lost_max",
                   "verdict.e2e_errors_max", "verdict.error_frames_max", "verdict.safe_entries_max",
-                  "verdict.foreign_senders_max"}
+                  "verdict.foreign_senders_max", "replay.answer_lag_ticks"}
 # Mappings whose keys are user-chosen names (new scenarios), each shaped like the first entry.
 OPEN_MAPPINGS = {"cases"}
 MAX_FILE_BYTES = 1_000_000   # a configuration is a few kB; refuse anything this large unread

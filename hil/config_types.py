@@ -244,6 +244,24 @@ class VerdictConfig:
 
 
 @dataclass(frozen=True)
+class ReplayConfig:
+    """`hil replay`: how far a replayed answer may be from the recorded one and still be equal."""
+
+    gap_tolerance: float         # [m]
+    f_valve_tolerance: float     # [N]
+    f_pzt_tolerance: float       # [N]
+    answer_lag_ticks: int        # PLANT_STATEs an answer may come later than the recorded one's
+    heartbeat_period_pct: float  # HEARTBEAT_ECU interval against the recorded median period [%]
+
+
+@dataclass(frozen=True)
+class RegressionConfig:
+    """`hil test --baseline`: a measured value that moved more than this is reported."""
+
+    tolerance_pct: float         # [% of the larger of the baseline's and this run's value]
+
+
+@dataclass(frozen=True)
 class BusConfig:
     fd: bool                # CAN FD frames with bit-rate switch
     bitrate: int            # nominal (arbitration) bit rate [bit/s]
@@ -267,6 +285,8 @@ class Config:
     simulation: SimulationConfig
     bench: BenchConfig
     verdict: VerdictConfig
+    replay: ReplayConfig
+    regression: RegressionConfig
     bus: BusConfig
 
 

@@ -127,6 +127,16 @@ verdict:                     # limits a bench run must meet to be valid (`hil ru
   foreign_senders_max: 0     # frames of DBC ids failing their E2E check (not from their sender):
                              # they reach the nodes' receivers, which drop them (1 in 256 passes)
 
+replay:                      # `hil replay`: the ECU's answers to a recorded run against the recorded ones
+  gap_tolerance: 5.0e-7      # |GAP replayed - recorded| still equal [m] (0.2 % of the valve's range)
+  f_valve_tolerance: 0.5     # |F_VALVE replayed - recorded| still equal [N]
+  f_pzt_tolerance: 5.0       # |F_PZT replayed - recorded| still equal [N] (0.5 % of valve.force_limit)
+  answer_lag_ticks: 0        # an answer this many PLANT_STATEs later than the recorded one's is still equal
+  heartbeat_period_pct: 10.0 # a HEARTBEAT_ECU interval this far from the recorded median period [%] diverges
+
+regression:                  # `hil test --baseline DIR`: each check's measured value against a baseline's
+  tolerance_pct: 10.0        # a value that moved more than this [% of the larger of the two] is reported
+
 bus:
   fd: true                   # CAN FD frames with bit-rate switch
   bitrate: 1000000           # nominal (arbitration) bit rate [bit/s]

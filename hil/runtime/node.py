@@ -59,6 +59,7 @@ INIT, READY, RUNNING, STOPPED, FAULT = (NodeState.INIT, NodeState.READY, NodeSta
                                         NodeState.STOPPED, NodeState.FAULT)
 
 Send = Callable[[str, dict[str, Any]], None]
+Transmit = Callable[[can.Message], None]
 
 
 #: A send refused for a full transmit queue is tried this many times more, this far apart [s]:
@@ -90,6 +91,9 @@ class Node:
         #: The reception counts of the node's receiver (:meth:`Receiver.stats`), given to it by
         #: its runtime as :attr:`send` is: what a node reports of its own reception.
         self.receive_stats: Callable[[], dict[str, Any]] = dict
+        #: A frame as it is, already encoded (a replayed log's frames, :mod:`hil.testing.replay`);
+        #: every other node sends by name with :attr:`send`.
+        self.transmit: Transmit = _unbound_frame
 
     def on_frame(self, name: str, values: dict[str, Any], now: float) -> None:
         """A valid, fresh frame of one of :attr:`rx` arrived."""
@@ -152,6 +156,10 @@ def _unbound(name: str, values: dict[str, Any]) -> None:
     raise RuntimeError(f"node is not bound to a runtime: cannot send {name}")
 
 
+def _unbound_frame(msg: can.Message) -> None:
+    raise RuntimeError(f"node is not bound to a runtime: cannot send frame {msg.arbitration_id:#x}")
+
+
 def version_parts() -> tuple[int, int]:
     major, minor = __version__.split(".")[:2]
     return int(major), int(minor)
@@ -203,6 +211,7 @@ class Runtime:
         self.hb_period = codec.cycle_time(hb_name) if self._hb_name else math.inf
         node.send = self._send
         node.receive_stats = self.receiver.stats
+        node.transmit = self._transmit
         #: Fault injection (``--slow-tick-us``): each tick takes at least this long (on the wall
         #: clock a busy wait; on the virtual clock the time it takes).
         self.slow_tick = 0.0
@@ -238,6 +247,9 @@ class Runtime:
         if trace is not None:
             trace[0].add(values["TICK"])
             trace[1].add(self.clock.now())
+        self._transmit(msg)
+
+    def _transmit(self, msg: can.Message) -> None:
         msg.timestamp = self.clock.timestamp()
         if not self._transmit(msg):
             return
