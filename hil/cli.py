@@ -35,6 +35,7 @@ COMMAND_MODULES = {
     "compare": "hil.commands.compare",
     "test": "hil.commands.test",
     "diag": "hil.commands.diag",
+    "replay": "hil.commands.replay",
 }
 
 

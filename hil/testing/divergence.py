@@ -165,11 +165,13 @@ def _show(signal: str, value: Any) -> str:
     return f"{value:.4g} {UNITS.get(signal, '')}".rstrip()
 
 
-def compare(recorded: Answers, replayed: Answers, tol: ReplayConfig) -> Comparison:
-    """The divergences of ``replayed`` from ``recorded`` (see the module doc)."""
+def compare(recorded: Answers, replayed: Answers, tol: ReplayConfig,
+            upto: int | None = None) -> Comparison:
+    """The divergences of ``replayed`` from ``recorded`` (see the module doc), over the ticks up
+    to ``upto`` (all: None)."""
     found: list[Divergence] = []
     limits = {"GAP": tol.gap_tolerance, "F_VALVE": tol.f_valve_tolerance, "F_PZT": tol.f_pzt_tolerance}
-    ticks = sorted(set(recorded.by_tick) | set(replayed.by_tick))
+    ticks = sorted(k for k in set(recorded.by_tick) | set(replayed.by_tick) if upto is None or k <= upto)
     for k in ticks:
         rec, rep = recorded.by_tick.get(k, []), replayed.by_tick.get(k, [])
         if len(rec) != len(rep):
@@ -204,12 +206,17 @@ def compare(recorded: Answers, replayed: Answers, tol: ReplayConfig) -> Comparis
     if len(recorded.heartbeats) >= 1:
         period = float(np.median([dt for _, dt in recorded.heartbeats]))
         for k, dt in replayed.heartbeats:
+            if upto is not None and k > upto:
+                continue
             if abs(dt / period - 1.0) * 100.0 > tol.heartbeat_period_pct:
                 found.append(Divergence(k, "HEARTBEAT_ECU", period, dt,
                                         f"tick {k}: HEARTBEAT_ECU {dt * 1e3:.4g} ms after the "
                                         f"previous one, recorded period {period * 1e3:.4g} ms"))
     found.sort(key=lambda d: (d.tick, ORDER.index(d.signal) if d.signal in ORDER else len(ORDER)))
-    return Comparison(found, len(ticks), recorded.count, replayed.count,
+    def count(a: Answers) -> int:
+        return sum(len(a.by_tick.get(k, ())) for k in ticks)
+
+    return Comparison(found, len(ticks), count(recorded), count(replayed),
                       period if period is not None and math.isfinite(period) else None)
 
 

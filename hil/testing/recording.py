@@ -96,6 +96,7 @@ class Notes:
     tick_offset: int = 0                    #: the first PLANT_STATE's TICK (rebased to 0)
     ticks_back: tuple[int, int, int] | None = None   #: (frame, from TICK, to TICK) where it ended
     span_s: tuple[float, float] = (0.0, 0.0)         #: first and last timestamp, as recorded
+    unanswered_end: bool = False            #: the log ends before the answer to its last tick
 
     def as_dict(self) -> dict[str, Any]:
         return {"frames": self.frames, "replayed": dict(self.replayed), "answers": dict(self.answers),
@@ -107,7 +108,7 @@ class Notes:
                 "tick_offset": self.tick_offset,
                 "ticks_back": None if self.ticks_back is None else dict(zip(
                     ("frame", "from_tick", "to_tick"), self.ticks_back, strict=True)),
-                "span_s": list(self.span_s)}
+                "span_s": list(self.span_s), "unanswered_end": self.unanswered_end}
 
     def lines(self) -> list[str]:
         """The notes worth a reader's attention, one sentence each."""
@@ -132,6 +133,8 @@ class Notes:
         if self.tick_offset:
             out.append(f"TICK rebased by {-self.tick_offset} (the log's first PLANT_STATE is TICK "
                        f"{self.tick_offset})")
+        if self.unanswered_end:
+            out.append("the log ends before the answer to its last tick: that tick not compared")
         if self.ticks_back is not None:
             i, a, b = self.ticks_back
             out.append(f"TICK went back from {a} to {b} at frame {i} (another run?): replayed up "
@@ -153,6 +156,13 @@ class Recording:
     #: the PLANT_STATE ticks (rebased) the recorded ECU answered: a bench on a bus waits for
     #: those answers only
     answered: set[int] = field(default_factory=set)
+
+    @property
+    def compared_upto(self) -> int:
+        """The last tick whose answers are compared: the log's last, unless the log ends before
+        its answer (a log stops with the plant's last tick; its answer may come after)."""
+        last = self.n_ticks - 1
+        return last if last in self.answered or not self.answered else last - 1
 
     @property
     def case(self) -> str | None:
@@ -281,7 +291,9 @@ def read(source: str | Path, codec: Codec, e2e_mode: str = "keep") -> Recording:
         log(msg)
     answered = {int(f.values["TICK"]) - offset for f in log.frames
                 if f.name == "ECU_STATUS" and f.values is not None}
-    return Recording(path, steps, log, notes, (last_tick or 0) + 1, scenario, answered)
+    rec = Recording(path, steps, log, notes, (last_tick or 0) + 1, scenario, answered)
+    notes.unanswered_end = rec.compared_upto < rec.n_ticks - 1
+    return rec
 
 
 def _read_log(path: Path) -> list[can.Message]:
