@@ -18,6 +18,7 @@ import can
 import pytest
 from bench_helpers import HIL, hub, node
 
+from firmware_sim.defects import DEFECT_NAMES
 from hil.cli import main
 from hil.config import load
 from hil.contract import e2e
@@ -95,7 +96,7 @@ def _first_ticks(run_folder: Path, codec: Codec) -> dict[str, int]:
 
 def test_each_defect_is_found_and_named(run_folder, codec, capsys):
     rc, doc, _ = replay_json(capsys, str(run_folder), "--defects")
-    assert rc == 0 and doc["found"] == doc["total"] == 10
+    assert rc == 0 and doc["found"] == doc["total"] == len(DEFECT_NAMES)
     rows = doc["defects"]
     assert rows["(clean)"]["divergences"] == 0
     at = _first_ticks(run_folder, codec)
@@ -110,6 +111,8 @@ def test_each_defect_is_found_and_named(run_folder, codec, capsys):
         "late_answer": (0, "ECU_STATUS.TICK"),
         "babble": (0, "ECU_STATUS.TICK"),
         "wrong_heartbeat_cycle": (50, "HEARTBEAT_ECU"),          # an extra one 50 ms in
+        "never_safe": (at["safe"], "ECU_STATUS.STATE"),
+        "crash": (0, "ECU_STATUS.TICK"),                         # no answer from the first tick
     }
     got = {d: (r["first"]["tick"], r["first"]["signal"]) for d, r in rows.items() if d != "(clean)"}
     assert got == expected

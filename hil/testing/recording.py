@@ -5,10 +5,11 @@ log from elsewhere in any format python-can reads by its suffix (``can.LogReader
 MF4, candump ``-L`` ``.log``, TRC): one reader per format, python-can's.
 
 What is replayed is decided by the DBC: the messages the ECU receives and does not send
-(PLANT_STATE, GAP_CMD), without BENCH_CONTROL, which the replaying bench's runner sends itself
-(the recorded run's SCENARIO and CLOCK). The ECU's own messages (ECU_STATUS, HEARTBEAT_ECU) are
-the recorded answers; every other DBC message is counted and left out, as are ids the DBC does not
-know, error and remote frames.
+(BENCH_CONTROL, PLANT_STATE, GAP_CMD), each where the log has it — a receiver forgets its
+counters at each BENCH_CONTROL start (ECU-E06), so a start is part of what an E2E fault did —
+with BENCH_CONTROL.CLOCK lockstep (the replay's clock: the ECU's plant watchdog stays off). The
+ECU's own messages (ECU_STATUS, HEARTBEAT_ECU) are the recorded answers; every other DBC message
+is counted and left out, as are ids the DBC does not know, error and remote frames.
 
 Steps: each PLANT_STATE opens a step; the replayed frames after it, up to the next one, belong
 to it and are sent right after it, in the recorded order (frames before the first PLANT_STATE go
@@ -37,7 +38,7 @@ import can
 from hil.bench.observers import FrameLog
 from hil.contract import e2e
 from hil.contract.codec import Codec
-from hil.contract.enums import Command, Scenario
+from hil.contract.enums import Clock, Command, Scenario
 
 #: The bus log of a ``hil run`` folder, by preference.
 RUN_LOGS = ("bus.blf", "bus.asc", "bus.mf4")
@@ -46,6 +47,8 @@ LOG_SUFFIXES = (".asc", ".blf", ".mf4", ".log", ".trc")
 E2E_MODES = ("keep", "fresh")
 ECU = "ECU"
 RUNNER_MESSAGE = "BENCH_CONTROL"
+#: Signals a replay sets whatever the log says: BENCH_CONTROL.CLOCK, the replay's (lockstep).
+REPLAY_SETS = {(RUNNER_MESSAGE, "CLOCK"): int(Clock.LOCKSTEP)}
 
 
 class RecordingError(ValueError):
@@ -69,9 +72,8 @@ def log_path(source: str | Path) -> Path:
 
 
 def replayed_messages(codec: Codec) -> tuple[str, ...]:
-    """The DBC messages a replay sends: received by the ECU, not sent by it, not the runner's."""
-    return tuple(m.name for m in codec.db.messages
-                 if ECU in m.receivers and ECU not in m.senders and m.name != RUNNER_MESSAGE)
+    """The DBC messages a replay sends: received by the ECU, not sent by it."""
+    return tuple(m.name for m in codec.db.messages if ECU in m.receivers and ECU not in m.senders)
 
 
 def answer_messages(codec: Codec) -> tuple[str, ...]:
@@ -92,6 +94,7 @@ class Notes:
     bad_crc: Counter[str] = field(default_factory=Counter)       #: replayed with their CRC failing
     counter_steps: Counter[str] = field(default_factory=Counter)  #: counters not advanced by one
     wrong_length: Counter[str] = field(default_factory=Counter)  #: sent as they were
+    set_signals: Counter[str] = field(default_factory=Counter)   #: MESSAGE.SIGNAL replaced (REPLAY_SETS)
     gaps: list[tuple[int, int]] = field(default_factory=list)    #: (last tick before, ticks missing)
     tick_offset: int = 0                    #: the first PLANT_STATE's TICK (rebased to 0)
     ticks_back: tuple[int, int, int] | None = None   #: (frame, from TICK, to TICK) where it ended
@@ -104,6 +107,7 @@ class Notes:
                 "unknown_ids": {f"{k:#x}": v for k, v in sorted(self.unknown_ids.items())},
                 "error_or_remote": self.error_or_remote, "bad_crc": dict(self.bad_crc),
                 "counter_steps": dict(self.counter_steps), "wrong_length": dict(self.wrong_length),
+                "set_signals": dict(self.set_signals),
                 "gaps": [{"after_tick": a, "missing_ticks": n} for a, n in self.gaps],
                 "tick_offset": self.tick_offset,
                 "ticks_back": None if self.ticks_back is None else dict(zip(
@@ -118,8 +122,10 @@ class Notes:
             more = "" if len(self.unknown_ids) <= 8 else f" and {len(self.unknown_ids) - 8} more"
             out.append(f"{sum(self.unknown_ids.values())} frames of {len(self.unknown_ids)} ids "
                        f"the DBC does not know ({ids}{more}): not replayed")
+        for key, n in sorted(self.set_signals.items()):
+            out.append(f"{n} frames with {key} other than the replay's lockstep: replayed lockstep")
         if self.left_out:
-            out.append("not replayed (the ECU does not receive them, or the runner sends them): "
+            out.append("not replayed (the ECU does not receive them): "
                        + ", ".join(f"{n} {k}" for k, n in sorted(self.left_out.items())))
         if self.error_or_remote:
             out.append(f"{self.error_or_remote} error or remote frames: not replayed")
@@ -152,7 +158,7 @@ class Recording:
     log: FrameLog
     notes: Notes
     n_ticks: int
-    scenario: int | None        #: the recorded START's BENCH_CONTROL.SCENARIO, if any
+    scenario: int | None        #: the recorded START's BENCH_CONTROL.SCENARIO (None: no START)
     #: the PLANT_STATE ticks (rebased) the recorded ECU answered: a bench on a bus waits for
     #: those answers only
     answered: set[int] = field(default_factory=set)
@@ -180,18 +186,30 @@ class _Reprotect:
         self.name, self.mode, self.offset, self.notes = name, mode, offset, notes
         self.data_id = codec.data_id(name)
         self.tick = "TICK" in [s.name for s in self.message.signals]
+        self.sets = {sig: v for (m, sig), v in REPLAY_SETS.items() if m == name}
         self.first: int | None = None      # the first recorded counter
         self.previous: int | None = None   # the last recorded counter
         self.sent = 0
+
+    def next_counter(self) -> int:
+        """The counter of a frame sent after every replayed one."""
+        if self.mode == "keep" and self.first is not None:
+            return (e2e.counter_delta(self.first, self.previous) + 1) % e2e.COUNTER_MODULO
+        return self.sent % e2e.COUNTER_MODULO
 
     def frame(self, msg: can.Message) -> can.Message:
         data = bytearray(msg.data)
         if len(data) != self.message.length:
             self.notes.wrong_length[self.name] += 1
             return _copy(msg, bytes(data))
-        if self.tick and self.offset:
+        if (self.tick and self.offset) or self.sets:
             raw = self.message.decode(bytes(data), decode_choices=False, scaling=False)
-            raw["TICK"] = max(0, int(raw["TICK"]) - self.offset)
+            if self.tick:
+                raw["TICK"] = max(0, int(raw["TICK"]) - self.offset)
+            for sig, value in self.sets.items():
+                if raw[sig] != value:
+                    self.notes.set_signals[f"{self.name}.{sig}"] += 1
+                    raw[sig] = value
             data = bytearray(self.message.encode(raw, scaling=False, padding=False, strict=False))
         if self.data_id is not None:
             count = e2e.counter(msg.data)
@@ -214,6 +232,20 @@ class _Reprotect:
                 data[e2e.CRC_BYTE] ^= crc_error
         self.sent += 1
         return _copy(msg, bytes(data))
+
+
+def control_frame(codec: Codec, command: int, counter: int, scenario: int | None = None) -> can.Message:
+    """BENCH_CONTROL ``command`` on the replay's clock (lockstep) with E2E counter ``counter``;
+    ``scenario`` None: the DBC's first labelled one (the ECU does not read it)."""
+    message = codec.message(RUNNER_MESSAGE)
+    if scenario is None:
+        scenario = min(int(s) for s in Scenario)
+    raw = {"COMMAND": int(command), "SCENARIO": scenario, "CLOCK": int(Clock.LOCKSTEP),
+           "E2E_CRC": 0, "E2E_COUNTER": 0}
+    data = bytearray(message.encode(raw, scaling=False, padding=False, strict=False))
+    e2e.protect(data, codec.data_id(RUNNER_MESSAGE), counter)
+    return can.Message(arbitration_id=message.frame_id, is_extended_id=message.is_extended_frame,
+                       is_fd=message.is_fd, bitrate_switch=message.is_fd, data=bytes(data))
 
 
 def _copy(msg: can.Message, data: bytes) -> can.Message:
@@ -270,6 +302,7 @@ def read(source: str | Path, codec: Codec, e2e_mode: str = "keep") -> Recording:
             notes.left_out[name] += 1
             log(msg)
             continue
+
         decoded = codec.decode(msg) if name == "PLANT_STATE" else None
         if decoded is not None:
             tick = int(decoded[1]["TICK"]) - offset
@@ -289,6 +322,12 @@ def read(source: str | Path, codec: Codec, e2e_mode: str = "keep") -> Recording:
         current.append(frame)
         notes.replayed[name] += 1
         log(msg)
+    # The run's START (for a log without one: before its first frame, by a counter the log's first
+    # BENCH_CONTROL then advances from) and its STOP, after its last frame.
+    control = shapers[RUNNER_MESSAGE]
+    if scenario is None:
+        steps[0].insert(0, control_frame(codec, Command.START, (-1) % e2e.COUNTER_MODULO))
+    steps[last_tick].append(control_frame(codec, Command.STOP, control.next_counter(), scenario))
     answered = {int(f.values["TICK"]) - offset for f in log.frames
                 if f.name == "ECU_STATUS" and f.values is not None}
     rec = Recording(path, steps, log, notes, (last_tick or 0) + 1, scenario, answered)

@@ -2,9 +2,10 @@
 
 The replay is a :class:`~hil.testing.bench.Bench` whose plant is a :class:`ReplayNode`: the
 bench's time master that, at its tick k, sends the frames of the recording's step k
-(:mod:`hil.testing.recording`: PLANT_STATE k and what followed it, re-protected) instead of
-simulating the car. Everything else is the test bench's: its runner sends BENCH_CONTROL (START
-at bench time 0 with the recorded SCENARIO, STOP at the end), the emulated ECU runs in this
+(:mod:`hil.testing.recording`: PLANT_STATE k and what followed it, re-protected, the recorded
+BENCH_CONTROL frames among them) instead of simulating the car. Everything else is the test
+bench's: its runner (:class:`ReplayRunner`) sends only a START at bench time 0 when the log has
+none and the STOP at the end, the emulated ECU runs in this
 process on the virtual clock (deterministic: the same log into the same ECU gives the same
 answers, bit for bit), or — ``bus`` given, or ``ecu="external"`` — on a bus in lockstep
 (:mod:`hil.testing.realbus`), where tick k + 1 waits for the ECU_STATUS answering tick k if the
@@ -20,7 +21,7 @@ import can
 import numpy as np
 
 from hil.config import Config
-from hil.contract.enums import Clock
+from hil.contract.enums import Clock, Command
 from hil.nodes.runner import RunnerNode
 from hil.runtime.node import READY, RUNNING, STOPPED, Node
 from hil.testing.bench import Bench, Result
@@ -28,13 +29,12 @@ from hil.testing.recording import Recording
 
 
 class ReplayNode(Node):
-    """The plant's place on the bench, sending a recording's steps: tick k sends step k (none in a
-    gap). Its records (``send_times``, ``status_times``, ``late_ticks``) are the plant's, so a
+    """The plant's place on the bench, sending a recording's steps from bench time 0 on: tick k
+    sends step k (none in a gap). Its records (``send_times``, ``status_times``, ``late_ticks``) are the plant's, so a
     bench on a bus gates and judges it as it does the plant."""
 
     name = "PLANT"
-    rx = ("ECU_STATUS", "BENCH_CONTROL")
-    wakes = ("BENCH_CONTROL",)
+    rx = ("ECU_STATUS",)
 
     def __init__(self, recording: Recording, period: float) -> None:
         super().__init__(period)
@@ -52,8 +52,6 @@ class ReplayNode(Node):
             k = int(values["TICK"])
             if 0 <= k < self.tick and math.isnan(self.status_times[k]):
                 self.status_times[k] = now
-        elif name == "BENCH_CONTROL":
-            self.bench_control(values)
 
     def ready(self) -> bool:
         """The answer to the previous tick is in, or the recorded ECU gave none to wait for."""
@@ -61,6 +59,8 @@ class ReplayNode(Node):
         return j < 0 or j not in self.answered or not math.isnan(self.status_times[j])
 
     def on_tick(self, now: float) -> None:
+        if self.state == READY and now >= -0.5 * self.period:
+            self.state = RUNNING        # bench time 0: its first step holds the run's START
         if self.state != RUNNING:
             return
         k = self.tick
@@ -74,6 +74,20 @@ class ReplayNode(Node):
             self.status_times[k] = now      # nothing to wait for: not unanswered
         self.tick += 1
         if self.tick >= self.n_ticks:
+            self.state = STOPPED
+
+
+class ReplayRunner(RunnerNode):
+    """The runner of a replay sends nothing: BENCH_CONTROL is the recording's, replayed where it
+    was, with a START before the first frame of a log without one and a STOP after its last
+    (:func:`hil.testing.recording.read`), all on one E2E counter, as from one sender."""
+
+    def on_tick(self, now: float) -> None:
+        if self.state == READY and now >= -0.5 * self.period:
+            self.state = RUNNING
+
+    def control(self, command: int) -> None:
+        if command == Command.STOP:
             self.state = STOPPED
 
 
@@ -93,7 +107,7 @@ class ReplayBench(Bench):
         from hil.contract.enums import scenario_of
 
         nodes: dict[str, Node] = {
-            "runner": RunnerNode(self.codec, int(scenario_of(self.case)), Clock.LOCKSTEP, self.tick),
+            "runner": ReplayRunner(self.codec, int(scenario_of(self.case)), Clock.LOCKSTEP, self.tick),
             "plant": ReplayNode(self.recording, self.tick)}
         if self.in_process:
             nodes["ecu"] = self._ecu_node()
