@@ -426,8 +426,10 @@ def _cache_file(valve: ValveParams, spec: TuneSpec) -> Path:
     return Path(__file__).with_name("__pycache__") / f"autotune-{h.hexdigest()[:24]}.json"
 
 
+@functools.lru_cache(maxsize=8)
 def tuned_gains(valve: ValveParams, spec: TuneSpec) -> PidGains:
-    """:func:`autotune`'s gains, read from a file cache when this exact tuning ran before.
+    """:func:`autotune`'s gains, read from a file cache when this exact tuning ran before (once
+    per process: the cache file's name hashes two source files).
 
     Every bench process (ECU, runner's comparison) needs them at start-up, and the tuning takes
     0.5-2.5 s of CPU each time; the file holds the same floats (JSON round-trips them exactly).

@@ -30,6 +30,7 @@ PID, eq. (6), on e = GAP_ref - GAP, one sample per dt, in this order:
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Any, NamedTuple
@@ -112,8 +113,11 @@ class PidGains:
         return cls(float(g.kp), float(g.ki), float(g.kd), float(pid.derivative_filter))
 
 
+@functools.lru_cache(maxsize=16)
 def pack_valve_loop(valve: ValveParams, gains: PidGains) -> ValveLoop:
-    """The coefficients of :func:`valve_pid_step`."""
+    """The coefficients of :func:`valve_pid_step` (an immutable tuple of the frozen inputs: made
+    once per process for each, the matrix exponential of :meth:`ValveParams.zoh` was most of the
+    time an emulated ECU took to build)."""
     ad, bd = valve.zoh()
     tf = 1.0 / (gains.derivative_filter * valve.wn)
     (a00, a01), (a10, a11) = ad

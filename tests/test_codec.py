@@ -496,3 +496,16 @@ def test_counter_15_fails_the_check():
     assert rx.update(codec.encode("GAP_CMD", cmd), 2e-3) == "GAP_CMD"   # counter 2
     stats = rx.stats()
     assert stats["crc_errors"] == 1 and stats["e2e_errors"] == 1 and stats["lost"] == 1
+
+
+def test_fresh_codec_has_its_own_counters_and_the_same_frames(db):
+    """Codec.fresh(): the same frames as a codec built anew, on counters of its own from 0."""
+    base = Codec(db)
+    values = {"COMMAND": 1, "SCENARIO": 2, "CLOCK": 1}
+    first = base.encode("BENCH_CONTROL", values)
+    fork = base.fresh()
+    again, new = fork.encode("BENCH_CONTROL", values), Codec(db).encode("BENCH_CONTROL", values)
+    assert again.data == new.data == first.data          # counter 0 in each
+    assert base.encode("BENCH_CONTROL", values).data != first.data   # the original's went on
+    fork.encode("GAP_CMD", {"MODE": 1, "TICK": 0, "GAP_REF": 2e-3, "C_OPT": 0.0})
+    assert fork.out_of_range == {"GAP_CMD.GAP_REF": 1} and not base.out_of_range

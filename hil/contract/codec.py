@@ -28,6 +28,7 @@ path for every message (the reference of the tests and of ``hil bench codec``).
 
 from __future__ import annotations
 
+import copy
 import functools
 import math
 from collections import Counter
@@ -226,6 +227,18 @@ class Codec:
         self._by_id = {(s.frame_id, s.extended): s for s in self._specs.values()}
         #: ``"MESSAGE.SIGNAL" -> count`` of values clamped by :meth:`encode`.
         self.out_of_range: Counter[str] = Counter()
+
+    def fresh(self) -> Codec:
+        """A codec like this one — its database, DataIDs and compiled messages — with TX counters
+        of its own from 0 and no clamp counts: a codec per node in microseconds, not the
+        milliseconds of compiling every message again (a test bench makes three per run)."""
+        other = copy.copy(self)
+        other._specs = {name: copy.copy(spec) for name, spec in self._specs.items()}
+        for spec in other._specs.values():
+            spec.tx_counter = 0
+        other._by_id = {(s.frame_id, s.extended): s for s in other._specs.values()}
+        other.out_of_range = Counter()
+        return other
 
     @property
     def names(self) -> list[str]:

@@ -357,7 +357,7 @@ class Bench:
         DataID of the ``wrong_data_id`` defect, as `hil ecu --defect` builds it."""
         if key == "ecu" and self.defect == "wrong_data_id":
             return Codec(self.codec.db, {"ECU_STATUS": self.codec.data_id("ECU_STATUS") ^ WRONG_DATA_ID_XOR})
-        return Codec(self.codec.db)
+        return self.codec.fresh()
 
     def _machine_view(self, log: FrameLog, latency: dict[str, Any], machine: RunMachine) -> dict:
         """The watch's view of the run and each answer's latency less the machine's stalls
