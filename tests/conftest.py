@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 
 import pytest
+from hypothesis import HealthCheck, settings
 from threadpoolctl import threadpool_limits
 
 from firmware_sim.valve_loop import ValveParams
@@ -45,3 +46,13 @@ def vcan() -> str:
         pytest.fail("SocketCAN, but no vcan0: ip link add dev vcan0 type vcan && "
                     "ip link set vcan0 mtu 72 up")
     return "vcan0"
+
+
+# Hypothesis profiles of the fuzz tests (tests/test_fuzz.py): `hil-ci` bounded to a few seconds and
+# the same examples every run; `hil-long` for a long search (`pytest tests/test_fuzz.py
+# --hypothesis-profile=hil-long`). No example database: CI starts from a fresh clone anyway.
+settings.register_profile("hil-ci", max_examples=25, deadline=None, derandomize=True, database=None,
+                          suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+settings.register_profile("hil-long", max_examples=2000, deadline=None, database=None,
+                          suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+settings.load_profile("hil-ci")

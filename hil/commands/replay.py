@@ -6,7 +6,9 @@ TRC). The frames the ECU receives are replayed in lockstep — re-protected, TIC
 of its defects) or, with ``--bus``, the ECU on that bus (``--ecu external``: whatever answers
 there); the ECU's answers are compared with the recorded ones within the tolerances of the
 configuration's ``replay`` section (:mod:`hil.testing.divergence`). Exit 0: no divergence; 1: a
-divergence (the first named by tick and signal) or a failed run; 2: bad input.
+divergence (the first named by tick and signal) or a failed run; 2: bad input. The ECU's
+properties (:mod:`hil.testing.properties`, what the fuzzer judges) are reported beside: a log the
+fuzzer shrank shows its violation again; they do not make the verdict (the recorded answers do).
 
 A run folder's ``config.yaml`` is the configuration unless ``--config`` is given. ``--defects``
 replays into the clean emulated ECU and into each seeded defect: the first divergence of each.
@@ -68,6 +70,16 @@ def _config(args: argparse.Namespace, cfg: Config) -> Config:
     return dataclasses.replace(cfg, bus=bus)
 
 
+def properties(result: Any, cfg: Config) -> dict[str, Any]:
+    """The ECU's properties (:mod:`hil.testing.properties`) on the replayed run: what the
+    fuzzer judges, here for the reader (a log the fuzzer shrank shows its violation again)."""
+    from hil.testing.properties import PROPERTIES, check
+
+    found = check(result.log.frames, result.log.codec, cfg, result.log.messages)
+    return {"checked": list(PROPERTIES), "violations": [v.as_dict() for v in found[:50]],
+            "violated": sorted({v.prop for v in found})}
+
+
 def replay_once(recording: Any, cfg: Config, ecu: str, bus: str | None,
                 defect: str | None) -> tuple[Any, Any, Any]:
     """``(result, replayed answers, comparison)`` of one replay of ``recording``."""
@@ -115,7 +127,8 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     doc = {"source": str(recording.path), "ecu": args.ecu, "defect": args.defect, "bus": args.bus,
            "e2e": args.e2e, "passed": comparison.passed, "ticks": recording.n_ticks,
            "case": recording.case, "wall_s": wall, "comparison": comparison.as_dict(),
-           "log": recording.notes.as_dict(), "notes": recording.notes.lines()}
+           "log": recording.notes.as_dict(), "notes": recording.notes.lines(),
+           "properties": properties(result, cfg)}
     if not args.no_report:
         doc.update(_write(Path(args.out), doc, recording, replayed, comparison, result, target, cfg))
     if args.json:
@@ -153,6 +166,11 @@ def summary(doc: dict, target: str) -> str:
     lines += [f"  note         {n}" for n in doc["notes"]]
     lines.append(f"  compared     {cmp['ticks_compared']} ticks: {cmp['recorded_answers']} answers "
                  f"recorded, {cmp['replayed_answers']} replayed")
+    props = doc.get("properties")
+    if props is not None:
+        lines.append("  properties   " + ("all hold" if not props["violations"] else
+                                          f"{', '.join(props['violated'])} violated; first "
+                                          f"{props['violations'][0]['text']}"))
     if cmp["divergences"]:
         lines.append(f"  divergences  {cmp['divergences']}: "
                      + ", ".join(f"{k} {v}" for k, v in cmp["by_signal"].items()))

@@ -16,7 +16,8 @@ to it and are sent right after it, in the recorded order (frames before the firs
 before it). A step's place in time is its PLANT_STATE's TICK less the first one's (the TICK is
 rebased to start at 0, so a log of another time base — epoch timestamps, a lockstep run's wall
 clock — replays the same), so missing ticks (a gap) leave the replaying bench silent as long.
-A TICK going back (a second run in the same log) ends what is replayed.
+A TICK going back (a second run in the same log), or jumping ahead by more than
+:data:`MAX_GAP_TICKS`, ends what is replayed.
 
 E2E (``e2e="keep"``, the default): each frame is re-protected — its counter rebased so each
 message's first one is 0, the CRC computed afresh under the DBC's DataID — and keeps what the
@@ -47,6 +48,9 @@ LOG_SUFFIXES = (".asc", ".blf", ".mf4", ".log", ".trc")
 E2E_MODES = ("keep", "fresh")
 ECU = "ECU"
 RUNNER_MESSAGE = "BENCH_CONTROL"
+#: A TICK further ahead than this ends what is replayed, as one going back does (an hour at 1 ms:
+#: not a gap, another run or a corrupted frame).
+MAX_GAP_TICKS = 3_600_000
 #: Signals a replay sets whatever the log says: BENCH_CONTROL.CLOCK, the replay's (lockstep).
 REPLAY_SETS = {(RUNNER_MESSAGE, "CLOCK"): int(Clock.LOCKSTEP)}
 
@@ -143,8 +147,7 @@ class Notes:
             out.append("the log ends before the answer to its last tick: that tick not compared")
         if self.ticks_back is not None:
             i, a, b = self.ticks_back
-            out.append(f"TICK went back from {a} to {b} at frame {i} (another run?): replayed up "
-                       "to there")
+            out.append(f"TICK went from {a} to {b} at frame {i} (another run?): replayed up to there")
         return out
 
 
@@ -306,7 +309,7 @@ def read(source: str | Path, codec: Codec, e2e_mode: str = "keep") -> Recording:
         decoded = codec.decode(msg) if name == "PLANT_STATE" else None
         if decoded is not None:
             tick = int(decoded[1]["TICK"]) - offset
-            if last_tick is not None and tick < last_tick:
+            if last_tick is not None and not last_tick <= tick <= last_tick + MAX_GAP_TICKS:
                 notes.ticks_back = (i, last_tick + offset, tick + offset)
                 break
             if last_tick is not None and tick > last_tick + 1:

@@ -30,8 +30,8 @@ from hil.testing.recording import Recording
 
 class ReplayNode(Node):
     """The plant's place on the bench, sending a recording's steps from bench time 0 on: tick k
-    sends step k (none in a gap). Its records (``send_times``, ``status_times``, ``late_ticks``) are the plant's, so a
-    bench on a bus gates and judges it as it does the plant."""
+    sends step k (none in a gap). Its records (``send_times``, ``status_times``, ``late_ticks``)
+    are the plant's, so a bench on a bus gates and judges it as it does the plant."""
 
     name = "PLANT"
     rx = ("ECU_STATUS",)
@@ -98,6 +98,10 @@ class ReplayBench(Bench):
     def __init__(self, recording: Recording, cfg: Config | None = None, ecu: str = "emulated",
                  bus: str | None = None, defect: str | None = None) -> None:
         super().__init__(cfg, ecu=ecu, bus=bus, clock="lockstep", defect=defect)
+        self.load(recording)
+
+    def load(self, recording: Recording) -> None:
+        """Replay ``recording`` from now on (a bench replays one log after another)."""
         if recording.case is not None and recording.case in self.cfg.cases:
             self.case = recording.case
         self.recording = recording
