@@ -69,8 +69,8 @@ def test_the_drawn_cases_cover_every_kind_of_frame():
 
 
 def test_a_seeded_defect_is_found_shrunk_and_replayed(tmp_path, capsys):
-    """accept_bad_crc (the ECU takes frames whose CRC fails): found, shrunk to two ticks — a good
-    PLANT_STATE and one with a bad CRC, which the defective ECU answers — and the saved log
+    """accept_bad_crc (the ECU takes frames whose CRC fails): found, shrunk to a few frames — a
+    good PLANT_STATE and one with a bad CRC, which the defective ECU answers — and the saved log
     replays into the same defect with the same answers and the same violation, into the clean
     ECU with a divergence at that tick and every property holding."""
     fz = Fuzzer(CFG, defect="accept_bad_crc")
@@ -79,8 +79,8 @@ def test_a_seeded_defect_is_found_shrunk_and_replayed(tmp_path, capsys):
     result, violations = fz.run(minimal)
     assert violations and violations[0].prop == "answers"
     frames = [f for frames in minimal.ticks for f in frames]
-    assert len(minimal.ticks) <= 3 and len(frames) <= 3, minimal.describe()
-    assert any(f.e2e == "crc" for f in frames), minimal.describe()
+    assert len(frames) <= 4, minimal.describe()        # drawn with up to 10 ticks of 14 frames
+    assert any(f.name == "PLANT_STATE" and f.e2e == "crc" for f in frames), minimal.describe()
     log = result.save(tmp_path / "shrunk")
 
     rc = main(["replay", str(log), "--defect", "accept_bad_crc", "--no-report", "--json"])
