@@ -421,15 +421,19 @@ def _cache_file(valve: ValveParams, spec: TuneSpec) -> Path:
     import scipy
 
     h = hashlib.sha256(repr((valve, spec, np.__version__, scipy.__version__)).encode())
-    for module in (__file__, Path(__file__).with_name("valve_loop.py")):
-        h.update(Path(module).read_bytes())
+    h.update(_sources())
     return Path(__file__).with_name("__pycache__") / f"autotune-{h.hexdigest()[:24]}.json"
 
 
-@functools.lru_cache(maxsize=8)
+@functools.cache
+def _sources() -> bytes:
+    """This module's and the loop's source, read once per process (every emulated ECU's start
+    looks its gains up)."""
+    return b"".join(Path(m).read_bytes() for m in (__file__, Path(__file__).with_name("valve_loop.py")))
+
+
 def tuned_gains(valve: ValveParams, spec: TuneSpec) -> PidGains:
-    """:func:`autotune`'s gains, read from a file cache when this exact tuning ran before (once
-    per process: the cache file's name hashes two source files).
+    """:func:`autotune`'s gains, read from a file cache when this exact tuning ran before.
 
     Every bench process (ECU, runner's comparison) needs them at start-up, and the tuning takes
     0.5-2.5 s of CPU each time; the file holds the same floats (JSON round-trips them exactly).
