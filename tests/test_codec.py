@@ -10,7 +10,7 @@ import pytest
 
 from hil.contract import e2e
 from hil.contract.codec import E2E_SIGNALS, Codec, Receiver, RxPolicy, load_database
-from hil.contract.enums import Mode
+from hil.contract.enums import Clock, Command, Mode, Scenario
 
 
 @pytest.fixture(scope="module")
@@ -501,11 +501,11 @@ def test_counter_15_fails_the_check():
 def test_fresh_codec_has_its_own_counters_and_the_same_frames(db):
     """Codec.fresh(): the same frames as a codec built anew, on counters of its own from 0."""
     base = Codec(db)
-    values = {"COMMAND": 1, "SCENARIO": 2, "CLOCK": 1}
+    values = {"COMMAND": Command.START, "SCENARIO": Scenario.ACTIVE2, "CLOCK": Clock.LOCKSTEP}
     first = base.encode("BENCH_CONTROL", values)
     fork = base.fresh()
     again, new = fork.encode("BENCH_CONTROL", values), Codec(db).encode("BENCH_CONTROL", values)
     assert again.data == new.data == first.data          # counter 0 in each
     assert base.encode("BENCH_CONTROL", values).data != first.data   # the original's went on
-    fork.encode("GAP_CMD", {"MODE": 1, "TICK": 0, "GAP_REF": 2e-3, "C_OPT": 0.0})
+    fork.encode("GAP_CMD", {"MODE": Mode.ACTIVE, "TICK": 0, "GAP_REF": 2e-3, "C_OPT": 0.0})
     assert fork.out_of_range == {"GAP_CMD.GAP_REF": 1} and not base.out_of_range
