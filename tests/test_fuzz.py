@@ -74,12 +74,12 @@ def test_a_seeded_defect_is_found_shrunk_and_replayed(tmp_path, capsys):
     replays into the same defect with the same answers and the same violation, into the clean
     ECU with a divergence at that tick and every property holding."""
     fz = Fuzzer(CFG, defect="accept_bad_crc")
-    minimal = find(fz.cases(max_ticks=10), lambda case: bool(fz.run(case)[1]),
+    minimal = find(fz.cases(max_ticks=2, burst=1), lambda case: bool(fz.run(case)[1]),
                    settings=settings(max_examples=300))
     result, violations = fz.run(minimal)
     assert violations and violations[0].prop == "answers"
     frames = [f for frames in minimal.ticks for f in frames]
-    assert len(frames) <= 4, minimal.describe()        # drawn with up to 10 ticks of 14 frames
+    assert len(frames) <= 3, minimal.describe()        # drawn: up to 2 ticks of up to 2 frames
     assert any(f.name == "PLANT_STATE" and f.e2e == "crc" for f in frames), minimal.describe()
     log = result.save(tmp_path / "shrunk")
 

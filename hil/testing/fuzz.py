@@ -147,15 +147,17 @@ class Physics:
                    opening_ticks(cfg))
 
 
-def cases(codec: Codec, physics: Physics, max_ticks: int = MAX_TICKS) -> st.SearchStrategy[Case]:
-    """Sequences of up to ``max_ticks`` ticks (see the module doc); about one in two physical."""
+def cases(codec: Codec, physics: Physics, max_ticks: int = MAX_TICKS,
+          burst: int = BURST) -> st.SearchStrategy[Case]:
+    """Sequences of up to ``max_ticks`` ticks (see the module doc), one tick in ten a burst of
+    up to ``burst`` commands; about one in two physical."""
     state, command = codec.message("PLANT_STATE"), codec.message("GAP_CMD")
     vx, ref = state.get_signal_by_name("VX"), command.get_signal_by_name("GAP_REF")
     first, states, commands = _Frames(state, ("ok",)), _Frames(state, E2E_KINDS), _Frames(command, E2E_KINDS)
     dvx = st.floats(-physics.dvx, physics.dvx)
     gaps = st.floats(physics.gap_min, physics.gap_max)
-    n_ticks, tenth, few, burst = (st.integers(1, max_ticks), st.integers(0, 9), st.integers(0, 2),
-                                  st.integers(0, BURST))
+    n_ticks, tenth, few, bursts = (st.integers(1, max_ticks), st.integers(0, 9), st.integers(0, 2),
+                                   st.integers(0, burst))
 
     @st.composite
     def draw_case(draw: Any) -> Case:
@@ -173,7 +175,7 @@ def cases(codec: Codec, physics: Physics, max_ticks: int = MAX_TICKS) -> st.Sear
                 fixed_state, fixed_cmd = {"VX": _raw(vx, v)}, {"GAP_REF": _raw(ref, gap)}
             if k == 0 or draw(tenth) > 0:      # a tick without PLANT_STATE: 1 in 10
                 frames.append((first if k == 0 else states).draw(draw, k, fixed_state, tick_as_is=True))
-            n_cmd = draw(burst if draw(tenth) == 0 else few)
+            n_cmd = draw(bursts if draw(tenth) == 0 else few)
             frames += [commands.draw(draw, k, fixed_cmd) for _ in range(n_cmd)]
             ticks.append(tuple(frames))
         return Case(tuple(ticks), physical)
@@ -241,8 +243,8 @@ class Fuzzer:
         self.runs = 0
         self.physics = Physics.of(cfg, self.codec)
 
-    def cases(self, max_ticks: int = MAX_TICKS) -> st.SearchStrategy[Case]:
-        return cases(self.codec, self.physics, max_ticks)
+    def cases(self, max_ticks: int = MAX_TICKS, burst: int = BURST) -> st.SearchStrategy[Case]:
+        return cases(self.codec, self.physics, max_ticks, burst)
 
     def run(self, case: Case) -> tuple[Result, list[Violation]]:
         """``case`` into the ECU: the run and the properties it broke (none: it held them all)."""
