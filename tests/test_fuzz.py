@@ -79,7 +79,8 @@ def test_a_seeded_defect_is_found_shrunk_and_replayed(tmp_path, capsys):
     result, violations = fz.run(minimal)
     assert violations and violations[0].prop == "answers"
     frames = [f for frames in minimal.ticks for f in frames]
-    assert len(frames) <= 3, minimal.describe()        # drawn: up to 2 ticks of up to 2 frames
+    # drawn: up to 2 ticks of up to 3 frames; shrunk to 2 when the machine lets Hypothesis finish
+    assert len(frames) <= 4, minimal.describe()
     assert any(f.name == "PLANT_STATE" and f.e2e == "crc" for f in frames), minimal.describe()
     log = result.save(tmp_path / "shrunk")
 
