@@ -279,3 +279,43 @@ def test_real_time_beside_a_tolerated_flood_keeps_the_machines_pace(tmp_path):
     assert FOREIGN_RATE not in [c["name"] for c in m["verdict"]["checks"] if c["verdict"] == "FAIL"]
     reason = m["verdict"]["reason"]
     assert ("; note: the bus carried " in reason) if code == 0 else reason.startswith("the bus carried ")
+
+
+def test_a_heartbeat_still_in_the_socket_is_no_silence(tmp_path, monkeypatch):
+    """The runner read the bus up to a frame 1.1 s after the plant's last heartbeat it had read,
+    with the plant's next heartbeat queued behind it: the silence watch reads what is queued
+    before it blames anyone (it used to blame the plant at once)."""
+    import time
+
+    from hil.bench import session
+    from hil.bench.session import BenchRun, RunOptions
+    from hil.contract.enums import NodeState
+
+    monkeypatch.setattr(session, "PUMP_BUDGET", -1.0)    # one frame per pass of the runner
+    with embedded_bus() as hub:
+        run = BenchRun(CFG, RunOptions(case="active2", clock="lockstep", bus=hub.spec,
+                                       out=tmp_path / "run", progress=False, mf4=False))
+        run._open_bus()
+        run._make_folder()
+        sender = open_bus(hub.spec, CFG.bus)
+        try:
+            def heartbeat(node: str):
+                sender.send(CODEC.encode(f"HEARTBEAT_{node}", {
+                    "STATE": NodeState.READY, "VERSION_MAJOR": 0, "VERSION_MINOR": 0, "E2E_ERRORS": 0,
+                    "LOST_FRAMES": 0, "LATE_TICKS": 0}))
+
+            for node in ("PLANT", "CONTROLLER", "ECU"):
+                heartbeat(node)
+            assert run._drain(1.0) is None and len(run.heard) == 3
+            time.sleep(1.1)
+            for node in ("CONTROLLER", "ECU", "PLANT"):
+                heartbeat(node)
+            assert run._pump(0.0) is None                # the controller's, the others queued
+            assert "no heartbeat from plant" in (run._silent_node() or "")
+            assert run._silence() is None
+            assert run.heard["HEARTBEAT_PLANT"] == run.last_heard
+        finally:
+            sender.shutdown()
+            run.buslog.close()
+            run.stream.close()
+            run.bus.shutdown()

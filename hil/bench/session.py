@@ -444,13 +444,9 @@ class BenchRun:
                 reason = self._fault_reported()
                 if reason is not None:
                     return reason
-                if self._silent_node() is not None:
-                    reason = self._drain(0.5)    # a heartbeat still queued is read before any
-                    if reason is not None:       # node is blamed for its silence
-                        return reason
-                    reason = self._silent_node()
-                    if reason is not None:
-                        return reason
+                reason = self._silence()
+                if reason is not None:
+                    return reason
                 if now - t0 > limit:
                     return f"timeout: the plant did not finish within {limit:.0f} s"
                 if now >= next_ctrl:   # cyclic, on absolute deadlines; ignored by running nodes
@@ -473,6 +469,14 @@ class BenchRun:
         """The nodes whose heartbeat says FAULT, if any; why, from their reports at the end."""
         faults = [n for n in HEARTBEATS if self.control.state(n) == NodeState.FAULT]
         return f"{FAULT_REPORTED} {', '.join(faults)}" if faults else None
+
+    def _silence(self) -> str | None:
+        """A reason to end the run: a node silent too long (:meth:`_silent_node`), judged only
+        after what is still queued was read (a heartbeat in the socket is no silence), or what
+        reading it found."""
+        if self._silent_node() is None:
+            return None
+        return self._drain(0.5) or self._silent_node()
 
     def _silent_node(self) -> str | None:
         """A node whose heartbeat stopped while the bus still carried other frames.
