@@ -160,8 +160,12 @@ def foreign_checks(foreign: dict[str, Any], limits: VerdictConfig) -> list[Check
     its peak rate of refused datagrams and frames of ids not in the DBC against
     ``foreign_rate_max_per_s``, its frames of DBC ids from an unexpected sender against
     ``foreign_senders_max``."""
-    rated = ", ".join(f"{foreign[k]['count']} {LABELS[k]}" for k in RATED if foreign.get(k, {}).get("count"))
-    return [Check(FOREIGN_RATE, foreign["rated"]["peak_per_s"], limits.foreign_rate_max_per_s,
+    seen = [k for k in RATED if foreign.get(k, {}).get("count")]
+    rated = ", ".join(f"{foreign[k]['count']} {LABELS[k]}" for k in seen)
+    # One kind: its own peak (on its frames' times); more: their joint one (refused datagrams
+    # counted at the time the runner took them, within its 5 ms batches).
+    peak = foreign[seen[0]]["peak_per_s"] if len(seen) == 1 else foreign["rated"]["peak_per_s"]
+    return [Check(FOREIGN_RATE, peak, limits.foreign_rate_max_per_s,
                   unit="/s", note=f"peak rate of {rated or 'none'}"),
             Check(FOREIGN_SENDERS, foreign["unexpected_senders"]["count"], limits.foreign_senders_max,
                   unit="frames", note=LABELS["unexpected_senders"])]

@@ -12,8 +12,8 @@ beyond what the same run's quiet phases cost it per plant tick, times the ticks 
 phase, divided by the datagrams sent (µs per datagram: ``cpu_us``); what it could absorb with a
 whole CPU to itself is 1 / that (``absorb_per_s``). A process whose kernel filter drops the kind
 pays nothing measurable (the CPU clock's 10 ms steps bound it: ``resolution_us``). The pace of
-the bench (plant ticks per second) and its late ticks are given per phase: the quiet phases are
-the same run's floor.
+the bench (plant ticks per second) and its late ticks (from the plant's heartbeats, 100 ms apart)
+are given per phase: the quiet phases are the same run's floor.
 """
 
 from __future__ import annotations
@@ -28,6 +28,7 @@ import threading
 import time
 from pathlib import Path
 
+from hil.bench.foreign import describe
 from hil.benchmarks import flood
 from hil.benchmarks.latency import cpu_seconds
 from hil.config import Config
@@ -129,14 +130,14 @@ class _Phases:
         per_tick = {p: sum(b["cpu"][p] - a["cpu"][p] for a, b in quiet) / q_ticks
                     for p in PROCESSES if q_ticks} if q_ticks else {}
         out = {"quiet": {"ticks_per_s": q_ticks / q_secs if q_secs else None,
-                         "late_pct": 100.0 * q_late / q_ticks if q_ticks else None,
+                         "late_pct": min(100.0, 100.0 * q_late / q_ticks) if q_ticks else None,
                          "cpu_us_per_tick": {p: v * 1e6 for p, v in per_tick.items()}},
                "kinds": {}}
         for kind, (a, b) in floods.items():
             ticks, secs = b["ticks"] - a["ticks"], b["at"] - a["at"]
             n = self.sent.get(kind, {}).get("sent") or 0
             row = {"sent": n, "ticks_per_s": ticks / secs if secs else None,
-                   "late_pct": 100.0 * (b["late"] - a["late"]) / ticks if ticks else None,
+                   "late_pct": min(100.0, 100.0 * (b["late"] - a["late"]) / ticks) if ticks else None,
                    "resolution_us": 1e6 / CLK_TCK / n if n else None, "cpu_us": {}, "absorb_per_s": {}}
             for p in PROCESSES:
                 if p not in per_tick or not n:
@@ -166,15 +167,14 @@ def measure(cfg: Config, clock: str, args: argparse.Namespace, kinds: list[str],
             m = run.execute()
         finally:
             phases.stop()
-    m.judge(None, cfg.verdict, cfg.bench.safe_after_cycles if clock == "realtime" else None)
     return {"clock": clock, "duration_s": duration, "exit_reason": m.exit_reason,
-            "verdict": m.verdict["reason"], "frames_lost": m.frames_lost,
+            "frames_lost": m.frames_lost, "late_fraction": m.late_fraction,
             "runner_dropped": m.bus_counts.get("runner", {}).get("dropped"),
             "foreign": m.foreign, "error": phases.error, **phases.table()}
 
 
 def _cell(v: float | None, fmt: str = "8.1f") -> str:
-    return f"{'-':>8}" if v is None else format(v, fmt)
+    return "-".rjust(int(fmt.split(".")[0])) if v is None else format(v, fmt)
 
 
 def run(args: argparse.Namespace, cfg: Config) -> int:
@@ -199,22 +199,24 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     print(f"hil bench foreign: {args.rate:g}/s of each kind for {args.phase:g} s; µs of CPU per "
           "datagram beyond the same run's quiet phases (per plant tick), from /proc; absorbs: "
           "datagrams/s on a whole CPU (-: within the CPU clock's resolution, ±)")
-    head = "".join(f"{p + ' µs':>13}" for p in PROCESSES)
+    head = "".join(f"{p + ' µs':>15}" for p in PROCESSES)
     for r in results:
         q = r["quiet"]
-        print(f"\n{r['clock']} ({r['duration_s']:g} s): {r['exit_reason']}; {r['verdict']}")
+        late = "-" if r["late_fraction"] is None else f"{100 * r['late_fraction']:.1f} %"
+        print(f"\n{r['clock']} ({r['duration_s']:g} s): {r['exit_reason']}, late ticks {late}; "
+              f"{describe(r['foreign'])}")
         if r["error"]:
             print(f"  phases: {r['error']}")
         print(f"  {'phase':<12}{'sent':>7}{'ticks/s':>9}{'late %':>8}{head}")
         print(f"  {'quiet':<12}{'':>7}{_cell(q['ticks_per_s'], '9.0f')}{_cell(q['late_pct'], '8.2f')}"
-              + "".join(f"{_cell(q['cpu_us_per_tick'].get(p), '9.1f')}/tck" for p in PROCESSES))
+              + "".join(f"{_cell(q['cpu_us_per_tick'].get(p), '11.1f')}/tck" for p in PROCESSES))
         for kind, row in r["kinds"].items():
             print(f"  {kind:<12}{row['sent']:>7}{_cell(row['ticks_per_s'], '9.0f')}"
                   f"{_cell(row['late_pct'], '8.2f')}"
-                  + "".join(f"{_cell(row['cpu_us'].get(p), '13.1f')}" for p in PROCESSES)
+                  + "".join(f"{_cell(row['cpu_us'].get(p), '15.1f')}" for p in PROCESSES)
                   + f"   (± {row['resolution_us'] or 0:.1f})")
             print(f"  {'  absorbs /s':<36}" + "".join(
-                f"{_cell(row['absorb_per_s'].get(p), '13.0f'):>13}" for p in PROCESSES))
+                f"{_cell(row['absorb_per_s'].get(p), '15.0f'):>15}" for p in PROCESSES))
         print(f"  runner's socket dropped {r['runner_dropped']}, frames lost {r['frames_lost']}; "
               f"foreign {json.dumps({k: v['count'] for k, v in r['foreign'].items()})}")
     return 0 if results else 1
