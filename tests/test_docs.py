@@ -197,4 +197,6 @@ def test_every_hil_command_in_the_readme_parses():
 
 def test_every_chapter_is_linked_from_the_readme():
     linked = {(README.parent / t.partition("#")[0]).resolve() for t in LINK.findall(prose(README))}
-    assert [d.name for d in DOCS if d.resolve() not in linked] == []
+    missing = [d.name for d in DOCS if d.resolve() not in linked]
+    assert not missing, (f"docs/{missing[0]} is linked from nowhere in the README: add it to the "
+                         f"README's 'Chapters:' line, e.g. [name](docs/{missing[0]})")
