@@ -15,6 +15,7 @@ import time
 import pytest
 
 from hil.bench.observers import answer_cycle_violations
+from hil.runtime.realtime import rt_cpus
 from hil.runtime.timing import LATE_FRACTION
 from hil.testing.bench import Bench, BenchError, NotJudged, until_judged
 from hil.testing.machine import (
@@ -27,7 +28,6 @@ from hil.testing.machine import (
     probe,
     rivals,
 )
-from hil.testing.realbus import rt_cpus
 
 TICK = 1e-3
 

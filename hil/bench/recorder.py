@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from hil.studies.simulate import active_intervals
+from hil.plant.signals import active_intervals
 from hil.supervision.supervisor import MODE_ACTIVE
 
 # (message, signal) -> column name

@@ -67,8 +67,6 @@ WARMUP = 200
 TICK = struct.Struct("<I")
 STOP_BYTE = 0xFF
 TARGET_RATIO = 1.2
-#: ``--rt``: the base SCHED_FIFO priority, `hil run --rt`'s default (``--rt-priority``).
-RT_BASE = 10
 #: The embedded bus options compared side by side (name -> what it is).
 OPTIONS = {
     "udp_loopback": "the embedded bus: python-can udp_multicast frames, pinned to the loopback",
@@ -176,15 +174,15 @@ def peer(role: str, spec: str, ticks: int, period: float, out: str, rt: bool = F
     writes the frames it received, in order, to ``OUT.ROLE.json``. With ``rt`` the plant, ECU and
     controller peers take the SCHED_FIFO priority of their bench node (`hil run --rt`); the
     listener, like the bench's runner, stays SCHED_OTHER."""
-    from hil.commands.nodes import NODES, apply_realtime
     from hil.config import load
+    from hil.runtime import realtime
     from hil.transport.connect import open_bus
 
     ids = _ids()
     ps, cmd, st = ids["PLANT_STATE"], ids["GAP_CMD"], ids["ECU_STATUS"]
     bus = open_bus(spec, load().bus, receive_ids=_receivers()[role])
-    if rt and role in NODES:
-        apply_realtime(role, argparse.Namespace(rt=True, slow_tick_us=0, cpu=None, rt_priority=RT_BASE))
+    if rt and role in realtime.PRIORITY_OFFSET:
+        realtime.apply(role, True, warn=_say)
     print("ready", flush=True)
     seen: list[tuple[int, int]] = []
     try:

@@ -36,7 +36,6 @@ from __future__ import annotations
 import argparse
 import gc
 import json
-import os
 import signal
 import sys
 import time
@@ -47,6 +46,7 @@ import numpy as np
 
 from firmware_sim.defects import DEFECT_NAMES
 from hil.config import Config
+from hil.runtime import realtime
 from hil.transport.connect import (
     BusUnavailable,
     add_bus_arguments,
@@ -57,9 +57,6 @@ from hil.transport.connect import (
 )
 
 NODES = ("plant", "controller", "ecu")
-# --rt: the ECU answers each PLANT_STATE first, the plant takes the answer before the controller
-# computes the command it needs only a tick later.
-RT_PRIORITY_OFFSET = {"ecu": 2, "plant": 1, "controller": 0}
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
@@ -89,9 +86,10 @@ def add_timing_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("real time (see `hil bench latency --options` for what they buy)")
     g.add_argument("--rt", action="store_true",
                    help="SCHED_FIFO and a CPU for the tick loop, after start-up (warns if refused)")
-    g.add_argument("--rt-priority", type=int, default=10, metavar="P",
-                   help="base SCHED_FIFO priority with --rt (default 10): the ECU gets P+2, the plant "
-                        "P+1, the controller P (the loop path plant -> ECU -> plant first)")
+    g.add_argument("--rt-priority", type=int, default=realtime.BASE_PRIORITY, metavar="P",
+                   help=f"base SCHED_FIFO priority with --rt (default {realtime.BASE_PRIORITY}): the "
+                        "ECU gets P+2, the plant P+1, the controller P (the loop path plant -> ECU -> "
+                        "plant first; hil.runtime.realtime)")
     g.add_argument("--cpu", metavar="LIST",
                    help="CPU affinity, e.g. 1 or 0,1 (default: any; on 2 cores pinning the three nodes "
                         "to one CPU serializes them and the loop latency p99 triples)")
@@ -128,51 +126,6 @@ def timing_node_args(args: argparse.Namespace) -> list[str]:
 
 def _warn(node: str, text: str) -> None:
     print(f"hil {node}: warning: {text}", file=sys.stderr, flush=True)
-
-
-def parse_cpus(text: str) -> set[int]:
-    try:
-        cpus = {int(c) for c in text.split(",") if c.strip()}
-    except ValueError:
-        raise ValueError(f"--cpu {text!r}: expected CPU numbers, e.g. 1 or 0,1") from None
-    if not cpus:
-        raise ValueError(f"--cpu {text!r}: no CPU given")
-    return cpus
-
-
-def apply_realtime(node: str, args: argparse.Namespace) -> dict:
-    """Ask for what ``--rt`` / ``--cpu`` request; returns what was granted (for the report)."""
-    rt = args.rt and not args.slow_tick_us
-    if args.rt and args.slow_tick_us:
-        _warn(node, "--rt ignored with --slow-tick-us (a busy-waiting FIFO task starves the others)")
-    doc: dict = {"requested": bool(args.rt), "policy": "SCHED_OTHER", "priority": 0}
-    cpus = parse_cpus(args.cpu) if args.cpu else None
-    if cpus is not None:
-        try:
-            os.sched_setaffinity(0, cpus)
-        except (OSError, AttributeError) as exc:
-            _warn(node, f"CPU affinity {sorted(cpus)} refused ({exc}); running on any CPU")
-    if hasattr(os, "sched_getaffinity"):
-        doc["cpus"] = sorted(os.sched_getaffinity(0))
-    if rt:
-        prio = args.rt_priority + RT_PRIORITY_OFFSET[node]
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
-            doc.update(policy="SCHED_FIFO", priority=prio)
-        except (OSError, AttributeError) as exc:
-            _warn(node, f"--rt: SCHED_FIFO priority {prio} refused ({exc}); "
-                        "running SCHED_OTHER (needs root or CAP_SYS_NICE, and RT runtime)")
-            doc["refused"] = str(exc)
-    return doc
-
-
-def drop_realtime(doc: dict) -> None:
-    """Back to SCHED_OTHER (the end-of-run work is no business of a FIFO task)."""
-    if doc.get("policy") == "SCHED_FIFO":
-        try:
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-        except OSError:
-            pass
 
 
 def build_node(name: str, cfg: Config, args: argparse.Namespace, timeline: list | None = None):
@@ -272,7 +225,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         if spec is None:
             raise UsageError("give --bus (udp_loopback:239.74.163.2:43113 as hil run prints it, or vcan0)")
         if args.cpu:
-            parse_cpus(args.cpu)
+            realtime.parse_cpus(args.cpu)
         codec = build_codec(args)
         timeline = load_timeline(args.faults, codec) if args.faults else []
         node = build_node(args.node, cfg, args, timeline)
@@ -320,7 +273,12 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     if args.gc == "disable":
         gc.disable()
     watch = GcWatch().install()
-    rt = apply_realtime(args.node, args)
+    if args.rt and args.slow_tick_us:
+        _warn(args.node, "--rt ignored with --slow-tick-us (a busy-waiting FIFO task starves the others)")
+    rt = realtime.apply(args.node, args.rt and not args.slow_tick_us,
+                        realtime.parse_cpus(args.cpu) if args.cpu else None, args.rt_priority,
+                        warn=lambda text: _warn(args.node, text))
+    rt["requested"] = bool(args.rt)
     startup_cpu = time.process_time()     # imports, designs, caches: this process's CPU to READY
     print(f"hil {args.node}: ready on {spec} ({args.clock}, {rt['policy']}"
           f"{' cpu ' + ','.join(map(str, rt['cpus'])) if 'cpus' in rt else ''}, gc {args.gc}; "
@@ -333,7 +291,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     except (OSError, can.CanError) as exc:
         failure = f"the bus {spec} failed: {type(exc).__name__}: {exc}"
     finally:
-        drop_realtime(rt)
+        realtime.drop(rt)
         watch.remove()
     try:
         if held_bus is not None:

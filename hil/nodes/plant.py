@@ -42,9 +42,9 @@ from hil.contract.codec import load_database
 from hil.contract.enums import case_of
 from hil.plant.direct import load_direct_model
 from hil.plant.road import from_config as road_from_config
+from hil.plant.signals import sensor_noise
 from hil.plant.vehicle import QuarterCar, car_accel, car_tick
 from hil.runtime.node import READY, RUNNING, STOPPED, Node
-from hil.studies.simulate import sensor_noise
 
 
 def scenario_case(cases: Cases, scenario: int) -> str:

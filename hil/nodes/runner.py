@@ -17,15 +17,23 @@ From the start on, both repeat START at the DBC cycle of BENCH_CONTROL, as the b
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 from hil.contract.codec import Codec
 from hil.contract.enums import HEARTBEATS, Clock, Command
 from hil.runtime.node import READY, RUNNING, STOPPED, Node
 
-if TYPE_CHECKING:
-    from hil.bench.faults import NodeFaults
-    from hil.bench.recorder import Recorder
+
+class Polled(Protocol):
+    """What the runner polls at each tick (the node faults of a bench: pause, resume, kill)."""
+
+    def poll(self) -> None: ...
+
+
+class Records(Protocol):
+    """What takes every frame the runner receives (a bench's recorder)."""
+
+    def add(self, name: str, values: dict[str, Any]) -> None: ...
 
 
 
@@ -37,7 +45,7 @@ class RunnerNode(Node):
 
     def __init__(self, codec: Codec, scenario: int, clock: int = Clock.LOCKSTEP,
                  period: float | None = None, follow_heartbeats: bool = False,
-                 recorder: Recorder | None = None) -> None:
+                 recorder: Records | None = None) -> None:
         cycle = codec.cycle_time("BENCH_CONTROL")
         super().__init__(period or cycle)
         self.scenario, self.clock = scenario, clock
@@ -45,7 +53,7 @@ class RunnerNode(Node):
         self.follow_heartbeats, self.recorder = follow_heartbeats, recorder
         self.rx = ("PLANT_STATE", "GAP_CMD", "ECU_STATUS", *HEARTBEATS.values()) if (
             follow_heartbeats or recorder is not None) else ()
-        self.node_faults: NodeFaults | None = None
+        self.node_faults: Polled | None = None
         self.node_states: dict[str, int] = {}
         self.ticks = 0            # ticks from the start of the run on
         self.state = READY

@@ -27,7 +27,7 @@ from firmware_sim.valve_loop import (
     pack_valve_loop,
     valve_pid_step,
 )
-from hil.config_types import BumpConfig, Config, KalmanConfig
+from hil.config_types import BumpConfig, Config
 from hil.plant.damper import InverseParams, pack_inverse
 from hil.plant.direct import (
     DirectArrays,
@@ -36,6 +36,7 @@ from hil.plant.direct import (
     load_direct_model,
 )
 from hil.plant.road import from_config as road_from_config
+from hil.plant.signals import active_intervals, sensor_noise
 from hil.plant.vehicle import CarParams, QuarterCar, car_step
 from hil.supervision.lqr import KalmanDesign, kalman_from_config, lqr_from_config
 from hil.supervision.supervisor import (
@@ -175,12 +176,6 @@ def steps(cfg: Config) -> int:
     return int(round(cfg.simulation.duration / cfg.simulation.dt))
 
 
-def sensor_noise(k: KalmanConfig, n: int) -> np.ndarray:
-    """Seeded white noise of the LQG sensors [deflection, acc body, acc wheel], one row a sample."""
-    std = np.array([k.deflection_noise, k.acc_body_noise, k.acc_wheel_noise])
-    return np.random.default_rng(k.seed).standard_normal((n, 3)) * std
-
-
 class _Designs(NamedTuple):
     """What a configuration's controllers are designed to, once."""
 
@@ -229,19 +224,6 @@ def run_case(cfg: Config, name: str) -> CaseResult:
         _active_loop(car, valve, law, est, tr)
     signals = tr._asdict()
     return CaseResult(name, signals, case_metrics(signals, dt))
-
-
-def active_intervals(t: np.ndarray, active: np.ndarray, merge_gap: float = 0.05) -> list[list[float]]:
-    """Intervals [start, end] where the control was active, merging gaps shorter than ``merge_gap``."""
-    edges = np.flatnonzero(np.diff(np.concatenate([[0], active.astype(int), [0]])))
-    spans: list[list[float]] = []
-    for a, b in zip(edges[::2], edges[1::2], strict=True):
-        start, end = float(t[a]), float(t[b - 1])
-        if spans and start - spans[-1][1] < merge_gap:
-            spans[-1][1] = end
-        else:
-            spans.append([start, end])
-    return spans
 
 
 def obstacle_times(cfg: Config) -> list[float]:

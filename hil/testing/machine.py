@@ -3,7 +3,7 @@
 A process that only sleeps to absolute deadlines is late when the machine is (other processes,
 the kernel, the hypervisor): no ECU process can do better than this loop did under the same
 scheduling. :func:`probe` runs it in a fresh process with the emulated ECU's policy (`hil ecu
---rt`: SCHED_FIFO at the ECU's priority on the ECU's CPU, :func:`hil.testing.realbus.rt_cpus`;
+--rt`: SCHED_FIFO at the ECU's priority on the ECU's CPU, :func:`hil.runtime.realtime.rt_cpus`;
 otherwise SCHED_OTHER), and :class:`LoopLatency` turns its late wake-ups into the number of
 timing violations an ECU may show in as many cycles (:meth:`LoopLatency.allowance`);
 ``hil bench latency`` prints its late fraction as "bare %".
@@ -34,6 +34,7 @@ import time
 from collections.abc import Collection, Mapping
 from dataclasses import asdict, dataclass, replace
 
+from hil.runtime import realtime
 from hil.runtime.timing import TimingStats
 
 #: The probe's late fraction, scaled by this, is what the ECU may get: a 2000-tick probe sees a
@@ -212,11 +213,8 @@ class MachineWatch:
     as ``hil ecu --rt --cpu`` is, one priority above it (``rt``), or as a plain process."""
 
     def __init__(self, period: float, rt: bool = False, ecu_pid: int | None = None) -> None:
-        from hil.commands.nodes import RT_PRIORITY_OFFSET
-        from hil.testing.realbus import RT_BASE_PRIORITY, rt_cpus
-
-        cpus = rt_cpus() if rt else None
-        self.ecu_priority = RT_BASE_PRIORITY + RT_PRIORITY_OFFSET["ecu"]
+        cpus = realtime.rt_cpus() if rt else None
+        self.ecu_priority = realtime.priority("ecu")
         self.ecu_cpu = cpus[0] if cpus else None
         self.ecu_pid = ecu_pid
         cmd = [sys.executable, "-m", "hil.testing.machine", "0", repr(period), "--watch",
@@ -252,13 +250,11 @@ class MachineWatch:
 
 def probe(seconds: float, period: float, rt: bool = False) -> LoopLatency:
     """:func:`bare_loop` for ``seconds`` in a process of its own, scheduled as the emulated ECU
-    is (``rt``: as `hil ecu --rt --cpu` on the ECU's CPU of :func:`~hil.testing.realbus.rt_cpus`;
+    is (``rt``: as `hil ecu --rt --cpu` on the ECU's CPU of :func:`~hil.runtime.realtime.rt_cpus`;
     a refused SCHED_FIFO warns on stderr and the result says SCHED_OTHER).
     ``RuntimeError`` if that process fails."""
-    from hil.testing.realbus import rt_cpus
-
     ticks = max(int(round(seconds / period)), 1)
-    cpus = rt_cpus() if rt else None
+    cpus = realtime.rt_cpus() if rt else None
     cmd = [sys.executable, "-m", "hil.testing.machine", str(ticks), repr(period)]
     cmd += (["--rt"] if rt else []) + (["--cpu", str(cpus[0])] if cpus else [])
     try:
@@ -272,9 +268,6 @@ def probe(seconds: float, period: float, rt: bool = False) -> LoopLatency:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from hil.commands.nodes import RT_PRIORITY_OFFSET, apply_realtime
-    from hil.testing.realbus import RT_BASE_PRIORITY
-
     p = argparse.ArgumentParser(prog="python -m hil.testing.machine")
     p.add_argument("ticks", type=int)
     p.add_argument("period", type=float)
@@ -284,9 +277,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--priority", type=int, help="SCHED_FIFO priority with --rt (default: the ECU's)")
     a = p.parse_args(argv)
     # the emulated ECU's policy, as `hil ecu --rt --cpu N` applies it
-    offset = RT_PRIORITY_OFFSET["ecu"]
-    base = RT_BASE_PRIORITY if a.priority is None else a.priority - offset
-    apply_realtime("ecu", argparse.Namespace(rt=a.rt, slow_tick_us=0, cpu=a.cpu, rt_priority=base))
+    base = realtime.BASE_PRIORITY if a.priority is None else a.priority - realtime.PRIORITY_OFFSET["ecu"]
+    realtime.apply("ecu", a.rt, realtime.parse_cpus(a.cpu) if a.cpu else None, base,
+                   warn=lambda text: print(f"hil machine watch: warning: {text}", file=sys.stderr))
     if a.watch:
         watch_loop(a.period)
     else:

@@ -45,6 +45,7 @@ from hil.bench.observers import FrameLog
 from hil.config_types import BusConfig
 from hil.contract.codec import Codec, Receiver
 from hil.contract.enums import NodeState
+from hil.runtime import realtime
 from hil.runtime.clock import RealTimeClock, wall_clock
 from hil.runtime.driver import RuntimeGroup, RunTimeout
 from hil.runtime.node import Node, Runtime
@@ -56,11 +57,6 @@ from hil.transport import drain
 if TYPE_CHECKING:
     from hil.bench.faults import Fault
     from hil.testing.bench import Bench
-
-
-#: `hil ecu --rt`'s default ``--rt-priority``: the bench's thread gets the plant's priority above
-#: it, the ECU process its own (higher) one.
-RT_BASE_PRIORITY = 10
 
 
 @dataclass
@@ -87,19 +83,12 @@ class BusRun(NamedTuple):
     machine: RunMachine | None
 
 
-def rt_cpus() -> tuple[int, int] | None:
-    """With ``--rt`` on a machine of two CPUs or more: the ECU's CPU and the bench's (the first
-    and the last this process may use), so that neither preempts the other; None on one CPU."""
-    cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
-    return (cpus[0], cpus[-1]) if len(cpus) >= 2 else None
-
-
 def spawn_ecu(spec: str, clock: str, defect: str | None, log_path: str, rt: bool = False,
               ) -> subprocess.Popen:
     """`hil ecu` on ``spec`` in a session of its own, ending with this process (``--parent``);
     ``rt``: with ``--rt`` (SCHED_FIFO above the bench's threads, as `hil run --rt` gives it) on a
-    CPU of its own (:func:`rt_cpus`)."""
-    cpus = rt_cpus() if rt else None
+    CPU of its own (:func:`hil.runtime.realtime.rt_cpus`)."""
+    cpus = realtime.rt_cpus() if rt else None
     cmd = [sys.executable, "-m", "hil", "ecu", "--bus", spec, "--clock", clock,
            "--parent", str(os.getpid())] + (["--defect", defect] if defect else []) + (
            ["--rt"] if rt else []) + (["--cpu", str(cpus[0])] if cpus else [])
@@ -280,7 +269,7 @@ def run_on_bus(bench: Bench, nodes: dict[str, Node], node_faults: list[Fault], l
         port = LogPort(codec, clock, tick, end=plant.n_ticks * tick, wait=wait)
         group.tap(monitor, port)
         limit = 1.0 + plant.n_ticks * (tick + wait)
-        with fifo(bench.rt), frozen_heap():
+        with realtime.fifo("plant", bench.rt, warn=_warn_rt), frozen_heap():
             _watched(lk.watch)      # what it saw before the run is no business of the run
             # Nor what the ECU sent while the ports opened: its 1 kHz answers in SAFE between
             # runs, some 10-50 frames, read all at once at the start made the first ticks late.
@@ -319,6 +308,10 @@ def run_on_bus(bench: Bench, nodes: dict[str, Node], node_faults: list[Fault], l
                             ticks=plant.tick, unanswered=unanswered, silent_s=silent), machine)
 
 
+def _warn_rt(text: str) -> None:
+    print(f"hil bench: {text}", file=sys.stderr)
+
+
 def _watched(watch: MachineWatch | None, epoch: float = 0.0) -> RunMachine | None:
     """The watch's report since the last one (:meth:`MachineWatch.report`); ``BenchError`` if the
     watch is gone."""
@@ -349,37 +342,6 @@ def frozen_heap() -> Iterator[None]:
         if enabled:
             gc.enable()
         gc.unfreeze()
-
-
-@contextlib.contextmanager
-def fifo(requested: bool) -> Iterator[None]:
-    """With ``requested``, this thread — the bench's group runs in it — runs SCHED_FIFO at the
-    priority `hil run --rt` gives the plant, on the bench's CPU of :func:`rt_cpus` (measured at
-    load 5.5 on 2 CPUs: the plant's worst lateness over 6 runs 0.3-3 ms sharing both CPUs with
-    the ECU, 0.1-1 ms apart from it), then goes back to SCHED_OTHER on every CPU; refused (no
-    root or CAP_SYS_NICE), a warning on stderr and SCHED_OTHER."""
-    granted = False
-    cpus = rt_cpus() if requested else None
-    every = os.sched_getaffinity(0) if cpus else None
-    if cpus:
-        os.sched_setaffinity(0, {cpus[1]})
-    if requested:
-        from hil.commands.nodes import RT_PRIORITY_OFFSET
-
-        prio = RT_BASE_PRIORITY + RT_PRIORITY_OFFSET["plant"]
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
-            granted = True
-        except (OSError, AttributeError) as exc:
-            print(f"hil bench: --rt: SCHED_FIFO priority {prio} refused ({exc}); running SCHED_OTHER",
-                  file=sys.stderr)
-    try:
-        yield
-    finally:
-        if granted:
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-        if every:
-            os.sched_setaffinity(0, every)
 
 
 class Link:
