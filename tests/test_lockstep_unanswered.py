@@ -64,8 +64,12 @@ def test_the_acceptance_suite_against_it_ends_within_a_minute(late_ecu, tmp_path
     wall = time.monotonic() - t0
     doc = json.loads(proc.stdout)
     assert proc.returncode == 1 and not doc["passed"] and "ECU-T01" in doc["failed_requirements"]
-    assert doc["tests"] and all(t["outcome"] == "failed" for t in doc["tests"])
-    reasons = [t["reason"] for t in doc["tests"]]
+    # every test failed, but those that judge real time only (skipped in lockstep, at once)
+    others = [t for t in doc["tests"] if t["outcome"] != "failed"]
+    assert all(t["outcome"] == "skipped" and "real time only" in t["reason"] for t in others), others
+    failed = [t for t in doc["tests"] if t["outcome"] == "failed"]
+    assert failed
+    reasons = [t["reason"] for t in failed]
     assert all(SAYS in r or "stopped answering" in r for r in reasons), reasons
     assert any(SAYS in r for r in reasons)
     assert wall < 60.0, wall
