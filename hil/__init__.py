@@ -20,7 +20,7 @@ _API = {
     "Sine": "hil.bench.stimuli", "Table": "hil.bench.stimuli", "Stimulus": "hil.bench.stimuli",
     "Fault": "hil.bench.faults", "FaultyBus": "hil.bench.faults", "make_fault": "hil.bench.faults",
     "Check": "hil.bench.verdicts", "Verdict": "hil.bench.verdicts",
-    "load_scenario": "hil.testing.scenario",
+    "load_scenario": "hil.bench.scenario",
 }
 __all__ = ["__version__", *_API]
 

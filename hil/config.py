@@ -295,6 +295,30 @@ def _nest(key: str, value: Any, current: Tree) -> Any:
     return build(current, 0)
 
 
+def read_yaml(path: str | Path, what: str) -> tuple[Any, dict[str, Where]]:
+    """The one YAML reader of the project (the configuration, scenario and fault files): the
+    file at ``path`` (``what`` names it in errors: ``--config``, ``scenario``) as data and the
+    ``(file, line)`` of every dotted key and list index, under one rule — at most
+    :data:`MAX_FILE_BYTES`, UTF-8, safe YAML only, exponents with or without a sign are floats
+    (``1e-3``), no recursive or exploding aliases. ``ConfigError`` (exit 2) otherwise."""
+    p = Path(path)
+    try:
+        if p.stat().st_size > MAX_FILE_BYTES:
+            raise ConfigError(f"{what} {p}: {p.stat().st_size} bytes; a file of this kind is "
+                              f"at most {MAX_FILE_BYTES} bytes")
+        text = p.read_bytes().decode("utf-8")
+    except OSError as exc:
+        raise ConfigError(f"{what} {p}: cannot read: {exc.strerror}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{what} {p}: not UTF-8 text (byte {exc.start})") from None
+    return _compose(text, str(p))
+
+
+def where(marks: dict[str, Where], key: str) -> str:
+    """`` (file:line)`` of ``key`` as :func:`read_yaml` found it, or ``""``."""
+    return _where(marks.get(key))
+
+
 def load(path: str | Path | None = None, sets: list[str] | None = None) -> Config:
     """Resolve the configuration: defaults, then ``path`` (any subset of keys), then ``sets``;
     validated, then built into the frozen :class:`Config`."""
@@ -302,17 +326,7 @@ def load(path: str | Path | None = None, sets: list[str] | None = None) -> Confi
     cfg = copy.deepcopy(schema)
     marks: dict[str, Where] = {}
     if path is not None:
-        p = Path(path)
-        try:
-            if p.stat().st_size > MAX_FILE_BYTES:
-                raise ConfigError(f"--config {p}: {p.stat().st_size} bytes; a configuration is "
-                                  f"at most {MAX_FILE_BYTES} bytes")
-            text = p.read_bytes().decode("utf-8")
-        except OSError as exc:
-            raise ConfigError(f"--config {p}: cannot read: {exc.strerror}") from None
-        except UnicodeDecodeError as exc:
-            raise ConfigError(f"--config {p}: not UTF-8 text (byte {exc.start})") from None
-        over, marks = _compose(text, str(p))
+        over, marks = read_yaml(path, "--config")
         over = {} if over is None else over   # an empty file changes nothing
         cfg = _merge(cfg, over, schema, "", marks)
     for item in sets or []:

@@ -244,3 +244,25 @@ def test_a_step_with_too_many_or_too_few_sub_steps_is_bad_input(tmp_path, capsys
 
 def test_the_sub_step_bounds_are_inclusive():
     assert load(None, ["simulation.dt=1e-6", "valve.dt=1e-3"]).simulation.dt == 1e-6
+
+
+def test_scenario_and_fault_files_are_read_by_the_configuration_s_reader(tmp_path) -> None:
+    """One reader, one rule: an exponent without a sign is a float (``1e-3`` was a string to
+    the scenario reader, and refused), aliases are guarded, errors give file:line."""
+    from hil.bench.scenario import load_scenario, load_timeline
+    from hil.contract.codec import Codec, load_database
+
+    f = tmp_path / "s.yaml"
+    f.write_text("duration: 1e-3\nfaults:\n  - {kind: stop, message: GAP_CMD, start: 5e-4, duration: 1e-4}\n")
+    sc = load_scenario(f)
+    assert sc.duration == 1e-3 and sc.faults[0].start == 5e-4
+    f.write_text("duration: &d [*d]\n")
+    with pytest.raises(ConfigError, match="recursive alias"):
+        load_scenario(f)
+    f.write_text(LAUGHS)
+    with pytest.raises(ConfigError, match="aliases are expanded"):
+        load_scenario(f)
+    f.write_text("faults:\n  - {kind: stop, message: GAP_CMD, start: 0.1}\n"
+                 "  - {kind: stop, message: ECU_STATUS, start: 0.2}\n")
+    with pytest.raises(ConfigError, match=rf"faults\.1: .*\({f}:3\)"):
+        load_timeline(f, Codec(load_database()))

@@ -16,12 +16,12 @@ from hil.bench.faults import (
     RunFaults,
     expects_safe,
     fault_windows,
-    load_timeline,
     make_fault,
     withholds,
     write_timeline,
 )
 from hil.bench.observers import fault_reactions
+from hil.bench.scenario import load_timeline
 from hil.bench.verdicts import judge_run
 from hil.cli import main
 from hil.config import ConfigError

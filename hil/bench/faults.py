@@ -648,45 +648,9 @@ def _end_line(asc_t: float, ev: FaultEvent) -> str:
         timestamp=asc_t, message=f"hil fault end: {ev.label} (bench time {ev.t:.6f} s)")
 
 
-def load_timeline(path: str | Path, codec: Codec, nodes: Iterable[str] = ("plant", "controller", "ecu")
-                  ) -> list[Fault]:
-    """The fault timeline of ``hil run --faults FILE``: a scenario file (``faults:`` list, see
-    :mod:`hil.testing.scenario`) without a stimulus, each fault on a bench transmitter and each
-    paused / killed node one of ``nodes``. ``ConfigError`` (exit 2) with file:line otherwise."""
-    import yaml
-
-    from hil.config import ConfigError
-    from hil.testing.scenario import load_scenario
-
-    sc = load_scenario(path, codec)
-    text = Path(path).read_text()
-    root = yaml.compose(text, Loader=yaml.SafeLoader)
-    marks = {k.value: (k, v) for k, v in root.value} if isinstance(root, yaml.MappingNode) else {}
-
-    def where(key: str, i: int | None = None) -> str:
-        node = marks[key][0] if key in marks else None
-        if i is not None and isinstance(marks[key][1], yaml.SequenceNode):
-            node = marks[key][1].value[i]
-        return f" ({path}:{node.start_mark.line + 1})" if node is not None else f" ({path})"
-
-    for key in ("stimulus", "duration"):
-        if key in marks:
-            raise ConfigError(f"{key}: not for hil run (the controller drives the ECU; --duration "
-                              f"sets the length); a faults file has only 'faults'{where(key)}")
-    nodes = list(nodes)
-    for i, f in enumerate(sc.faults):
-        if owner(codec, f) == "ECU":
-            raise ConfigError(f"faults.{i}: {f.kind}: {f.message} is sent by the ECU under test; "
-                              f"faults go on the bench's transmitters{where('faults', i)}")
-        if f.kind in NODE_KINDS and f.param("node") not in nodes:
-            raise ConfigError(f"faults.{i}: {f.kind}: no node {f.param('node')!r} started by this "
-                              f"run; known: {', '.join(nodes)}{where('faults', i)}")
-    return sc.faults
-
-
 def write_timeline(path: str | Path, faults: Iterable[Fault]) -> None:
-    """``faults`` as a faults file (:func:`load_timeline` reads it back): what ``hil run`` gives
-    its nodes."""
+    """``faults`` as a faults file (:func:`hil.bench.scenario.load_timeline` reads it back):
+    what ``hil run`` gives its nodes."""
     import yaml
 
     Path(path).write_text(yaml.safe_dump({"faults": [fault_to_dict(f) for f in faults]},

@@ -215,7 +215,8 @@ def node_report(node, runtime, extra: dict | None = None) -> dict:
 
 
 def run(args: argparse.Namespace, cfg: Config) -> int:
-    from hil.bench.faults import load_timeline, owner
+    from hil.bench.faults import owner
+    from hil.bench.scenario import load_timeline
     from hil.cli import UsageError, print_json
     from hil.runtime.clock import wall_clock
     from hil.runtime.node import Runtime, held_rx

@@ -113,7 +113,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         raise UsageError(str(exc)) from None
     faults = []
     if args.faults:
-        from hil.bench.faults import load_timeline
+        from hil.bench.scenario import load_timeline
         from hil.contract.codec import Codec, load_database
 
         started = [n for n, how in (("plant", args.plant), ("controller", args.controller),

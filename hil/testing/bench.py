@@ -471,7 +471,7 @@ def _sender(codec: Codec, message: str) -> str:
 
 def scenario_bench(path: str | Path, **kw: Any) -> Bench:
     """A :class:`Bench` with the stimulus and faults of a scenario file."""
-    from hil.testing.scenario import load_scenario
+    from hil.bench.scenario import load_scenario
 
     sc = load_scenario(path)
     bench = Bench(**kw)
