@@ -251,13 +251,13 @@ class Runtime:
 
     def _transmit(self, msg: can.Message) -> None:
         msg.timestamp = self.clock.timestamp()
-        if not self._transmit(msg):
+        if not self._send_retrying(msg):
             return
         self.tx_frames += 1
         if self._log is not None:
             self._log(msg)
 
-    def _transmit(self, msg: can.Message) -> bool:
+    def _send_retrying(self, msg: can.Message) -> bool:
         """Send ``msg``; a full transmit queue (ENOBUFS: the link's queue holds frames the bus has
         not yet carried) is tried again ``TX_FULL_RETRIES`` times, ``TX_FULL_BACKOFF`` apart on
         the node's clock, then the frame is dropped and counted (``tx_full_dropped``): its
