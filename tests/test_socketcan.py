@@ -312,6 +312,40 @@ def test_cangen_and_can_player_beside_a_run_are_survived_and_counted(vcan, distu
         assert m["nodes"][role]["rx"]["unknown"] == 0, role      # filtered in the kernel
 
 
+FLOOD_ID, FLOOD_FRAMES = 0x7F2, 20_000
+
+
+def test_cangen_at_full_rate_is_filtered_by_the_kernel_and_judged_by_its_rate(vcan, tmp_path):
+    """``cangen -g 0``: frames of a foreign id as fast as the guest sends them. The nodes' kernel
+    filters take them out (the run goes to its end, every tick); the runner reads every one and
+    judges their peak rate against verdict.foreign_rate_max_per_s, naming the traffic if above."""
+    from hil.bench.verdicts import FOREIGN_RATE
+    from hil.config import load
+
+    out = tmp_path / "run"
+    proc = start_run(vcan, out, "3.0")
+    try:
+        wait_running(proc, out)
+        subprocess.run(["cangen", vcan, "-I", f"{FLOOD_ID:X}", "-L", "8", "-D", "i", "-g", "0",
+                        "-n", str(FLOOD_FRAMES)], check=True, timeout=TIMEOUT)
+        stdout, stderr = proc.communicate(timeout=TIMEOUT)
+    finally:
+        end(proc)
+    m = json.loads(stdout)
+    assert m["exit_reason"] == "completed" and m["ticks"] == 3000, m["exit_reason"]
+    for role in ("plant", "controller", "ecu"):
+        assert m["nodes"][role]["rx"]["unknown"] == 0, role
+    unknown = m["foreign"]["unknown_ids"]
+    logged = sum(f.arbitration_id == FLOOD_ID for f in can.ASCReader(out / "bus.asc"))
+    assert unknown["count"] == logged > 0
+    over = unknown["peak_per_s"] > load().verdict.foreign_rate_max_per_s
+    (rate,) = [c for c in m["verdict"]["checks"] if c["name"] == FOREIGN_RATE]
+    assert (rate["verdict"] == "FAIL") is over, (unknown, rate)
+    if over:
+        assert proc.returncode == 1
+        assert m["verdict"]["reason"].startswith("the bus carried"), m["verdict"]["reason"]
+
+
 def test_link_down_mid_run_fails_naming_the_bus_and_keeps_the_logs(vcan, tmp_path):
     out = tmp_path / "run"
     proc = start_run(vcan, out, "3.0")
