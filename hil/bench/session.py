@@ -406,7 +406,12 @@ class BenchRun:
         t0 = time.monotonic()
         ctrl_period = self.codec.cycle_time("BENCH_CONTROL")
         next_ctrl = next_check = t0 + ctrl_period
-        limit = 5.0 * self.duration + 30.0
+        # A hung run ends: in real time after 5 x its duration + 30 s; in lockstep, whose pace is
+        # the machine's (an emulated guest runs it 100 x slower than a host), once the plant ran
+        # no tick for two of its longest answer waits + 30 s (a tick waits at most one).
+        lockstep = self.opts.clock == "lockstep"
+        limit = (2.0 * self.cfg.bench.lockstep_timeout if lockstep else 5.0 * self.duration) + 30.0
+        progress = (0, t0)     # ticks run, when they were last seen to grow
         bar = tqdm(total=self.n_ticks, unit="tick", unit_scale=True, leave=False, mininterval=0.5,
                    disable=not self.opts.progress, desc="hil run", dynamic_ncols=True)
         batch = RX_BATCH if self.faults is None else 0.0
@@ -447,7 +452,14 @@ class BenchRun:
                 reason = self._silence()
                 if reason is not None:
                     return reason
-                if now - t0 > limit:
+                if lockstep:
+                    ran = self._ticks_run()
+                    if ran != progress[0]:
+                        progress = (ran, now)
+                    elif now - progress[1] > limit:
+                        return (f"timeout: the plant ran no tick for {limit:.0f} s after tick {ran} "
+                                "(lockstep)")
+                elif now - t0 > limit:
                     return f"timeout: the plant did not finish within {limit:.0f} s"
                 if now >= next_ctrl:   # cyclic, on absolute deadlines; ignored by running nodes
                     self._send(Command.START)

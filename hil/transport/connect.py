@@ -129,7 +129,8 @@ def open_bus(spec: str | None, cfg_bus: BusConfig, receive_ids: list[int] | None
 
     ``receive_ids`` (standard ids) become acceptance filters: in the kernel for SocketCAN, in the
     controller for hardware interfaces, before a frame is unpacked on the embedded bus.
-    ``receive_buffer`` [bytes]: the embedded bus's socket receive buffer (other buses: ignored).
+    ``receive_buffer`` [bytes]: the socket's receive buffer on the embedded bus and on SocketCAN
+    (:func:`set_receive_buffer`; other buses: ignored).
     ``error_frames``: on SocketCAN, the socket's error mask (``CAN_RAW_ERR_FILTER``) lets every
     class of error frame through (False: none; a node's second handle, so that each error frame
     is counted once).
@@ -157,12 +158,37 @@ def open_bus(spec: str | None, cfg_bus: BusConfig, receive_ids: list[int] | None
         if cfg_bus.fd:
             kwargs["data_bitrate"] = cfg_bus.data_bitrate
     try:
-        return can.Bus(interface=interface, channel=channel, **kwargs)
+        bus = can.Bus(interface=interface, channel=channel, **kwargs)
+        if receive_buffer is not None and interface == "socketcan":
+            set_receive_buffer(bus, receive_buffer)
+        return bus
     except (can.CanError, OSError, ImportError) as exc:
         cause = exc.__cause__
         if interface == "udp_multicast" and isinstance(cause, OSError) and cause.errno == errno.ENODEV:
             raise BusUnavailable(NO_MULTICAST_ROUTE) from exc
         raise BusUnavailable(f"cannot open {interface} bus {channel!r}: {exc}") from exc
+
+
+def set_receive_buffer(bus: can.BusABC, size: int) -> int:
+    """Ask for a receive buffer of ``size`` bytes on ``bus``'s socket (through its file
+    descriptor); returns what the kernel granted. A CAN FD frame takes about 1 kB of a SocketCAN
+    socket's buffer, so the default (``net.core.rmem_default``, 208 kB) holds ~200 frames: 70 ms
+    of the bench's traffic. Beyond ``net.core.rmem_max`` only root may go (SO_RCVBUFFORCE)."""
+    fd = bus_fileno(bus)
+    if fd is None:
+        return 0
+    sock = socket.socket(fileno=os.dup(fd))
+    try:
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, SO_RCVBUFFORCE, size)
+        except OSError:          # not root: within rmem_max
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, size)
+        return sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+    finally:
+        sock.close()
+
+
+SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)
 
 
 #: Interfaces on which a node may open a second receive handle (:func:`split_off`): each handle
