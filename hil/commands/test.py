@@ -39,6 +39,9 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument("--out", metavar="DIR", default="test-report",
                    help="folder for junit.xml and report.html (default: test-report)")
     p.add_argument("-k", dest="select", metavar="EXPR", help="pytest -k: run only matching tests")
+    p.add_argument("--baseline", metavar="DIR",
+                   help="the --out folder of an earlier hil test: each check's measured value against "
+                        "its, what moved beyond regression.tolerance_pct reported even where both PASS")
     p.set_defaults(func=run)
 
 
@@ -193,6 +196,16 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
             parse_spec(args.bus)
         except ValueError as exc:
             raise UsageError(str(exc)) from None
+    baseline = None
+    if args.baseline is not None:
+        from hil.testing.baseline import BaselineError, load_checks
+
+        if args.defects:
+            raise UsageError("--baseline compares one suite run: not with --defects")
+        try:
+            baseline = load_checks(args.baseline)
+        except BaselineError as exc:
+            raise UsageError(str(exc)) from None
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     if args.defects:
@@ -202,13 +215,22 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
 
     trace = context(cfg, outcome.identification)
     _junit_properties(out / "junit.xml", trace)
+    regression = None
+    if baseline is not None:
+        from hil.testing import baseline as reg
+
+        regression = reg.compare(baseline, outcome.checks, cfg.regression.tolerance_pct, args.baseline)
+        reg.junit_properties(out / "junit.xml", regression)
     title = f"hil test: ECU {args.ecu}{f' (defect {args.defect})' if args.defect else ''}, {args.clock}"
-    write_html(out / "report.html", title, outcome, describe(trace))
+    write_html(out / "report.html", title, outcome, describe(trace),
+               extra="" if regression is None else reg.html_section(regression))
     doc = {"passed": outcome.passed, "failed_requirements": outcome.failed_requirements,
            "traceability": trace,
            "wall_s": outcome.wall_s, "checks": outcome.checks,
            "tests": [{k: v for k, v in t.items() if k != "figures"} for t in outcome.tests],
            "junit": str(out / "junit.xml"), "html": str(out / "report.html")}
+    if regression is not None:
+        doc["regression"] = regression.as_dict()
     (out / "verdicts.json").write_text(json.dumps(doc, indent=2))
     if args.json:
         print_json(doc)
@@ -219,6 +241,8 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                        and t["test"] not in {c["test"] for c in outcome.checks})
         why = [*outcome.failed_requirements, *([f"{unjudged} tests not judged"] if unjudged else [])]
         verdict = "PASS" if outcome.passed else f"FAIL ({', '.join(why)})"
+        if regression is not None:
+            print("\n".join(regression.lines()))
         print(f"verdict: {verdict}; {len(outcome.checks)} checks in {outcome.wall_s:.1f} s; "
               f"{out / 'junit.xml'}, {out / 'report.html'}")
     if not outcome.checks:

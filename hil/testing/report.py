@@ -11,9 +11,11 @@ td,th{border:1px solid #ccc;padding:.25em .6em;font-size:90%}.PASS{background:#d
 .FAIL{background:#fdd}.SKIP{background:#eee}img{max-width:100%;border:1px solid #ddd}"""
 
 
-def write_html(path: Path, title: str, outcome: Any, traceability: list[str] | None = None) -> None:
+def write_html(path: Path, title: str, outcome: Any, traceability: list[str] | None = None,
+               extra: str = "") -> None:
     """One HTML file (figures as data: URIs), readable without a server; ``traceability``: the
-    lines naming the device under test, the contract's versions, the bench, date and machine."""
+    lines naming the device under test, the contract's versions, the bench, date and machine;
+    ``extra``: a section of HTML before the tests' (``--baseline``'s comparison)."""
     from hil.testing.requirements import REQUIREMENTS
 
     e = html.escape
@@ -41,4 +43,4 @@ def write_html(path: Path, title: str, outcome: Any, traceability: list[str] | N
         f"<p class={verdict}>verdict: <b>{verdict}</b>, {len(outcome.checks)} checks, "
         f"{outcome.wall_s:.1f} s</p><table><tr><th>requirement</th><th>statement</th><th>test</th>"
         f"<th>measured</th><th>limit</th><th>verdict</th><th>note</th></tr>{''.join(rows)}</table>"
-        f"<h2>Tests</h2>{''.join(sections)}</body></html>", encoding="utf-8")
+        f"{extra}<h2>Tests</h2>{''.join(sections)}</body></html>", encoding="utf-8")
