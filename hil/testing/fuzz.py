@@ -1,4 +1,5 @@
-"""Property-based fuzzing of the ECU from the DBC (Hypothesis): frame sequences, valid and not.
+"""Property-based fuzzing of the ECU from the DBC (Hypothesis, of the [test] extra): frame sequences,
+valid and not.
 
 :func:`cases` draws a sequence of ticks; each tick is a PLANT_STATE (or none) and GAP_CMDs after
 it, every signal drawn from what the DBC says of it — in its range, at and beyond its limits (raw
