@@ -211,7 +211,7 @@ class Runtime:
         self.hb_period = codec.cycle_time(hb_name) if self._hb_name else math.inf
         node.send = self._send
         node.receive_stats = self.receiver.stats
-        node.transmit = self._transmit
+        node.transmit = self._send_frame
         #: Fault injection (``--slow-tick-us``): each tick takes at least this long (on the wall
         #: clock a busy wait; on the virtual clock the time it takes).
         self.slow_tick = 0.0
@@ -247,9 +247,10 @@ class Runtime:
         if trace is not None:
             trace[0].add(values["TICK"])
             trace[1].add(self.clock.now())
-        self._transmit(msg)
+        self._send_frame(msg)
 
-    def _transmit(self, msg: can.Message) -> None:
+    def _send_frame(self, msg: can.Message) -> None:
+        """``msg`` to the bus as it is, stamped on the node's clock, counted and logged."""
         msg.timestamp = self.clock.timestamp()
         if not self._send_retrying(msg):
             return
