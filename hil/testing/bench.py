@@ -49,6 +49,7 @@ from hil.nodes.runner import RunnerNode
 from hil.runtime.clock import VirtualClock
 from hil.runtime.node import Node, Runtime
 from hil.runtime.virtual import VirtualBench
+from hil.testing.errors import BenchError, NotJudged
 from hil.testing.machine import RunMachine, machine_share
 from hil.testing.runner import RuntimeHandle
 from hil.transport.inprocess import InProcessBus
@@ -67,15 +68,6 @@ _RUNS = itertools.count()
 #: Attempts at a real-time run the bench itself could not judge (:class:`NotJudged`) before
 #: giving up: each one is a fresh run; a run that was judged is never run again.
 RT_ATTEMPTS = 3
-
-
-class BenchError(RuntimeError):
-    """The bench cannot run as asked; the message says why."""
-
-
-class NotJudged(BenchError):
-    """A run that judges nothing about the ECU: the bench side missed its own deadlines, or the
-    machine stalled (its watch was late) too often. In real time :meth:`Bench.run` runs it again."""
 
 
 @dataclass
@@ -294,9 +286,12 @@ class Bench:
         nodes = self._nodes(duration)
         node_faults = [f for f in self.faults if f.kind in NODE_KINDS]
         if not self.in_process:
-            from hil.testing.realbus import run_on_bus
+            from hil.testing.realbus import BusSide, run_on_bus
 
-            pace, machine = run_on_bus(self, nodes, node_faults, log, events)
+            side = BusSide(self.cfg, self.codec, self.clock, self.rt, POWER_UP_TICKS, self._link(),
+                           {k: [f for f in self.faults if self._owner(f) == n.name]
+                            for k, n in nodes.items()})
+            pace, machine = run_on_bus(side, nodes, node_faults, log, events)
             realtime = self.clock == "realtime"
             obs = observe(log, events, end=duration, timer_wall=not realtime,
                           answer_ticks=self.tick)

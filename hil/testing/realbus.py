@@ -42,7 +42,7 @@ import numpy as np
 
 from hil.bench.faults import FaultEvent, FaultyBus, NodeFaults, NodeHandle, PlantTime, ProcessHandle
 from hil.bench.observers import FrameLog
-from hil.config_types import BusConfig
+from hil.config_types import BusConfig, Config
 from hil.contract.codec import Codec, Receiver
 from hil.contract.enums import NodeState
 from hil.runtime import realtime
@@ -50,13 +50,13 @@ from hil.runtime.clock import RealTimeClock, wall_clock
 from hil.runtime.driver import RuntimeGroup, RunTimeout
 from hil.runtime.node import Node, Runtime
 from hil.runtime.process import terminate
+from hil.testing.errors import BenchError
 from hil.testing.machine import WATCH_PER_TICK, MachineWatch, RunMachine
 from hil.testing.runner import RuntimeHandle
 from hil.transport import drain
 
 if TYPE_CHECKING:
     from hil.bench.faults import Fault
-    from hil.testing.bench import Bench
 
 
 @dataclass
@@ -204,17 +204,33 @@ class LogPort:
                 log(msg, sent)
 
 
-def run_on_bus(bench: Bench, nodes: dict[str, Node], node_faults: list[Fault], log: FrameLog,
+class BusSide(NamedTuple):
+    """What a run on a bus takes of its test bench (:class:`hil.testing.bench.Bench`)."""
+
+    cfg: Config
+    codec: Codec
+    clock: str                       # lockstep | realtime
+    rt: bool                         # the bench's thread SCHED_FIFO (hil.runtime.realtime)
+    power_up_ticks: int              # the nodes start this many ticks before bench time 0
+    link: Link                       # the session's bus to the ECU
+    faults: dict[str, list[Fault]]   # each node's (by its key) transmitter faults
+
+    @property
+    def tick(self) -> float:
+        return self.cfg.bench.tick
+
+
+def run_on_bus(bench: BusSide, nodes: dict[str, Node], node_faults: list[Fault], log: FrameLog,
                events: list[FaultEvent]) -> BusRun:
-    """One run of ``bench`` against the ECU on its bus (see the module doc); fills ``log`` and
-    ``events``, returns how well the plant kept its pace and what the machine did meanwhile."""
-    from hil.testing.bench import POWER_UP_TICKS, BenchError
+    """One run of a test bench against the ECU on its bus (see the module doc); fills ``log``
+    and ``events``, returns how well the plant kept its pace and what the machine did
+    meanwhile."""
     from hil.transport.connect import open_bus
 
     if any(f.kind == "node_pause" and f.param("node") == "plant" for f in node_faults):
         raise BenchError("node_pause: not the plant on a bus: it is the bench's clock there (paused, "
                          "no bench time passes to resume it); kill it, or pause the controller or ECU")
-    lk = bench._link()
+    lk = bench.link
     if lk.proc is not None and lk.proc.poll() is not None:
         raise BenchError(f"the ECU stopped answering: its process (hil ecu) has exited, code "
                          f"{lk.proc.returncode}")
@@ -232,7 +248,7 @@ def run_on_bus(bench: Bench, nodes: dict[str, Node], node_faults: list[Fault], l
     cfg, tick, codec = bench.cfg, bench.tick, bench.codec
     wait = cfg.bench.lockstep_timeout if bench.clock == "lockstep" else cfg.bench.realtime_wait
     expired_max = cfg.bench.lockstep_expired_max if bench.clock == "lockstep" else None
-    clock = BenchClock(wall_clock(bench.clock), POWER_UP_TICKS * tick)
+    clock = BenchClock(wall_clock(bench.clock), bench.power_up_ticks * tick)
     plant_state = codec.message("PLANT_STATE").frame_id
     runtimes: dict[str, Runtime] = {}
     times: dict[str, PlantTime] = {}     # each port's bench time
@@ -241,7 +257,7 @@ def run_on_bus(bench: Bench, nodes: dict[str, Node], node_faults: list[Fault], l
         for key, node in nodes.items():
             ids = {codec.message(n).frame_id for n in node.rx} | {plant_state}
             raw = open_bus(lk.spec, cfg.bus, receive_ids=sorted(ids))
-            mine = [f for f in bench.faults if bench._owner(f) == node.name]
+            mine = bench.faults[key]
             times[key] = PlantTime(codec, tick)
             port = FaultyBus(raw, codec, mine, times[key].now, events.append, watch=times[key].see)
             opened.append(port)
@@ -315,8 +331,6 @@ def _warn_rt(text: str) -> None:
 def _watched(watch: MachineWatch | None, epoch: float = 0.0) -> RunMachine | None:
     """The watch's report since the last one (:meth:`MachineWatch.report`); ``BenchError`` if the
     watch is gone."""
-    from hil.testing.bench import BenchError
-
     try:
         return None if watch is None else watch.report(epoch)
     except RuntimeError as exc:
