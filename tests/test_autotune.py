@@ -9,8 +9,12 @@ import math
 import numpy as np
 import pytest
 
-import firmware_sim.autotune as autotune_module
-from firmware_sim.autotune import (
+import hil.design.autotune as autotune_module
+from firmware_sim.valve_loop import PidGains, ValveParams, initial_state, pack_valve_loop
+from hil.cli import main
+from hil.config import load
+from hil.config_types import Config
+from hil.design.autotune import (
     TuneSpec,
     autotune,
     cancellation_gains,
@@ -24,10 +28,6 @@ from firmware_sim.autotune import (
     step_trajectory,
     tuned_gains,
 )
-from firmware_sim.valve_loop import PidGains, ValveParams, initial_state, pack_valve_loop
-from hil.cli import main
-from hil.config import load
-from hil.config_types import Config
 
 DTS = (6.57e-5, 6.25e-5)
 
@@ -49,7 +49,7 @@ def test_relay_identification(valve, dt):
 def test_autotune_deterministic_and_bounded(cfg, valve, monkeypatch):
     """Same gains every time, from a bounded search: the work is counted (closed-loop step
     simulations of the gain search), not timed — its speed is ``hil bench``'s business."""
-    import firmware_sim.autotune as at
+    import hil.design.autotune as at
 
     spec = TuneSpec.from_config(cfg.pid)
     first = autotune(valve, spec)

@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from firmware_sim.autotune import TuneSpec, autotune, digital_zeta, step_response, step_trajectory
 from firmware_sim.valve_loop import (
     DERIVATIVE,
     FORCE,
@@ -21,6 +20,7 @@ from firmware_sim.valve_loop import (
     pack_valve_loop,
     valve_pid_step,
 )
+from hil.design.autotune import TuneSpec, autotune, digital_zeta, step_response, step_trajectory
 
 DTS = (6.57e-5, 6.25e-5)        # single-process simulation, ECU (1 ms tick / 16)
 

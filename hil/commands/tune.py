@@ -34,8 +34,8 @@ def _num(x: float) -> float | None:
 
 def evaluate(cfg: Config) -> dict[str, Any]:
     """Identification and per-set metrics, as one JSON-ready document."""
-    from firmware_sim.autotune import TuneSpec, autotune, continuous_metrics, digital_metrics
     from firmware_sim.valve_loop import PidGains, ValveParams
+    from hil.design.autotune import TuneSpec, autotune, continuous_metrics, digital_metrics
 
     valve = ValveParams.from_config(cfg.valve)
     spec = TuneSpec.from_config(cfg.pid)
@@ -129,8 +129,8 @@ def plot(cfg: Config, doc: dict[str, Any], out: Path) -> Path:
     import matplotlib.pyplot as plt
     import numpy as np
 
-    from firmware_sim.autotune import continuous_loop, step_trajectory
     from firmware_sim.valve_loop import PidGains, ValveParams
+    from hil.design.autotune import continuous_loop, step_trajectory
 
     valve = ValveParams.from_config(cfg.valve)
     fig, axes = plt.subplots(len(doc["gain_sets"]), 1, figsize=(8, 9), sharex=False)

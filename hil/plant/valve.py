@@ -17,7 +17,6 @@ import dataclasses
 import numpy as np
 from numba import njit
 
-from firmware_sim.autotune import resolve_gains
 from firmware_sim.hal import ValveLimits, ValveReading
 from firmware_sim.valve_loop import (
     FORCE,
@@ -30,6 +29,7 @@ from firmware_sim.valve_loop import (
 )
 from hil.config import sub_steps
 from hil.config_types import DamperConfig, PidConfig, ValveConfig
+from hil.design.autotune import resolve_gains
 from hil.plant.direct import DirectArrays, direct_valve_force, load_direct_model
 
 

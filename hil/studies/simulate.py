@@ -18,7 +18,6 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from firmware_sim.autotune import resolve_gains
 from firmware_sim.valve_loop import (
     GAP,
     ValveLoop,
@@ -28,6 +27,7 @@ from firmware_sim.valve_loop import (
     valve_pid_step,
 )
 from hil.config_types import BumpConfig, Config
+from hil.design.autotune import resolve_gains
 from hil.plant.damper import InverseParams, pack_inverse
 from hil.plant.direct import (
     DirectArrays,

@@ -429,7 +429,9 @@ def _cache_file(valve: ValveParams, spec: TuneSpec) -> Path:
 def _sources() -> bytes:
     """This module's and the loop's source, read once per process (every emulated ECU's start
     looks its gains up)."""
-    return b"".join(Path(m).read_bytes() for m in (__file__, Path(__file__).with_name("valve_loop.py")))
+    import firmware_sim.valve_loop as loop
+
+    return b"".join(Path(m).read_bytes() for m in (__file__, loop.__file__))
 
 
 def tuned_gains(valve: ValveParams, spec: TuneSpec) -> PidGains:
