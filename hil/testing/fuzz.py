@@ -30,7 +30,7 @@ from hypothesis import strategies as st
 
 from hil.config import Config
 from hil.contract import e2e
-from hil.contract.codec import Codec, load_database
+from hil.contract.codec import Codec, Receiver, load_database
 from hil.contract.enums import Command
 from hil.testing.bench import Result
 from hil.testing.properties import Violation, check
@@ -210,17 +210,23 @@ def frames_of(case: Case, codec: Codec) -> dict[int, list[can.Message]]:
     return steps
 
 
-def recording_of(case: Case, codec: Codec) -> Recording:
+def recording_of(case: Case, codec: Codec, stop: bool = True, start_counter: int = 0) -> Recording:
     """``case`` as a recording without answers, between a BENCH_CONTROL start and stop: what
-    :class:`ReplayBench` replays. On a bus the bench waits for an answer to each tick that has a
-    PLANT_STATE."""
+    :class:`ReplayBench` replays; ``stop`` False: no stop (an ECU on a bus runs on between the
+    cases of a session, as between the runs of `hil test`; its START then takes
+    ``start_counter``, one more each case, or its receiver would drop it as repeated). On a bus
+    the bench waits for an
+    answer to each tick whose PLANT_STATE the contract's receiver accepts."""
     steps = frames_of(case, codec)
-    steps[0].insert(0, control_frame(codec, Command.START, 0))
-    steps[len(case.ticks) - 1].append(control_frame(codec, Command.STOP, 1))
-    state = codec.message("PLANT_STATE").frame_id
-    with_state = {k for k, frames in steps.items() if any(m.arbitration_id == state for m in frames)}
+    steps[0].insert(0, control_frame(codec, Command.START, start_counter % e2e.COUNTER_MODULO))
+    if stop:
+        steps[len(case.ticks) - 1].append(control_frame(codec, Command.STOP,
+                                                        (start_counter + 1) % e2e.COUNTER_MODULO))
+    # the ticks whose PLANT_STATE the contract's receiver accepts: a conforming ECU answers those
+    rx = Receiver(codec, ["BENCH_CONTROL", "PLANT_STATE"])
+    accepted = {k for k, frames in steps.items() for m in frames if rx.update(m, 0.0) == "PLANT_STATE"}
     return Recording(Path("<fuzz>"), steps, _empty_log(codec), Notes(), len(case.ticks), None,
-                     with_state)
+                     accepted)
 
 
 def _empty_log(codec: Codec) -> Any:
@@ -249,7 +255,8 @@ class Fuzzer:
 
     def run(self, case: Case) -> tuple[Result, list[Violation]]:
         """``case`` into the ECU: the run and the properties it broke (none: it held them all)."""
-        self.bench.load(recording_of(case, self.codec))
+        self.bench.load(recording_of(case, self.codec, stop=self.bench.in_process,
+                                     start_counter=0 if self.bench.in_process else self.runs))
         result = self.bench.run()
         self.runs += 1
         return result, check(result.log.frames, self.codec, self.cfg, result.log.messages,
