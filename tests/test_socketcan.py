@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -70,7 +71,12 @@ def vcan_runs(tmp_path_factory):
             code, m, err = run_vcan("vcan0", out / "run", "--case", case)
         finally:
             time.sleep(0.5)             # the tools read the last frames
-            for proc in tools:
+            for proc in tools:          # each ends on Ctrl-C, its file written out (candump on
+                proc.send_signal(signal.SIGINT)     # SIGTERM too; python-can only on SIGINT)
+                try:
+                    proc.wait(120)
+                except subprocess.TimeoutExpired:
+                    pass
                 end(proc)
         assert code == 0, err[-3000:]
         runs[case] = out / "run", m, out
