@@ -151,7 +151,7 @@ class _Phases:
 
 
 def measure(cfg: Config, clock: str, args: argparse.Namespace, kinds: list[str], work: Path) -> dict:
-    from hil.bench.runner import BenchRun, RunOptions
+    from hil.bench.session import BenchRun, RunOptions
 
     span = args.calm + len(kinds) * (args.phase + args.calm + 0.5) + 2.0
     # Lockstep runs at ~1.4 x real time on the 2-core VM, slower under a flood: a duration of

@@ -430,7 +430,7 @@ class CpuSampler:
 def bench_run(cfg: Config, spec: str | None, case: str, duration: float, out: Path,
               node_args: list[str], cpu: CpuSampler | None = None) -> dict:
     """A real-time ``hil run``'s metrics; ``cpu`` is given the plant ticks the runner has read."""
-    from hil.bench.runner import BenchRun, RunOptions
+    from hil.bench.session import BenchRun, RunOptions
 
     # No bus.mf4: python-can's MF4Writer takes ~0.5 ms per frame after the run, for a file
     # nobody reads here.
@@ -467,7 +467,7 @@ def measure(name: str, cfg: Config, args: argparse.Namespace, spec: str | None, 
             node_args: list[str]) -> dict:
     """Floor, bare loop and bench (with CPU per tick) on one bus."""
     period = cfg.bench.tick
-    from hil.bench.runner import RunError
+    from hil.bench.session import RunError
     _say(f"hil bench latency: {name}: floor, bare python-can ping-pong, {args.ticks} ticks on {spec} ...")
     fl = floor(spec, args.ticks, period, work, args.rt)
     _say(f"hil bench latency: {name}: bare 1 kHz loop, {args.loop:g} s ...")
@@ -500,7 +500,7 @@ def fastest(results: dict[str, dict]) -> str | None:
 
 
 def run(args: argparse.Namespace, cfg: Config) -> int:
-    from hil.bench.runner import RunError
+    from hil.bench.session import RunError
     from hil.cli import UsageError, print_json
 
     try:
@@ -558,7 +558,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
 def _options(name: str, cfg: Config, args: argparse.Namespace, spec: str, work: Path) -> dict:
     """Each variant's summary per round, or ``{"error": why}`` for a run that did not complete:
     one failed variant is reported, the others still run."""
-    from hil.bench.runner import RunError
+    from hil.bench.session import RunError
     table = variants()
     runs: dict[str, list[dict]] = {v: [] for v in table}
     for r in range(args.repeat):

@@ -177,3 +177,20 @@ class RuntimeGroup:
             if later > max_time:
                 raise RunTimeout(f"not finished after {max_time:g} s")
             self._wait(later)
+
+
+class RuntimeHandle:
+    """A runtime of ``group`` as a bench's node faults pause, resume and kill it (in virtual
+    time or on a bus; :class:`~hil.bench.faults.NodeFaults`)."""
+
+    def __init__(self, group: RuntimeGroup, runtime: Runtime) -> None:
+        self.group, self.runtime = group, runtime
+
+    def pause(self) -> None:
+        self.group.pause(self.runtime)
+
+    def resume(self) -> None:
+        self.group.resume(self.runtime)
+
+    def kill(self) -> None:
+        self.group.kill(self.runtime)

@@ -47,11 +47,11 @@ from hil.nodes.ecu import EcuParts, emulated_ecu
 from hil.nodes.plant import PlantNode, PlantParts
 from hil.nodes.runner import RunnerNode
 from hil.runtime.clock import VirtualClock
+from hil.runtime.driver import RuntimeHandle
 from hil.runtime.node import Node, Runtime
 from hil.runtime.virtual import VirtualBench
 from hil.testing.errors import BenchError, NotJudged
 from hil.testing.machine import RunMachine, machine_share
-from hil.testing.runner import RuntimeHandle
 from hil.transport.inprocess import InProcessBus
 
 if TYPE_CHECKING:

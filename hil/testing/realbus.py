@@ -47,12 +47,11 @@ from hil.contract.codec import Codec, Receiver
 from hil.contract.enums import NodeState
 from hil.runtime import realtime
 from hil.runtime.clock import RealTimeClock, wall_clock
-from hil.runtime.driver import RuntimeGroup, RunTimeout
+from hil.runtime.driver import RuntimeGroup, RuntimeHandle, RunTimeout
 from hil.runtime.node import Node, Runtime
 from hil.runtime.process import terminate
 from hil.testing.errors import BenchError
 from hil.testing.machine import WATCH_PER_TICK, MachineWatch, RunMachine
-from hil.testing.runner import RuntimeHandle
 from hil.transport import drain
 
 if TYPE_CHECKING:
