@@ -69,3 +69,30 @@ def test_bad_input_exits_2(capsys):
     assert main(["diag", "read", "no_such_did", "--bus", "udp_loopback:239.74.163.2:1"]) == 2
     assert "unknown DID" in capsys.readouterr().err
     assert main(["diag", "identification"]) == 2
+
+
+@pytest.mark.socketcan
+@pytest.mark.parametrize("stack", ["user", "kernel"])
+def test_identification_on_socketcan_with_either_iso_tp(tmp_path, stack):
+    """On vcan0 (CAN FD, mtu 72): `hil ecu` answers `hil diag` over can-isotp in the tester's
+    process and over the kernel's ISO-TP (can-isotp's isotp.socket) alike."""
+    from hil.transport.connect import socketcan_available
+
+    if not socketcan_available():
+        pytest.skip("no SocketCAN on this machine (the SocketCAN lane runs this)")
+    log = tmp_path / "ecu.log"
+    with node("ecu", "--bus", "vcan0", "--max-seconds", "60", log=log) as proc:
+        deadline = time.monotonic() + 30
+        while "ready on" not in log.read_text() and time.monotonic() < deadline:
+            assert proc.poll() is None, log.read_text()
+            time.sleep(0.1)
+        code, doc, err = hil_json("diag", "identification", "--bus", "vcan0", "--stack", stack,
+                                  timeout=30)
+    assert code == 0, err
+    assert doc["part_number"] == {"text": DESC.part_number} and doc["serial_number"] == {"text": DESC.serial}
+
+
+def test_kernel_stack_needs_socketcan(capsys):
+    assert main(["diag", "identification", "--bus", "udp_loopback:239.74.163.2:1",
+                 "--stack", "kernel"]) == 2
+    assert "SocketCAN only" in capsys.readouterr().err

@@ -29,6 +29,9 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     def action(name: str, help_: str) -> argparse.ArgumentParser:
         a = dsub.add_parser(name, parents=[common], help=help_)
         add_bus_arguments(a)
+        a.add_argument("--stack", choices=("user", "kernel"), default="user",
+                       help="ISO-TP: can-isotp in this process (default, any bus), or the kernel's "
+                            "(SocketCAN only)")
         a.set_defaults(func=run)
         return a
 
@@ -154,7 +157,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
 
     from hil.cli import UsageError, print_json
     from hil.contract.diagnostics import load_description
-    from hil.diag.client import connect
+    from hil.diag.client import connect, connect_kernel
 
     desc = load_description()
     name = f"hil diag {args.diag_command}"
@@ -168,16 +171,32 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         raise UsageError(str(exc)) from None
     if spec is None:
         raise UsageError("give --bus (udp_loopback:239.74.163.2:43113 as hil run prints it, vcan0, ...)")
+    from hil.transport.connect import parse_spec, socketcan_available
+
     try:
-        bus = open_bus(spec, cfg_bus, receive_ids=[0x7E8])
+        interface, channel = parse_spec(spec)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
-    except BusUnavailable as exc:
-        print(f"{name}: {exc}", file=sys.stderr)
+    kernel = args.stack == "kernel"
+    if kernel and interface != "socketcan":
+        raise UsageError(f"--stack kernel: the kernel's ISO-TP is on SocketCAN only, not {interface}")
+    if kernel and not socketcan_available():
+        print(f"{name}: no SocketCAN on this machine: --stack kernel needs it", file=sys.stderr)
         return 1
+    bus = None
+    if not kernel:
+        from hil.contract.codec import load_database
+        try:
+            bus = open_bus(spec, cfg_bus, receive_ids=[
+                load_database().get_message_by_name(desc.response).frame_id])
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
+        except BusUnavailable as exc:
+            print(f"{name}: {exc}", file=sys.stderr)
+            return 1
     failure = None
     try:
-        with connect(bus, desc) as client:
+        with (connect_kernel(channel, desc) if kernel else connect(bus, desc)) as client:
             doc, lines = _serve(args, client, desc)
     except ux.NegativeResponseException as exc:
         r = exc.response
@@ -187,8 +206,11 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         failure = f"no answer from the ECU within P2/P2* ({exc})"
     except (ux.InvalidResponseException, ux.UnexpectedResponseException) as exc:
         failure = f"invalid answer: {exc}"
+    except OSError as exc:
+        failure = f"the bus {spec} failed: {exc}"
     finally:
-        bus.shutdown()
+        if bus is not None:
+            bus.shutdown()
     if failure is not None:
         if args.json:
             print_json({"ok": False, "error": failure})

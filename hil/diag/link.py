@@ -65,6 +65,11 @@ class TesterLink:
         self.layers[name].send(payload)
         self.layers[name].process()
 
+    def busy(self) -> bool:
+        """True while frames wait to be taken or a transfer is under way."""
+        return bool(self._rx) or any(layer.transmitting() or layer.is_rx_active()
+                                     for layer in self.layers.values())
+
     def process(self) -> list[bytes]:
         """Run the layers; the complete answers (payloads) received."""
         out = []

@@ -100,7 +100,8 @@ class TesterNode(Node):
         self._collect(now)
 
     def on_tick(self, now: float) -> None:
-        self._collect(now)
+        if self.link.busy():
+            self._collect(now)
         cur = self._current
         if cur is not None and not cur.done and now > self._deadline:
             cur.done = True                                  # no (more) answer within P2 / P2*

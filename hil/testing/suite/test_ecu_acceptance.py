@@ -25,7 +25,10 @@ GAP_LOW, GAP_HIGH = 150e-6, 200e-6    # a 50 µm step inside the valve's range (
 STEP_AT = 0.05
 FAULT_AT, FAULT_FOR = 0.10, 0.05
 RUN = 0.20
-CLEAN_RUN = 0.35      # at least three HEARTBEAT_ECU periods, in real time too
+CLEAN_RUN = 0.35
+#: The tester beside the clean run: ReadDataByIdentifier GAP, GAP_REF, STATE every 10 ms.
+TESTER_PERIOD = 0.01
+LIVE_READ = bytes.fromhex("22010001010102")      # at least three HEARTBEAT_ECU periods, in real time too
 C_OPT_AT, C_OPT_BEFORE, C_OPT_AFTER = 0.2, 900.0, 4000.0   # ECU-C05: a step the ECU ignores
 #: The babbling node's rate [frames/s] (ECU-B01), in lockstep and in real time: on the embedded
 #: bus each frame costs the bench process (its sender and its log) and the kernel some 50 µs,
@@ -36,11 +39,28 @@ BABBLE_RATE = {False: 10000.0, True: 2500.0}
 
 @pytest.fixture(scope="module")
 def clean(bench_factory):
-    """One run without faults: a GAP_REF step, then held."""
+    """One run without faults: a GAP_REF step, then held; a diagnostic tester reads live data
+    at 100 Hz all along (ReadDataByIdentifier GAP, GAP_REF, STATE): it must cost the ECU none of
+    its answers (ECU-T01, T02)."""
     bench = bench_factory()
     bench.stimulate(gap_ref=Step(at=STEP_AT, before=GAP_LOW, after=GAP_HIGH),
                     c_opt=Step(at=C_OPT_AT, before=C_OPT_BEFORE, after=C_OPT_AFTER))
+    for k in range(round(CLEAN_RUN / TESTER_PERIOD)):
+        bench.diagnose(k * TESTER_PERIOD, LIVE_READ, f"live_{k}")
     return bench.run(CLEAN_RUN)
+
+
+def test_tester_beside_the_loop(clean, hil):
+    """The 100 Hz tester of the clean run got every answer within P2 (ECU-D13), while the loop
+    kept its answers (ECU-T01, T02: test_answers_every_plant_state)."""
+    from hil.contract.diagnostics import load_description
+
+    p2 = load_description().p2
+    sent = [e for e in clean.diagnostics if e.sent is not None]
+    late = [e.label for e in sent if e.final_latency is None or e.final_latency > p2]
+    hil.check("ECU-D13", len(late), 0, unit="live reads unanswered within P2",
+              note=f"{len(sent)} reads at {1 / TESTER_PERIOD:g} Hz; worst "
+                   f"{max((e.final_latency or 0.0) for e in sent) * 1e3:.2g} ms")
 
 
 def _cycles(result, n: float) -> float:
