@@ -114,3 +114,16 @@ def test_every_diagnostic_statement_is_mapped_to_tests_that_exist():
             file, _, func = ref.partition("::")
             tree = ast.parse((root / "tests" / file).read_text(encoding="utf-8"))
             assert func in {n.name for n in tree.body if isinstance(n, ast.FunctionDef)}, (ident, ref)
+
+
+def test_a_tester_on_the_bus_is_no_foreign_traffic():
+    """hil run beside hil diag: the tester's ISO-TP frames (any CAN FD length up to 64, no E2E)
+    are frames their DBC sender may send; a 13-byte one is not."""
+    from hil.bench.foreign import foreign_kind
+
+    codec = Codec(load_database())
+    for n in (3, 8, 20, 64):
+        frame = codec.encode("DIAG_REQ_PHYS", {PDU: bytes([0x02, 0x3E, 0x00] + [0xCC] * (n - 3))})
+        assert foreign_kind(codec, frame, "DIAG_REQ_PHYS") is None
+    odd = can.Message(arbitration_id=0x7E0, is_extended_id=False, is_fd=True, data=bytes(13))
+    assert foreign_kind(codec, odd, "DIAG_REQ_PHYS") == "unexpected_senders"

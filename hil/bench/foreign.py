@@ -46,8 +46,8 @@ def foreign_kind(codec: Codec, msg: can.Message, name: str | None) -> str | None
         return None
     if name is None:
         return "unknown_ids"
-    if msg.is_error_frame or msg.is_remote_frame or len(msg.data) != codec.message(name).length:
-        return "unexpected_senders"
+    if msg.is_error_frame or msg.is_remote_frame or not codec.length_rule(name)(len(msg.data)):
+        return "unexpected_senders"     # (a diagnostic ISO-TP frame has any CAN FD length to 64)
     data_id = codec.data_id(name)
     if data_id is not None and not e2e.check(msg.data, data_id):
         return "unexpected_senders"
