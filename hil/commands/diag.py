@@ -64,6 +64,10 @@ def _did(desc, text: str):
                          + ", ".join(f"{d.name} (0x{d.id:04X})" for d in desc.dids.values())) from None
 
 
+def _show(field: str, value: Any) -> str:
+    return f"{field}={value:.6g}" if isinstance(value, float) else f"{field}={value}"
+
+
 def _dtc_doc(desc, dtc) -> dict[str, Any]:
     from firmware_sim.dtc import status_names
     spec = next((d for d in desc.dtcs if d.code == dtc.id), None)
@@ -86,8 +90,8 @@ def _serve(args: argparse.Namespace, client, desc) -> tuple[dict[str, Any], list
                 else [_did(desc, t) for t in args.dids])
         values = client.read_data_by_identifier([d.id for d in dids]).service_data.values
         doc = {d.name: values[d.id] for d in dids}
-        return doc, [f"{d.name} (0x{d.id:04X}): " + ", ".join(f"{k}={v}" for k, v in values[d.id].items())
-                     for d in dids]
+        return doc, [f"{d.name} (0x{d.id:04X}): " + ", ".join(_show(k, v) for k, v in values[d.id].items())
+                     + (f" {d.unit}" if d.unit else "") for d in dids]
     if act == "dtc":
         mask = _number(args.mask)
         found = client.get_dtc_by_status_mask(mask).service_data.dtcs
@@ -105,8 +109,8 @@ def _serve(args: argparse.Namespace, client, desc) -> tuple[dict[str, Any], list
                          f"({', '.join(row['status_bits'])}), occurrences {row['occurrences']}")
             if row["snapshot"]:
                 lines.append("  snapshot: " + "; ".join(
-                    f"{k} " + ", ".join(f"{f}={v:.6g}" if isinstance(v, float) else f"{f}={v}"
-                                        for f, v in val.items()) for k, val in row["snapshot"].items()))
+                    f"{k} " + ", ".join(_show(f, v) for f, v in val.items())
+                    for k, val in row["snapshot"].items()))
         return {"mask": f"0x{mask:02X}", "dtcs": rows}, lines or [f"no DTC matches mask 0x{mask:02X}"]
     if act == "clear":
         group = 0xFFFFFF
