@@ -72,24 +72,22 @@ def test_bad_input_exits_2(capsys):
 
 
 @pytest.mark.socketcan
-@pytest.mark.parametrize("stack", ["user", "kernel"])
-def test_identification_on_socketcan_with_either_iso_tp(tmp_path, stack):
+def test_identification_on_socketcan_with_either_iso_tp(tmp_path, vcan):
     """On vcan0 (CAN FD, mtu 72): `hil ecu` answers `hil diag` over can-isotp in the tester's
-    process and over the kernel's ISO-TP (can-isotp's isotp.socket) alike."""
-    from hil.transport.connect import socketcan_available
-
-    if not socketcan_available():
-        pytest.skip("no SocketCAN on this machine (the SocketCAN lane runs this)")
+    process and over the kernel's ISO-TP (can-isotp's isotp.socket) alike. Generous waits: the
+    lane's guest runs Python some 15 times slower than a host."""
     log = tmp_path / "ecu.log"
-    with node("ecu", "--bus", "vcan0", "--max-seconds", "60", log=log) as proc:
-        deadline = time.monotonic() + 30
+    with node("ecu", "--bus", vcan, "--max-seconds", "1200", log=log) as proc:
+        deadline = time.monotonic() + 600
         while "ready on" not in log.read_text() and time.monotonic() < deadline:
             assert proc.poll() is None, log.read_text()
-            time.sleep(0.1)
-        code, doc, err = hil_json("diag", "identification", "--bus", "vcan0", "--stack", stack,
-                                  timeout=30)
-    assert code == 0, err
-    assert doc["part_number"] == {"text": DESC.part_number} and doc["serial_number"] == {"text": DESC.serial}
+            time.sleep(0.5)
+        for stack in ("user", "kernel"):
+            code, doc, err = hil_json("diag", "identification", "--bus", vcan, "--stack", stack,
+                                      timeout=600)
+            assert code == 0, (stack, err)
+            assert doc["part_number"] == {"text": DESC.part_number}, stack
+            assert doc["serial_number"] == {"text": DESC.serial}, stack
 
 
 def test_kernel_stack_needs_socketcan(capsys):
