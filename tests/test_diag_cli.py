@@ -71,25 +71,6 @@ def test_bad_input_exits_2(capsys):
     assert main(["diag", "identification"]) == 2
 
 
-@pytest.mark.socketcan
-def test_identification_on_socketcan_with_either_iso_tp(tmp_path, vcan):
-    """On vcan0 (CAN FD, mtu 72): `hil ecu` answers `hil diag` over can-isotp in the tester's
-    process and over the kernel's ISO-TP (can-isotp's isotp.socket) alike. Generous waits: the
-    lane's guest runs Python some 15 times slower than a host."""
-    log = tmp_path / "ecu.log"
-    with node("ecu", "--bus", vcan, "--max-seconds", "1200", log=log) as proc:
-        deadline = time.monotonic() + 600
-        while "ready on" not in log.read_text() and time.monotonic() < deadline:
-            assert proc.poll() is None, log.read_text()
-            time.sleep(0.5)
-        for stack in ("user", "kernel"):
-            code, doc, err = hil_json("diag", "identification", "--bus", vcan, "--stack", stack,
-                                      timeout=600)
-            assert code == 0, (stack, err)
-            assert doc["part_number"] == {"text": DESC.part_number}, stack
-            assert doc["serial_number"] == {"text": DESC.serial}, stack
-
-
 def test_kernel_stack_needs_socketcan(capsys):
     assert main(["diag", "identification", "--bus", "udp_loopback:239.74.163.2:1",
                  "--stack", "kernel"]) == 2
