@@ -25,10 +25,10 @@ GAP_LOW, GAP_HIGH = 150e-6, 200e-6    # a 50 µm step inside the valve's range (
 STEP_AT = 0.05
 FAULT_AT, FAULT_FOR = 0.10, 0.05
 RUN = 0.20
-CLEAN_RUN = 0.35
+CLEAN_RUN = 0.35      # at least three HEARTBEAT_ECU periods, in real time too
 #: The tester beside the clean run: ReadDataByIdentifier GAP, GAP_REF, STATE every 10 ms.
 TESTER_PERIOD = 0.01
-LIVE_READ = bytes.fromhex("22010001010102")      # at least three HEARTBEAT_ECU periods, in real time too
+LIVE_READ = bytes.fromhex("22010001010102")
 C_OPT_AT, C_OPT_BEFORE, C_OPT_AFTER = 0.2, 900.0, 4000.0   # ECU-C05: a step the ECU ignores
 #: The babbling node's rate [frames/s] (ECU-B01), in lockstep and in real time: on the embedded
 #: bus each frame costs the bench process (its sender and its log) and the kernel some 50 µs,
