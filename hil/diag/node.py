@@ -80,7 +80,9 @@ class TesterNode(Node):
     """Sends ``script`` (:class:`Exchange` items, by their ``at``) and records the answers."""
 
     name = "TESTER"
-    rx = ("DIAG_RESP", "BENCH_CONTROL")
+    #: PLANT_STATE gives the bench time (TICK x period): on a bus in lockstep the node's own
+    #: clock is the wall's, ahead of the bench's; the script and the answers are timed on it.
+    rx = ("DIAG_RESP", "BENCH_CONTROL", "PLANT_STATE")
 
     def __init__(self, period: float, script: list[Exchange], desc: Description | None = None) -> None:
         super().__init__(period)
@@ -91,15 +93,24 @@ class TesterNode(Node):
         self._current: Exchange | None = None
         self._deadline = 0.0
         self.state = READY      # it takes BENCH_CONTROL start and stop as every node does
+        self._bench: float | None = None     # the newest PLANT_STATE's time [s]
+
+    def _time(self, now: float) -> float:
+        """Bench time: the newest PLANT_STATE's (before the first one, the node's clock)."""
+        return now if self._bench is None else self._bench
 
     def on_frame(self, name: str, values: dict[str, Any], now: float) -> None:
+        if name == "PLANT_STATE":
+            self._bench = int(values["TICK"]) * self.period
+            return
         if name == "BENCH_CONTROL":
             self.bench_control(values)
             return
         self.link.frame(values[PDU])
-        self._collect(now)
+        self._collect(self._time(now))
 
     def on_tick(self, now: float) -> None:
+        now = self._time(now)
         if self.link.busy():
             self._collect(now)
         cur = self._current

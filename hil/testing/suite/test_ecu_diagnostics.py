@@ -14,8 +14,10 @@ import udsoncan
 
 from firmware_sim.dtc import (
     CONFIRMED,
+    FAILED_SINCE_CLEAR,
     PENDING,
     TEST_FAILED,
+    TEST_FAILED_THIS_CYCLE,
 )
 from hil.contract.diagnostics import load_description
 from hil.contract.enums import EcuState
@@ -61,11 +63,11 @@ def diag_run(bench_factory):
         d(t, bytes.fromhex(hexreq), label)
         t += 0.001
     d(0.012, bytes.fromhex("190A"), "supported")
-    d(FAULT_AT + 0.007, bytes.fromhex("190201"), "failing_now")
     d(FAULT_AT + 0.009, bytes.fromhex("1904") + TIMEOUT + b"\x01", "during_fault")
     d(FAULT_AT + FAULT_FOR + 0.010, bytes.fromhex("1904") + TIMEOUT + b"\x01", "after_fault")
     d(FAULT_AT + FAULT_FOR + 0.012, bytes.fromhex("1906") + TIMEOUT + b"\x01", "occurrences")
     d(FAULT_AT + FAULT_FOR + 0.014, bytes.fromhex("190108"), "confirmed_count")
+    d(FAULT_AT + FAULT_FOR + 0.016, bytes.fromhex("190202"), "failed_this_cycle")
     d(0.16, bytes.fromhex("14FFFFFF"), "clear")
     d(0.162, bytes.fromhex("1904") + TIMEOUT + b"\x01", "after_clear")
     d(0.17, bytes.fromhex("1003"), "extended")
@@ -138,9 +140,17 @@ def test_malformed_requests_get_their_negative_response(diag_run, hil, label, he
 
 def test_a_command_silence_sets_its_dtc_pending_then_confirmed_with_a_snapshot(diag_run, hil):
     during, after = _status(diag_run, "during_fault"), _status(diag_run, "after_fault")
-    both = TEST_FAILED | PENDING
-    hil.check("ECU-D21", 0 if during is None else during & both, both, "==", unit="status bits",
-              note=f"{FAULT_AT * 1e3 + 9:g} ms, in the silence: 0x{during or 0:02X}")
+    kept = TEST_FAILED_THIS_CYCLE | PENDING | FAILED_SINCE_CLEAR
+    hil.check("ECU-D21", 0 if after is None else after & kept, kept, "==", unit="status bits",
+              note=f"after the silence: 0x{after or 0:02X} (testFailedThisOperationCycle, "
+                   "pendingDTC, testFailedSinceLastClear)")
+    # On a bus the requests drift later in bench time (each waits for its answer while the
+    # plant runs on): testFailed is judged only when the request left inside the silence.
+    ex = diag_run.diag("during_fault")
+    safe_from = FAULT_AT + (diag_run.cfg.bench.safe_after_cycles + 2) * diag_run.cfg.bench.tick
+    if ex.sent is not None and safe_from <= ex.sent < FAULT_AT + FAULT_FOR:
+        hil.check("ECU-D21", 0 if during is None else during & TEST_FAILED, TEST_FAILED, "==",
+                  unit="testFailed", note=f"{ex.sent * 1e3:.0f} ms, in the silence: 0x{during or 0:02X}")
     hil.check("ECU-D23", 0 if after is None else after & CONFIRMED, CONFIRMED, "==", unit="status bits",
               note=f"after the silence: 0x{after or 0:02X}")
     snap = diag_run.diag("after_fault").response()
@@ -211,15 +221,16 @@ def test_control_dtc_setting_freezes_the_status(diag_run, hil):
 
 
 def test_dtcs_and_their_monitors(diag_run, hil):
-    """The DTCs are the description's; in the silence only command_timeout's test fails."""
+    """The DTCs are the description's; of the run's faults, the silence, only command_timeout's
+    test failed (testFailedThisOperationCycle)."""
     supported = diag_run.diag("supported").response()
     codes = sorted(d.id for d in supported.service_data.dtcs) if supported and supported.positive else []
     hil.check("ECU-D20", len(set(codes) ^ {d.code for d in DESC.dtcs}), 0, unit="DTCs unlike the "
               "description", note=f"{len(codes)} reported")
-    failing = diag_run.diag("failing_now").response()
-    now = [d.id for d in failing.service_data.dtcs] if failing and failing.positive else []
+    failed = diag_run.diag("failed_this_cycle").response()
+    now = [d.id for d in failed.service_data.dtcs] if failed and failed.positive else []
     hil.check("ECU-D28", int(now == [DESC.dtc("command_timeout").code]), 1, ">=",
-              unit="testFailed: command_timeout alone", note=", ".join(f"0x{c:06X}" for c in now))
+              unit="failed this cycle: command_timeout alone", note=", ".join(f"0x{c:06X}" for c in now))
 
 
 FD_LENGTHS = frozenset((*range(1, 9), 12, 16, 20, 24, 32, 48, 64))
