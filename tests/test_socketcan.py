@@ -123,11 +123,12 @@ def frames(reader) -> list[tuple]:
              f.error_state_indicator, f.is_error_frame, f.is_remote_frame) for f in reader]
 
 
-def split_own(log: list[tuple]) -> tuple[list[tuple], list[tuple]]:
-    """A log's frames apart: the runner's own (BENCH_CONTROL, which its log records as it sends
-    them, not as the kernel delivers them to the others) and every other frame."""
-    own = codec().message("BENCH_CONTROL").frame_id
-    return [f for f in log if f[0] == own], [f for f in log if f[0] != own]
+def by_id(log: list[tuple]) -> dict[int, list[tuple]]:
+    """A log's frames per id, each in the order logged."""
+    out: dict[int, list[tuple]] = {}
+    for f in log:
+        out.setdefault(f[0], []).append(f)
+    return out
 
 
 def contiguous(haystack: list[tuple], needle: list[tuple]) -> bool:
@@ -137,11 +138,13 @@ def contiguous(haystack: list[tuple], needle: list[tuple]) -> bool:
 
 
 def assert_same_frames(bench: list[tuple], other: list[tuple]) -> None:
-    """The frames of the bench's log are a contiguous stretch of ``other``'s, in the kernel's
-    order; the runner's own BENCH_CONTROL frames are there too, in their own order."""
-    (own, rest), (other_own, other_rest) = split_own(bench), split_own(other)
-    assert contiguous(other_rest, rest)
-    assert contiguous(other_own, own)
+    """Every message's frames in the bench's log are a contiguous stretch of ``other``'s frames of
+    that id: the same frames (data, FD flags), none missing, none added, in their sender's order.
+    Across senders vcan gives no one order: two senders on two CPUs deliver to each socket in
+    turn, so two sockets may see simultaneous frames of two ids either way round."""
+    theirs = by_id(other)
+    for ident, frames_of_id in by_id(bench).items():
+        assert contiguous(theirs.get(ident, []), frames_of_id), hex(ident)
 
 
 def test_candump_records_the_frames_of_the_bus_log(vcan, vcan_runs):

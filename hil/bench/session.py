@@ -70,6 +70,8 @@ PUMP_BUDGET = 0.05
 #: frames'. Its BENCH_CONTROL (100 ms) and its checks keep their timing. A run with runner faults
 #: (babble, delayed frames, node pauses) reads as frames come, for the faults' timing.
 RX_BATCH = 5e-3
+#: Longest the runner reads on after a node ended cleanly, for its last frames [s].
+CLEAN_END_DRAIN = 60.0
 #: Heartbeat cycles (DBC) a running node may stay silent while the others' frames come before
 #: the run ends: it hangs, is stopped or has lost the bus (a run must not go on for thousands
 #: of ticks with its ECU in SAFE and end "completed").
@@ -430,7 +432,11 @@ class BenchRun:
                     return reason or self._completed()
                 dead = self.children.dead(finished=False)
                 if dead is not None:
-                    reason = self._drain(0.5)   # a frame still queued may say why it ended
+                    # A frame still queued may say why it ended; a node that ended cleanly (the
+                    # plant after its last tick) sent its last frames before it did: the runner
+                    # reads all of them, however far behind it is (a slow machine), before it
+                    # judges the end. The drain stops once a read finds nothing new.
+                    reason = self._drain(0.5 if dead.proc.returncode else CLEAN_END_DRAIN)
                     if reason is not None:
                         return reason
                     if self._finished():
