@@ -64,9 +64,17 @@ def test_the_acceptance_suite_against_it_ends_within_a_minute(late_ecu, tmp_path
     wall = time.monotonic() - t0
     doc = json.loads(proc.stdout)
     assert proc.returncode == 1 and not doc["passed"] and "ECU-T01" in doc["failed_requirements"]
-    # every test failed, but those that judge real time only (skipped in lockstep, at once)
+    # every test failed, but those that judge real time only (skipped in lockstep, at once) and
+    # those that judge only diagnostics of the first run (ECU-D: its UDS answers, which the late
+    # ECU_STATUS does not touch)
+    judged = {}
+    for c in doc["checks"]:
+        judged.setdefault(c["test"], set()).add(c["name"])
     others = [t for t in doc["tests"] if t["outcome"] != "failed"]
-    assert all(t["outcome"] == "skipped" and "real time only" in t["reason"] for t in others), others
+    assert all((t["outcome"] == "skipped" and "real time only" in t["reason"])
+               or (t["outcome"] == "passed" and judged.get(t["test"])
+                   and all(n.startswith("ECU-D") for n in judged[t["test"]]))
+               for t in others), others
     failed = [t for t in doc["tests"] if t["outcome"] == "failed"]
     assert failed
     reasons = [t["reason"] for t in failed]
